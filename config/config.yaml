@@ -1,0 +1,49 @@
+# cubeseg embedded default: two synthetic forest plots, a synthetic photo set,
+# the paper's two training sets, CPU-sized model settings (see config/paper.yaml
+# for the paper's own). Every key is described in config/README.md.
+
+scans:
+  plot1:
+    synthetic: {seed: 1, angular_step_deg: 0.1}
+  plot2:
+    synthetic: {seed: 2, angular_step_deg: 0.1}
+
+photos:
+  conifers:
+    synthetic: {seed: 1000, count: 150}
+
+datasets:
+  dataset1: {photos: conifers, augment: false}
+  dataset2: {photos: conifers, augment: true}
+
+projection:
+  face_size: 512
+  faces: [px, py, nx, ny]
+  yaw_offsets_deg: [0]
+  min_range: 0.1
+
+model:
+  encoder: resnet18
+  encoder_weights: null
+  train_size: 224
+  epochs: 4
+  batch_size: 8
+  learning_rate: 0.001
+  val_fraction: 0.1
+  seed: 0
+
+inference:
+  size: native
+  batch_size: 4
+
+reprojection:
+  mode: depth
+  depth_tolerance: 0.05
+  threshold: 0.5
+  neighbours: 8
+
+evaluation:
+  detection_range_m: 15.0
+  cluster_distance_m: 0.3
+  min_cluster_points: 10
+  partial_fraction: 0.6

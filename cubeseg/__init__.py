@@ -1,0 +1,33 @@
+"""cubeseg: segment coloured terrestrial laser scans by cube-map projection and 2D CNNs."""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+from cubeseg.errors import (
+    ConfigError,
+    CubesegError,
+    EmptyScanError,
+    FormatError,
+    MissingColorError,
+    PhotoSetError,
+    ScanReadError,
+    WeightsUnavailableError,
+)
+
+try:
+    __version__ = version("cubeseg")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0+unknown"
+
+__all__ = [
+    "__version__",
+    "CubesegError",
+    "ConfigError",
+    "ScanReadError",
+    "EmptyScanError",
+    "MissingColorError",
+    "PhotoSetError",
+    "WeightsUnavailableError",
+    "FormatError",
+]

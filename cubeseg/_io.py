@@ -1,0 +1,67 @@
+"""Small helpers for writing outputs atomically.
+
+Every writer in cubeseg writes into a temporary sibling of its output and
+renames it into place only once the whole output is complete, so that a
+failure never leaves a half-written file or folder at the output path.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+__all__ = ["atomic_output", "sha256_file"]
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike[str], *, directory: bool = False) -> Iterator[Path]:
+    """Yield a temporary path next to ``path``; move it to ``path`` on success.
+
+    Parameters
+    ----------
+    path
+        Final output path (file, or folder when ``directory`` is true).
+    directory
+        Create the temporary path as an empty folder (for Zarr stores and
+        image folders) instead of leaving it absent (for files).
+
+    On any exception the temporary path is removed and ``path`` is left as it
+    was before (absent, when Snakemake runs the rule).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> out = pathlib.Path(tempfile.mkdtemp()) / "a.txt"
+    >>> with atomic_output(out) as tmp:
+    ...     _ = tmp.write_text("hello")
+    >>> out.read_text()
+    'hello'
+    """
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
+    target = tmp if directory else tmp / final.name
+    try:
+        yield target
+        if final.is_dir() and not final.is_symlink():
+            shutil.rmtree(final)
+        elif final.exists() or final.is_symlink():
+            final.unlink()
+        os.replace(target, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def sha256_file(path: str | os.PathLike[str], chunk_size: int = 1 << 22) -> str:
+    """Return the hex SHA-256 of a file, read in chunks of ``chunk_size`` bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk_size):
+            h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,53 @@
+"""Exceptions raised by cubeseg.
+
+One root exception, :class:`CubesegError`, with specific subclasses that also
+inherit a builtin, so callers can catch either (``except OSError`` keeps
+working for unreadable files, ``except ValueError`` for bad values).
+Every message names the file or setting concerned, what was found, what was
+expected and how to fix it.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "CubesegError",
+    "ConfigError",
+    "ScanReadError",
+    "EmptyScanError",
+    "MissingColorError",
+    "PhotoSetError",
+    "WeightsUnavailableError",
+    "FormatError",
+]
+
+
+class CubesegError(Exception):
+    """Root of every error cubeseg raises on purpose."""
+
+
+class ConfigError(CubesegError, ValueError):
+    """A configuration value is missing, of the wrong type, or out of range."""
+
+
+class ScanReadError(CubesegError, OSError):
+    """A scan file cannot be read: unknown format, corrupt or truncated."""
+
+
+class EmptyScanError(CubesegError, ValueError):
+    """A scan holds no points, or no valid point at all."""
+
+
+class MissingColorError(CubesegError, ValueError):
+    """A scan has no colour and its config entry did not ask for ``color: intensity``."""
+
+
+class PhotoSetError(CubesegError, ValueError):
+    """A photo set is malformed: missing mask, size mismatch, unreadable image."""
+
+
+class WeightsUnavailableError(CubesegError, RuntimeError):
+    """Pretrained encoder weights are requested but cannot be had offline."""
+
+
+class FormatError(CubesegError, ValueError):
+    """An intermediate file (Parquet, Zarr, checkpoint) does not have the expected schema."""

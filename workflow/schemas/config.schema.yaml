@@ -1,0 +1,156 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: cubeseg workflow configuration (see config/README.md)
+type: object
+additionalProperties: false
+required: [scans, photos, datasets]
+
+$defs:
+  name:
+    type: string
+    pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"
+    description: scan, photo-set and dataset names; letters, digits, '_' and '-' only
+  synthetic_scan:
+    type: object
+    additionalProperties: false
+    required: [seed]
+    description: a procedural forest plot scanned by a simulated VZ-400-like TLS
+    properties:
+      seed: {type: integer, minimum: 0, description: scene and scanner seed}
+      angular_step_deg: {type: number, exclusiveMinimum: 0, maximum: 2, default: 0.1, description: horizontal and vertical angular step of the scanner (the paper's is 0.04)}
+      plot_radius_m: {type: number, exclusiveMinimum: 0, default: 40.0, description: radius of the generated scene around the scanner}
+      tree_density_per_ha: {type: number, minimum: 0, default: 420.0, description: conifer density (about 30 trees within 15 m at the default)}
+      dbh_range_cm: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 2, maxItems: 2, default: [10, 60], description: stem diameter at breast height, uniform in this range}
+      height_range_m: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 2, maxItems: 2, default: [10, 30], description: tree height range}
+      max_lean_deg: {type: number, minimum: 0, maximum: 30, default: 4.0, description: largest stem lean from vertical}
+      shrub_density_per_ha: {type: number, minimum: 0, default: 600.0, description: understory shrub density}
+      n_poles: {type: integer, minimum: 0, default: 3, description: artificial poles in the scene (false-positive bait)}
+      slope_deg: {type: number, minimum: 0, maximum: 30, default: 5.0, description: terrain slope}
+      terrain_noise_m: {type: number, minimum: 0, default: 0.3, description: amplitude of terrain roughness}
+      scanner_height_m: {type: number, exclusiveMinimum: 0, default: 1.5, description: scanner height above the ground}
+      heading_deg: {type: [number, "null"], default: null, description: scanner heading; null draws one from the seed}
+      vertical_fov_deg: {type: array, items: {type: number, minimum: -90, maximum: 90}, minItems: 2, maxItems: 2, default: [-40, 60], description: lowest and highest elevation scanned}
+      range_noise_m: {type: number, minimum: 0, default: 0.005, description: standard deviation of range noise}
+      max_range_m: {type: number, exclusiveMinimum: 0, default: 80.0, description: returns beyond this range are dropped}
+  synthetic_photos:
+    type: object
+    additionalProperties: false
+    required: [seed]
+    description: pinhole photos of procedural forests with stem masks
+    properties:
+      seed: {type: integer, minimum: 0, description: first seed; photo i uses scenes drawn from seed + i}
+      count: {type: integer, minimum: 1, default: 150, description: number of photos}
+      width: {type: integer, minimum: 32, default: 640, description: image width in pixels}
+      height: {type: integer, minimum: 32, default: 480, description: image height in pixels}
+      fov_deg: {type: array, items: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 180}, minItems: 2, maxItems: 2, default: [50, 70], description: horizontal field of view range}
+      max_pitch_deg: {type: number, minimum: 0, maximum: 45, default: 10.0, description: largest camera pitch up or down}
+  path_scan:
+    type: object
+    additionalProperties: false
+    required: [path]
+    description: a scan file a user supplies (LAS/LAZ, E57, PTX)
+    properties:
+      path: {type: string, description: path to the scan file (under resources/ by convention)}
+      origin: {type: array, items: {type: number}, minItems: 3, maxItems: 3, default: [0, 0, 0], description: scanner position in the file's coordinates}
+      yaw_deg: {type: number, default: 0.0, description: scanner heading in the file's coordinates (registered scans)}
+      color: {type: string, enum: [rgb, intensity], default: rgb, description: rgb uses the scan's colour; intensity makes grey images from intensity}
+      scan_index: {type: [integer, "null"], minimum: 0, default: null, description: "E57 only: which scan of a multi-scan file; null expands every scan into NAME_INDEX"}
+  scan:
+    type: object
+    oneOf:
+      - required: [synthetic]
+        additionalProperties: false
+        properties:
+          synthetic: {$ref: "#/$defs/synthetic_scan"}
+      - $ref: "#/$defs/path_scan"
+  photoset:
+    type: object
+    oneOf:
+      - required: [synthetic]
+        additionalProperties: false
+        properties:
+          synthetic: {$ref: "#/$defs/synthetic_photos"}
+      - required: [dir]
+        additionalProperties: false
+        properties:
+          dir: {type: string, description: folder holding images/ and masks/ with matching file stems}
+
+properties:
+  scans:
+    type: object
+    description: scan name -> source
+    minProperties: 1
+    propertyNames: {$ref: "#/$defs/name"}
+    additionalProperties: {$ref: "#/$defs/scan"}
+  photos:
+    type: object
+    description: photo-set name -> source
+    minProperties: 1
+    propertyNames: {$ref: "#/$defs/name"}
+    additionalProperties: {$ref: "#/$defs/photoset"}
+  datasets:
+    type: object
+    description: training-set name -> photo set and augmentation
+    minProperties: 1
+    propertyNames: {$ref: "#/$defs/name"}
+    additionalProperties:
+      type: object
+      additionalProperties: false
+      required: [photos]
+      properties:
+        photos: {type: string, description: name of a photo set under photos}
+        augment: {type: boolean, default: false, description: "6x augmentation (gamma brightness/saturation 0.6-3.0, horizontal flip)"}
+        seed: {type: integer, minimum: 0, default: 0, description: augmentation seed}
+  projection:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      face_size: {type: integer, minimum: 8, default: 512, description: face image side in pixels}
+      faces:
+        type: array
+        items: {type: string, enum: [px, py, nx, ny, pz, nz]}
+        minItems: 1
+        uniqueItems: true
+        default: [px, py, nx, ny]
+        description: faces written (px = +X ... nz = -Z); the default is the paper's four horizontal faces
+      yaw_offsets_deg: {type: array, items: {type: number}, minItems: 1, default: [0], description: one cube per yaw offset (views)}
+      min_range: {type: number, minimum: 0, default: 0.1, description: points closer than this (m) are flagged invalid}
+  model:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      encoder: {type: string, default: resnet18, description: segmentation-models-pytorch encoder name (the paper's is vgg16)}
+      encoder_weights: {type: ["null", string], default: null, description: "null (from scratch), imagenet, or a path to a local encoder state dict"}
+      decoder_channels: {type: array, items: {type: integer, minimum: 1}, minItems: 1, maxItems: 5, default: [256, 128, 64, 32, 16], description: U-Net decoder widths}
+      train_size: {type: integer, minimum: 32, multipleOf: 32, default: 224, description: training image size (square)}
+      epochs: {type: integer, minimum: 1, default: 4, description: training epochs}
+      batch_size: {type: integer, minimum: 1, default: 8, description: training batch size}
+      learning_rate: {type: number, exclusiveMinimum: 0, default: 0.001, description: Adam learning rate}
+      val_fraction: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0.1, description: share of photos held out for validation}
+      seed: {type: integer, minimum: 0, default: 0, description: training seed}
+  inference:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      size: {type: string, enum: [native, train], default: native, description: run on faces at their native size or resized to model.train_size}
+      batch_size: {type: integer, minimum: 1, default: 4, description: faces per inference batch}
+  reprojection:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      mode: {type: string, enum: [pixel, depth], default: depth, description: "pixel: every point of a pixel takes its label (the paper); depth: only points near the pixel's nearest range"}
+      depth_tolerance: {type: number, exclusiveMinimum: 0, default: 0.05, description: relative range tolerance of depth mode}
+      threshold: {type: number, minimum: 0, maximum: 1, default: 0.5, description: stem probability threshold}
+      neighbours: {type: integer, minimum: 1, default: 8, description: 3D neighbours that label hidden points in depth mode}
+  evaluation:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      detection_range_m: {type: number, exclusiveMinimum: 0, default: 15.0, description: horizontal range of the evaluated trees}
+      cluster_distance_m: {type: number, exclusiveMinimum: 0, default: 0.3, description: linking distance of stem points into predicted trees}
+      min_cluster_points: {type: integer, minimum: 1, default: 10, description: smaller predicted clusters are ignored}
+      partial_fraction: {type: number, minimum: 0, maximum: 1, default: 0.6, description: a TP with less than this share of its stem points labelled is partial}
