@@ -43,36 +43,34 @@ $defs:
       height: {type: integer, minimum: 32, default: 480, description: image height in pixels}
       fov_deg: {type: array, items: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 180}, minItems: 2, maxItems: 2, default: [50, 70], description: horizontal field of view range}
       max_pitch_deg: {type: number, minimum: 0, maximum: 45, default: 10.0, description: largest camera pitch up or down}
-  path_scan:
+  scan:
     type: object
     additionalProperties: false
-    required: [path]
-    description: a scan file a user supplies (LAS/LAZ, E57, PTX)
+    description: "a scan: either {synthetic: {...}} or {path: FILE, ...}"
+    oneOf:
+      - required: [synthetic]
+        not: {required: [path]}
+      - required: [path]
+        not: {required: [synthetic]}
     properties:
-      path: {type: string, description: path to the scan file (under resources/ by convention)}
+      synthetic: {$ref: "#/$defs/synthetic_scan"}
+      path: {type: string, description: path to the scan file (LAS/LAZ, E57 or PTX; under resources/ by convention)}
       origin: {type: array, items: {type: number}, minItems: 3, maxItems: 3, default: [0, 0, 0], description: scanner position in the file's coordinates}
       yaw_deg: {type: number, default: 0.0, description: scanner heading in the file's coordinates (registered scans)}
       color: {type: string, enum: [rgb, intensity], default: rgb, description: rgb uses the scan's colour; intensity makes grey images from intensity}
-      scan_index: {type: [integer, "null"], minimum: 0, default: null, description: "E57 only: which scan of a multi-scan file; null expands every scan into NAME_INDEX"}
-  scan:
-    type: object
-    oneOf:
-      - required: [synthetic]
-        additionalProperties: false
-        properties:
-          synthetic: {$ref: "#/$defs/synthetic_scan"}
-      - $ref: "#/$defs/path_scan"
+      scan_index: {type: [integer, "null"], minimum: 0, default: null, description: "E57/PTX only: which scan of a multi-scan file; null expands every scan into NAME_INDEX"}
   photoset:
     type: object
+    additionalProperties: false
+    description: "a photo set: either {synthetic: {...}} or {dir: FOLDER}"
     oneOf:
       - required: [synthetic]
-        additionalProperties: false
-        properties:
-          synthetic: {$ref: "#/$defs/synthetic_photos"}
+        not: {required: [dir]}
       - required: [dir]
-        additionalProperties: false
-        properties:
-          dir: {type: string, description: folder holding images/ and masks/ with matching file stems}
+        not: {required: [synthetic]}
+    properties:
+      synthetic: {$ref: "#/$defs/synthetic_photos"}
+      dir: {type: string, description: folder holding images/ and masks/ with matching file stems}
 
 properties:
   scans:
@@ -154,3 +152,4 @@ properties:
       cluster_distance_m: {type: number, exclusiveMinimum: 0, default: 0.3, description: linking distance of stem points into predicted trees}
       min_cluster_points: {type: integer, minimum: 1, default: 10, description: smaller predicted clusters are ignored}
       partial_fraction: {type: number, minimum: 0, maximum: 1, default: 0.6, description: a TP with less than this share of its stem points labelled is partial}
+      color_baseline: {type: boolean, default: true, description: also evaluate a colour-only per-pixel classifier trained on the first dataset's photo set}

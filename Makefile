@@ -1,0 +1,31 @@
+# cubeseg: the two commands of the README.
+#   make run    creates .venv if missing, then runs the workflow on the embedded default
+#   make test   creates .venv if missing, then runs the linters and the test suite
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+CORES ?= 2
+STAMP := $(VENV)/.cubeseg-installed
+
+.PHONY: run test lint env clean-results
+
+env: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/snakemake -c$(CORES) results/metrics.csv
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/snakemake --lint --cores 1
+
+test: lint
+	$(BIN)/python -m pytest
+
+clean-results:
+	rm -rf results .snakemake

@@ -1,0 +1,26 @@
+# cubeseg: segment coloured TLS scans by cube-map projection and 2D CNNs.
+# Run: snakemake -c2 results/metrics.csv   (see README.md)
+from snakemake.utils import min_version, validate
+
+min_version("9.0")
+
+
+configfile: "config/config.yaml"
+
+
+validate(config, "workflow/schemas/config.schema.yaml")
+
+
+report: "workflow/report/workflow.rst"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/scans.smk"
+include: "workflow/rules/projection.smk"
+include: "workflow/rules/segmentation.smk"
+include: "workflow/rules/evaluation.smk"
+
+
+rule all:
+    input:
+        "results/metrics.csv",

@@ -1,0 +1,166 @@
+"""Turning a validated workflow config into the concrete scans, photo sets and datasets.
+
+The Snakemake workflow validates ``config/config.yaml`` against
+``workflow/schemas/config.schema.yaml`` (which also fills the defaults) and then calls
+:func:`resolve_config` to get the exact list of scans the DAG works on: a multi-scan E57 or
+PTX file with ``scan_index: null`` becomes one scan per contained scan, named
+``NAME_INDEX``.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cubeseg.errors import ConfigError
+
+__all__ = [
+    "RESERVED_NAMES",
+    "ScanEntry",
+    "PhotoSetEntry",
+    "ResolvedConfig",
+    "resolve_config",
+    "NAME_PATTERN",
+]
+
+NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_-]*"
+#: Names the workflow uses for its own outputs, so no dataset may take them.
+RESERVED_NAMES = frozenset({"color_baseline", "all"})
+SCAN_SUFFIXES = {".las": "las", ".laz": "las", ".e57": "e57", ".ptx": "ptx"}
+
+
+@dataclass(frozen=True)
+class ScanEntry:
+    """One scan of the DAG.
+
+    ``kind`` is ``"synthetic"`` (rendered by the workflow into ``results/scans/``) or
+    ``"file"`` (a user's scan file); ``settings`` holds the synthetic scene settings, or
+    ``origin``/``yaw_deg``/``color``/``scan_index`` for a file.
+    """
+
+    name: str
+    kind: str
+    path: str | None
+    settings: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class PhotoSetEntry:
+    """One photo set: synthetic (rendered into ``results/photos/``) or a user's folder."""
+
+    name: str
+    kind: str
+    dir: str | None
+    settings: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ResolvedConfig:
+    scans: dict[str, ScanEntry]
+    photos: dict[str, PhotoSetEntry]
+    datasets: dict[str, dict[str, Any]]
+
+
+def _count_scans_default(path: str) -> int:
+    from cubeseg.readers import count_scans
+
+    return count_scans(path)
+
+
+def resolve_config(
+    config: Mapping[str, Any],
+    *,
+    count_scans: Callable[[str], int] | None = None,
+) -> ResolvedConfig:
+    """Resolve a validated config into scans, photo sets and datasets.
+
+    Parameters
+    ----------
+    config
+        The config after schema validation (defaults filled).
+    count_scans
+        Function giving the number of scans in an E57/PTX file; defaults to
+        :func:`cubeseg.readers.count_scans`. Only called for files with
+        ``scan_index: null``.
+
+    Raises
+    ------
+    ConfigError
+        Unknown scan file suffix, a dataset naming a photo set that does not exist, a
+        reserved dataset name, or two scans resolving to the same name.
+    """
+    counter = count_scans or _count_scans_default
+    scans: dict[str, ScanEntry] = {}
+
+    def add(entry: ScanEntry) -> None:
+        if entry.name in scans:
+            raise ConfigError(
+                f"scan name {entry.name!r} is produced twice (a multi-scan file expands to "
+                "NAME_INDEX names); rename one of the scans in the config"
+            )
+        scans[entry.name] = entry
+
+    for name, entry in config["scans"].items():
+        if "synthetic" in entry:
+            add(ScanEntry(name, "synthetic", None, dict(entry["synthetic"])))
+            continue
+        path = str(entry["path"])
+        suffix = Path(path).suffix.lower()
+        if suffix not in SCAN_SUFFIXES:
+            raise ConfigError(
+                f"scans.{name}.path: {path!r} has an unsupported extension {suffix!r}; "
+                f"supported are {', '.join(sorted(SCAN_SUFFIXES))}"
+            )
+        settings = {
+            "origin": list(entry.get("origin", [0, 0, 0])),
+            "yaw_deg": float(entry.get("yaw_deg", 0.0)),
+            "color": entry.get("color", "rgb"),
+            "scan_index": entry.get("scan_index"),
+        }
+        multi = SCAN_SUFFIXES[suffix] in {"e57", "ptx"}
+        if multi and settings["scan_index"] is None:
+            if not Path(path).exists():
+                raise ConfigError(
+                    f"scans.{name}.path: {path!r} does not exist; put the scan there or fix "
+                    "the path (relative to the working directory)"
+                )
+            n = counter(path)
+            if n == 1:
+                add(ScanEntry(name, "file", path, {**settings, "scan_index": 0}))
+            else:
+                for i in range(n):
+                    add(ScanEntry(f"{name}_{i}", "file", path, {**settings, "scan_index": i}))
+        else:
+            add(ScanEntry(name, "file", path, settings))
+
+    photos: dict[str, PhotoSetEntry] = {}
+    for name, entry in config["photos"].items():
+        if "synthetic" in entry:
+            photos[name] = PhotoSetEntry(name, "synthetic", None, dict(entry["synthetic"]))
+        else:
+            photos[name] = PhotoSetEntry(name, "dir", str(entry["dir"]))
+
+    datasets: dict[str, dict[str, Any]] = {}
+    for name, entry in config["datasets"].items():
+        if name in RESERVED_NAMES:
+            raise ConfigError(
+                f"datasets.{name}: {name!r} is reserved for the workflow's own outputs "
+                f"(reserved: {', '.join(sorted(RESERVED_NAMES))}); choose another name"
+            )
+        if entry["photos"] not in photos:
+            raise ConfigError(
+                f"datasets.{name}.photos: no photo set named {entry['photos']!r}; "
+                f"defined photo sets: {', '.join(sorted(photos))}"
+            )
+        datasets[name] = {"augment": False, "seed": 0, **entry}
+
+    for group, names in (("scans", scans), ("photos", photos), ("datasets", datasets)):
+        for n in names:
+            if not re.fullmatch(NAME_PATTERN, n):
+                raise ConfigError(
+                    f"{group}: name {n!r} may hold only letters, digits, '_' and '-'"
+                )
+    return ResolvedConfig(scans=scans, photos=photos, datasets=datasets)

@@ -1,0 +1,123 @@
+"""The config schema and its resolution into scans, photo sets and datasets."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+import yaml
+from snakemake.exceptions import WorkflowError
+from snakemake.utils import validate
+
+from cubeseg.config import resolve_config
+from cubeseg.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+SCHEMA = str(REPO / "workflow" / "schemas" / "config.schema.yaml")
+
+
+def load(name: str) -> dict:
+    return yaml.safe_load((REPO / "config" / name).read_text())
+
+
+@pytest.mark.parametrize("name", ["config.yaml", "test.yaml", "paper.yaml"])
+def test_shipped_configs_validate(name: str) -> None:
+    cfg = load(name)
+    validate(cfg, SCHEMA)
+    resolved = resolve_config(cfg)
+    assert resolved.scans and resolved.photos and resolved.datasets
+
+
+def test_a_seed_alone_is_a_valid_scan_and_defaults_are_filled() -> None:
+    cfg = {
+        "scans": {"p": {"synthetic": {"seed": 3}}},
+        "photos": {"s": {"synthetic": {"seed": 9}}},
+        "datasets": {"d": {"photos": "s"}},
+    }
+    validate(cfg, SCHEMA)
+    syn = cfg["scans"]["p"]["synthetic"]
+    assert syn["angular_step_deg"] == pytest.approx(0.1)
+    assert syn["vertical_fov_deg"] == [-40, 60]
+    assert cfg["projection"]["face_size"] == 512
+    assert cfg["projection"]["faces"] == ["px", "py", "nx", "ny"]
+    assert cfg["model"]["train_size"] == 224
+    assert cfg["reprojection"]["mode"] == "depth"
+    assert cfg["evaluation"]["detection_range_m"] == pytest.approx(15.0)
+    assert cfg["photos"]["s"]["synthetic"]["count"] == 150
+
+
+@pytest.mark.parametrize(
+    ("patch", "message"),
+    [
+        ({"scans": {"p": {"synthetic": {"seed": "one"}}}}, r"'one' is not of type 'integer'"),
+        ({"scans": {"p": {"synthetic": {"seed": 1, "sead": 2}}}}, r"'sead' was unexpected"),
+        ({"projection": {"face_siz": 64}}, r"'face_siz' was unexpected"),
+        ({"projection": {"faces": ["px", "up"]}}, r"'up' is not one of"),
+        ({"model": {"train_size": 100}}, r"100 is not a multiple of 32"),
+        ({"scans": {"../escape": {"synthetic": {"seed": 1}}}}, r"does not match"),
+        ({"scans": {"a b": {"synthetic": {"seed": 1}}}}, r"does not match"),
+        ({"datasets": {"d/x": {"photos": "s"}}}, r"does not match"),
+        ({"scans": {"p": {"synthetic": {"seed": 1}, "path": "x.laz"}}}, r"not valid under any"),
+        ({"scans": {"p": {"origin": [0, 0, 0]}}}, r"not valid under any"),
+        ({"reprojection": {"mode": "nearest"}}, r"'nearest' is not one of"),
+        ({"bogus": 1}, r"'bogus' was unexpected"),
+    ],
+)
+def test_schema_rejects_bad_configs_naming_the_key(patch: dict, message: str) -> None:
+    cfg = {
+        "scans": {"p": {"synthetic": {"seed": 1}}},
+        "photos": {"s": {"synthetic": {"seed": 9}}},
+        "datasets": {"d": {"photos": "s"}},
+    }
+    cfg.update(copy.deepcopy(patch))
+    with pytest.raises(WorkflowError, match=message):
+        validate(cfg, SCHEMA)
+
+
+def _validated(**overrides: dict) -> dict:
+    cfg = {
+        "scans": {"p": {"synthetic": {"seed": 1}}},
+        "photos": {"s": {"synthetic": {"seed": 9}}},
+        "datasets": {"d": {"photos": "s"}},
+        **overrides,
+    }
+    validate(cfg, SCHEMA)
+    return cfg
+
+
+def test_resolve_expands_multi_scan_files(tmp_path: Path) -> None:
+    e57 = tmp_path / "site.e57"
+    e57.write_bytes(b"")
+    cfg = _validated(scans={"site": {"path": str(e57)}, "one": {"path": str(e57), "scan_index": 1}})
+    resolved = resolve_config(cfg, count_scans=lambda path: 3)
+    assert list(resolved.scans) == ["site_0", "site_1", "site_2", "one"]
+    assert resolved.scans["site_2"].settings["scan_index"] == 2
+    assert resolved.scans["one"].settings["scan_index"] == 1
+    assert resolved.scans["one"].kind == "file"
+
+
+def test_resolve_rejects_unknown_extension_and_missing_photo_set(tmp_path: Path) -> None:
+    cfg = _validated(scans={"x": {"path": "scan.xyz"}})
+    with pytest.raises(ConfigError, match=r"unsupported extension '.xyz'.*\.e57"):
+        resolve_config(cfg)
+    cfg = _validated(datasets={"d": {"photos": "nope"}})
+    with pytest.raises(ConfigError, match=r"no photo set named 'nope'"):
+        resolve_config(cfg)
+    cfg = _validated(datasets={"color_baseline": {"photos": "s"}})
+    with pytest.raises(ConfigError, match=r"reserved"):
+        resolve_config(cfg)
+
+
+def test_resolve_reports_missing_multi_scan_file(tmp_path: Path) -> None:
+    cfg = _validated(scans={"x": {"path": str(tmp_path / "absent.e57")}})
+    with pytest.raises(ConfigError, match=r"does not exist"):
+        resolve_config(cfg, count_scans=lambda path: 1)
+
+
+def test_resolve_rejects_colliding_expanded_names(tmp_path: Path) -> None:
+    e57 = tmp_path / "a.e57"
+    e57.write_bytes(b"")
+    cfg = _validated(scans={"a": {"path": str(e57)}, "a_1": {"synthetic": {"seed": 1}}})
+    with pytest.raises(ConfigError, match=r"'a_1' is produced twice"):
+        resolve_config(cfg, count_scans=lambda path: 2)

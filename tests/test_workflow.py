@@ -1,0 +1,158 @@
+"""The Snakemake DAG: dry runs of the shipped configs and the whole method end to end on the
+tiny synthetic configuration (config/test.yaml), as CI runs it."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEMAKE = [sys.executable, "-m", "snakemake"]
+METRIC_COLUMNS = [
+    "dataset", "scan", "trees", "tp", "fp", "fn", "partial", "precision", "recall", "f1",
+    "strict_tp", "strict_fp", "strict_fn", "strict_f1",
+    "image_iou_min", "image_iou_mean", "image_iou_max", "point_iou",
+]  # fmt: skip
+
+
+def snakemake(workdir: Path, *args: str, configfile: Path | None = None, check: bool = True):
+    cmd = [*SNAKEMAKE, "-s", str(REPO / "Snakefile"), "-d", str(workdir)]
+    if configfile is not None:
+        cmd += ["--configfile", str(configfile), "--replace-workflow-config"]
+    proc = subprocess.run(
+        [*cmd, *args],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        timeout=1800,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"snakemake {' '.join(args)} failed:\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+def planned_rules(proc: subprocess.CompletedProcess) -> set[str]:
+    """Rule names in the job-stats table of a dry run."""
+    rules = set()
+    in_table = False
+    for line in proc.stdout.splitlines():
+        parts = line.split()
+        if parts[:2] == ["job", "count"]:
+            in_table = True
+            continue
+        if in_table and len(parts) == 2 and parts[1].isdigit() and parts[0] != "total":
+            rules.add(parts[0])
+    return rules
+
+
+@pytest.mark.parametrize("config_name", ["config.yaml", "paper.yaml", "test.yaml"])
+def test_dry_run_plans_the_whole_method(tmp_path: Path, config_name: str) -> None:
+    proc = snakemake(tmp_path, "-n", "results/metrics.csv", configfile=REPO / "config" / config_name)
+    rules = planned_rules(proc)
+    expected = {
+        "synthetic_scan", "synthetic_photos", "spherical", "cubemap", "dataset", "train",
+        "infer", "reproject", "evaluate", "color_baseline_train", "color_baseline_predict",
+    }  # fmt: skip
+    assert expected <= rules, proc.stdout
+
+
+def test_default_config_is_found_in_the_working_directory(tmp_path: Path) -> None:
+    (tmp_path / "config").mkdir()
+    shutil.copy(REPO / "config" / "test.yaml", tmp_path / "config" / "config.yaml")
+    proc = snakemake(tmp_path, "-n", "results/metrics.csv")
+    assert "synthetic_scan" in planned_rules(proc)
+
+
+def test_bad_config_fails_before_running_anything(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(
+        "scans: {p: {synthetic: {seed: 1, angular_step: 0.5}}}\n"
+        "photos: {s: {synthetic: {seed: 2}}}\n"
+        "datasets: {d: {photos: s}}\n"
+    )
+    proc = snakemake(tmp_path, "-n", configfile=bad, check=False)
+    assert proc.returncode != 0
+    assert "'angular_step' was unexpected" in proc.stdout + proc.stderr
+    assert not (tmp_path / "results").exists()
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The whole DAG on config/test.yaml, run once for the tests below."""
+    workdir = tmp_path_factory.mktemp("tiny_run")
+    snakemake(workdir, "-c2", "results/metrics.csv", configfile=REPO / "config" / "test.yaml")
+    return workdir
+
+
+def test_tiny_run_writes_complete_tables(tiny_run: Path) -> None:
+    metrics = pd.read_csv(tiny_run / "results" / "metrics.csv")
+    assert list(metrics.columns) == METRIC_COLUMNS
+    rows = set(zip(metrics["dataset"], metrics["scan"], strict=True))
+    for model in ("dataset1", "dataset2", "color_baseline"):
+        assert (model, "tiny") in rows
+        assert (model, "all") in rows
+    numeric = metrics.drop(columns=["dataset", "scan"])
+    assert not numeric[["trees", "tp", "fp", "fn", "partial"]].isna().any().any()
+    assert (metrics["trees"] > 0).all()
+    assert (metrics["tp"] + metrics["fn"] == metrics["trees"]).all()
+    iou = pd.read_csv(tiny_run / "results" / "image_iou.csv")
+    assert list(iou.columns) == ["dataset", "scan", "view", "face", "iou"]
+    # one row per model x view x face
+    assert len(iou) == 3 * 1 * 4
+
+
+def test_tiny_run_learns_more_than_all_background(tiny_run: Path) -> None:
+    """All-background labels give no TP, f1 0 and point IoU 0: the trained nets must beat it."""
+    metrics = pd.read_csv(tiny_run / "results" / "metrics.csv").set_index(["dataset", "scan"])
+    for model in ("dataset1", "dataset2"):
+        row = metrics.loc[(model, "all")]
+        assert row["tp"] > 0, row
+        assert row["f1"] > 0, row
+        assert row["point_iou"] > 0 and not math.isnan(row["point_iou"]), row
+        assert row["image_iou_max"] > 0, row
+
+
+def test_tiny_run_outputs_exist(tiny_run: Path) -> None:
+    res = tiny_run / "results"
+    for path in [
+        "scans/tiny.laz",
+        "spherical/tiny.parquet",
+        "faces/tiny.zarr",
+        "faces/tiny",
+        "photos/tinyphotos/images",
+        "datasets/dataset2/manifest.csv",
+        "models/dataset1.pt",
+        "models/dataset1.log.csv",
+        "models/dataset2.curve.png",
+        "predictions/dataset1/tiny.zarr",
+        "predictions/color_baseline/tiny.zarr",
+        "labeled/dataset2/tiny.laz",
+        "labeled/color_baseline/tiny.laz",
+    ]:
+        assert (res / path).exists(), path
+
+
+def test_tiny_run_is_cached_and_reruns_only_what_a_change_touches(tiny_run: Path) -> None:
+    test_cfg = REPO / "config" / "test.yaml"
+    proc = snakemake(tiny_run, "-n", "results/metrics.csv", configfile=test_cfg)
+    assert planned_rules(proc) == set(), proc.stdout
+
+    changed = tiny_run / "changed.yaml"
+    text = test_cfg.read_text()
+    changed.write_text(text + "\nreprojection: {threshold: 0.4}\n")
+    proc = snakemake(tiny_run, "-n", "results/metrics.csv", configfile=changed)
+    assert planned_rules(proc) == {"reproject", "evaluate"}, proc.stdout
+
+    proc = snakemake(
+        tiny_run, "-n", "results/metrics.csv", "--forcerun", "cubemap", configfile=test_cfg
+    )
+    rules = planned_rules(proc)
+    assert {"cubemap", "infer", "reproject", "evaluate"} <= rules, proc.stdout
+    assert not rules & {"train", "synthetic_scan", "spherical", "dataset"}, proc.stdout

@@ -1,0 +1,63 @@
+# Helpers shared by every stage: the resolved config, wildcard constraints, input functions.
+import re
+from pathlib import Path
+
+from cubeseg.config import resolve_config
+
+RESOLVED = resolve_config(config)
+SCANS = RESOLVED.scans
+PHOTOS = RESOLVED.photos
+DATASETS = RESOLVED.datasets
+BASELINE = "color_baseline"
+# The models evaluated: every dataset, plus the colour-only baseline when enabled.
+MODELS = list(DATASETS) + ([BASELINE] if config["evaluation"]["color_baseline"] else [])
+
+
+def _alternatives(names):
+    """A regex matching exactly one of the given names (nothing when there is none)."""
+    return "|".join(re.escape(n) for n in names) or "(?!)"
+
+
+wildcard_constraints:
+    scan=_alternatives(SCANS),
+    photoset=_alternatives(PHOTOS),
+    dataset=_alternatives(DATASETS),
+    model=_alternatives(MODELS),
+
+
+def scan_source(wildcards):
+    """The scan file a scan's points come from: rendered (synthetic) or the user's file."""
+    entry = SCANS[wildcards.scan]
+    if entry.kind == "synthetic":
+        return f"results/scans/{wildcards.scan}.laz"
+    return entry.path
+
+
+def scan_read_settings(wildcards):
+    """Reader settings (origin, yaw, colour source, scan index) of a scan."""
+    entry = SCANS[wildcards.scan]
+    if entry.kind == "synthetic":
+        return {"origin": [0.0, 0.0, 0.0], "yaw_deg": 0.0, "color": "rgb", "scan_index": None}
+    return dict(entry.settings)
+
+
+def photo_source(photoset):
+    """The folder holding a photo set's images/ and masks/."""
+    entry = PHOTOS[photoset]
+    if entry.kind == "synthetic":
+        return f"results/photos/{photoset}"
+    return entry.dir
+
+
+def dataset_photos(wildcards):
+    return photo_source(DATASETS[wildcards.dataset]["photos"])
+
+
+def baseline_photos(wildcards):
+    """The colour baseline learns from the photo set of the first dataset."""
+    first = next(iter(DATASETS.values()))
+    return photo_source(first["photos"])
+
+
+def model_predictions(wildcards):
+    return f"results/predictions/{wildcards.model}/{wildcards.scan}.zarr"

@@ -1,0 +1,45 @@
+# Paper section 2.1: points onto the unit sphere, then onto the cube's faces.
+
+
+rule spherical:
+    input:
+        scan=scan_source,
+    output:
+        parquet="results/spherical/{scan}.parquet",
+    params:
+        read=scan_read_settings,
+        min_range=config["projection"]["min_range"],
+    log:
+        "results/logs/spherical/{scan}.log",
+    benchmark:
+        "results/benchmarks/spherical/{scan}.tsv"
+    threads: 2
+    resources:
+        mem_mb=3000,
+    conda:
+        "../envs/cubeseg.yaml"
+    script:
+        "../scripts/spherical.py"
+
+
+rule cubemap:
+    input:
+        parquet="results/spherical/{scan}.parquet",
+    output:
+        zarr=directory("results/faces/{scan}.zarr"),
+        previews=directory("results/faces/{scan}"),
+    params:
+        face_size=config["projection"]["face_size"],
+        faces=config["projection"]["faces"],
+        yaw_offsets_deg=config["projection"]["yaw_offsets_deg"],
+    log:
+        "results/logs/cubemap/{scan}.log",
+    benchmark:
+        "results/benchmarks/cubemap/{scan}.tsv"
+    threads: 2
+    resources:
+        mem_mb=3000,
+    conda:
+        "../envs/cubeseg.yaml"
+    script:
+        "../scripts/cubemap.py"

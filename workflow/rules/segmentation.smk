@@ -1,0 +1,119 @@
+# Paper sections 2.2, 2.3 and 3.1: training sets, U-Net training, inference, reprojection.
+
+
+rule dataset:
+    input:
+        photos=dataset_photos,
+    output:
+        dataset=directory("results/datasets/{dataset}"),
+    params:
+        augment=lambda wildcards: DATASETS[wildcards.dataset]["augment"],
+        seed=lambda wildcards: DATASETS[wildcards.dataset]["seed"],
+    log:
+        "results/logs/dataset/{dataset}.log",
+    threads: 1
+    conda:
+        "../envs/cubeseg.yaml"
+    script:
+        "../scripts/dataset.py"
+
+
+rule train:
+    input:
+        dataset="results/datasets/{dataset}",
+    output:
+        model="results/models/{dataset}.pt",
+        log_csv="results/models/{dataset}.log.csv",
+        curve=report(
+            "results/models/{dataset}.curve.png",
+            caption="../report/curve.rst",
+            category="Training",
+            labels={"dataset": "{dataset}"},
+        ),
+    params:
+        settings=config["model"],
+    log:
+        "results/logs/train/{dataset}.log",
+    benchmark:
+        "results/benchmarks/train/{dataset}.tsv"
+    threads: 2
+    resources:
+        mem_mb=6000,
+    conda:
+        "../envs/cubeseg.yaml"
+    script:
+        "../scripts/train.py"
+
+
+rule infer:
+    input:
+        model="results/models/{dataset}.pt",
+        faces="results/faces/{scan}.zarr",
+    output:
+        predictions=directory("results/predictions/{dataset}/{scan}.zarr"),
+    params:
+        settings=config["inference"],
+    log:
+        "results/logs/infer/{dataset}/{scan}.log",
+    benchmark:
+        "results/benchmarks/infer/{dataset}/{scan}.tsv"
+    threads: 2
+    resources:
+        mem_mb=4000,
+    conda:
+        "../envs/cubeseg.yaml"
+    script:
+        "../scripts/infer.py"
+
+
+rule color_baseline_train:
+    input:
+        photos=baseline_photos,
+    output:
+        model="results/models/color_baseline.npz",
+    log:
+        "results/logs/color_baseline_train.log",
+    threads: 1
+    conda:
+        "../envs/cubeseg.yaml"
+    script:
+        "../scripts/color_baseline_train.py"
+
+
+rule color_baseline_predict:
+    input:
+        model="results/models/color_baseline.npz",
+        faces="results/faces/{scan}.zarr",
+    output:
+        predictions=directory("results/predictions/color_baseline/{scan}.zarr"),
+    log:
+        "results/logs/color_baseline_predict/{scan}.log",
+    threads: 1
+    conda:
+        "../envs/cubeseg.yaml"
+    script:
+        "../scripts/color_baseline_predict.py"
+
+
+rule reproject:
+    input:
+        scan=scan_source,
+        parquet="results/spherical/{scan}.parquet",
+        faces="results/faces/{scan}.zarr",
+        predictions=model_predictions,
+    output:
+        laz="results/labeled/{model}/{scan}.laz",
+    params:
+        settings=config["reprojection"],
+        read=scan_read_settings,
+    log:
+        "results/logs/reproject/{model}/{scan}.log",
+    benchmark:
+        "results/benchmarks/reproject/{model}/{scan}.tsv"
+    threads: 2
+    resources:
+        mem_mb=4000,
+    conda:
+        "../envs/pdal.yaml"
+    script:
+        "../scripts/reproject.py"
