@@ -24,3 +24,5 @@ include: "workflow/rules/evaluation.smk"
 rule all:
     input:
         "results/metrics.csv",
+        "results/runtimes.csv",
+        expand("results/overlays/{model}/{scan}", model=MODELS, scan=SCANS),

@@ -29,3 +29,47 @@ rule evaluate:
         "../envs/cubeseg.yaml"
     script:
         "../scripts/evaluate.py"
+
+
+rule overlays:
+    input:
+        faces="results/faces/{scan}.zarr",
+        predictions=model_predictions,
+    output:
+        overlays=report(
+            directory("results/overlays/{model}/{scan}"),
+            patterns=["{name}.png"],
+            caption="../report/faces.rst",
+            category="Faces",
+            subcategory="{model}",
+            labels={"model": "{model}", "scan": "{scan}", "face": "{name}"},
+        ),
+    params:
+        threshold=config["reprojection"]["threshold"],
+    log:
+        "results/logs/overlays/{model}/{scan}.log",
+    threads: 1
+    conda:
+        "../envs/cubeseg.yaml"
+    script:
+        "../scripts/overlays.py"
+
+
+rule runtimes:
+    input:
+        metrics="results/metrics.csv",
+        overlays=expand("results/overlays/{model}/{scan}", model=MODELS, scan=SCANS),
+    output:
+        table=report(
+            "results/runtimes.csv", caption="../report/runtimes.rst", category="Runtimes"
+        ),
+        figure=report(
+            "results/runtimes.png", caption="../report/runtimes.rst", category="Runtimes"
+        ),
+    log:
+        "results/logs/runtimes.log",
+    threads: 1
+    conda:
+        "../envs/cubeseg.yaml"
+    script:
+        "../scripts/runtimes.py"
