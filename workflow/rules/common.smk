@@ -37,7 +37,12 @@ def scan_read_settings(wildcards):
     """Reader settings (origin, yaw, colour source, scan index) of a scan."""
     entry = SCANS[wildcards.scan]
     if entry.kind == "synthetic":
-        return {"origin": [0.0, 0.0, 0.0], "yaw_deg": 0.0, "color": "rgb", "scan_index": None}
+        return {
+            "origin": [0.0, 0.0, 0.0],
+            "yaw_deg": 0.0,
+            "color": "rgb",
+            "scan_index": None,
+        }
     return dict(entry.settings)
 
 

@@ -5,28 +5,34 @@ rule evaluate:
     input:
         labeled=expand("results/labeled/{model}/{scan}.laz", model=MODELS, scan=SCANS),
         faces=expand("results/faces/{scan}.zarr", scan=SCANS),
-        predictions=expand("results/predictions/{model}/{scan}.zarr", model=MODELS, scan=SCANS),
+        predictions=expand(
+            "results/predictions/{model}/{scan}.zarr", model=MODELS, scan=SCANS
+        ),
     output:
         metrics=report(
             "results/metrics.csv", caption="../report/metrics.rst", category="Tables"
         ),
         image_iou=report(
-            "results/image_iou.csv", caption="../report/image_iou.rst", category="Tables"
+            "results/image_iou.csv",
+            caption="../report/image_iou.rst",
+            category="Tables",
         ),
-    params:
-        models=MODELS,
-        scans=list(SCANS),
-        threshold=config["reprojection"]["threshold"],
-        settings={k: v for k, v in config["evaluation"].items() if k != "color_baseline"},
     log:
         "results/logs/evaluate.log",
     benchmark:
         "results/benchmarks/evaluate.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
     threads: 1
     resources:
         mem_mb=4000,
-    conda:
-        "../envs/cubeseg.yaml"
+    params:
+        models=MODELS,
+        scans=list(SCANS),
+        threshold=config["reprojection"]["threshold"],
+        settings={
+            k: v for k, v in config["evaluation"].items() if k != "color_baseline"
+        },
     script:
         "../scripts/evaluate.py"
 
@@ -44,13 +50,13 @@ rule overlays:
             subcategory="{model}",
             labels={"model": "{model}", "scan": "{scan}", "face": "{name}"},
         ),
-    params:
-        threshold=config["reprojection"]["threshold"],
     log:
         "results/logs/overlays/{model}/{scan}.log",
-    threads: 1
     conda:
         "../envs/cubeseg.yaml"
+    threads: 1
+    params:
+        threshold=config["reprojection"]["threshold"],
     script:
         "../scripts/overlays.py"
 
@@ -61,15 +67,19 @@ rule runtimes:
         overlays=expand("results/overlays/{model}/{scan}", model=MODELS, scan=SCANS),
     output:
         table=report(
-            "results/runtimes.csv", caption="../report/runtimes.rst", category="Runtimes"
+            "results/runtimes.csv",
+            caption="../report/runtimes.rst",
+            category="Runtimes",
         ),
         figure=report(
-            "results/runtimes.png", caption="../report/runtimes.rst", category="Runtimes"
+            "results/runtimes.png",
+            caption="../report/runtimes.rst",
+            category="Runtimes",
         ),
     log:
         "results/logs/runtimes.log",
-    threads: 1
     conda:
         "../envs/cubeseg.yaml"
+    threads: 1
     script:
         "../scripts/runtimes.py"

@@ -6,18 +6,18 @@ rule spherical:
         scan=scan_source,
     output:
         parquet="results/spherical/{scan}.parquet",
-    params:
-        read=scan_read_settings,
-        min_range=config["projection"]["min_range"],
     log:
         "results/logs/spherical/{scan}.log",
     benchmark:
         "results/benchmarks/spherical/{scan}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
     threads: 2
     resources:
         mem_mb=3000,
-    conda:
-        "../envs/cubeseg.yaml"
+    params:
+        read=scan_read_settings,
+        min_range=config["projection"]["min_range"],
     script:
         "../scripts/spherical.py"
 
@@ -28,18 +28,18 @@ rule cubemap:
     output:
         zarr=directory("results/faces/{scan}.zarr"),
         previews=directory("results/faces/{scan}"),
-    params:
-        face_size=config["projection"]["face_size"],
-        faces=config["projection"]["faces"],
-        yaw_offsets_deg=config["projection"]["yaw_offsets_deg"],
     log:
         "results/logs/cubemap/{scan}.log",
     benchmark:
         "results/benchmarks/cubemap/{scan}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
     threads: 2
     resources:
         mem_mb=3000,
-    conda:
-        "../envs/cubeseg.yaml"
+    params:
+        face_size=config["projection"]["face_size"],
+        faces=config["projection"]["faces"],
+        yaw_offsets_deg=config["projection"]["yaw_offsets_deg"],
     script:
         "../scripts/cubemap.py"

@@ -4,17 +4,17 @@
 rule synthetic_scan:
     output:
         laz="results/scans/{scan}.laz",
-    params:
-        settings=lambda wildcards: dict(SCANS[wildcards.scan].settings),
     log:
         "results/logs/synthetic_scan/{scan}.log",
     benchmark:
         "results/benchmarks/synthetic_scan/{scan}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
     threads: 2
     resources:
         mem_mb=2000,
-    conda:
-        "../envs/cubeseg.yaml"
+    params:
+        settings=lambda wildcards: dict(SCANS[wildcards.scan].settings),
     script:
         "../scripts/synthetic_scan.py"
 
@@ -22,16 +22,16 @@ rule synthetic_scan:
 rule synthetic_photos:
     output:
         photos=directory("results/photos/{photoset}"),
-    params:
-        settings=lambda wildcards: dict(PHOTOS[wildcards.photoset].settings),
     log:
         "results/logs/synthetic_photos/{photoset}.log",
     benchmark:
         "results/benchmarks/synthetic_photos/{photoset}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
     threads: 2
     resources:
         mem_mb=2000,
-    conda:
-        "../envs/cubeseg.yaml"
+    params:
+        settings=lambda wildcards: dict(PHOTOS[wildcards.photoset].settings),
     script:
         "../scripts/synthetic_photos.py"

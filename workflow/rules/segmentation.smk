@@ -6,14 +6,14 @@ rule dataset:
         photos=dataset_photos,
     output:
         dataset=directory("results/datasets/{dataset}"),
+    log:
+        "results/logs/dataset/{dataset}.log",
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
     params:
         augment=lambda wildcards: DATASETS[wildcards.dataset]["augment"],
         seed=lambda wildcards: DATASETS[wildcards.dataset]["seed"],
-    log:
-        "results/logs/dataset/{dataset}.log",
-    threads: 1
-    conda:
-        "../envs/cubeseg.yaml"
     script:
         "../scripts/dataset.py"
 
@@ -30,17 +30,17 @@ rule train:
             category="Training",
             labels={"dataset": "{dataset}"},
         ),
-    params:
-        settings=config["model"],
     log:
         "results/logs/train/{dataset}.log",
     benchmark:
         "results/benchmarks/train/{dataset}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
     threads: 2
     resources:
         mem_mb=6000,
-    conda:
-        "../envs/cubeseg.yaml"
+    params:
+        settings=config["model"],
     script:
         "../scripts/train.py"
 
@@ -51,17 +51,17 @@ rule infer:
         faces="results/faces/{scan}.zarr",
     output:
         predictions=directory("results/predictions/{dataset}/{scan}.zarr"),
-    params:
-        settings=config["inference"],
     log:
         "results/logs/infer/{dataset}/{scan}.log",
     benchmark:
         "results/benchmarks/infer/{dataset}/{scan}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
     threads: 2
     resources:
         mem_mb=4000,
-    conda:
-        "../envs/cubeseg.yaml"
+    params:
+        settings=config["inference"],
     script:
         "../scripts/infer.py"
 
@@ -73,9 +73,9 @@ rule color_baseline_train:
         model="results/models/color_baseline.npz",
     log:
         "results/logs/color_baseline_train.log",
-    threads: 1
     conda:
         "../envs/cubeseg.yaml"
+    threads: 1
     script:
         "../scripts/color_baseline_train.py"
 
@@ -88,9 +88,9 @@ rule color_baseline_predict:
         predictions=directory("results/predictions/color_baseline/{scan}.zarr"),
     log:
         "results/logs/color_baseline_predict/{scan}.log",
-    threads: 1
     conda:
         "../envs/cubeseg.yaml"
+    threads: 1
     script:
         "../scripts/color_baseline_predict.py"
 
@@ -103,17 +103,17 @@ rule reproject:
         predictions=model_predictions,
     output:
         laz="results/labeled/{model}/{scan}.laz",
-    params:
-        settings=config["reprojection"],
-        read=scan_read_settings,
     log:
         "results/logs/reproject/{model}/{scan}.log",
     benchmark:
         "results/benchmarks/reproject/{model}/{scan}.tsv"
+    conda:
+        "../envs/pdal.yaml"
     threads: 2
     resources:
         mem_mb=4000,
-    conda:
-        "../envs/pdal.yaml"
+    params:
+        settings=config["reprojection"],
+        read=scan_read_settings,
     script:
         "../scripts/reproject.py"
