@@ -19,7 +19,7 @@ $defs:
       angular_step_deg: {type: number, exclusiveMinimum: 0, maximum: 2, default: 0.1, description: horizontal and vertical angular step of the scanner (the paper's is 0.04)}
       plot_radius_m: {type: number, exclusiveMinimum: 0, default: 40.0, description: radius of the generated scene around the scanner}
       tree_density_per_ha: {type: number, minimum: 0, default: 420.0, description: conifer density (about 30 trees within 15 m at the default)}
-      dbh_range_cm: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 2, maxItems: 2, default: [10, 60], description: stem diameter at breast height, uniform in this range}
+      dbh_range_cm: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 2, maxItems: 2, default: [10, 60], description: "stem diameter at breast height, uniform in this range"}
       height_range_m: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 2, maxItems: 2, default: [10, 30], description: tree height range}
       max_lean_deg: {type: number, minimum: 0, maximum: 30, default: 4.0, description: largest stem lean from vertical}
       shrub_density_per_ha: {type: number, minimum: 0, default: 600.0, description: understory shrub density}
@@ -54,7 +54,7 @@ $defs:
         not: {required: [synthetic]}
     properties:
       synthetic: {$ref: "#/$defs/synthetic_scan"}
-      path: {type: string, description: path to the scan file (LAS/LAZ, E57 or PTX; under resources/ by convention)}
+      path: {type: string, description: "path to the scan file (LAS/LAZ, E57 or PTX; under resources/ by convention)"}
       origin: {type: array, items: {type: number}, minItems: 3, maxItems: 3, default: [0, 0, 0], description: scanner position in the file's coordinates}
       yaw_deg: {type: number, default: 0.0, description: scanner heading in the file's coordinates (registered scans)}
       color: {type: string, enum: [rgb, intensity], default: rgb, description: rgb uses the scan's colour; intensity makes grey images from intensity}
