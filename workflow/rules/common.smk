@@ -13,6 +13,18 @@ BASELINE = "color_baseline"
 MODELS = list(DATASETS) + ([BASELINE] if config["evaluation"]["color_baseline"] else [])
 
 
+# Every (model, scan) pair the evaluation covers, in one fixed order.
+EVAL_PAIRS = [(m, s) for m in MODELS for s in SCANS]
+
+
+def scan_origin(scan):
+    """The scanner position of a scan in its file's coordinates (0, 0, 0 unless configured)."""
+    entry = SCANS[scan]
+    if entry.kind == "synthetic":
+        return [0.0, 0.0, 0.0]
+    return [float(v) for v in entry.settings["origin"]]
+
+
 def _alternatives(names):
     """A regex matching exactly one of the given names (nothing when there is none)."""
     return "|".join(re.escape(n) for n in names) or "(?!)"

@@ -3,11 +3,9 @@
 
 rule evaluate:
     input:
-        labeled=expand("results/labeled/{model}/{scan}.laz", model=MODELS, scan=SCANS),
-        faces=expand("results/faces/{scan}.zarr", scan=SCANS),
-        predictions=expand(
-            "results/predictions/{model}/{scan}.zarr", model=MODELS, scan=SCANS
-        ),
+        labeled=[f"results/labeled/{m}/{s}.laz" for m, s in EVAL_PAIRS],
+        faces=[f"results/faces/{s}.zarr" for m, s in EVAL_PAIRS],
+        predictions=[f"results/predictions/{m}/{s}.zarr" for m, s in EVAL_PAIRS],
     output:
         metrics=report(
             "results/metrics.csv", caption="../report/metrics.rst", category="Tables"
@@ -27,11 +25,12 @@ rule evaluate:
     resources:
         mem_mb=4000,
     params:
-        models=MODELS,
-        scans=list(SCANS),
-        threshold=config["reprojection"]["threshold"],
+        datasets=[m for m, s in EVAL_PAIRS],
+        scans=[s for m, s in EVAL_PAIRS],
+        origins=[scan_origin(s) for m, s in EVAL_PAIRS],
         settings={
-            k: v for k, v in config["evaluation"].items() if k != "color_baseline"
+            **{k: v for k, v in config["evaluation"].items() if k != "color_baseline"},
+            "threshold": config["reprojection"]["threshold"],
         },
     script:
         "../scripts/evaluate.py"

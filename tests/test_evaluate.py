@@ -1,0 +1,478 @@
+"""Tests of cubeseg.evaluate on constructed scans with known answers."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+from evaluate_helpers import (
+    Scene,
+    blank_images,
+    standard_scene,
+    write_faces,
+    write_labeled_laz,
+    write_predictions,
+)
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from cubeseg.errors import ConfigError, FormatError, ScanReadError
+from cubeseg.evaluate import (
+    IMAGE_IOU_COLUMNS,
+    METRICS_COLUMNS,
+    all_background_row,
+    cluster_points,
+    evaluate_all,
+    evaluate_scan,
+    has_ground_truth,
+    image_iou,
+    make_entries,
+    write_tables,
+)
+
+SPEC_METRICS = (
+    "dataset, scan, trees, tp, fp, fn, partial, precision, recall, f1, strict_tp, strict_fp, "
+    "strict_fn, strict_f1, image_iou_min, image_iou_mean, image_iou_max, point_iou"
+).split(", ")
+SPEC_IMAGE = ["dataset", "scan", "view", "face", "iou"]
+
+
+@pytest.fixture
+def images(tmp_path):
+    return blank_images(tmp_path / "faces.zarr", tmp_path / "pred.zarr")
+
+
+def _eval(tmp_path, scene, images, name="scan", **kw):
+    laz = scene.write(tmp_path / f"{name}.laz")
+    return evaluate_scan(laz, *images, dataset="ds", scan=name, **kw)
+
+
+def _brute_point_iou(scene, r=15.0):
+    xyz, gt, _, pred, _ = scene.arrays()
+    inr = np.hypot(xyz[:, 0], xyz[:, 1]) <= r
+    g, p = (gt == 1) & inr, (pred == 1) & inr
+    return (g & p).sum() / (g | p).sum()
+
+
+# ----------------------------------------------------------------- counting
+
+
+def test_standard_scene_counts(tmp_path, images):
+    sc = standard_scene()
+    row, table = _eval(tmp_path, sc, images)
+    got = {k: row[k] for k in ("trees", "tp", "fp", "fn", "partial")}
+    assert got == {"trees": 3, "tp": 2, "fp": 2, "fn": 1, "partial": 1}
+    assert (row["strict_tp"], row["strict_fp"], row["strict_fn"]) == (2, 2, 1)
+    assert row["precision"] == pytest.approx(2 / 4)
+    assert row["recall"] == pytest.approx(2 / 3)
+    p, r = 2 / 4, 2 / 3
+    assert row["f1"] == pytest.approx(2 * p * r / (p + r))
+    assert row["strict_f1"] == pytest.approx(row["f1"])
+    # instances: tree 1, tree 2 (lower part), tree 3, pole; isolated points dropped
+    assert row["instances"] == 4
+    assert row["point_iou"] == pytest.approx(_brute_point_iou(sc))
+    assert list(table.columns[:5]) == SPEC_IMAGE
+
+
+def test_partial_threshold_follows_setting(tmp_path, images):
+    sc = standard_scene()
+    row, _ = _eval(tmp_path, sc, images, partial_fraction=0.2)
+    assert row["partial"] == 0  # about 30 % of tree 2 is labelled
+    row, _ = _eval(tmp_path, sc, images, partial_fraction=1.0)
+    assert row["partial"] == 1  # tree 1 is fully labelled, so not partial even at 100 %
+    sc.pred[1][0] = 0  # one unlabelled stem point on tree 1
+    row, _ = _eval(tmp_path, sc, images, partial_fraction=1.0)
+    assert row["partial"] == 2
+
+
+def test_detection_range_moves_trees_in_and_out(tmp_path, images):
+    sc = standard_scene()
+    row, _ = _eval(tmp_path, sc, images, detection_range_m=25.0)
+    # the 20 m tree becomes a TP, its instance no longer a FP
+    assert (row["trees"], row["tp"], row["fp"], row["fn"]) == (4, 3, 1, 1)
+
+
+def test_merged_trees_differ_in_strict_counting(tmp_path, images):
+    sc = Scene()
+    sc.ground()
+    sc.cylinder((3.0, 3.0), radius=0.1, tree=1)
+    sc.cylinder((3.25, 3.0), radius=0.1, tree=2)  # 5 cm gap: one predicted instance
+    row, _ = _eval(tmp_path, sc, images)
+    assert row["instances"] == 1
+    assert (row["trees"], row["tp"], row["fp"], row["fn"]) == (2, 2, 0, 0)
+    assert row["f1"] == 1.0
+    assert (row["strict_tp"], row["strict_fp"], row["strict_fn"]) == (1, 0, 1)
+    assert row["strict_f1"] == pytest.approx(2 / 3)
+
+
+def test_stem_base_decides_range_for_leaning_trees(tmp_path, images):
+    sc = Scene()
+    sc.cylinder((14.5, 0.0), (18.5, 0.0), tree=1, height=10.0)  # base in, mean xy out
+    sc.cylinder((0.0, 15.6), (0.0, 12.0), tree=2, height=10.0, labelled=0.0)  # base out, mean in
+    row, _ = _eval(tmp_path, sc, images)
+    # by the mean of the whole stem this would be trees 1, tp 0, fn 1, fp 1
+    assert (row["trees"], row["tp"], row["fn"], row["fp"]) == (1, 1, 0, 0)
+
+
+def test_origin_shifts_the_range_centre(tmp_path, images):
+    sc = standard_scene()
+    xyz, gt, tree, pred, cls = sc.arrays()
+    shift = np.array([1000.0, -500.0, 30.0])
+    laz = write_labeled_laz(
+        tmp_path / "shifted.laz", xyz + shift, pred, gt_label=gt, tree_id=tree, classification=cls
+    )
+    row, _ = evaluate_scan(laz, *images, dataset="ds", scan="s", origin=tuple(shift))
+    base, _ = _eval(tmp_path, sc, images)
+    for col in ("trees", "tp", "fp", "fn", "partial", "strict_tp", "point_union"):
+        assert row[col] == base[col]
+
+
+def test_without_tree_id_trees_are_clustered_gt_stems(tmp_path, images):
+    sc = standard_scene()
+    laz = sc.write(tmp_path / "notree.laz", with_tree_id=False)
+    row, _ = evaluate_scan(laz, *images, dataset="ds", scan="s")
+    assert (row["trees"], row["tp"], row["fp"], row["fn"], row["partial"]) == (3, 2, 2, 1, 1)
+
+
+def test_chunked_reading_matches_single_chunk(tmp_path, images):
+    sc = standard_scene()
+    laz = sc.write(tmp_path / "s.laz")
+    a, _ = evaluate_scan(laz, *images, dataset="ds", scan="s")
+    b, _ = evaluate_scan(laz, *images, dataset="ds", scan="s", chunk_points=777)
+    assert a == b
+
+
+def test_nothing_labelled_equals_all_background(tmp_path, images):
+    sc = standard_scene()
+    for p in sc.pred:
+        p[:] = 0
+    faces, pred = images
+    prob = np.full((1, 1, 8, 8), 0.1, dtype=np.float32)
+    write_predictions(pred, prob)
+    row, _ = _eval(tmp_path, sc, (faces, pred))
+    expected = all_background_row(row)
+    for col in METRICS_COLUMNS[2:]:
+        a, b = row[col], expected[col]
+        assert (math.isnan(a) and math.isnan(b)) or a == b, col
+    assert row["f1"] == 0 and row["point_iou"] == 0 and row["image_iou_max"] == 0
+
+
+# ----------------------------------------------------------------- images
+
+
+def test_image_iou_constructed_masks_with_nan():
+    s = 8
+    gt = np.zeros((s, s), dtype=np.uint8)
+    gt[1:, 2:4] = 1  # 14 pixels
+    prob = np.zeros((s, s), dtype=np.float32)
+    prob[1:, 3:5] = 0.5  # 14 pixels at exactly the threshold: stem
+    prob[0, :] = np.nan  # empty row: background
+    point_index = np.where(np.isnan(prob), -1, 1)
+    iou, inter, union, gt_pixels = image_iou(prob, gt, point_index, threshold=0.5)
+    assert (inter, union, gt_pixels) == (7, 21, 14)
+    assert iou == pytest.approx(7 / 21)
+    # a prob on an empty pixel is ignored when point_index says it is empty
+    prob2 = prob.copy()
+    prob2[0, :] = 0.9
+    assert image_iou(prob2, gt, point_index)[1:3] == (7, 21)
+    assert image_iou(prob2, gt)[2] == 21 + s
+    # no stem anywhere -> NaN
+    assert math.isnan(image_iou(np.full((s, s), np.nan), np.zeros((s, s)))[0])
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    arrays(np.float32, (6, 6), elements=st.floats(0, 1, width=32) | st.just(np.nan)),
+    arrays(np.uint8, (6, 6), elements=st.integers(0, 1)),
+)
+def test_image_iou_bounds_and_symmetry(prob, gt):
+    iou, inter, union, _ = image_iou(prob, gt)
+    pred = (np.nan_to_num(prob, nan=0.0) >= 0.5).astype(np.float32)
+    assert inter <= union
+    swapped = image_iou(gt.astype(np.float32), pred)
+    assert swapped[1:3] == (inter, union)
+    if union:
+        assert 0.0 <= iou <= 1.0
+    else:
+        assert math.isnan(iou)
+
+
+def test_image_table_rows_and_names(tmp_path):
+    s = 6
+    point_index = np.zeros((2, 3, s, s), dtype=np.int64)
+    point_index[:, :, 0, :] = -1
+    gt = np.zeros((2, 3, s, s), dtype=np.uint8)
+    gt[0, 1, 2:, :2] = 1
+    prob = np.full((2, 3, s, s), 0.2, dtype=np.float32)
+    prob[:, :, 0, :] = np.nan
+    prob[0, 1, 2:, :1] = 0.8
+    faces = write_faces(tmp_path / "f.zarr", point_index, gt_mask=gt, faces=["px", "py", "nx"])
+    pred = write_predictions(tmp_path / "p.zarr", prob)
+    sc = standard_scene()
+    row, table = _eval(tmp_path, sc, (faces, pred))
+    assert list(table["view"]) == [0, 0, 0, 1, 1, 1]
+    assert list(table["face"]) == ["px", "py", "nx"] * 2
+    assert table["iou"].iloc[1] == pytest.approx(0.5)
+    assert table["iou"].drop(index=1).isna().all()
+    assert row["image_iou_min"] == row["image_iou_max"] == row["image_iou_mean"] == 0.5
+    assert row["gt_stem_images"] == 1
+
+
+def test_shape_mismatch_is_a_format_error(tmp_path):
+    faces, _ = blank_images(tmp_path / "f.zarr", tmp_path / "p.zarr")
+    pred = write_predictions(tmp_path / "p2.zarr", np.zeros((1, 1, 4, 4)))
+    laz = standard_scene().write(tmp_path / "s.laz")
+    with pytest.raises(FormatError, match="stale: rerun the infer rule"):
+        evaluate_scan(laz, faces, pred, dataset="d", scan="s")
+
+
+def test_faces_without_gt_mask_is_a_format_error(tmp_path):
+    faces = write_faces(tmp_path / "f.zarr", np.zeros((1, 1, 4, 4), dtype=np.int64))
+    pred = write_predictions(tmp_path / "p.zarr", np.zeros((1, 1, 4, 4)))
+    laz = standard_scene().write(tmp_path / "s.laz")
+    with pytest.raises(FormatError, match="'gt_mask' is missing"):
+        evaluate_scan(laz, faces, pred, dataset="d", scan="s")
+
+
+# ----------------------------------------------------------------- clustering
+
+
+def test_cluster_points_drops_small_and_splits_far():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 1, (50, 3))
+    b = rng.uniform(0, 1, (50, 3)) + [5, 0, 0]
+    c = rng.uniform(0, 0.01, (3, 3)) + [0, 9, 0]
+    lab = cluster_points(np.vstack([a, b, c]), 0.3, min_cluster_points=10)
+    assert len(set(lab[:50])) == 1 and len(set(lab[50:100])) == 1
+    assert lab[0] != lab[50]
+    assert (lab[100:] == -1).all()
+    assert set(lab[:100]) == {0, 1}
+    assert cluster_points(np.empty((0, 3)), 0.3).shape == (0,)
+
+
+def _brute_partition(xyz, d):
+    vox = np.floor(xyz / d).astype(np.int64)
+    n = len(xyz)
+    parent = list(range(n))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i in range(n):
+        for j in range(i + 1, n):
+            if np.abs(vox[i] - vox[j]).max() <= 1:
+                parent[find(i)] = find(j)
+    return [find(i) for i in range(n)]
+
+
+def _same_partition(a, b):
+    pairs = {(x, y) for x, y in zip(a, b, strict=True)}
+    return len(pairs) == len(set(a)) == len(set(b))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    arrays(np.float64, st.tuples(st.integers(1, 40), st.just(3)), elements=st.floats(-3, 3)),
+    st.floats(0.2, 1.5),
+)
+def test_cluster_points_is_voxel_connectivity(xyz, d):
+    lab = cluster_points(xyz, d, min_cluster_points=1)
+    assert (lab >= 0).all()
+    assert _same_partition(list(lab), _brute_partition(xyz, d))
+    # points closer than d in every axis always share a cluster
+    cheb = np.abs(xyz[:, None, :] - xyz[None, :, :]).max(axis=2)
+    i, j = np.nonzero(cheb < d)
+    assert (lab[i] == lab[j]).all()
+    # order of the points does not change the grouping
+    perm = np.random.default_rng(0).permutation(len(xyz))
+    assert _same_partition(list(cluster_points(xyz[perm], d)), list(lab[perm]))
+
+
+def test_cluster_points_rejects_bad_distance():
+    with pytest.raises(ConfigError, match="cluster_distance_m must be > 0"):
+        cluster_points(np.zeros((3, 3)), 0.0)
+
+
+# ----------------------------------------------------------------- tables
+
+
+def _row(dataset, scan, **counts):
+    base = dict.fromkeys(
+        [
+            "trees",
+            "tp",
+            "fp",
+            "fn",
+            "partial",
+            "strict_tp",
+            "strict_fp",
+            "strict_fn",
+            "point_intersection",
+            "point_union",
+            "gt_points_in_range",
+            "pred_points_in_range",
+            "instances",
+            "n_points",
+            "gt_stem_images",
+        ],
+        0,
+    )
+    base.update(counts, dataset=dataset, scan=scan)
+    return base
+
+
+def _imgs(dataset, scan, ious):
+    return pd.DataFrame(
+        {
+            "dataset": dataset,
+            "scan": scan,
+            "view": 0,
+            "face": [f"f{i}" for i in range(len(ious))],
+            "iou": ious,
+        }
+    )
+
+
+def test_all_row_sums_and_recomputes(tmp_path):
+    a = _row("d1", "s2", trees=4, tp=3, fp=0, fn=1, partial=1, strict_tp=3, strict_fn=1)
+    a.update(point_intersection=10, point_union=40)
+    b = _row("d1", "s1", trees=2, tp=1, fp=3, fn=1, strict_tp=1, strict_fp=3, strict_fn=1)
+    b.update(point_intersection=30, point_union=40)
+    c = _row("d2", "s1", trees=1, tp=1, strict_tp=1, point_intersection=1, point_union=1)
+    results = [
+        (a, _imgs("d1", "s2", [0.2, np.nan])),
+        (b, _imgs("d1", "s1", [0.6, 0.4])),
+        (c, _imgs("d2", "s1", [1.0])),
+    ]
+    mcsv, icsv = tmp_path / "out" / "metrics.csv", tmp_path / "out" / "image_iou.csv"
+    write_tables(results, mcsv, icsv)
+    m = pd.read_csv(mcsv)
+    assert list(m.columns) == SPEC_METRICS
+    assert list(zip(m["dataset"], m["scan"], strict=True)) == [
+        ("d1", "s1"),
+        ("d1", "s2"),
+        ("d1", "all"),
+        ("d2", "s1"),
+        ("d2", "all"),
+    ]
+    tot = m.iloc[2]
+    assert (tot.trees, tot.tp, tot.fp, tot.fn, tot.partial) == (6, 4, 3, 2, 1)
+    assert (tot.strict_tp, tot.strict_fp, tot.strict_fn) == (4, 3, 2)
+    assert tot.precision == pytest.approx(4 / 7)  # not the mean of 1.0 and 0.25
+    assert tot.recall == pytest.approx(4 / 6)
+    assert tot.f1 == pytest.approx(2 * 4 / (2 * 4 + 3 + 2))
+    assert tot.point_iou == pytest.approx(40 / 80)
+    assert (tot.image_iou_min, tot.image_iou_max) == (0.2, 0.6)
+    assert tot.image_iou_mean == pytest.approx(0.4)
+    i = pd.read_csv(icsv)
+    assert list(i.columns) == SPEC_IMAGE
+    assert len(i) == 5
+    assert not list(tmp_path.joinpath("out").glob(".*"))  # no temporary left behind
+
+
+def test_scan_named_all_is_rejected(tmp_path):
+    with pytest.raises(ConfigError, match="'all'.*reserved"):
+        write_tables([(_row("d", "all"), _imgs("d", "all", []))], tmp_path / "m", tmp_path / "i")
+
+
+def test_evaluate_all_end_to_end_skips_scans_without_truth(tmp_path, images, caplog):
+    faces, pred = images
+    truth = standard_scene().write(tmp_path / "truth.laz")
+    nogt = standard_scene().write(tmp_path / "nogt.laz", with_gt=False)
+    assert has_ground_truth(truth) and not has_ground_truth(nogt)
+    entries = make_entries(
+        ["ds", "ds", "other"],
+        ["plot1", "user", "plot1"],
+        [truth, nogt, truth],
+        [faces] * 3,
+        [pred] * 3,
+    )
+    mcsv, icsv = tmp_path / "metrics.csv", tmp_path / "image_iou.csv"
+    with caplog.at_level(logging.INFO, logger="cubeseg.evaluate"):
+        frame = evaluate_all(entries, mcsv, icsv, threshold=0.5, detection_range_m=15.0)
+    assert any("ds/user: skipped" in r.getMessage() for r in caplog.records)
+    m = pd.read_csv(mcsv)
+    assert list(m.columns) == SPEC_METRICS
+    assert list(m["scan"]) == ["plot1", "all", "plot1", "all"]
+    assert m.loc[0, "tp"] == m.loc[1, "tp"] == 2
+    assert len(frame) == 4
+    assert list(pd.read_csv(icsv).columns) == SPEC_IMAGE
+
+
+def test_evaluate_all_with_no_truth_writes_headers(tmp_path, images):
+    nogt = standard_scene().write(tmp_path / "nogt.laz", with_gt=False)
+    entries = make_entries(["ds"], ["u"], [nogt], [images[0]], [images[1]])
+    evaluate_all(entries, tmp_path / "m.csv", tmp_path / "i.csv")
+    assert (tmp_path / "m.csv").read_text().strip() == ",".join(SPEC_METRICS)
+    assert (tmp_path / "i.csv").read_text().strip() == ",".join(SPEC_IMAGE)
+
+
+def test_bad_settings_and_entries(tmp_path, images):
+    with pytest.raises(ConfigError, match="valid settings are"):
+        evaluate_all([], tmp_path / "m.csv", tmp_path / "i.csv", detection_range=3)
+    with pytest.raises(ConfigError, match="equal length"):
+        make_entries(["a"], ["b", "c"], [], [], [])
+    with pytest.raises(ConfigError, match="equal length"):
+        make_entries(["a"], ["b"], ["l"], ["f"], ["p"], origins=[])
+    assert make_entries(["a"], ["b"], ["l"], ["f"], ["p"], origins=[[1, 2, 3]])[0]["origin"] == (
+        1.0,
+        2.0,
+        3.0,
+    )
+    truth = standard_scene().write(tmp_path / "t.laz")
+    with pytest.raises(ConfigError, match="detection_range_m must be > 0"):
+        evaluate_scan(truth, *images, dataset="d", scan="s", detection_range_m=0)
+
+
+def test_unreadable_and_unlabelled_scans(tmp_path, images):
+    bad = tmp_path / "bad.laz"
+    bad.write_bytes(b"not a las file")
+    with pytest.raises(ScanReadError, match="bad.laz"):
+        has_ground_truth(bad)
+    with pytest.raises(ScanReadError, match="not found"):
+        has_ground_truth(tmp_path / "missing.laz")
+    import laspy
+
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.add_extra_dims([laspy.ExtraBytesParams("gt_label", np.uint8)])
+    las = laspy.LasData(header)
+    las.x = las.y = las.z = np.zeros(3)
+    las.write(str(tmp_path / "raw.laz"))
+    with pytest.raises(FormatError, match=r"lacks dimension\(s\) \['stem_label'\]"):
+        evaluate_scan(tmp_path / "raw.laz", *images, dataset="d", scan="s")
+
+
+def test_column_constants_match_the_spec():
+    assert METRICS_COLUMNS == SPEC_METRICS
+    assert IMAGE_IOU_COLUMNS == SPEC_IMAGE
+
+
+def test_fp_range_limits_false_positives(tmp_path, images):
+    sc = standard_scene()  # FPs: the tree at 20 m and the pole at 8.5 m
+    paper, _ = _eval(tmp_path, sc, images)
+    near, _ = _eval(tmp_path, sc, images, fp_range_m=19.0)
+    assert paper["fp"] == 2 and near["fp"] == 1
+    assert (paper["strict_fp"], near["strict_fp"]) == (2, 1)
+    assert near["tp"] == paper["tp"] and near["strict_tp"] == paper["strict_tp"]
+    nothing = _eval(tmp_path, sc, images, fp_range_m=5.0)[0]
+    assert nothing["fp"] == nothing["strict_fp"] == 0
+    with pytest.raises(ConfigError, match="fp_range_m must be > 0 or null"):
+        _eval(tmp_path, sc, images, fp_range_m=-1)
+
+
+def test_split_tree_gives_one_strict_fp(tmp_path, images):
+    sc = Scene()
+    sc.cylinder((5.0, 0.0), tree=1)
+    z = sc.xyz[-1][:, 2]
+    sc.pred[-1][(z > 0.5) & (z < 1.5)] = 0  # a 1 m unlabelled band: two instances
+    row, _ = _eval(tmp_path, sc, images)
+    assert row["instances"] == 2
+    assert (row["tp"], row["fp"], row["fn"]) == (1, 0, 0)
+    assert (row["strict_tp"], row["strict_fp"], row["strict_fn"]) == (1, 1, 0)

@@ -1,0 +1,28 @@
+"""Snakemake wrapper of cubeseg.evaluate.evaluate_all (rule evaluate).
+
+input:  labeled, faces, predictions: parallel lists, one item per (dataset, scan)
+params: datasets, scans: parallel lists naming those items; origins (optional): the
+        scanner position [x, y, z] of each item's scan (config origin of path scans);
+        settings: config["evaluation"] plus threshold (reprojection.threshold)
+output: metrics (results/metrics.csv), image_iou (results/image_iou.csv)
+"""
+
+import logging
+import sys
+
+from cubeseg.evaluate import evaluate_all, make_entries
+
+log = open(snakemake.log[0], "w")
+sys.stderr = log
+logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+entries = make_entries(
+    list(snakemake.params.datasets),
+    list(snakemake.params.scans),
+    list(snakemake.input.labeled),
+    list(snakemake.input.faces),
+    list(snakemake.input.predictions),
+    snakemake.params.get("origins"),
+)
+evaluate_all(
+    entries, snakemake.output.metrics, snakemake.output.image_iou, **snakemake.params.settings
+)
