@@ -143,6 +143,7 @@ properties:
       depth_tolerance: {type: number, exclusiveMinimum: 0, default: 0.05, description: relative range tolerance of depth mode}
       threshold: {type: number, minimum: 0, maximum: 1, default: 0.5, description: stem probability threshold}
       neighbours: {type: integer, minimum: 1, default: 8, description: 3D neighbours that label hidden points in depth mode}
+      engine: {type: string, enum: [auto, laspy, pdal], default: auto, description: "writer of the labelled LAZ: laspy (bit-identical copy), pdal (needs the pdal Python package), auto = laspy"}
   evaluation:
     type: object
     additionalProperties: false

@@ -1,0 +1,528 @@
+"""Write the labelled scan: every source point and field, plus per-point label columns.
+
+:func:`write_labeled_las` copies a scan to a LAS/LAZ file and appends extra
+dimensions (``stem_prob`` float32, ``stem_label`` uint8, ``n_views`` uint8 for
+cubeseg). For a LAS/LAZ source the point records are copied byte for byte, in
+source order, and the header (version, point format, scales, offsets, global
+encoding, ids, dates), VLRs and EVLRs (CRS included) are kept; only the Extra
+Bytes VLR grows by the new dimensions. E57/PTX sources become a new LAS 1.4
+point format 7 file. See ``docs/reprojection.md``.
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import json
+import logging
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import laspy
+import numpy as np
+from laspy.vlrs.known import ExtraBytesVlr
+
+from cubeseg._io import atomic_output
+from cubeseg.errors import ConfigError, FormatError, ScanReadError
+
+__all__ = ["ENGINES", "GRID_SCALE", "NEW_DIMENSIONS", "intensity_to_u16", "write_labeled_las"]
+
+logger = logging.getLogger(__name__)
+
+#: Valid values of ``engine``.
+ENGINES: tuple[str, ...] = ("auto", "laspy", "pdal")
+
+#: The dimensions cubeseg adds, with their dtypes and descriptions (max 31 chars).
+NEW_DIMENSIONS: dict[str, tuple[np.dtype, str]] = {
+    "stem_prob": (np.dtype(np.float32), "cubeseg stem probability"),
+    "stem_label": (np.dtype(np.uint8), "cubeseg 1 stem 0 other"),
+    "n_views": (np.dtype(np.uint8), "cubeseg views seeing point"),
+}
+
+_LAS_SUFFIXES = (".las", ".laz")
+_GRID_SUFFIXES = (".e57", ".ptx")
+_CHUNK = 1_000_000
+#: Coordinate scale (m) of LAS files made from E57/PTX sources.
+GRID_SCALE = 0.0001
+
+
+def _lazrs_backends() -> tuple[laspy.LazBackend, ...]:
+    backends = [
+        b for b in (laspy.LazBackend.LazrsParallel, laspy.LazBackend.Lazrs) if b.is_available()
+    ]
+    if not backends:
+        raise ConfigError(
+            "writing LAZ needs the lazrs backend of laspy; install it with "
+            "`pip install 'laspy[lazrs]'` (it is a cubeseg dependency)."
+        )
+    return tuple(backends)
+
+
+def _check_extra(extra: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    for name, arr in extra.items():
+        a = np.asarray(arr)
+        if a.ndim != 1:
+            raise ValueError(f"extra dimension {name!r} has shape {a.shape}; expected (N,)")
+        if name in NEW_DIMENSIONS:
+            want = NEW_DIMENSIONS[name][0]
+            if a.dtype != want:
+                raise ValueError(f"extra dimension {name!r} is {a.dtype}; expected {want}")
+        if len(name.encode()) > 32:
+            raise ValueError(f"extra dimension name {name!r} is longer than LAS's 32 bytes")
+        out[name] = a
+    lengths = {len(a) for a in out.values()}
+    if len(lengths) > 1:
+        raise ValueError(f"extra dimensions have different lengths {sorted(lengths)}")
+    return out
+
+
+def _conflicts(source: Any, existing: list[str], names: list[str]) -> None:
+    lower = {e.lower(): e for e in existing}
+    clash = [f"{lower[n.lower()]!r}" for n in names if n.lower() in lower]
+    if clash:
+        raise FormatError(
+            f"{source} already has dimension(s) {', '.join(clash)}, which cubeseg would add "
+            f"({', '.join(names)}); cubeseg does not overwrite a field of yours. Rename or "
+            "remove that dimension in a copy of the scan (e.g. with laspy or PDAL) and point "
+            "the config at the copy."
+        )
+
+
+def _engine(engine: str) -> str:
+    if engine not in ENGINES:
+        raise ConfigError(f"engine is {engine!r}; expected one of {', '.join(ENGINES)}.")
+    if engine == "pdal" and importlib.util.find_spec("pdal") is None:
+        raise ConfigError(
+            "engine 'pdal' needs the `pdal` Python package (python-pdal), which is not "
+            "installed; create the conda env workflow/envs/pdal.yaml "
+            "(`conda env create -f workflow/envs/pdal.yaml`) or use engine 'auto' (laspy)."
+        )
+    return "laspy" if engine == "auto" else engine
+
+
+def write_labeled_las(
+    scan_path: str | os.PathLike[str],
+    out_path: str | os.PathLike[str],
+    extra: Mapping[str, np.ndarray],
+    *,
+    engine: str = "auto",
+    scan_index: int | None = None,
+    intensity_limits: tuple[float, float] | None = None,
+    chunk_size: int = _CHUNK,
+) -> None:
+    """Copy a scan to LAS/LAZ with extra per-point dimensions appended.
+
+    Parameters
+    ----------
+    scan_path
+        Source scan: LAS/LAZ (copied record by record), E57 or PTX (converted).
+    out_path
+        Output file; ``.laz`` is compressed (lazrs), ``.las`` is not. Written
+        atomically: nothing is left at ``out_path`` on failure.
+    extra
+        Name -> (N,) array, one value per source point in source order; written
+        as LAS extra bytes in the given order with the array's dtype
+        (``stem_prob`` must be float32, ``stem_label`` and ``n_views`` uint8).
+    engine
+        ``"auto"`` (laspy), ``"laspy"`` or ``"pdal"`` (a PDAL pipeline, needs
+        the ``pdal`` Python package; LAS/LAZ sources only).
+    scan_index
+        Which scan of a multi-scan E57/PTX file (see ``cubeseg.readers.open_scan``).
+    intensity_limits
+        E57/PTX only: the scan's (min, max) intensity for the uint16 LAS
+        intensity (see :func:`intensity_to_u16`); None costs one extra pass
+        over the scan to find them.
+    chunk_size
+        Points per streamed chunk (laspy engine).
+
+    Raises
+    ------
+    FormatError
+        The source already has a dimension with one of the new names
+        (compared case-insensitively), or its point count differs from the
+        arrays' length.
+    ScanReadError
+        The source cannot be read or is of an unknown type.
+    ConfigError
+        Unknown engine, or ``pdal`` requested but not installed.
+
+    Notes
+    -----
+    The laspy engine streams ``chunk_size`` points at a time: memory is about
+    ``chunk_size * 3 * record_size`` bytes (source chunk, output chunk,
+    compressor buffers; ~150 MB for 1 M points of 40 bytes) besides the
+    ``extra`` arrays themselves (6 bytes per point for cubeseg's three). The
+    PDAL engine loads the whole cloud (PDAL's standard mode; ``filters.python``
+    is not streamable): about 2-3 times the uncompressed size of the cloud.
+    """
+    src = Path(scan_path)
+    cols = _check_extra(extra)
+    chosen = _engine(engine)
+    suffix = src.suffix.lower()
+    if suffix in _LAS_SUFFIXES:
+        if chosen == "pdal":
+            _write_pdal(src, Path(out_path), cols)
+        else:
+            _write_from_las(src, Path(out_path), cols, chunk_size)
+    elif suffix in _GRID_SUFFIXES:
+        if chosen == "pdal":
+            raise ConfigError(
+                f"{src}: engine 'pdal' handles LAS/LAZ sources only; use engine 'auto' for "
+                f"{suffix} scans."
+            )
+        _write_from_grid(src, Path(out_path), cols, scan_index, intensity_limits, chunk_size)
+    else:
+        raise ScanReadError(
+            f"{src}: unknown scan type {suffix!r}; expected one of "
+            f"{', '.join(_LAS_SUFFIXES + _GRID_SUFFIXES)}."
+        )
+
+
+# --------------------------------------------------------------------------- LAS/LAZ, laspy
+
+
+def _labelled_header(hdr: laspy.LasHeader, cols: Mapping[str, np.ndarray]) -> laspy.LasHeader:
+    """The source header with the new extra dimensions; other VLRs untouched and in place."""
+    new = copy.deepcopy(hdr)
+    old_eb = hdr.vlrs.get("ExtraBytesVlr")
+    pos = next((i for i, v in enumerate(hdr.vlrs) if isinstance(v, ExtraBytesVlr)), None)
+    params = [
+        laspy.ExtraBytesParams(
+            name=name,
+            type=arr.dtype,
+            description=NEW_DIMENSIONS[name][1] if name in NEW_DIMENSIONS else "",
+        )
+        for name, arr in cols.items()
+    ]
+    new.add_extra_dims(params)  # re-creates the Extra Bytes VLR at the end of the list
+    auto = new.vlrs.extract("ExtraBytesVlr")[0]
+    eb = ExtraBytesVlr()
+    kept = list(copy.deepcopy(old_eb[0]).extra_bytes_structs) if old_eb else []
+    # laspy's regenerated structs for the source's own dims are replaced by the source's
+    # original structs (byte-identical, with their options/no_data fields); dims the source
+    # left unregistered (laspy's "ExtraBytes") keep laspy's undocumented-bytes struct.
+    eb.extra_bytes_structs = kept + list(auto.extra_bytes_structs[len(kept) :])
+    if pos is None:
+        new.vlrs.append(eb)
+    else:
+        new.vlrs.insert(pos, eb)
+    return new
+
+
+def _final_structs(hdr: laspy.LasHeader, cols: Mapping[str, np.ndarray]) -> list[Any]:
+    """The Extra Bytes structs of ``hdr`` with min/max of the new (last) dims from ``cols``."""
+    structs = copy.deepcopy(list(hdr.vlrs.get("ExtraBytesVlr")[0].extra_bytes_structs))
+    for struct, arr in zip(structs[len(structs) - len(cols) :], cols.values(), strict=True):
+        _set_stats(struct, arr)
+    return structs
+
+
+def _set_stats(struct: Any, arr: np.ndarray) -> None:
+    """Write exact min/max of ``arr`` into an Extra Bytes struct (cleared when all NaN/empty)."""
+    mask = struct.MIN_BIT_MASK | struct.MAX_BIT_MASK
+    finite = arr[np.isfinite(arr)] if arr.dtype.kind == "f" else arr
+    if finite.size == 0:
+        struct.options &= ~mask
+        return
+    long_type = struct._long_type()
+    np.frombuffer(struct._min, dtype=long_type)[:1] = np.asarray(finite.min()).astype(long_type)
+    np.frombuffer(struct._max, dtype=long_type)[:1] = np.asarray(finite.max()).astype(long_type)
+    struct.options |= mask
+
+
+def _drop_copc(src: Path, hdr: laspy.LasHeader, evlrs: Any) -> Any:
+    """Remove COPC's info VLR and hierarchy EVLR: the copy is a plain LAZ, not a valid COPC."""
+    is_copc = [v for v in hdr.vlrs if getattr(v, "user_id", "") == "copc"]
+    if not is_copc:
+        return evlrs
+    logger.warning(
+        "%s is a COPC file: its COPC info VLR and hierarchy EVLR are dropped, the labelled copy "
+        "is a plain LAZ in the same point order (re-index it with PDAL writers.copc if needed)",
+        src,
+    )
+    for v in is_copc:
+        hdr.vlrs.remove(v)
+    return type(evlrs)([v for v in evlrs if getattr(v, "user_id", "") != "copc"])
+
+
+def _write_from_las(src: Path, out: Path, cols: Mapping[str, np.ndarray], chunk_size: int) -> None:
+    try:
+        reader = laspy.open(str(src))
+    except Exception as exc:
+        raise ScanReadError(f"{src}: cannot read the LAS/LAZ scan ({exc}).") from exc
+    with reader:
+        hdr = reader.header
+        n = int(hdr.point_count)
+        _conflicts(src, list(hdr.point_format.dimension_names), list(cols))
+        for name, arr in cols.items():
+            if len(arr) != n:
+                raise FormatError(
+                    f"{src} has {n} points but {len(arr)} values of {name!r} were given; "
+                    "the spherical Parquet and faces store must come from this scan "
+                    "(re-run the spherical and cubemap rules)."
+                )
+        evlrs = hdr.evlrs if hdr.evlrs is not None else []
+        if len(evlrs) and hdr.version.minor < 4:
+            raise ScanReadError(
+                f"{src}: LAS {hdr.version} with EVLRs (waveform data) is not supported; "
+                "convert it to LAS 1.4 first (e.g. `pdal translate` with minor_version=4)."
+            )
+        new_hdr = _labelled_header(hdr, cols)
+        evlrs = _drop_copc(src, new_hdr, evlrs)
+        compress = out.suffix.lower() == ".laz"
+        old_names = list(hdr.point_format.dtype().names)
+        with atomic_output(out) as tmp:
+            with open(tmp, "wb") as fh:
+                writer = laspy.LasWriter(
+                    fh,
+                    new_hdr,
+                    do_compress=compress,
+                    laz_backend=_lazrs_backends() if compress else None,
+                    closefd=False,
+                )
+                done = 0
+                for chunk in reader.chunk_iterator(int(chunk_size)):
+                    m = len(chunk)
+                    rec = laspy.PackedPointRecord.zeros(m, new_hdr.point_format)
+                    for name in old_names:
+                        rec.array[name] = chunk.array[name]
+                    for name, arr in cols.items():
+                        rec.array[name] = arr[done : done + m]
+                    writer.write_points(rec)
+                    done += m
+                if done != n:
+                    raise ScanReadError(
+                        f"{src}: header says {n} points but {done} could be read; the file is "
+                        "truncated or corrupt."
+                    )
+                if len(evlrs):
+                    writer.write_evlrs(evlrs)
+                # laspy recomputes extra-bytes min/max while writing (and not reliably): put
+                # back the source's own structs verbatim and exact statistics for the new dims.
+                writer.header.vlrs.get("ExtraBytesVlr")[0].extra_bytes_structs = _final_structs(
+                    new_hdr, cols
+                )
+                writer.close()
+    logger.info("wrote %s: %d points, added %s", out, n, ", ".join(cols))
+
+
+# --------------------------------------------------------------------------- LAS/LAZ, PDAL
+
+_PDAL_SCRIPT = """
+import numpy as np
+
+def add_dims(ins, outs):
+    data = np.load(pdalargs["npz"])
+    n = len(ins["X"])
+    for name in data.files:
+        if len(data[name]) != n:
+            raise RuntimeError(f"{name}: {len(data[name])} values for {n} points")
+        outs[name] = data[name]
+    return True
+"""
+
+_PDAL_TYPES = {
+    "float32": "float",
+    "float64": "double",
+    "uint8": "uint8",
+    "int8": "int8",
+    "uint16": "uint16",
+    "int16": "int16",
+    "uint32": "uint32",
+    "int32": "int32",
+    "uint64": "uint64",
+    "int64": "int64",
+}
+
+
+def _write_pdal(src: Path, out: Path, cols: Mapping[str, np.ndarray]) -> None:
+    """readers.las -> filters.python (adds the dims) -> writers.las forward=all."""
+    import pdal  # checked importable by _engine
+
+    with laspy.open(str(src)) as reader:
+        n = int(reader.header.point_count)
+        _conflicts(src, list(reader.header.point_format.dimension_names), list(cols))
+    for name, arr in cols.items():
+        if len(arr) != n:
+            raise FormatError(f"{src} has {n} points but {len(arr)} values of {name!r} given")
+    with tempfile.TemporaryDirectory(prefix="cubeseg-pdal-") as tdir:
+        npz = Path(tdir) / "extra.npz"
+        np.savez(npz, **dict(cols))
+        with atomic_output(out) as tmp:
+            stages = [
+                {"type": "readers.las", "filename": str(src)},
+                {
+                    "type": "filters.python",
+                    "source": _PDAL_SCRIPT,
+                    "function": "add_dims",
+                    "module": "cubeseg_add_dims",
+                    "pdalargs": json.dumps({"npz": str(npz)}),
+                    "add_dimension": [f"{k}={_PDAL_TYPES[str(a.dtype)]}" for k, a in cols.items()],
+                },
+                {
+                    "type": "writers.las",
+                    "filename": str(tmp),
+                    "forward": "all",
+                    "extra_dims": "all",
+                    "compression": "laszip" if out.suffix.lower() == ".laz" else "none",
+                },
+            ]
+            try:
+                pipeline = pdal.Pipeline(json.dumps({"pipeline": stages}))
+                count = pipeline.execute()
+            except RuntimeError as exc:
+                if "filters.python" in str(exc):
+                    raise ConfigError(
+                        "engine 'pdal' needs PDAL's filters.python stage, which this PDAL cannot "
+                        f"load ({exc}); install the PDAL Python plugins (conda-forge or PyPI "
+                        "package pdal-plugins) or use engine 'auto' (laspy)."
+                    ) from exc
+                raise ScanReadError(f"{src}: the PDAL pipeline failed: {exc}") from exc
+            if count != n:
+                raise ScanReadError(f"{src}: PDAL wrote {count} points, expected {n}")
+    logger.info("wrote %s with PDAL: %d points, added %s", out, n, ", ".join(cols))
+
+
+# --------------------------------------------------------------------------- E57 / PTX
+
+
+def _open_grid(src: Path, scan_index: int | None, chunk_size: int) -> tuple[Any, bool]:
+    """Open an E57/PTX scan with its own colour when it has one; (source, has_colour)."""
+    from cubeseg.errors import MissingColorError
+    from cubeseg.readers import open_scan
+
+    try:
+        return open_scan(src, color="rgb", scan_index=scan_index, chunk_size=chunk_size), True
+    except MissingColorError:
+        scan = open_scan(src, color="intensity", scan_index=scan_index, chunk_size=chunk_size)
+        return scan, False
+
+
+def _intensity_limits(src: Path, scan_index: int | None, chunk_size: int) -> tuple[float, float]:
+    """Finite min and max of a scan's intensity (one extra pass over the scan)."""
+    scan, _ = _open_grid(src, scan_index, chunk_size)
+    lo, hi = np.inf, -np.inf
+    for ch in scan.chunks():
+        v = np.asarray(ch["intensity"], dtype=np.float64)
+        v = v[np.isfinite(v)]
+        if v.size:
+            lo, hi = min(lo, float(v.min())), max(hi, float(v.max()))
+    return (lo, hi) if lo <= hi else (0.0, 1.0)
+
+
+def intensity_to_u16(values: np.ndarray, limits: tuple[float, float]) -> np.ndarray:
+    """Map float intensity to LAS uint16.
+
+    When ``limits`` (the scan's min and max) lie within [0, 1] (normalised
+    intensity, as PTX and most E57 files store it) the value is
+    ``rint(i * 65535)``; otherwise ``[lo, hi]`` is mapped linearly onto
+    ``[0, 65535]``. Clipped to the uint16 range; NaN -> 0.
+    """
+    lo, hi = float(limits[0]), float(limits[1])
+    v = np.asarray(values, dtype=np.float64)
+    if lo >= 0.0 and hi <= 1.0:
+        scaled = v * 65535.0
+    else:
+        scaled = (v - lo) * (65535.0 / (hi - lo)) if hi > lo else np.zeros_like(v)
+    scaled = np.nan_to_num(scaled, nan=0.0, posinf=65535.0, neginf=0.0)
+    return np.clip(np.rint(scaled), 0, 65535).astype(np.uint16)
+
+
+def _write_from_grid(
+    src: Path,
+    out: Path,
+    cols: Mapping[str, np.ndarray],
+    scan_index: int | None,
+    intensity_limits: tuple[float, float] | None,
+    chunk_size: int,
+) -> None:
+    """E57/PTX -> LAS 1.4 point format 7 in file coordinates at 0.1 mm."""
+    scan, has_colour = _open_grid(src, scan_index, chunk_size)
+    fields = set(scan.fields)
+    n_src = int(scan.n_points)
+    grid = [k for k in ("row_index", "column_index") if k in fields]
+    has_int = "intensity" in fields
+    own = [*grid, "valid"] + (["source_intensity"] if has_int else [])
+    _conflicts(src, own, list(cols))
+    for name, arr in cols.items():
+        if len(arr) != n_src:
+            raise FormatError(
+                f"{src} has {n_src} points but {len(arr)} values of {name!r} were given; "
+                "the spherical Parquet and faces store must come from this scan "
+                "(re-run the spherical and cubemap rules)."
+            )
+    if has_int and intensity_limits is None:
+        intensity_limits = _intensity_limits(src, scan_index, chunk_size)
+    params = [
+        laspy.ExtraBytesParams(name=k, type=np.int32, description="scanner grid") for k in grid
+    ]
+    params.append(laspy.ExtraBytesParams(name="valid", type=np.uint8, description="1 = a return"))
+    if has_int:
+        params.append(
+            laspy.ExtraBytesParams(
+                name="source_intensity", type=np.float32, description="intensity as in the file"
+            )
+        )
+    params += [
+        laspy.ExtraBytesParams(
+            name=k, type=a.dtype, description=NEW_DIMENSIONS[k][1] if k in NEW_DIMENSIONS else ""
+        )
+        for k, a in cols.items()
+    ]
+    compress = out.suffix.lower() == ".laz"
+    writer: laspy.LasWriter | None = None
+    hdr: laspy.LasHeader | None = None
+    done = 0
+    with atomic_output(out) as tmp, open(tmp, "wb") as fh:
+        for ch in scan.chunks(frame="file"):
+            xyz = np.column_stack([np.asarray(ch[c], dtype=np.float64) for c in ("x", "y", "z")])
+            m = len(xyz)
+            if done + m > n_src:
+                raise ScanReadError(f"{src}: more points than the {n_src} the header announces.")
+            if writer is None:
+                hdr = laspy.LasHeader(version="1.4", point_format=7)
+                hdr.scales = np.full(3, GRID_SCALE)
+                fin = np.isfinite(xyz).all(axis=1)
+                hdr.offsets = np.floor(xyz[fin].min(axis=0)) if fin.any() else np.zeros(3)
+                hdr.add_extra_dims(params)
+                writer = laspy.LasWriter(
+                    fh,
+                    hdr,
+                    do_compress=compress,
+                    laz_backend=_lazrs_backends() if compress else None,
+                    closefd=False,
+                )
+            assert hdr is not None
+            bad = ~np.isfinite(xyz).all(axis=1)
+            xyz[bad] = hdr.offsets  # LAS cannot hold NaN; such points have valid = 0
+            rec = laspy.ScaleAwarePointRecord.zeros(m, header=hdr)
+            rec.x, rec.y, rec.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+            if has_colour:
+                for c in ("red", "green", "blue"):
+                    rec[c] = np.asarray(ch[c], dtype=np.uint16) * np.uint16(257)
+            if has_int:
+                inten = np.asarray(ch["intensity"], dtype=np.float32)
+                assert intensity_limits is not None
+                rec["intensity"] = intensity_to_u16(inten, intensity_limits)
+                rec["source_intensity"] = inten
+            for k in grid:
+                rec[k] = np.asarray(ch[k], dtype=np.int32)
+            rec["valid"] = (np.asarray(ch["valid"], dtype=bool) & ~bad).astype(np.uint8)
+            for k, a in cols.items():
+                rec[k] = a[done : done + m]
+            writer.write_points(rec)
+            done += m
+        if writer is None:
+            raise ScanReadError(f"{src}: the scan yielded no points.")
+        if done != n_src:
+            raise ScanReadError(
+                f"{src}: read {done} points but the header announces {n_src}; the file is "
+                "truncated or corrupt."
+            )
+        writer.header.vlrs.get("ExtraBytesVlr")[0].extra_bytes_structs = _final_structs(hdr, cols)
+        writer.close()
+    logger.info("wrote %s from %s: %d points", out, src.name, done)

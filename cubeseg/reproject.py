@@ -1,0 +1,530 @@
+"""Reprojection of cube-face predictions onto the scan's points (paper section 2.3).
+
+The U-Net predicts a stem probability for every pixel of every written cube face
+(``results/predictions/{dataset}/{scan}.zarr``). This module carries those
+probabilities back to the points that fell into the pixels
+(``results/faces/{scan}.zarr`` tells, per view, which face and pixel each point
+fell in), averages them over the views, thresholds them and writes the labelled
+scan through :mod:`cubeseg.lasout`.
+
+Two modes (config ``reprojection.mode``):
+
+``pixel``
+    The paper's rule: every point of a pixel takes that pixel's probability,
+    including the points hidden behind the pixel's nearest point.
+``depth``
+    Ours: a point takes its pixel's probability in a view only when it lies at
+    the depth the pixel shows, ``range <= depth * (1 + depth_tolerance)``.
+    A point hidden behind the nearest point in every view that saw it takes the
+    mean probability of its ``neighbours`` nearest 3D neighbours among the
+    directly labelled points.
+
+See ``docs/reprojection.md`` for the exact rules and the output format.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow.parquet as pq
+import zarr
+from scipy.spatial import cKDTree
+
+from cubeseg.errors import ConfigError, FormatError
+from cubeseg.lasout import write_labeled_las
+
+__all__ = ["MODES", "reproject_probabilities", "label_scan"]
+
+logger = logging.getLogger(__name__)
+
+#: Valid values of ``reprojection.mode``.
+MODES: tuple[str, ...] = ("pixel", "depth")
+
+#: Hidden points queried against the KD-tree per block (bounds the query's memory).
+_QUERY_BLOCK = 1 << 20
+
+
+def _check_mode(mode: str) -> None:
+    if mode not in MODES:
+        raise ConfigError(
+            f"reprojection.mode is {mode!r}; expected one of {', '.join(MODES)}. "
+            "Set reprojection: {mode: depth} (ours) or {mode: pixel} (the paper's) in the config."
+        )
+
+
+def _reproject(
+    face: Any,
+    pixel: Any,
+    rng: np.ndarray,
+    depth: Any,
+    prob: Any,
+    *,
+    xyz: np.ndarray | None,
+    mode: str,
+    depth_tolerance: float,
+    neighbours: int,
+) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """Core of :func:`reproject_probabilities`; also returns counts for the log."""
+    _check_mode(mode)
+    if depth_tolerance <= 0 or not np.isfinite(depth_tolerance):
+        raise ConfigError(
+            f"reprojection.depth_tolerance is {depth_tolerance!r}; expected a number > 0 "
+            "(a relative range tolerance, e.g. 0.05 for 5 %)."
+        )
+    if int(neighbours) < 1:
+        raise ConfigError(
+            f"reprojection.neighbours is {neighbours!r}; expected an integer >= 1 (e.g. 8)."
+        )
+    neighbours = int(neighbours)
+
+    n_v, n = (int(s) for s in face.shape)
+    if tuple(pixel.shape) != (n_v, n):
+        raise ValueError(f"face has shape {face.shape} but pixel has shape {pixel.shape}")
+    rng = np.asarray(rng)
+    if rng.shape != (n,):
+        raise ValueError(f"rng has shape {rng.shape}; expected ({n},) like face's second axis")
+    if tuple(depth.shape) != tuple(prob.shape) or len(depth.shape) != 4:
+        raise ValueError(
+            f"depth {depth.shape} and prob {prob.shape} must both be (V, F, S, S) and equal"
+        )
+    if int(depth.shape[0]) != n_v:
+        raise ValueError(f"depth has {depth.shape[0]} views but face has {n_v}")
+    if mode == "depth" and xyz is None:
+        raise ValueError("depth mode needs xyz (N, 3) to label hidden points by 3D neighbours")
+    if xyz is not None and np.shape(xyz) != (n, 3):
+        raise ValueError(f"xyz has shape {np.shape(xyz)}; expected ({n}, 3)")
+    if n_v > 255:
+        raise ValueError(f"{n_v} views do not fit n_views (uint8); at most 255 are supported")
+
+    _, n_f, s, s2 = (int(x) for x in depth.shape)
+    face_pixels = s * s2
+    factor = 1.0 + float(depth_tolerance)
+
+    prob_sum = np.zeros(n, dtype=np.float64)
+    n_direct = np.zeros(n, dtype=np.uint8)
+    n_views = np.zeros(n, dtype=np.uint8)
+    for v in range(n_v):
+        f_v = np.asarray(face[v])
+        idx = np.flatnonzero(f_v >= 0)
+        if idx.size == 0:
+            continue
+        flat = f_v[idx].astype(np.int64)
+        del f_v
+        p_v = np.asarray(pixel[v])[idx]
+        if flat.max() >= n_f or p_v.min() < 0 or p_v.max() >= face_pixels:
+            raise ValueError(
+                f"view {v}: face/pixel indices out of range for {n_f} faces of {s}x{s2} pixels"
+            )
+        flat *= face_pixels
+        flat += p_v
+        del p_v
+        pv = np.asarray(prob[v], dtype=np.float32).reshape(-1)[flat]
+        ok = np.isfinite(pv)
+        if mode == "depth":
+            dv = np.asarray(depth[v], dtype=np.float32).reshape(-1)[flat].astype(np.float64)
+            dv *= factor
+            ok &= rng[idx].astype(np.float64) <= dv
+            del dv
+        n_views[idx] += 1
+        sel = idx[ok]
+        prob_sum[sel] += pv[ok]
+        n_direct[sel] += 1
+        del idx, flat, pv, ok, sel
+
+    stem_prob = np.full(n, np.nan, dtype=np.float32)
+    direct = n_direct > 0
+    stem_prob[direct] = (prob_sum[direct] / n_direct[direct]).astype(np.float32)
+    del prob_sum
+    hidden = (n_views > 0) & ~direct
+    counts = {
+        "n_points": n,
+        "n_seen": int(np.count_nonzero(n_views)),
+        "n_direct": int(np.count_nonzero(direct)),
+        "n_hidden": int(np.count_nonzero(hidden)),
+        "n_filled": 0,
+    }
+    if mode == "depth" and counts["n_hidden"] > 0:
+        assert xyz is not None
+        xyz = np.asarray(xyz, dtype=np.float64)
+        donors = np.flatnonzero(direct & np.isfinite(xyz).all(axis=1))
+        takers = np.flatnonzero(hidden & np.isfinite(xyz).all(axis=1))
+        if donors.size == 0 or takers.size == 0:
+            logger.warning(
+                "%d hidden points but %d directly labelled points with finite coordinates: "
+                "hidden points stay unlabelled (NaN)",
+                takers.size,
+                donors.size,
+            )
+        else:
+            k = min(neighbours, donors.size)
+            tree = cKDTree(xyz[donors], balanced_tree=False, compact_nodes=False)
+            donor_prob = stem_prob[donors].astype(np.float64)
+            for start in range(0, takers.size, _QUERY_BLOCK):
+                block = takers[start : start + _QUERY_BLOCK]
+                _, nn = tree.query(xyz[block], k=k, workers=-1)
+                nn = np.asarray(nn).reshape(block.size, k)
+                stem_prob[block] = donor_prob[nn].mean(axis=1).astype(np.float32)
+            counts["n_filled"] = int(takers.size)
+            del tree, donor_prob
+    return stem_prob, n_views, counts
+
+
+def reproject_probabilities(
+    face: np.ndarray,
+    pixel: np.ndarray,
+    rng: np.ndarray,
+    depth: np.ndarray,
+    prob: np.ndarray,
+    *,
+    xyz: np.ndarray | None = None,
+    mode: str = "depth",
+    depth_tolerance: float = 0.05,
+    neighbours: int = 8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Carry per-pixel stem probabilities back to the points.
+
+    Parameters
+    ----------
+    face
+        (V, N) int8, per view the index of the written face each point fell on,
+        -1 when on no written face (or invalid). A Zarr array works too: it is read
+        one view at a time.
+    pixel
+        (V, N) int32, ``row * S + col`` of the point's pixel, -1 where ``face`` is -1.
+    rng
+        (N,) float32 range of each point from the scanner (m), the Parquet ``range``.
+    depth
+        (V, F, S, S) float32 nearest range per pixel (m), NaN where empty.
+    prob
+        (V, F, S, S) float32 stem probability per pixel, NaN where empty.
+    xyz
+        (N, 3) float64 scanner-centred coordinates; needed in ``depth`` mode to
+        label hidden points from their 3D neighbours.
+    mode
+        ``"pixel"`` (the paper: every point of a pixel takes its probability) or
+        ``"depth"`` (a point takes it only if ``rng <= depth * (1 + depth_tolerance)``).
+    depth_tolerance
+        Relative range tolerance of ``depth`` mode (> 0).
+    neighbours
+        Number of nearest directly labelled 3D neighbours whose mean labels a
+        hidden point in ``depth`` mode.
+
+    Returns
+    -------
+    stem_prob
+        (N,) float32 in [0, 1]; NaN for points that no view labelled (on no
+        written face, or hidden with no labelled point to borrow from).
+    n_views
+        (N,) uint8, number of views in which the point lies on a written face
+        (hidden points count as seen).
+
+    Raises
+    ------
+    ConfigError
+        Unknown ``mode`` (the message lists the valid ones), ``depth_tolerance``
+        <= 0 or ``neighbours`` < 1.
+    ValueError
+        Arrays of inconsistent shapes, or ``depth`` mode without ``xyz``.
+
+    Notes
+    -----
+    Per view: a point on face ``f`` at pixel ``p`` reads ``prob[v, f].flat[p]``.
+    It is *directly labelled* in that view when that probability is finite and,
+    in ``depth`` mode, ``rng <= depth[v, f].flat[p] * (1 + depth_tolerance)``
+    (compared in float64; the pixel's winning point always passes). A point's
+    ``stem_prob`` is the mean over the views that directly labelled it.
+    In ``depth`` mode a point that lies on a written face in at least one view
+    but is directly labelled in none (hidden behind the pixel's winner every
+    time) takes the unweighted mean ``stem_prob`` of its ``min(neighbours, M)``
+    nearest neighbours (Euclidean, in ``xyz``) among the M directly labelled
+    points (ties broken by the KD-tree). In ``pixel`` mode there are no hidden
+    points (a NaN pixel probability leaves its points NaN).
+
+    Memory, for N points (views are processed one at a time, so V does not
+    multiply it): ``14 N`` bytes of result/accumulator arrays (float64 sum,
+    float32 result, two uint8 counts), up to ``~40 N`` bytes of temporaries
+    while a view is processed (int64 point and pixel indices, gathered
+    probabilities/depths), then in ``depth`` mode a KD-tree over the M directly
+    labelled points (``~40 M`` bytes incl. its copy of their coordinates, plus
+    ``16 M`` for their indices and probabilities) and the neighbour query of
+    the H hidden points in blocks of 2**20 points (``16 k`` bytes per queried
+    point per block). For 20 M points with M = 15 M: about 1.1 GB peak on top
+    of the inputs (``xyz`` alone is 480 MB). Time is dominated by the tree
+    build (O(M log M)) and the H queries (O(H k log M)), both on all cores.
+    """
+    stem_prob, n_views, _ = _reproject(
+        face,
+        pixel,
+        rng,
+        depth,
+        prob,
+        xyz=xyz,
+        mode=mode,
+        depth_tolerance=depth_tolerance,
+        neighbours=neighbours,
+    )
+    return stem_prob, n_views
+
+
+def _open_group(path: str | os.PathLike[str], what: str) -> zarr.Group:
+    try:
+        group = zarr.open_group(str(path), mode="r")
+    except Exception as exc:  # zarr raises several types for a missing/corrupt store
+        raise FormatError(
+            f"{path}: cannot open the {what} Zarr store ({exc}); expected a Zarr v3 group "
+            "written by cubeseg. Re-run the rule that makes it."
+        ) from exc
+    return group
+
+
+def _require(group: zarr.Group, path: Any, names: tuple[str, ...], what: str) -> None:
+    have = set(group.array_keys())
+    missing = [n for n in names if n not in have]
+    if missing:
+        raise FormatError(
+            f"{path}: the {what} store lacks array(s) {', '.join(missing)} "
+            f"(found {', '.join(sorted(have)) or 'none'}); re-run the rule that makes it."
+        )
+
+
+def _attr(attrs: Mapping[str, Any], key: str) -> Any:
+    value = attrs.get(key)
+    if isinstance(value, tuple):
+        value = list(value)
+    return value
+
+
+def _check_stores(
+    faces_path: Any,
+    faces: zarr.Group,
+    pred_path: Any,
+    pred: zarr.Group,
+    parquet_path: Any,
+    pq_meta: Mapping[str, str],
+    n_rows: int,
+) -> None:
+    """Raise FormatError naming both files where the faces and predictions stores disagree."""
+    fa, pa = dict(faces.attrs), dict(pred.attrs)
+    problems = []
+    for key in ("scan", "face_size", "faces", "yaw_offsets_deg"):
+        a, b = _attr(fa, key), _attr(pa, key)
+        if a is None or b is None:
+            problems.append(f"attribute {key!r} missing (faces: {a!r}, predictions: {b!r})")
+        elif key == "yaw_offsets_deg":
+            if len(a) != len(b) or not np.allclose(
+                np.asarray(a, float), np.asarray(b, float), rtol=0, atol=1e-9
+            ):
+                problems.append(f"{key} differ (faces: {a!r}, predictions: {b!r})")
+        elif a != b:
+            problems.append(f"{key} differ (faces: {a!r}, predictions: {b!r})")
+    if tuple(faces["depth"].shape) != tuple(pred["prob"].shape):
+        problems.append(
+            f"depth shape {tuple(faces['depth'].shape)} != prob shape {tuple(pred['prob'].shape)}"
+        )
+    if problems:
+        raise FormatError(
+            f"faces store {faces_path} and predictions store {pred_path} do not belong together: "
+            + "; ".join(problems)
+            + ". Re-run inference on these faces (delete the predictions store and re-run)."
+        )
+    shape_f, shape_p = tuple(faces["face"].shape), tuple(faces["pixel"].shape)
+    v = int(faces["depth"].shape[0])
+    if shape_f != shape_p or shape_f != (v, n_rows):
+        raise FormatError(
+            f"faces store {faces_path} has face {shape_f} and pixel {shape_p} arrays but the "
+            f"spherical Parquet {parquet_path} has {n_rows} points and the store {v} views; "
+            f"expected both ({v}, {n_rows}). Re-run the cubemap rule on this Parquet."
+        )
+    scan_pq, scan_f = pq_meta.get("cubeseg.scan"), fa.get("scan")
+    if scan_pq is not None and scan_f is not None and scan_pq != scan_f:
+        raise FormatError(
+            f"spherical Parquet {parquet_path} is of scan {scan_pq!r} but faces store "
+            f"{faces_path} is of scan {scan_f!r}; pass the files of the same scan."
+        )
+    sha_pq, sha_f = pq_meta.get("cubeseg.source_sha256"), fa.get("source_sha256")
+    if sha_pq and sha_f and sha_pq != sha_f:
+        raise FormatError(
+            f"spherical Parquet {parquet_path} (source sha256 {sha_pq[:12]}...) and faces store "
+            f"{faces_path} (source sha256 {sha_f[:12]}...) come from different scan files; "
+            "re-run the cubemap rule."
+        )
+
+
+def _read_parquet(path: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    try:
+        pf = pq.ParquetFile(str(path))
+    except Exception as exc:
+        raise FormatError(
+            f"{path}: cannot open the spherical Parquet ({exc}); re-run the spherical rule."
+        ) from exc
+    names = set(pf.schema_arrow.names)
+    need = ("range", "x", "y", "z", "valid")
+    missing = [c for c in need if c not in names]
+    if missing:
+        raise FormatError(
+            f"{path}: spherical Parquet lacks column(s) {', '.join(missing)} "
+            f"(found {', '.join(sorted(names))}); expected {', '.join(need)}. "
+            "Re-run the spherical rule."
+        )
+    raw = pf.schema_arrow.metadata or {}
+    meta = {k.decode(): v.decode() for k, v in raw.items() if not k.startswith(b"ARROW")}
+    table = pf.read(columns=list(need))
+    cols = {}
+    for c in need:
+        cols[c] = table.column(c).to_numpy()
+        table = table.drop_columns([c])
+    return cols, meta
+
+
+def _intensity_limits(path: Any) -> tuple[float, float] | None:
+    """Finite (min, max) of the Parquet's ``intensity`` column, None without one."""
+    pf = pq.ParquetFile(str(path))
+    if "intensity" not in pf.schema_arrow.names:
+        return None
+    v = pf.read(columns=["intensity"]).column(0).to_numpy().astype(np.float64)
+    v = v[np.isfinite(v)]
+    return (float(v.min()), float(v.max())) if v.size else None
+
+
+def label_scan(
+    spherical_parquet: str | os.PathLike[str],
+    faces_zarr: str | os.PathLike[str],
+    predictions_zarr: str | os.PathLike[str],
+    scan_path: str | os.PathLike[str],
+    out_path: str | os.PathLike[str],
+    *,
+    mode: str = "depth",
+    depth_tolerance: float = 0.05,
+    threshold: float = 0.5,
+    neighbours: int = 8,
+    engine: str = "auto",
+    scan_index: int | None = None,
+) -> dict[str, Any]:
+    """Label every point of a scan from its face predictions and write the labelled LAZ.
+
+    Parameters
+    ----------
+    spherical_parquet
+        ``results/spherical/{scan}.parquet`` (columns ``range, x, y, z, valid`` are read).
+    faces_zarr
+        ``results/faces/{scan}.zarr`` (``face``, ``pixel``, ``depth`` are read).
+    predictions_zarr
+        ``results/predictions/{dataset}/{scan}.zarr`` (``prob`` is read).
+    scan_path
+        The source scan (LAS/LAZ, E57 or PTX) whose points are copied to the output.
+    out_path
+        Labelled LAZ (``results/labeled/{dataset}/{scan}.laz``), written atomically.
+    mode, depth_tolerance, neighbours
+        See :func:`reproject_probabilities` (config ``reprojection``).
+    threshold
+        ``stem_label = stem_prob >= threshold`` (NaN -> 0).
+    engine
+        ``"auto"``, ``"laspy"`` or ``"pdal"``, see :func:`cubeseg.lasout.write_labeled_las`.
+    scan_index
+        Which scan of a multi-scan E57/PTX source (config ``scans.NAME.scan_index``);
+        unused for LAS/LAZ. The LAS intensity of an E57/PTX source is scaled with the
+        min/max of the Parquet's ``intensity`` column (see
+        :func:`cubeseg.lasout.intensity_to_u16`).
+
+    Returns
+    -------
+    dict
+        ``out`` (path), ``mode``, ``threshold``, ``n_points``, ``n_seen`` (on a
+        written face in some view), ``n_direct`` (directly labelled), ``n_hidden``,
+        ``n_filled`` (hidden points labelled from neighbours), ``n_stem``.
+
+    Raises
+    ------
+    FormatError
+        A store or the Parquet lacks an array/column, or the three do not belong
+        together (scan, face size, faces, views, number of points); the message
+        names both files.
+    ConfigError
+        Unknown mode or engine, bad tolerance/threshold.
+
+    Notes
+    -----
+    Memory for N points: the Parquet columns (``29 N`` bytes: float32 range,
+    float64 x/y/z, bool valid), the per-point face/pixel of one view at a time
+    (``5 N``), the working arrays of :func:`reproject_probabilities` and its
+    KD-tree (see there; ~1.2 GB for 20 M points) and the three output columns
+    (``6 N``). The LAZ is then streamed in chunks of 1 M points. About 2 GB for a
+    20 M point scan.
+    """
+    _check_mode(mode)
+    if not 0.0 <= float(threshold) <= 1.0:
+        raise ConfigError(
+            f"reprojection.threshold is {threshold!r}; expected a number in [0, 1] (e.g. 0.5)."
+        )
+    cols, meta = _read_parquet(spherical_parquet)
+    n = int(cols["range"].shape[0])
+    faces = _open_group(faces_zarr, "faces")
+    pred = _open_group(predictions_zarr, "predictions")
+    _require(faces, faces_zarr, ("face", "pixel", "depth"), "faces")
+    _require(pred, predictions_zarr, ("prob",), "predictions")
+    _check_stores(faces_zarr, faces, predictions_zarr, pred, spherical_parquet, meta, n)
+
+    valid = np.asarray(cols.pop("valid"), dtype=bool)
+    xyz = np.empty((n, 3), dtype=np.float64)
+    for j, c in enumerate(("x", "y", "z")):
+        xyz[:, j] = cols.pop(c)
+    rng = np.asarray(cols.pop("range"), dtype=np.float32)
+    xyz[~valid] = np.nan  # invalid points never donate to hidden points
+
+    stem_prob, n_views, counts = _reproject(
+        faces["face"],
+        faces["pixel"],
+        rng,
+        faces["depth"][...],
+        pred["prob"][...],
+        xyz=xyz,
+        mode=mode,
+        depth_tolerance=depth_tolerance,
+        neighbours=neighbours,
+    )
+    del xyz, rng
+    bad = int(np.count_nonzero(n_views[~valid]))
+    if bad:
+        raise FormatError(
+            f"faces store {faces_zarr} puts {bad} points on a face that the spherical Parquet "
+            f"{spherical_parquet} marks invalid; the two are out of step. Re-run the cubemap rule."
+        )
+    with np.errstate(invalid="ignore"):
+        stem_label = (stem_prob >= float(threshold)).astype(np.uint8)  # NaN -> 0
+    stem_label[n_views == 0] = 0
+    counts["n_stem"] = int(np.count_nonzero(stem_label))
+    logger.info(
+        "%s: %d points, %d seen, %d directly labelled, %d hidden (%d from neighbours), "
+        "%d stem at threshold %.3g (mode %s)",
+        Path(scan_path).name,
+        counts["n_points"],
+        counts["n_seen"],
+        counts["n_direct"],
+        counts["n_hidden"],
+        counts["n_filled"],
+        counts["n_stem"],
+        threshold,
+        mode,
+    )
+    limits = None
+    if Path(scan_path).suffix.lower() in (".e57", ".ptx"):
+        limits = _intensity_limits(spherical_parquet)
+    write_labeled_las(
+        scan_path,
+        out_path,
+        {"stem_prob": stem_prob, "stem_label": stem_label, "n_views": n_views},
+        engine=engine,
+        scan_index=scan_index,
+        intensity_limits=limits,
+    )
+    return {
+        "out": str(out_path),
+        "mode": mode,
+        "threshold": float(threshold),
+        **counts,
+    }
