@@ -121,3 +121,28 @@ def test_resolve_rejects_colliding_expanded_names(tmp_path: Path) -> None:
     cfg = _validated(scans={"a": {"path": str(e57)}, "a_1": {"synthetic": {"seed": 1}}})
     with pytest.raises(ConfigError, match=r"'a_1' is produced twice"):
         resolve_config(cfg, count_scans=lambda path: 2)
+
+
+def _schema_keys(node: dict, prefix: str, defs: dict) -> list[str]:
+    keys = []
+    for name, sub in node.get("properties", {}).items():
+        path = f"{prefix}.{name}" if prefix else name
+        keys.append(path)
+        if "$ref" in sub:
+            sub = defs[sub["$ref"].split("/")[-1]]
+        keys += _schema_keys(sub, path, defs)
+        extra = sub.get("additionalProperties")
+        if isinstance(extra, dict):
+            if "$ref" in extra:
+                extra = defs[extra["$ref"].split("/")[-1]]
+            keys += _schema_keys(extra, f"{path}.NAME", defs)
+    return keys
+
+
+def test_config_readme_describes_every_key() -> None:
+    schema = yaml.safe_load(Path(SCHEMA).read_text())
+    readme = (REPO / "config" / "README.md").read_text()
+    keys = _schema_keys(schema, "", schema["$defs"])
+    assert len(keys) > 50
+    missing = [k for k in keys if k.count(".") and f"`{k}`" not in readme]
+    assert not missing, f"config/README.md does not describe: {missing}"
