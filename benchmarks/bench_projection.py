@@ -1,0 +1,292 @@
+"""Benchmark of the cube-map projection stage (cubeseg.cubemap).
+
+Measures, in one run, on a synthetic TLS-like scan built in memory (a 360 x 100 degree
+range-image grid in scan order, ranges 2-60 m, colour):
+
+(a) ``project_to_faces`` + ``rasterize_nearest`` (numba) against the common numpy method
+    (vectorised face/pixel, argsort by range descending, ``img[pix] = idx`` last write wins),
+    default 4 faces of 512 x 512; goal >= 10x.
+(b) LAZ -> spherical Parquet -> Faces Zarr (``cubeseg.spherical.write_spherical`` then
+    ``cubeseg.cubemap.write_faces``) against ``laspy.read`` of the same LAZ alone; goal <= 1.5x.
+(c) peak RSS of (b) in a fresh subprocess (``ru_maxrss``); goal <= 3 GB.
+
+Usage::
+
+    .venv/bin/python benchmarks/bench_projection.py            # 20 M points
+    .venv/bin/python benchmarks/bench_projection.py --quick    # 2 M points
+    .venv/bin/python benchmarks/bench_projection.py --skip-laz # (a) only
+
+Timings are the best of ``--repeat`` runs; the machine is shared, expect noise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+FACES = ("px", "py", "nx", "ny")
+SIZE = 512
+
+
+def make_scan(n_points: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """A TLS-like scan in scan order: columns of azimuth, elevation -40..60 deg inside.
+
+    Ground at 1.5 m below the scanner, stems as azimuth sectors at 2-60 m, a canopy above,
+    5 % of the rays without return (dropped, as a TLS does).
+    """
+    rng = np.random.default_rng(seed)
+    n_el = max(2, int(round(np.sqrt(n_points / 3.6 / 0.95))))
+    n_az = max(2, int(np.ceil(n_points / 0.95 / n_el)))
+    az = np.linspace(-np.pi, np.pi, n_az, endpoint=False, dtype=np.float64)
+    el = np.radians(np.linspace(-40.0, 60.0, n_el, dtype=np.float64))
+    # obstacles per azimuth column: a stem distance that persists over a few columns
+    seg = rng.integers(3, 40, size=n_az // 3 + 2)
+    stem_d = np.repeat(rng.uniform(2.0, 60.0, seg.size), seg)[:n_az]
+    canopy = 8.0 + 6.0 * rng.random(n_az)
+    A = np.repeat(az, n_el)
+    E = np.tile(el, n_az)
+    sin_e, cos_e = np.sin(E), np.cos(E)
+    with np.errstate(divide="ignore"):
+        ground = np.where(sin_e < -1e-3, 1.5 / -np.minimum(sin_e, -1e-3), np.inf)
+    d = np.repeat(stem_d, n_el) / np.maximum(cos_e, 1e-3)
+    top = np.where(sin_e > 1e-3, np.repeat(canopy, n_el) / np.maximum(sin_e, 1e-3), np.inf)
+    r = np.minimum(np.minimum(ground, d), top)
+    r = np.minimum(r, 60.0) + rng.normal(0.0, 0.005, r.size)
+    keep = rng.random(r.size) > 0.05
+    A, E, r, sin_e, cos_e = A[keep], E[keep], r[keep], sin_e[keep], cos_e[keep]
+    A, E, r, sin_e, cos_e = (a[:n_points] for a in (A, E, r, sin_e, cos_e))
+    x = r * cos_e * np.cos(A)
+    y = r * cos_e * np.sin(A)
+    z = r * sin_e
+    shade = np.clip(255 * (1.0 - r / 70.0), 0, 255).astype(np.uint8)
+    return {
+        "x": x,
+        "y": y,
+        "z": z,
+        "range": r.astype(np.float32),
+        "valid": np.ones(r.size, dtype=bool),
+        "red": shade,
+        "green": (shade * 0.8 + 30).astype(np.uint8),
+        "blue": rng.integers(0, 120, r.size, dtype=np.uint8),
+        "gt_label": (np.abs(sin_e) < 0.3).astype(np.uint8) & (r < 30),
+    }
+
+
+def ours(scan: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    from cubeseg.cubemap import project_to_faces, rasterize_nearest
+
+    face, pixel = project_to_faces(
+        scan["x"], scan["y"], scan["z"], scan["valid"], faces=FACES, face_size=SIZE
+    )
+    return rasterize_nearest(face, pixel, scan["range"], n_faces=len(FACES), face_size=SIZE)
+
+
+def numpy_baseline(scan: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The usual range-image method: numpy face/pixel, sort far-to-near, last write wins."""
+    x, y, z, valid, rng = scan["x"], scan["y"], scan["z"], scan["valid"], scan["range"]
+    S, F = SIZE, len(FACES)
+    ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
+    isx = (ax >= ay) & (ax >= az)
+    isy = ~isx & (ay >= az)
+    full = np.where(isx, (x <= 0).astype(np.int8), np.where(isy, 2 + (y <= 0), 4 + (z <= 0)))
+    m = np.where(isx, ax, np.where(isy, ay, az))
+    # right / up components per face: px(-y,z) nx(y,z) py(x,z) ny(-x,z) pz(y,x) nz(-y,x)
+    sign_r = np.array([-1, 1, 1, -1, 1, -1], dtype=np.float64)[full]
+    u = sign_r * np.where(full < 2, y, np.where(full < 4, x, y)) / m
+    v = np.where(full < 4, z, x) / m
+    col = np.clip(np.floor((u + 1) * 0.5 * S), 0, S - 1).astype(np.int64)
+    row = np.clip(np.floor((1 - v) * 0.5 * S), 0, S - 1).astype(np.int64)
+    fmap = np.full(6, -1, dtype=np.int64)
+    for i, name in enumerate(FACES):
+        fmap[("px", "nx", "py", "ny", "pz", "nz").index(name)] = i
+    face = fmap[full]
+    face[~valid] = -1
+    sel = np.flatnonzero(face >= 0)
+    pix = face[sel] * (S * S) + row[sel] * S + col[sel]
+    order = np.argsort(-rng[sel], kind="stable")  # far first, nearest written last
+    img = np.full(F * S * S, -1, dtype=np.int64)
+    img[pix[order]] = sel[order]
+    count = np.bincount(pix, minlength=F * S * S).astype(np.uint32)
+    return img.reshape(F, S, S), count.reshape(F, S, S)
+
+
+def best_of(fn, arg, repeat: int) -> tuple[float, float, object]:
+    """Best wall time, best CPU time (all threads of this process) and the last result."""
+    best, best_cpu, out = np.inf, np.inf, None
+    for _ in range(repeat):
+        t, c = time.perf_counter(), time.process_time()
+        out = fn(arg)
+        best = min(best, time.perf_counter() - t)
+        best_cpu = min(best_cpu, time.process_time() - c)
+    return best, best_cpu, out
+
+
+def write_laz(scan: dict[str, np.ndarray], path: Path) -> None:
+    import laspy
+
+    header = laspy.LasHeader(point_format=7, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.offsets = np.zeros(3)
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams(name="gt_label", type=np.uint8),
+            laspy.ExtraBytesParams(name="tree_id", type=np.int32),
+        ]
+    )
+    n = scan["x"].size
+    chunk = 2_000_000
+    with laspy.open(path, mode="w", header=header) as writer:
+        for a in range(0, n, chunk):
+            b = min(a + chunk, n)
+            rec = laspy.ScaleAwarePointRecord.zeros(b - a, header=header)
+            rec.x, rec.y, rec.z = scan["x"][a:b], scan["y"][a:b], scan["z"][a:b]
+            rec.red = scan["red"][a:b].astype(np.uint16) * 257
+            rec.green = scan["green"][a:b].astype(np.uint16) * 257
+            rec.blue = scan["blue"][a:b].astype(np.uint16) * 257
+            rec.intensity = (scan["range"][a:b] * 1000).astype(np.uint16)
+            rec.classification = np.where(scan["gt_label"][a:b] == 1, 5, 2).astype(np.uint8)
+            rec.return_number = np.ones(b - a, dtype=np.uint8)
+            rec.number_of_returns = np.ones(b - a, dtype=np.uint8)
+            rec.gt_label = scan["gt_label"][a:b]
+            rec.tree_id = scan["gt_label"][a:b].astype(np.int32)
+            writer.write_points(rec)
+
+
+_CHILD = r"""
+import json, resource, sys, time
+mode, laz, work = sys.argv[1], sys.argv[2], sys.argv[3]
+out = {}
+if mode == "laspy":
+    import laspy
+    t = time.perf_counter(); las = laspy.read(laz); out["read_s"] = time.perf_counter() - t
+    out["n"] = len(las.points)
+else:
+    from cubeseg.spherical import write_spherical
+    from cubeseg.cubemap import write_faces
+    t = time.perf_counter()
+    write_spherical(laz, work + "/s.parquet", scan_name="bench")
+    out["spherical_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    prev = sys.argv[4] if len(sys.argv) > 4 else work + "/prev"
+    s = write_faces(work + "/s.parquet", work + "/f.zarr", preview_dir=prev)
+    out["faces_s"] = time.perf_counter() - t
+    out["n"] = s["n_points"]
+out["maxrss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+with open("/proc/self/status") as fh:
+    hwm = [line.split()[1] for line in fh if line.startswith("VmHWM:")]
+out["vmhwm_gb"] = int(hwm[0]) / 2**20 if hwm else float("nan")
+print("RESULT " + json.dumps(out))
+"""
+
+# Linux keeps ru_maxrss across fork + exec: a child started straight from this (large)
+# process would report this process's peak. A small launcher process in between makes the
+# measured child's ru_maxrss its own (the launcher's memory is small when it forks).
+_LAUNCHER = r"""
+import subprocess, sys
+sys.exit(subprocess.run([sys.executable, "-c", *sys.argv[1:]]).returncode)
+"""
+
+
+def run_child(mode: str, laz: Path, work: Path, previews: str | None = None) -> dict:
+    extra = [previews] if previews else []
+    proc = subprocess.run(
+        [sys.executable, "-c", _LAUNCHER, _CHILD, mode, str(laz), str(work), *extra],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    for line in proc.stdout.splitlines():
+        if line.startswith("RESULT "):
+            return json.loads(line[7:])
+    raise RuntimeError(f"{mode} child failed:\n{proc.stdout}\n{proc.stderr}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--points", type=int, default=20_000_000)
+    ap.add_argument("--quick", action="store_true", help="2 M points")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--skip-laz", action="store_true", help="only (a)")
+    ap.add_argument("--previews", help="keep the PNG previews of (b) in this folder")
+    args = ap.parse_args()
+    n = 2_000_000 if args.quick else args.points
+    load = os.getloadavg()
+    import numba
+
+    print(f"points {n:,}  faces {FACES} S={SIZE}  numba threads {numba.get_num_threads()}  "
+          f"cpus {os.cpu_count()}")  # fmt: skip
+    t = time.perf_counter()
+    scan = make_scan(n)
+    print(f"scan built in {time.perf_counter() - t:.1f} s; ranges "
+          f"{scan['range'].min():.1f}-{scan['range'].max():.1f} m")  # fmt: skip
+    ours({k: v[:1000] for k, v in scan.items()})  # compile / load the numba cache
+    rows = []
+    t_ours, c_ours, (idx, cnt) = best_of(ours, scan, args.repeat)
+    t_np, c_np, (idx_np, cnt_np) = best_of(numpy_baseline, scan, max(1, args.repeat - 1))
+    same_count = bool(np.array_equal(cnt, cnt_np))
+    agree = float(np.mean(idx == idx_np))
+    d_ours = np.where(idx >= 0, scan["range"][np.maximum(idx, 0)], np.nan)
+    d_np = np.where(idx_np >= 0, scan["range"][np.maximum(idx_np, 0)], np.nan)
+    same_depth = bool(np.array_equal(d_ours, d_np, equal_nan=True))
+    rows.append(("(a) project + raster, wall s", t_ours, t_np, t_np / t_ours, ">= 10x faster",
+                 t_np / t_ours >= 10))  # fmt: skip
+    rows.append(("(a) same, CPU s (all threads)", c_ours, c_np, c_np / c_ours, "(for reference)",
+                 c_np / c_ours >= 10))  # fmt: skip
+    print(f"(a) counts identical: {same_count}; winners' depth identical: {same_depth}; "
+          f"same winner index: {agree:.4%} (numpy ties go to the last index)")  # fmt: skip
+
+    extra = []
+    if not args.skip_laz:
+        if importlib.util.find_spec("cubeseg.spherical") is None:
+            print("(b)/(c) skipped: cubeseg.spherical is not available yet")
+        else:
+            with tempfile.TemporaryDirectory(prefix="bench_projection_") as tmp:
+                work = Path(tmp)
+                laz = work / "scan.laz"
+                t = time.perf_counter()
+                write_laz(scan, laz)
+                # warm-up: a fresh process runs the pipeline on a small LAZ first, so that the
+                # numba caches hold every specialisation (read-only Arrow-backed arrays too)
+                small = work / "small"
+                small.mkdir()
+                write_laz({k: v[:20_000] for k, v in scan.items()}, small / "scan.laz")
+                run_child("cubeseg", small / "scan.laz", small)
+                del scan, idx, cnt, idx_np, cnt_np, d_ours, d_np
+                print(f"LAZ written in {time.perf_counter() - t:.1f} s "
+                      f"({laz.stat().st_size / 2**20:.0f} MiB)")  # fmt: skip
+                base = run_child("laspy", laz, work)
+                ours_b = run_child("cubeseg", laz, work, args.previews)
+                t_b = ours_b["spherical_s"] + ours_b["faces_s"]
+                rows.append(("(b) LAZ -> Parquet -> Zarr", t_b, base["read_s"],
+                             t_b / base["read_s"], "<= 1.5x laspy.read",
+                             t_b / base["read_s"] <= 1.5))  # fmt: skip
+                extra.append(f"(b) spherical {ours_b['spherical_s']:.2f} s + write_faces "
+                             f"{ours_b['faces_s']:.2f} s; laspy.read {base['read_s']:.2f} s")  # fmt: skip
+                extra.append(f"(c) peak RSS (ru_maxrss / VmHWM): pipeline "
+                             f"{ours_b['maxrss_gb']:.2f} / {ours_b['vmhwm_gb']:.2f} GB, laspy.read "
+                             f"{base['maxrss_gb']:.2f} / {base['vmhwm_gb']:.2f} GB")  # fmt: skip
+                rows.append(("(c) peak RSS of (b), GB", ours_b["maxrss_gb"],
+                             base["maxrss_gb"], ours_b["maxrss_gb"] / base["maxrss_gb"],
+                             "<= 3 GB", ours_b["maxrss_gb"] <= 3.0))  # fmt: skip
+
+    print()
+    print(f"load average before the run: {load[0]:.2f} (1 min) on {os.cpu_count()} cpus")
+    print("ratio: (a) baseline / ours (speed-up); (b), (c) ours / baseline")
+    print(f"{'measure':32s} {'ours':>9s} {'baseline':>9s} {'ratio':>8s}  {'goal':20s} ok")
+    for name, a, b, ratio, goal, ok in rows:
+        print(f"{name:32s} {a:9.3f} {b:9.3f} {ratio:8.2f}  {goal:20s} {'yes' if ok else 'NO'}")
+    for line in extra:
+        print(line)
+
+
+if __name__ == "__main__":
+    main()

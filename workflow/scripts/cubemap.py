@@ -1,0 +1,26 @@
+"""Rule ``cubemap``: ``results/spherical/{scan}.parquet`` -> ``results/faces/{scan}.zarr``.
+
+Expects ``input.parquet``, ``output.zarr`` and ``output.previews`` (PNG folder), ``log[0]``,
+``threads`` and ``params.face_size``, ``params.faces``, ``params.yaw_offsets_deg`` (the
+``projection`` section of the config); calls :func:`cubeseg.cubemap.write_faces`.
+"""
+
+import logging
+import sys
+
+import numba
+
+from cubeseg.cubemap import write_faces
+
+log = open(snakemake.log[0], "w")
+sys.stderr = log
+logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+numba.set_num_threads(max(1, min(int(snakemake.threads), numba.config.NUMBA_NUM_THREADS)))
+write_faces(
+    snakemake.input.parquet,
+    snakemake.output.zarr,
+    preview_dir=snakemake.output.previews,
+    face_size=int(snakemake.params.face_size),
+    faces=list(snakemake.params.faces),
+    yaw_offsets_deg=list(snakemake.params.yaw_offsets_deg),
+)
