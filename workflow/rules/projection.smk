@@ -16,8 +16,10 @@ rule spherical:
     resources:
         mem_mb=3000,
     params:
-        read=scan_read_settings,
-        min_range=config["projection"]["min_range"],
+        settings=lambda wildcards: {
+            **scan_read_settings(wildcards),
+            "min_range": config["projection"]["min_range"],
+        },
     script:
         "../scripts/spherical.py"
 

@@ -1,0 +1,479 @@
+"""The ``spherical`` stage: scanner-centred spherical coordinates of every point (paper Eq. 1-3).
+
+For each point p (file coordinates) the stage computes scanner-centred
+coordinates p' (undoing the scan's pose, then the configured origin and yaw)
+and
+
+* range   r = sqrt(x'^2 + y'^2 + z'^2)                       (Eq. 1)
+* azimuth a = atan2(y', x') in [-pi, pi)                      (Eq. 2, sign-preserving form)
+* polar   t = arccos(z' / r) in [0, pi]                        (Eq. 3)
+
+and streams them, with colour, intensity and ground truth, into the Parquet
+file described in docs/spherical.md (``results/spherical/{scan}.parquet``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cubeseg._io import atomic_output, sha256_file
+from cubeseg.errors import ConfigError, EmptyScanError
+from cubeseg.readers import COLOR_MODES, ScanSource, _ColorRuleChanged, open_scan
+
+__all__ = [
+    "ROW_GROUP_SIZE",
+    "PARQUET_COMPRESSION",
+    "COLUMN_TYPES",
+    "to_scanner_frame",
+    "cartesian_to_spherical",
+    "spherical_to_cartesian",
+    "spherical_schema",
+    "write_spherical",
+]
+
+log = logging.getLogger(__name__)
+
+#: Rows per Parquet row group (the data contract).
+ROW_GROUP_SIZE = 1_000_000
+#: Parquet codec: measured fastest end to end (see docs/spherical.md).
+PARQUET_COMPRESSION = "none"
+_PI32 = np.float32(np.pi)
+
+#: Column name -> Arrow type, in file order; optional columns appear only when present.
+COLUMN_TYPES: dict[str, pa.DataType] = {
+    "point_id": pa.uint64(),
+    "x": pa.float64(),
+    "y": pa.float64(),
+    "z": pa.float64(),
+    "range": pa.float32(),
+    "azimuth": pa.float32(),
+    "polar": pa.float32(),
+    "red": pa.uint8(),
+    "green": pa.uint8(),
+    "blue": pa.uint8(),
+    "intensity": pa.float32(),
+    "valid": pa.bool_(),
+    "gt_label": pa.uint8(),
+    "tree_id": pa.int32(),
+    "row_index": pa.int32(),
+    "column_index": pa.int32(),
+}
+_OPTIONAL = ("intensity", "gt_label", "tree_id", "row_index", "column_index")
+
+
+def to_scanner_frame(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    origin: Sequence[float] = (0.0, 0.0, 0.0),
+    yaw_deg: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return p' = Rz(-yaw) (p - origin), element-wise on float64 arrays.
+
+    Parameters
+    ----------
+    x, y, z
+        Coordinates (m), any equal shapes.
+    origin
+        Scanner position in the same coordinates.
+    yaw_deg
+        Scanner heading (degrees, counter-clockwise about +z): the direction
+        that becomes +x after the transform.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        x', y', z' (float64). The inputs are returned unchanged (no copy)
+        when origin is 0 and yaw is 0.
+    """
+    ox, oy, oz = (float(v) for v in origin)
+    if ox or oy or oz:
+        x, y, z = x - ox, y - oy, z - oz
+    if yaw_deg:
+        c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+        x, y = c * x + s * y, c * y - s * x
+    return x, y, z
+
+
+def cartesian_to_spherical(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Range, azimuth and polar angle of scanner-centred points (paper Eq. 1-3).
+
+    Parameters
+    ----------
+    x, y, z
+        Scanner-centred coordinates (m), float64.
+
+    Returns
+    -------
+    range : numpy.ndarray
+        float32, metres, ``sqrt(x^2 + y^2 + z^2)``.
+    azimuth : numpy.ndarray
+        float32, radians, ``atan2(y, x)`` in ``[-pi, pi)`` (pi as float32;
+        +pi is folded onto -pi). 0 along +x, +pi/2 along +y.
+    polar : numpy.ndarray
+        float32, radians, ``arccos(z / range)`` in ``[0, pi]``: 0 straight up,
+        pi/2 horizontal, pi straight down. NaN where range is 0 or not finite.
+
+    Notes
+    -----
+    Computed in float64 and rounded once to float32; temporaries of a few
+    float64 arrays of the input's length.
+    """
+    r64 = np.sqrt(x * x + y * y + z * z)
+    az = np.arctan2(y, x).astype(np.float32)
+    az[az >= _PI32] = -_PI32
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = z / r64
+    np.clip(c, -1.0, 1.0, out=c)
+    polar = np.arccos(c).astype(np.float32)
+    return r64.astype(np.float32), az, polar
+
+
+def spherical_to_cartesian(
+    range_: np.ndarray, azimuth: np.ndarray, polar: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inverse of :func:`cartesian_to_spherical` (float64 results)."""
+    r = np.asarray(range_, dtype=np.float64)
+    a = np.asarray(azimuth, dtype=np.float64)
+    t = np.asarray(polar, dtype=np.float64)
+    st = np.sin(t)
+    return r * st * np.cos(a), r * st * np.sin(a), r * np.cos(t)
+
+
+def spherical_schema(fields: Sequence[str]) -> pa.Schema:
+    """Arrow schema of the spherical Parquet for a source with the given chunk ``fields``."""
+    names = [c for c in COLUMN_TYPES if c not in _OPTIONAL or c in fields]
+    return pa.schema([pa.field(n, COLUMN_TYPES[n], nullable=False) for n in names])
+
+
+def _to_arrow(values: np.ndarray, type_: pa.DataType) -> pa.Array:
+    """Zero-copy Arrow view of a numeric numpy array (``pa.array`` copies float64 here)."""
+    if type_ == pa.bool_():
+        return pa.array(values, type=type_)
+    values = np.ascontiguousarray(values, dtype=type_.to_pandas_dtype())
+    return pa.Array.from_buffers(type_, len(values), [None, pa.py_buffer(values)])
+
+
+class _RowGroupWriter:
+    """Write record batches as row groups of exactly ROW_GROUP_SIZE rows, in a background thread.
+
+    Parquet encoding releases the GIL, so it overlaps with reading and computing
+    the next chunk; at most ``_QUEUE_DEPTH`` batches wait in memory.
+    """
+
+    _QUEUE_DEPTH = 2
+
+    def __init__(
+        self,
+        path: Path,
+        schema: pa.Schema,
+        compression: str,
+        to_batch: Callable[[Any], pa.RecordBatch],
+    ) -> None:
+        self.to_batch = to_batch
+        self.writer = pq.ParquetWriter(
+            path,
+            schema,
+            compression=compression,
+            use_dictionary=False,
+            store_schema=False,  # every type is native Parquet; keeps key-value metadata visible
+        )
+        self.schema = schema
+        self.pending: list[pa.RecordBatch] = []
+        self.pending_rows = 0
+        self.row_groups = 0
+        self._queue: queue.Queue[Any] = queue.Queue(self._QUEUE_DEPTH)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="parquet-writer", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            while (item := self._queue.get()) is not None:
+                self._add(self.to_batch(item))
+            if self.pending_rows:
+                table = pa.Table.from_batches(self.pending, schema=self.schema)
+                self.writer.write_table(table, row_group_size=ROW_GROUP_SIZE)
+                self.row_groups += 1
+            self.pending = []
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+            self._error = exc
+            while self._queue.get() is not None:  # let the producer finish
+                pass
+
+    def _add(self, batch: pa.RecordBatch) -> None:
+        self.pending.append(batch)
+        self.pending_rows += batch.num_rows
+        if self.pending_rows >= ROW_GROUP_SIZE:
+            table = pa.Table.from_batches(self.pending, schema=self.schema)
+            full = (table.num_rows // ROW_GROUP_SIZE) * ROW_GROUP_SIZE
+            for start in range(0, full, ROW_GROUP_SIZE):
+                self.writer.write_table(
+                    table.slice(start, ROW_GROUP_SIZE), row_group_size=ROW_GROUP_SIZE
+                )
+                self.row_groups += 1
+            rest = table.slice(full)
+            self.pending = rest.to_batches()
+            self.pending_rows = rest.num_rows
+
+    def add(self, item: Any) -> None:
+        """Queue one item for ``to_batch`` and writing (blocks while the queue is full)."""
+        if self._error is not None:
+            raise self._error
+        self._queue.put(item)
+
+    def finish(self) -> None:
+        """Wait until every queued item is written; re-raise a failure of the thread."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+    def close(self, metadata: dict[str, str]) -> None:
+        self.finish()
+        self.writer.add_key_value_metadata(metadata)
+        self.writer.close()
+
+    def abort(self) -> None:
+        if self._thread.is_alive():
+            self.pending = []
+            self._queue.put(None)
+            self._thread.join()
+        self.writer.close()
+
+
+def _write_pass(
+    source: ScanSource,
+    tmp: Path,
+    *,
+    origin: Sequence[float],
+    yaw_deg: float,
+    min_range: float,
+    compression: str,
+    metadata: dict[str, str],
+    sha256: Future[str],
+) -> tuple[int, int]:
+    """Stream the whole scan into ``tmp``; return (n_points, n_valid)."""
+    schema = spherical_schema(source.fields)
+    names = schema.names
+    counts = {"valid": 0}
+
+    def to_batch(item: tuple[dict[str, np.ndarray], int]) -> pa.RecordBatch:
+        # runs in the writer thread: numpy and Arrow release the GIL, so this overlaps with
+        # decompressing the next chunk in the caller's thread
+        chunk, start = item
+        n = len(chunk["x"])
+        x, y, z = to_scanner_frame(chunk["x"], chunk["y"], chunk["z"], origin, yaw_deg)
+        rng, az, polar = cartesian_to_spherical(x, y, z)
+        valid = chunk["valid"] & (rng >= np.float32(min_range)) & (rng < np.inf)
+        counts["valid"] += int(np.count_nonzero(valid))
+        cols = {
+            "point_id": np.arange(start, start + n, dtype=np.uint64),
+            "x": x,
+            "y": y,
+            "z": z,
+            "range": rng,
+            "azimuth": az,
+            "polar": polar,
+            "valid": valid,
+        }
+        arrays = [
+            _to_arrow(cols[k] if k in cols else chunk[k], schema.field(k).type) for k in names
+        ]
+        return pa.RecordBatch.from_arrays(arrays, schema=schema)
+
+    writer = _RowGroupWriter(tmp, schema, compression, to_batch)
+    n_total = 0
+    try:
+        for chunk in source._chunks(frame="scanner", optimistic=True):
+            writer.add((chunk, n_total))
+            n_total += len(chunk["x"])
+        writer.finish()
+    except BaseException:
+        writer.abort()
+        raise
+    n_valid = counts["valid"]
+    metadata = {
+        **metadata,
+        "cubeseg.source_sha256": sha256.result(),
+        "cubeseg.n_points": str(n_total),
+        "cubeseg.n_valid": str(n_valid),
+    }
+    if n_total == 0:
+        writer.abort()
+        raise EmptyScanError(f"{source.path}: scan {source.scan_index} holds no points.")
+    if n_valid == 0:
+        writer.abort()
+        raise EmptyScanError(
+            f"{source.path}: scan {source.scan_index}: none of its {n_total} points is valid "
+            f"(every point has no return, a non-finite coordinate or a range below "
+            f"min_range={min_range} m). Check the file, its origin and projection.min_range."
+        )
+    writer.close(metadata)
+    return n_total, n_valid
+
+
+def write_spherical(
+    scan_path: str | os.PathLike[str],
+    out_path: str | os.PathLike[str],
+    *,
+    scan_name: str,
+    origin: Sequence[float] = (0, 0, 0),
+    yaw_deg: float = 0.0,
+    color: str = "rgb",
+    scan_index: int | None = None,
+    min_range: float = 0.1,
+    chunk_size: int = 1_000_000,
+    compression: str = PARQUET_COMPRESSION,
+) -> dict[str, Any]:
+    """Convert one scan to the spherical Parquet file (paper Eq. 1-3), streaming.
+
+    Parameters
+    ----------
+    scan_path
+        LAS/LAZ, E57 or PTX file.
+    out_path
+        Output ``.parquet``; written atomically (nothing is left there on failure).
+    scan_name
+        Name of the scan in the config (stored as ``cubeseg.scan``).
+    origin
+        Scanner position in the scan's coordinates (after undoing an E57/PTX pose).
+    yaw_deg
+        Scanner heading in the scan's coordinates (degrees).
+    color
+        ``"rgb"`` or ``"intensity"`` (see :func:`cubeseg.readers.open_scan`).
+    scan_index
+        Scan of a multi-scan E57/PTX file.
+    min_range
+        Points closer than this (m) are flagged ``valid=False``.
+    chunk_size
+        Points read per chunk.
+    compression
+        Parquet codec (``"none"``, ``"snappy"``, ``"lz4"``, ``"zstd"``).
+
+    Returns
+    -------
+    dict
+        Summary: ``scan``, ``source``, ``out_path``, ``format``, ``scan_index``,
+        ``color``, ``n_points``, ``n_valid``, ``n_invalid``, ``row_groups``,
+        ``source_sha256``, ``pose``, ``seconds``.
+
+    Raises
+    ------
+    ScanReadError
+        Unknown extension, missing/corrupt/truncated file, scan_index out of range.
+    EmptyScanError
+        No point, or no valid point.
+    MissingColorError
+        ``color="rgb"`` for a scan without colour.
+    ConfigError
+        Invalid option value.
+
+    Notes
+    -----
+    Memory: a few chunks at a time, independent of the scan size: the chunk
+    being read, up to two queued chunks, the one being converted (about
+    130 bytes per point with temporaries) and one pending row group; about
+    0.4 GB peak RSS at the default chunk size (measured on 5 M and 20 M
+    points). The file is read once (LAS/LAZ colour whose bit depth is only
+    revealed late in the file causes one restart, see docs/spherical.md).
+    Threads: the caller's thread decompresses/parses; a writer thread
+    computes Eq. 1-3 and encodes Parquet (numpy and Arrow release the GIL);
+    a third hashes the file.
+    """
+    t0 = time.perf_counter()
+    if color not in COLOR_MODES:
+        raise ConfigError(f"color must be one of {', '.join(COLOR_MODES)}; got {color!r}")
+    try:
+        origin_f = [float(v) for v in origin]
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"origin must be 3 numbers [x, y, z]; got {origin!r}") from exc
+    if len(origin_f) != 3 or not all(map(math.isfinite, origin_f)):
+        raise ConfigError(f"origin must be 3 finite numbers [x, y, z]; got {origin!r}")
+    if not math.isfinite(float(yaw_deg)):
+        raise ConfigError(f"yaw_deg must be a finite number; got {yaw_deg!r}")
+    if not (float(min_range) >= 0):
+        raise ConfigError(f"min_range must be >= 0 (metres); got {min_range!r}")
+    codecs = ("none", "snappy", "lz4", "zstd", "gzip", "brotli")
+    if compression not in codecs:
+        raise ConfigError(f"compression must be one of {', '.join(codecs)}; got {compression!r}")
+
+    source = open_scan(scan_path, color=color, scan_index=scan_index, chunk_size=chunk_size)
+    from cubeseg import __version__
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        digest = pool.submit(sha256_file, source.path)
+        with atomic_output(out_path) as tmp:
+            base = {
+                "cubeseg.scan": str(scan_name),
+                "cubeseg.source": str(source.path),
+                "cubeseg.origin": json.dumps(origin_f),
+                "cubeseg.yaw_deg": repr(float(yaw_deg)),
+                "cubeseg.pose": json.dumps(source.pose),
+                "cubeseg.color": color,
+                "cubeseg.version": __version__,
+                "cubeseg.format": source.format,
+                "cubeseg.scan_index": str(source.scan_index),
+                "cubeseg.min_range": repr(float(min_range)),
+            }
+            kwargs: dict[str, Any] = {
+                "origin": origin_f,
+                "yaw_deg": float(yaw_deg),
+                "min_range": float(min_range),
+                "compression": compression,
+            }
+            try:
+                n_points, n_valid = _write_pass(source, tmp, metadata=base, sha256=digest, **kwargs)
+            except _ColorRuleChanged:
+                log.info(
+                    "%s: colour values above 255 appeared after the first chunks: the file holds "
+                    "16-bit colour; writing again with 16-to-8-bit conversion",
+                    source.path,
+                )
+                tmp.unlink(missing_ok=True)
+                n_points, n_valid = _write_pass(source, tmp, metadata=base, sha256=digest, **kwargs)
+            sha = digest.result()
+    meta = pq.read_metadata(out_path)
+    summary = {
+        "scan": str(scan_name),
+        "source": str(source.path),
+        "out_path": str(out_path),
+        "format": source.format,
+        "scan_index": source.scan_index,
+        "color": color,
+        "n_points": n_points,
+        "n_valid": n_valid,
+        "n_invalid": n_points - n_valid,
+        "row_groups": meta.num_row_groups,
+        "source_sha256": sha,
+        "pose": source.pose,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    log.info(
+        "spherical %s: %d points (%d valid, %d invalid) from %s -> %s in %.2f s",
+        scan_name,
+        n_points,
+        n_valid,
+        n_points - n_valid,
+        source.path,
+        out_path,
+        summary["seconds"],
+    )
+    return summary

@@ -1,0 +1,23 @@
+"""Rule ``spherical``: one scan file -> ``results/spherical/{scan}.parquet`` (paper Eq. 1-3).
+
+Expects ``input.scan`` (LAS/LAZ/E57/PTX), ``output.parquet``, ``log[0]`` and
+``params.settings``: a dict of :func:`cubeseg.spherical.write_spherical` keyword
+arguments (``origin``, ``yaw_deg``, ``color``, ``scan_index`` from the scan's
+config entry, ``min_range`` from ``projection``); the scan name is the
+``scan`` wildcard.
+"""
+
+import logging
+import sys
+
+from cubeseg.spherical import write_spherical
+
+log = open(snakemake.log[0], "w")
+sys.stderr = log
+logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+write_spherical(
+    snakemake.input.scan,
+    snakemake.output.parquet,
+    scan_name=snakemake.wildcards.scan,
+    **dict(snakemake.params.settings),
+)
