@@ -1,0 +1,265 @@
+"""A pinhole camera photographing procedural forests, with stem masks.
+
+Photo ``i`` of a set renders its own scene drawn from ``seed + i`` (scene settings at
+their defaults), from a camera at eye height (1.5-1.8 m above the terrain) at a random
+spot inside the plot, with a random heading, a pitch within ``+-max_pitch_deg`` and a
+horizontal field of view drawn from ``fov_deg``. Where a ray hits nothing the image
+shows a bright sky gradient. The mask is 255 where the first surface hit is a stem.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+import os
+import time
+
+import numba
+import numpy as np
+from PIL import Image
+
+from cubeseg._io import atomic_output
+from cubeseg.errors import ConfigError
+from cubeseg.synthetic import raycast
+from cubeseg.synthetic.scene import Scene, make_scene, terrain_height
+
+__all__ = ["render_photo", "write_synthetic_photos", "PHOTO_CSV_COLUMNS"]
+
+log = logging.getLogger(__name__)
+
+#: Columns of ``photos.csv``.
+PHOTO_CSV_COLUMNS = (
+    "stem",
+    "seed",
+    "fov_deg",
+    "pitch_deg",
+    "heading_deg",
+    "x",
+    "y",
+    "z",
+    "eye_height_m",
+    "stem_fraction",
+)
+
+_MAX_RANGE_M = 100.0
+
+
+def _camera_pose(scene: Scene, rng: np.random.Generator, fov_deg: float, max_pitch_deg: float):
+    """Camera position, heading and pitch: clear of stems and shrubs, several stems in view."""
+    R = scene.plot_radius_m
+    bh = scene.tree_breast_height_xyz() if scene.n_trees else np.zeros((0, 3))
+    best = None
+    for _attempt in range(40):
+        xy = rng.uniform(-1, 1, 2) * 0.6 * R
+        if np.hypot(*xy) > 0.6 * R:
+            continue
+        if scene.n_trees:
+            d = np.hypot(bh[:, 0] - xy[0], bh[:, 1] - xy[1]) - 0.5 * scene.tree_dbh_m
+            if d.min() < 0.8:
+                continue
+        if scene.shrub_xyz.shape[0]:
+            ds = np.hypot(*(scene.shrub_xyz[:, :2] - xy).T) - scene.shrub_radius_m
+            if ds.min() < 0.4:
+                continue
+        heading = rng.random() * 360.0
+        # Look into the plot, not out of it: the point 25 m ahead stays inside.
+        hr = math.radians(heading)
+        ahead = xy + 25.0 * np.array([math.cos(hr), math.sin(hr)])
+        if np.hypot(*ahead) > R:
+            continue
+        # Stems within 25 m inside the horizontal field of view.
+        n_in = 0
+        if scene.n_trees:
+            d = np.hypot(bh[:, 0] - xy[0], bh[:, 1] - xy[1])
+            az = np.degrees(np.arctan2(bh[:, 1] - xy[1], bh[:, 0] - xy[0]))
+            off = (az - heading + 180.0) % 360.0 - 180.0
+            n_in = int(np.sum((np.abs(off) < 0.45 * fov_deg) & (d < 25.0) & (d > 1.0)))
+        if best is None or n_in > best[0]:
+            best = (n_in, xy, heading)
+        if n_in >= 4:
+            break
+    if best is None:  # dense shrubs everywhere: take the plot centre
+        best = (0, np.zeros(2), rng.random() * 360.0)
+    _, xy, heading = best
+    eye = rng.uniform(1.5, 1.8)
+    pitch = rng.uniform(-max_pitch_deg, max_pitch_deg)
+    z = float(terrain_height(scene, xy[0], xy[1])) + eye
+    return np.array([xy[0], xy[1], z]), float(heading), float(pitch), float(eye)
+
+
+def render_photo(
+    scene: Scene,
+    origin: np.ndarray,
+    heading_deg: float,
+    pitch_deg: float,
+    fov_deg: float,
+    width: int,
+    height: int,
+    *,
+    packed: dict | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Render one pinhole photo of ``scene``.
+
+    Parameters
+    ----------
+    scene
+        The scene (scene frame).
+    origin
+        Camera centre (scene frame, m).
+    heading_deg, pitch_deg
+        Azimuth of the optical axis (from +x, counter-clockwise) and its elevation.
+    fov_deg
+        Horizontal field of view; the vertical one follows from ``height / width``.
+    width, height
+        Image size in pixels.
+    packed
+        Output of :func:`cubeseg.synthetic.raycast.pack_scene` for ``scene`` (computed
+        when omitted).
+
+    Returns
+    -------
+    (rgb, mask)
+        ``(height, width, 3)`` uint8 image and ``(height, width)`` uint8 mask (255 stem).
+
+    Notes
+    -----
+    Memory: about 20 bytes per pixel.
+    """
+    if packed is None:
+        packed = raycast.pack_scene(scene)
+    h = math.radians(heading_deg)
+    p = math.radians(pitch_deg)
+    fwd = np.array([math.cos(p) * math.cos(h), math.cos(p) * math.sin(h), math.sin(p)])
+    right = np.array([math.sin(h), -math.cos(h), 0.0])
+    up = np.cross(right, fwd)
+    tan_w = math.tan(math.radians(fov_deg) / 2)
+    tan_h = tan_w * height / width
+    CT, CIX, CF = raycast.cull_table(packed, origin)
+    # Horizontal wedge culling: keep the objects whose azimuth interval meets the view.
+    corner_az = []
+    for uu in (-tan_w, 0.0, tan_w):
+        for vv in (-tan_h, 0.0, tan_h):
+            d = fwd + uu * right + vv * up
+            corner_az.append(math.atan2(d[1], d[0]))
+    off = (np.array(corner_az) - h + np.pi) % (2 * np.pi) - np.pi
+    half_view = float(np.max(np.abs(off))) + 0.02
+    d_az = np.abs((CF[:, 0] - h + np.pi) % (2 * np.pi) - np.pi)
+    keep = (CF[:, 1] >= np.pi) | (d_az <= CF[:, 1] + half_view)
+    CT, CIX, CF = (np.ascontiguousarray(a[keep]) for a in (CT, CIX, CF))
+    rgb = np.zeros((height, width, 3), dtype=np.float32)
+    mask = np.zeros((height, width), dtype=np.uint8)
+    raycast.render_image(
+        np.ascontiguousarray(origin, dtype=np.float64), fwd, right, up, tan_w, tan_h,
+        int(width), int(height), _MAX_RANGE_M, CT, CIX, CF, packed["FR"], packed["FI"],
+        packed["VF"], packed["VI"], packed["TW"], packed["TP"], packed["GC"], packed["GR"],
+        packed["SUN"], packed["MAT"], packed["seed"], rgb, mask,
+    )  # fmt: skip
+    return np.clip(np.rint(rgb), 0, 255).astype(np.uint8), mask
+
+
+def write_synthetic_photos(
+    out_dir: str | os.PathLike[str],
+    *,
+    seed: int,
+    count: int = 150,
+    width: int = 640,
+    height: int = 480,
+    fov_deg=(50, 70),
+    max_pitch_deg: float = 10.0,
+    threads: int = 1,
+) -> dict:
+    """Render a synthetic photo set with stem masks.
+
+    Parameters
+    ----------
+    out_dir
+        Output folder (written atomically): ``images/NNN.png`` (RGB), ``masks/NNN.png``
+        (L, 255 stem, 0 else) and ``photos.csv``.
+    seed
+        First seed; photo ``i`` renders a scene drawn from ``seed + i``.
+    count
+        Number of photos.
+    width, height
+        Image size in pixels.
+    fov_deg
+        Range ``[low, high]`` of the horizontal field of view (deg), uniform.
+    max_pitch_deg
+        Largest camera pitch up or down (deg).
+    threads
+        Numba threads (results do not depend on it).
+
+    Returns
+    -------
+    dict
+        ``path, count, width, height, mean_stem_fraction, seconds``.
+
+    Notes
+    -----
+    Memory: one scene (a few MB of ground rasters) and one image at a time.
+    """
+    t0 = time.perf_counter()
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ConfigError(f"synthetic_photos setting seed={seed!r}: expected an integer >= 0")
+    if int(count) < 1:
+        raise ConfigError(f"synthetic_photos setting count={count!r}: expected >= 1")
+    if int(width) < 32 or int(height) < 32:
+        raise ConfigError(
+            f"synthetic_photos settings width={width!r}, height={height!r}: expected >= 32 pixels"
+        )
+    try:
+        f_lo, f_hi = (float(v) for v in fov_deg)
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"synthetic_photos setting fov_deg={fov_deg!r}: expected [low, high] in degrees"
+        ) from None
+    if not 0 < f_lo <= f_hi < 180:
+        raise ConfigError(
+            f"synthetic_photos setting fov_deg={fov_deg!r}: expected 0 < low <= high < 180"
+        )
+    if not 0 <= max_pitch_deg <= 45:
+        raise ConfigError(
+            f"synthetic_photos setting max_pitch_deg={max_pitch_deg!r}: expected 0..45"
+        )
+    n_digits = max(3, len(str(int(count) - 1)))
+    rows = []
+    old_threads = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        with atomic_output(out_dir, directory=True) as tmp:
+            (tmp / "images").mkdir()
+            (tmp / "masks").mkdir()
+            for i in range(int(count)):
+                s = int(seed) + i
+                scene = make_scene(s)
+                rng = np.random.default_rng(np.random.SeedSequence([s, 0xCA3E4A]))
+                fov = float(rng.uniform(f_lo, f_hi))
+                origin, heading, pitch, eye = _camera_pose(scene, rng, fov, max_pitch_deg)
+                rgb, mask = render_photo(
+                    scene, origin, heading, pitch, fov, int(width), int(height)
+                )
+                stem = f"{i:0{n_digits}d}"
+                Image.fromarray(rgb).save(tmp / "images" / f"{stem}.png", compress_level=3)
+                Image.fromarray(mask).save(tmp / "masks" / f"{stem}.png", compress_level=3)
+                rows.append(
+                    [stem, s, round(fov, 4), round(pitch, 4), round(heading, 4)]
+                    + [round(float(v), 4) for v in origin]
+                    + [round(eye, 4), round(float(np.mean(mask > 0)), 5)]
+                )
+                log.info("photo %s (seed %d): stem fraction %.3f", stem, s, rows[-1][-1])
+            with open(tmp / "photos.csv", "w", newline="") as fh:
+                w = csv.writer(fh)
+                w.writerow(PHOTO_CSV_COLUMNS)
+                w.writerows(rows)
+    finally:
+        numba.set_num_threads(old_threads)
+    summary = {
+        "path": str(out_dir),
+        "count": int(count),
+        "width": int(width),
+        "height": int(height),
+        "mean_stem_fraction": float(np.mean([r[-1] for r in rows])),
+        "seconds": time.perf_counter() - t0,
+    }
+    log.info("synthetic photos %s: %d photos in %.1f s", out_dir, count, summary["seconds"])
+    return summary

@@ -1,0 +1,326 @@
+"""Tests of the procedural forest scene, the simulated TLS and the synthetic photos."""
+
+from __future__ import annotations
+
+import csv
+
+import laspy
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from PIL import Image
+
+from cubeseg.errors import ConfigError
+from cubeseg.synthetic import (
+    SCAN_FIELDS,
+    SPECIES,
+    make_scene,
+    scan_synthetic,
+    write_synthetic_photos,
+    write_synthetic_scan,
+)
+
+COARSE = 1.0  # deg: 360 x 100 rays, a fraction of a second
+
+
+@pytest.fixture(scope="module")
+def scan05():
+    """A 0.5 deg scan of seed 11 (144,000 rays)."""
+    return scan_synthetic(seed=11, angular_step_deg=0.5, threads=2)
+
+
+def _read(path):
+    las = laspy.read(path)
+    return las, {
+        "X": np.asarray(las.X),
+        "Y": np.asarray(las.Y),
+        "Z": np.asarray(las.Z),
+        "intensity": np.asarray(las.intensity),
+        "red": np.asarray(las.red),
+        "green": np.asarray(las.green),
+        "blue": np.asarray(las.blue),
+        "classification": np.asarray(las.classification),
+        "gps_time": np.asarray(las.gps_time),
+        "gt_label": np.asarray(las.gt_label),
+        "tree_id": np.asarray(las.tree_id),
+    }
+
+
+def test_laz_is_deterministic_and_valid(tmp_path):
+    a = tmp_path / "a.laz"
+    b = tmp_path / "b.laz"
+    sa = write_synthetic_scan(a, seed=5, angular_step_deg=COARSE)
+    sb = write_synthetic_scan(b, seed=5, angular_step_deg=COARSE, threads=2, chunk_rays=3000)
+    las, pa = _read(a)
+    _, pb = _read(b)
+    for k in pa:
+        np.testing.assert_array_equal(pa[k], pb[k], err_msg=k)
+    assert sa["n_points"] == sb["n_points"] == len(las.points) > 10_000
+    assert str(las.header.version) == "1.4"
+    assert las.header.point_format.id == 7
+    np.testing.assert_allclose(las.header.scales, [0.001, 0.001, 0.001])
+    dims = {d.name: d.dtype for d in las.point_format.extra_dimensions}
+    assert dims["gt_label"] == np.uint8
+    assert dims["tree_id"] == np.int32
+    assert las.red.dtype == np.uint16
+    # 16-bit colour really uses the 16-bit range (not 8-bit values stored in 16 bits).
+    assert las.red.max() > 255
+    assert set(np.unique(las.classification)) <= {2, 3, 5, 64}
+    assert {2, 5} <= set(np.unique(las.classification))
+    # No leftover temporary files next to the output.
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.laz", "b.laz"]
+
+
+def test_different_seeds_differ():
+    a = scan_synthetic(seed=1, angular_step_deg=COARSE)
+    b = scan_synthetic(seed=2, angular_step_deg=COARSE)
+    assert a["x"].size != b["x"].size or not np.array_equal(a["x"], b["x"])
+    sa, sb = make_scene(1), make_scene(2)
+    assert not np.array_equal(sa.tree_xy[:5], sb.tree_xy[:5])
+
+
+def test_in_memory_scan_matches_laz(tmp_path):
+    out = tmp_path / "s.laz"
+    write_synthetic_scan(out, seed=4, angular_step_deg=COARSE)
+    mem = scan_synthetic(seed=4, angular_step_deg=COARSE)
+    las = laspy.read(out)
+    assert set(SCAN_FIELDS) <= set(mem)
+    for k, dt in SCAN_FIELDS.items():
+        assert mem[k].dtype == dt, k
+    np.testing.assert_allclose(np.asarray(las.x), mem["x"], atol=0.0006)
+    np.testing.assert_array_equal(np.asarray(las.tree_id), mem["tree_id"])
+    np.testing.assert_array_equal(np.asarray(las.red), mem["red"])
+
+
+def test_ground_truth_consistency(scan05):
+    s = scan05
+    stem = s["gt_label"] == 1
+    assert stem.sum() > 1000
+    assert np.all(s["tree_id"][stem] > 0)
+    assert np.all(s["classification"][stem] == 5)
+    # tree_id > 0 exactly for stems and crowns (class 5).
+    np.testing.assert_array_equal(s["tree_id"] > 0, s["classification"] == 5)
+    assert np.all(s["gt_label"][s["classification"] != 5] == 0)
+    assert np.all(s["tree_id"][s["classification"] == 64] == 0)
+    # Crowns: class 5 points that are not stems exist (they occlude the stems).
+    assert np.count_nonzero((s["classification"] == 5) & ~stem) > stem.sum() * 0.5
+
+
+def test_geometry_ranges_fov_and_coverage(scan05):
+    s = scan05
+    r = np.sqrt(s["x"] ** 2 + s["y"] ** 2 + s["z"] ** 2)
+    assert r.max() < 80.0
+    assert r.min() > 0.5  # the tripod stands 1.5 m above the ground
+    el = np.degrees(np.arcsin(s["z"] / r))
+    assert el.min() >= -40.0 - 1e-6 and el.max() <= 60.0 + 1e-6
+    az = np.degrees(np.arctan2(s["y"], s["x"])) % 360
+    hist, _ = np.histogram(az, bins=72, range=(0, 360))
+    assert np.all(hist > 0)
+    assert np.all(np.diff(s["gps_time"]) > 0)
+    # Ground just below the scanner: steep downward rays hit it at about 1.5 m height.
+    down = el < -35
+    assert np.median(s["z"][down & (s["classification"] == 2)]) == pytest.approx(-1.5, abs=0.5)
+
+
+def test_max_range_drops_far_returns():
+    s = scan_synthetic(seed=3, angular_step_deg=COARSE, max_range_m=12.0)
+    r = np.sqrt(s["x"] ** 2 + s["y"] ** 2 + s["z"] ** 2)
+    assert r.max() < 12.0
+    full = scan_synthetic(seed=3, angular_step_deg=COARSE)
+    assert full["x"].size > s["x"].size
+
+
+def test_no_sky_returns():
+    """A flat empty plot scanned above the horizon gives no point at all."""
+    s = scan_synthetic(
+        seed=0,
+        angular_step_deg=COARSE,
+        tree_density_per_ha=0,
+        shrub_density_per_ha=0,
+        n_poles=0,
+        slope_deg=0,
+        terrain_noise_m=0,
+        vertical_fov_deg=(5, 60),
+    )
+    assert s["x"].size == 0
+    assert s["summary"]["n_points"] == 0
+
+
+def test_range_noise_is_gaussian_like():
+    """Ground points of a flat bare plot scatter around the plane by about range_noise_m."""
+    kw = dict(
+        seed=2,
+        angular_step_deg=COARSE,
+        tree_density_per_ha=0,
+        shrub_density_per_ha=0,
+        n_poles=0,
+        slope_deg=0,
+        terrain_noise_m=0,
+        vertical_fov_deg=(-40, -20),
+    )
+    quiet = scan_synthetic(range_noise_m=0.0, **kw)
+    noisy = scan_synthetic(range_noise_m=0.05, **kw)
+    np.testing.assert_allclose(quiet["z"], -1.5, atol=1e-6)
+    r = np.sqrt(noisy["x"] ** 2 + noisy["y"] ** 2 + noisy["z"] ** 2)
+    r0 = np.sqrt(quiet["x"] ** 2 + quiet["y"] ** 2 + quiet["z"] ** 2)
+    assert np.std(r - r0) == pytest.approx(0.05, rel=0.1)
+
+
+def test_trees_within_15m_roughly_thirty():
+    counts = []
+    for seed in range(6):
+        sc = make_scene(seed)
+        bh = sc.tree_breast_height_xyz()
+        counts.append(int(np.sum(np.hypot(bh[:, 0], bh[:, 1]) <= 15.0)))
+    assert 20 <= np.mean(counts) <= 40, counts
+
+
+def test_most_nearby_stems_are_seen(scan05):
+    """Crowns and shrubs occlude, but most stems within 15 m leave stem points."""
+    s = scan05
+    d = np.hypot(s["x"], s["y"])
+    seen = np.unique(s["tree_id"][(s["gt_label"] == 1) & (d < 15)])
+    n_near = s["summary"]["n_trees_within_15m"]
+    assert len(seen) >= 0.6 * n_near
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    seed=st.integers(0, 2**31),
+    dbh=st.tuples(st.floats(5, 40), st.floats(0, 30)),
+    h=st.tuples(st.floats(5, 20), st.floats(0, 15)),
+    lean=st.floats(0, 30),
+)
+def test_scene_respects_settings(seed, dbh, h, lean):
+    dbh_range = (dbh[0], dbh[0] + dbh[1])
+    h_range = (h[0], h[0] + h[1])
+    sc = make_scene(
+        seed, plot_radius_m=20.0, dbh_range_cm=dbh_range, height_range_m=h_range, max_lean_deg=lean
+    )
+    assert np.all(np.hypot(sc.tree_xy[:, 0], sc.tree_xy[:, 1]) <= 20.0 + 1e-9)
+    assert np.all(sc.tree_dbh_m * 100 >= dbh_range[0] - 1e-9)
+    assert np.all(sc.tree_dbh_m * 100 <= dbh_range[1] + 1e-9)
+    assert np.all(sc.tree_height_m >= min(h_range[0], 3.0) - 1e-9)
+    assert np.all(sc.tree_height_m <= max(h_range[1], 3.0) + 1e-9)
+    assert np.all(sc.tree_lean_deg <= lean + 1e-9)
+    assert set(np.unique(sc.tree_species)) <= set(range(len(SPECIES)))
+    # Same seed, same scene.
+    again = make_scene(
+        seed, plot_radius_m=20.0, dbh_range_cm=dbh_range, height_range_m=h_range, max_lean_deg=lean
+    )
+    np.testing.assert_array_equal(sc.tree_xy, again.tree_xy)
+
+
+def _hist_intersection(a: np.ndarray, b: np.ndarray, bins: int = 8) -> float:
+    edges = [np.linspace(0, 65536, bins + 1)] * 3
+    ha, _ = np.histogramdd(a, bins=edges)
+    hb, _ = np.histogramdd(b, bins=edges)
+    return float(np.minimum(ha / ha.sum(), hb / hb.sum()).sum())
+
+
+def test_colour_alone_does_not_separate_stems(scan05):
+    s = scan05
+    rgb = np.column_stack([s["red"], s["green"], s["blue"]]).astype(np.float64)
+    stem = s["gt_label"] == 1
+    ground = s["classification"] == 2
+    other = ~stem
+    # Stem and ground colour distributions overlap substantially.
+    assert _hist_intersection(rgb[stem], rgb[ground]) > 0.3
+    # A colour-only nearest-centroid rule in RGB misses many stems or takes many non-stems.
+    cs, co = rgb[stem].mean(0), rgb[other].mean(0)
+    pred = np.linalg.norm(rgb - cs, axis=1) < np.linalg.norm(rgb - co, axis=1)
+    tp = np.sum(pred & stem)
+    precision = tp / max(pred.sum(), 1)
+    recall = tp / stem.sum()
+    assert 2 * precision * recall / max(precision + recall, 1e-9) < 0.7
+
+
+def test_bad_settings_raise_config_error(tmp_path):
+    with pytest.raises(ConfigError, match="angular_step_deg"):
+        scan_synthetic(seed=1, angular_step_deg=0)
+    with pytest.raises(ConfigError, match="vertical_fov_deg"):
+        scan_synthetic(seed=1, vertical_fov_deg=(60, -40))
+    with pytest.raises(ConfigError, match="dbh_range_cm"):
+        make_scene(1, dbh_range_cm=(60, 10))
+    with pytest.raises(ConfigError, match="seed"):
+        make_scene(-1)
+    with pytest.raises(ConfigError, match="fov_deg"):
+        write_synthetic_photos(tmp_path / "p", seed=1, count=1, fov_deg=(70, 50))
+    assert not (tmp_path / "p").exists()
+
+
+def test_photos_shapes_masks_and_csv(tmp_path):
+    out = tmp_path / "photos"
+    summary = write_synthetic_photos(out, seed=2000, count=4, width=96, height=72, threads=2)
+    assert summary["count"] == 4
+    images = sorted((out / "images").iterdir())
+    masks = sorted((out / "masks").iterdir())
+    assert [p.name for p in images] == ["000.png", "001.png", "002.png", "003.png"]
+    assert [p.name for p in masks] == [p.name for p in images]
+    fractions = []
+    for ip, mp in zip(images, masks, strict=True):
+        im = Image.open(ip)
+        mk = Image.open(mp)
+        assert im.mode == "RGB" and mk.mode == "L"
+        assert im.size == mk.size == (96, 72)
+        m = np.asarray(mk)
+        assert set(np.unique(m)) <= {0, 255}
+        fractions.append(np.mean(m > 0))
+        a = np.asarray(im)
+        assert a.dtype == np.uint8 and a.std() > 5
+    assert sum(0.02 < f < 0.8 for f in fractions) >= 3, fractions
+    with open(out / "photos.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["stem"] for r in rows] == ["000", "001", "002", "003"]
+    assert [int(r["seed"]) for r in rows] == [2000, 2001, 2002, 2003]
+    for r in rows:
+        assert 50 <= float(r["fov_deg"]) <= 70
+        assert abs(float(r["pitch_deg"])) <= 10
+        assert 1.5 <= float(r["eye_height_m"]) <= 1.8
+    # Deterministic: same seed, same pixels.
+    again = tmp_path / "again"
+    write_synthetic_photos(again, seed=2000, count=1, width=96, height=72)
+    np.testing.assert_array_equal(
+        np.asarray(Image.open(again / "images" / "000.png")), np.asarray(Image.open(images[0]))
+    )
+
+
+def test_photo_sky_is_bright(tmp_path):
+    out = tmp_path / "p"
+    write_synthetic_photos(out, seed=77, count=1, width=64, height=48, max_pitch_deg=0)
+    a = np.asarray(Image.open(out / "images" / "000.png")).astype(int)
+    m = np.asarray(Image.open(out / "masks" / "000.png"))
+    # The brightest pixels are sky (never stem).
+    bright = a.sum(axis=2) > 600
+    assert not np.any(m[bright])
+
+
+@pytest.mark.slow
+def test_default_scan_stream(tmp_path):
+    out = tmp_path / "default.laz"
+    summary = write_synthetic_scan(out, seed=1, threads=2)
+    assert summary["n_rays"] == 3600 * 1000
+    with laspy.open(out) as fh:
+        assert fh.header.point_count == summary["n_points"]
+
+
+def test_ground_truth_table_matches_stem_points(scan05):
+    """Stem points of a tree lie around the tree's axis given by scan_ground_truth."""
+    from cubeseg.synthetic import scan_ground_truth
+
+    gt = scan_ground_truth(seed=11, angular_step_deg=0.5)
+    s = scan05
+    near = np.nonzero(gt["distance_m"] < 12)[0]
+    assert near.size > 5
+    checked = 0
+    for i in near:
+        tid = gt["tree_id"][i]
+        m = (s["tree_id"] == tid) & (s["gt_label"] == 1) & (np.abs(s["z"] - gt["z"][i]) < 0.3)
+        if m.sum() < 5:
+            continue
+        d = np.hypot(s["x"][m] - gt["x"][i], s["y"][m] - gt["y"][i])
+        assert np.median(d) == pytest.approx(gt["dbh_m"][i] / 2, abs=0.03)
+        checked += 1
+    assert checked >= 3
+    assert s["summary"]["n_trees_within_15m"] == int(np.sum(gt["distance_m"] <= 15))
