@@ -1,0 +1,233 @@
+"""Stem probabilities on cube-map faces with a trained U-Net.
+
+:func:`predict_faces` reads a faces Zarr store (``rgb`` and ``point_index``),
+runs the network on every face of every view and writes a predictions Zarr
+store with ``prob`` (V, F, S, S) float32, NaN where the face pixel is empty.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from cubeseg._io import atomic_output
+from cubeseg.errors import ConfigError, FormatError
+from cubeseg.model import normalize
+from cubeseg.train import load_model
+
+__all__ = ["INFERENCE_SIZES", "predict_faces", "predict_images"]
+
+log = logging.getLogger(__name__)
+
+#: Valid values of ``inference.size``.
+INFERENCE_SIZES: tuple[str, ...] = ("native", "train")
+
+
+def predict_images(
+    model: torch.nn.Module,
+    rgb: np.ndarray,
+    *,
+    size: str = "native",
+    train_size: int = 224,
+    multiple: int = 32,
+    device: torch.device | str = "cpu",
+) -> np.ndarray:
+    """Stem probabilities of a batch of RGB images.
+
+    Parameters
+    ----------
+    model
+        U-Net returning one logit channel, in eval mode, on ``device``.
+    rgb
+        (B, H, W, 3) uint8.
+    size
+        ``native``: run at H x W, padded (edge replication) at the bottom/right
+        to a multiple of ``multiple`` and cropped back. ``train``: resize to
+        ``train_size`` x ``train_size`` (bilinear), run, and resize the
+        probabilities back to H x W (bilinear).
+
+    Returns
+    -------
+    numpy.ndarray
+        (B, H, W) float32 probabilities in [0, 1].
+    """
+    if size not in INFERENCE_SIZES:
+        raise ConfigError(
+            f"inference.size: unknown value {size!r}; valid ones are {list(INFERENCE_SIZES)}."
+        )
+    b, h, w = rgb.shape[:3]
+    x = torch.from_numpy(np.array(rgb, dtype=np.uint8)).to(device)  # a writable copy
+    x = normalize(x.permute(0, 3, 1, 2).float() / 255.0)
+    with torch.no_grad():
+        if size == "native":
+            ph, pw = (-h) % multiple, (-w) % multiple
+            if ph or pw:
+                x = F.pad(x, (0, pw, 0, ph), mode="replicate")
+            prob = torch.sigmoid(model(x))[:, 0, :h, :w]
+        else:
+            x = F.interpolate(
+                x, size=(train_size, train_size), mode="bilinear", align_corners=False
+            )
+            prob = torch.sigmoid(model(x))
+            prob = F.interpolate(prob, size=(h, w), mode="bilinear", align_corners=False)[:, 0]
+    return prob.clamp_(0, 1).cpu().numpy().astype(np.float32)
+
+
+def predict_faces(
+    model_path: str | os.PathLike[str],
+    faces_zarr: str | os.PathLike[str],
+    out_zarr: str | os.PathLike[str],
+    *,
+    size: str = "native",
+    batch_size: int = 4,
+    threads: int = 1,
+) -> dict[str, Any]:
+    """Run a trained U-Net on every face of a faces store and write ``prob``.
+
+    Parameters
+    ----------
+    model_path
+        Checkpoint written by :func:`cubeseg.train.train_model`.
+    faces_zarr
+        Faces Zarr v3 store with ``rgb`` (V, F, S, S, 3) uint8 and ``point_index``
+        (V, F, S, S) int64 (-1 = empty pixel).
+    out_zarr
+        Predictions Zarr v3 store, written atomically: ``prob`` (V, F, S, S) float32,
+        NaN where ``point_index == -1``; attributes ``dataset``, ``model``,
+        ``encoder``, ``inference_size``, ``faces``, ``yaw_offsets_deg``,
+        ``face_size``, ``scan`` (see docs/segmentation.md).
+    size
+        ``native`` (at S, padded to a multiple of 2 ** depth) or ``train``
+        (resized to the checkpoint's train_size and back).
+    batch_size
+        Faces per forward pass.
+    threads
+        ``torch.set_num_threads`` while predicting (restored afterwards).
+
+    Returns
+    -------
+    dict
+        ``n_views``, ``n_faces``, ``face_size``, ``size``, ``seconds``,
+        ``seconds_per_face``, ``device``.
+
+    Raises
+    ------
+    ConfigError
+        Unknown ``size`` or bad ``batch_size``.
+    FormatError
+        Faces store without ``rgb``/``point_index`` or with inconsistent shapes;
+        unreadable checkpoint.
+
+    Notes
+    -----
+    Streams ``batch_size`` faces at a time: memory is about
+    ``batch_size * S^2 * (3 + 8 + 4)`` bytes of inputs plus the network's
+    activations (resnet18 U-Net at 512: roughly 0.3 GB per face on CPU).
+    """
+    import zarr
+
+    if size not in INFERENCE_SIZES:
+        raise ConfigError(
+            f"inference.size: unknown value {size!r}; valid ones are {list(INFERENCE_SIZES)}."
+        )
+    if int(batch_size) < 1:
+        raise ConfigError(f"inference.batch_size: got {batch_size!r}; expected an integer >= 1.")
+    batch_size = int(batch_size)
+    try:
+        src = zarr.open_group(str(faces_zarr), mode="r")
+        rgb_arr = src["rgb"]
+        idx_arr = src["point_index"]
+    except (KeyError, FileNotFoundError, ValueError, zarr.errors.GroupNotFoundError) as exc:
+        raise FormatError(
+            f"faces store {str(faces_zarr)!r}: cannot open arrays 'rgb' and 'point_index' "
+            f"({exc}); expected a faces Zarr v3 store written by the cubemap rule."
+        ) from exc
+    if rgb_arr.ndim != 5 or rgb_arr.shape[-1] != 3 or rgb_arr.shape[2] != rgb_arr.shape[3]:
+        raise FormatError(
+            f"faces store {str(faces_zarr)!r}: 'rgb' has shape {rgb_arr.shape}; expected "
+            "(V, F, S, S, 3)."
+        )
+    if tuple(idx_arr.shape) != tuple(rgb_arr.shape[:4]):
+        raise FormatError(
+            f"faces store {str(faces_zarr)!r}: 'point_index' has shape {idx_arr.shape}; "
+            f"expected {tuple(rgb_arr.shape[:4])} like 'rgb'."
+        )
+    n_views, n_faces, s = (int(v) for v in rgb_arr.shape[:3])
+    attrs = dict(src.attrs)
+
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(threads)))
+    t0 = time.perf_counter()
+    try:
+        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        model, settings = load_model(model_path, map_location=device)
+        multiple = 2 ** len(settings["decoder_channels"])
+        with atomic_output(out_zarr, directory=True) as tmp:
+            out = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+            prob_arr = out.create_array(
+                "prob",
+                shape=(n_views, n_faces, s, s),
+                chunks=(1, 1, s, s),
+                dtype="float32",
+                fill_value=math.nan,
+            )
+            for v in range(n_views):
+                for f0 in range(0, n_faces, batch_size):
+                    f1 = min(f0 + batch_size, n_faces)
+                    rgb = np.asarray(rgb_arr[v, f0:f1])
+                    empty = np.asarray(idx_arr[v, f0:f1]) < 0
+                    prob = predict_images(
+                        model,
+                        rgb,
+                        size=size,
+                        train_size=int(settings["train_size"]),
+                        multiple=multiple,
+                        device=device,
+                    )
+                    prob[empty] = np.nan
+                    prob_arr[v, f0:f1] = prob
+            out.attrs.update(
+                {
+                    "dataset": str(settings.get("dataset", "")),
+                    "model": str(model_path),
+                    "encoder": str(settings["encoder"]),
+                    "inference_size": size,
+                    "train_size": int(settings["train_size"]),
+                    "faces": list(attrs.get("faces", [])),
+                    "yaw_offsets_deg": list(attrs.get("yaw_offsets_deg", [])),
+                    "face_size": int(attrs.get("face_size", s)),
+                    "scan": str(attrs.get("scan", Path(faces_zarr).stem)),
+                    "source_sha256": str(attrs.get("source_sha256", "")),
+                    "cubeseg_version": str(settings.get("cubeseg_version", "")),
+                }
+            )
+    finally:
+        torch.set_num_threads(old_threads)
+    seconds = time.perf_counter() - t0
+    total = n_views * n_faces
+    log.info(
+        "predicted %d view(s) x %d face(s) of %dx%d (%s) in %.1f s",
+        n_views,
+        n_faces,
+        s,
+        s,
+        size,
+        seconds,
+    )
+    return {
+        "n_views": n_views,
+        "n_faces": n_faces,
+        "face_size": s,
+        "size": size,
+        "seconds": seconds,
+        "seconds_per_face": seconds / total if total else math.nan,
+        "device": str(device),
+    }

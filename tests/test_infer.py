@@ -1,0 +1,95 @@
+"""Tests of cubeseg.infer: prob stores from real faces Zarr stores and a real tiny U-Net."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import zarr
+from segmentation_helpers import write_faces_store, write_photo_set
+
+from cubeseg.dataset import build_dataset
+from cubeseg.errors import ConfigError, FormatError
+from cubeseg.infer import predict_faces, predict_images
+from cubeseg.train import load_model, train_model
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("infer")
+    build_dataset(write_photo_set(root / "photos", n=4, seed=2), root / "dset")
+    train_model(
+        root / "dset",
+        root / "dset.pt",
+        encoder="resnet18",
+        decoder_channels=(16, 8, 8, 4, 4),
+        train_size=64,
+        epochs=1,
+        batch_size=4,
+        val_fraction=0.0,
+        seed=0,
+    )
+    return root / "dset.pt"
+
+
+@pytest.mark.parametrize(("size", "face"), [("native", 64), ("native", 40), ("train", 48)])
+def test_prob_shape_nan_mask_and_attributes(
+    model_path: Path, tmp_path: Path, size: str, face: int
+) -> None:
+    faces = write_faces_store(tmp_path / "plot.zarr", n_views=2, n_faces=3, size=face)
+    out = tmp_path / "pred" / "plot.zarr"
+    info = predict_faces(model_path, tmp_path / "plot.zarr", out, size=size, batch_size=2)
+    assert info["n_views"] == 2 and info["n_faces"] == 3 and info["face_size"] == face
+    g = zarr.open_group(str(out), mode="r")
+    prob = g["prob"][:]
+    assert prob.shape == (2, 3, face, face) and prob.dtype == np.float32
+    empty = faces["point_index"] == -1
+    assert np.array_equal(np.isnan(prob), empty)
+    assert np.all((prob[~empty] >= 0) & (prob[~empty] <= 1))
+    attrs = dict(g.attrs)
+    assert attrs["dataset"] == "dset" and attrs["model"] == str(model_path)
+    assert attrs["encoder"] == "resnet18" and attrs["inference_size"] == size
+    assert attrs["faces"] == ["px", "py", "nx"] and attrs["yaw_offsets_deg"] == [0.0, 45.0]
+    assert attrs["face_size"] == face and attrs["scan"] == "plot"
+
+
+def test_batches_do_not_change_probabilities(model_path: Path, tmp_path: Path) -> None:
+    write_faces_store(tmp_path / "s.zarr", n_views=1, n_faces=3, size=32)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "a.zarr", batch_size=1)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "b.zarr", batch_size=3)
+    a = zarr.open_group(str(tmp_path / "a.zarr"), mode="r")["prob"][:]
+    b = zarr.open_group(str(tmp_path / "b.zarr"), mode="r")["prob"][:]
+    np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_native_equals_direct_network_call(model_path: Path, tmp_path: Path) -> None:
+    faces = write_faces_store(tmp_path / "s.zarr", n_views=1, n_faces=1, size=64)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "p.zarr")
+    prob = zarr.open_group(str(tmp_path / "p.zarr"), mode="r")["prob"][0, 0]
+    model, _ = load_model(model_path)
+    x = torch.from_numpy(faces["rgb"][0, :1]).permute(0, 3, 1, 2).float() / 255
+    mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+    std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+    with torch.no_grad():
+        direct = torch.sigmoid(model((x - mean) / std))[0, 0].numpy()
+    ok = ~np.isnan(prob)
+    np.testing.assert_allclose(prob[ok], direct[ok], atol=1e-5)
+
+
+def test_unknown_size_lists_valid_ones(model_path: Path, tmp_path: Path) -> None:
+    write_faces_store(tmp_path / "s.zarr", size=32)
+    with pytest.raises(ConfigError, match=r"unknown value 'full'.*\['native', 'train'\]"):
+        predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "p.zarr", size="full")
+    with pytest.raises(ConfigError, match="native"):
+        predict_images(torch.nn.Identity(), np.zeros((1, 32, 32, 3), np.uint8), size="x")
+    assert not (tmp_path / "p.zarr").exists()
+
+
+def test_faces_store_without_rgb_is_refused(model_path: Path, tmp_path: Path) -> None:
+    g = zarr.open_group(str(tmp_path / "bad.zarr"), mode="w", zarr_format=3)
+    g.create_array("point_index", data=np.zeros((1, 1, 8, 8), np.int64))
+    with pytest.raises(FormatError, match=r"bad\.zarr.*'rgb' and 'point_index'"):
+        predict_faces(model_path, tmp_path / "bad.zarr", tmp_path / "p.zarr")
+    assert not (tmp_path / "p.zarr").exists()
