@@ -23,9 +23,12 @@ projection:
   min_range: 0.1
 
 model:
+  # CPU-sized: about 5 minutes for both training sets on 2 cores (docs/segmentation.md);
+  # the paper's VGG16 at 224x224 is in config/paper.yaml.
   encoder: resnet18
   encoder_weights: null
-  train_size: 224
+  decoder_channels: [128, 64, 32, 16, 8]
+  train_size: 128
   epochs: 4
   batch_size: 8
   learning_rate: 0.001

@@ -261,7 +261,9 @@ def build_dataset(
                 outs = [(rgb, mask, False, 1.0, 1.0)]
             for img, msk, flip, bg, sg in outs:
                 name = f"{index:0{width}d}"
-                Image.fromarray(np.ascontiguousarray(img)).save(tmp / "images" / f"{name}.png")
+                Image.fromarray(np.ascontiguousarray(img)).save(
+                    tmp / "images" / f"{name}.png", compress_level=PNG_COMPRESS_LEVEL
+                )
                 Image.fromarray(np.where(msk, 255, 0).astype(np.uint8)).save(
                     tmp / "masks" / f"{name}.png", compress_level=PNG_COMPRESS_LEVEL
                 )

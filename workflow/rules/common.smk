@@ -78,3 +78,11 @@ def baseline_photos(wildcards):
 
 def model_predictions(wildcards):
     return f"results/predictions/{wildcards.model}/{wildcards.scan}.zarr"
+
+
+def encoder_weights_file(wildcards):
+    """A local encoder state dict named by model.encoder_weights, so that a new file retrains."""
+    weights = config["model"]["encoder_weights"]
+    if weights is None or weights == "imagenet":
+        return []
+    return [weights]

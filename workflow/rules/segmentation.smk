@@ -21,6 +21,7 @@ rule dataset:
 rule train:
     input:
         dataset="results/datasets/{dataset}",
+        weights=encoder_weights_file,
     output:
         model="results/models/{dataset}.pt",
         log_csv="results/models/{dataset}.log.csv",
