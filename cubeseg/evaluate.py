@@ -334,6 +334,30 @@ def _read_labeled(
     )
 
 
+def drop_short_instances(inst: np.ndarray, z: np.ndarray, min_height_m: float) -> np.ndarray:
+    """Drop instances whose vertical extent is below ``min_height_m`` and renumber the rest.
+
+    A stem is a vertical structure: a blob of stem-labelled points on the ground, a bush or a
+    crown that spans less than ``min_height_m`` from its lowest to its highest point is not
+    counted as a predicted tree. ``inst`` is the output of :func:`cluster_points` (-1 =
+    dropped); the result keeps the order of the kept instances, numbered 0..K-1.
+    """
+    inst = np.asarray(inst, dtype=np.int64)
+    if min_height_m <= 0 or len(inst) == 0 or inst.max() < 0:
+        return inst
+    k = int(inst.max()) + 1
+    kept = inst >= 0
+    zmin = np.full(k, np.inf)
+    zmax = np.full(k, -np.inf)
+    np.minimum.at(zmin, inst[kept], z[kept])
+    np.maximum.at(zmax, inst[kept], z[kept])
+    tall = (zmax - zmin) >= min_height_m
+    renumber = np.where(tall, np.cumsum(tall) - 1, -1)
+    out = np.full(len(inst), -1, dtype=np.int64)
+    out[kept] = renumber[inst[kept]]
+    return out
+
+
 def _count_trees(
     pts: _ScanPoints,
     *,
@@ -342,6 +366,7 @@ def _count_trees(
     min_cluster_points: int,
     partial_fraction: float,
     fp_range_m: float | None,
+    min_instance_height_m: float = 0.0,
 ) -> dict[str, int]:
     """Paper counting and strict matching from the gt/pred stem points of one scan."""
     m = len(pts.gt)
@@ -380,6 +405,7 @@ def _count_trees(
     # predicted instances
     pred_idx = np.flatnonzero(pts.pred)
     inst = cluster_points(pts.xyz[pred_idx], cluster_distance_m, min_cluster_points)
+    inst = drop_short_instances(inst, pts.xyz[pred_idx, 2], min_instance_height_m)
     n_inst = int(inst.max()) + 1 if len(inst) and inst.max() >= 0 else 0
     t = tree_idx[pred_idx]
     ok = (inst >= 0) & (t >= 0)
@@ -582,6 +608,7 @@ def evaluate_scan(
     min_cluster_points: int = 10,
     partial_fraction: float = 0.6,
     fp_range_m: float | None = None,
+    min_instance_height_m: float = 1.0,
     origin: Sequence[float] = (0.0, 0.0, 0.0),
     chunk_points: int = _DEFAULT_CHUNK_POINTS,
 ) -> tuple[dict[str, Any], pd.DataFrame]:
@@ -609,6 +636,9 @@ def evaluate_scan(
     partial_fraction
         A TP with less than this share of its ground-truth stem points labelled
         stem is counted as partial.
+    min_instance_height_m
+        Predicted instances spanning less than this vertically are dropped
+        (see :func:`drop_short_instances`); 0 keeps every instance.
     fp_range_m
         ``None`` (the paper): every instance overlapping no in-range tree is a
         FP wherever it is.  A distance: only such instances with a point
@@ -647,6 +677,10 @@ def evaluate_scan(
         )
     if fp_range_m is not None and not fp_range_m > 0:
         raise ConfigError(f"evaluation.fp_range_m must be > 0 or null, got {fp_range_m!r}")
+    if not min_instance_height_m >= 0:
+        raise ConfigError(
+            f"evaluation.min_instance_height_m must be >= 0, got {min_instance_height_m!r}"
+        )
     if int(min_cluster_points) < 1:
         raise ConfigError(f"evaluation.min_cluster_points must be >= 1, got {min_cluster_points!r}")
     pts = _read_labeled(
@@ -662,6 +696,7 @@ def evaluate_scan(
         min_cluster_points=int(min_cluster_points),
         partial_fraction=partial_fraction,
         fp_range_m=fp_range_m,
+        min_instance_height_m=float(min_instance_height_m),
     )
     images = _image_table(
         faces_zarr, predictions_zarr, dataset=dataset, scan=scan, threshold=threshold
@@ -873,6 +908,7 @@ def evaluate_all(
         "min_cluster_points",
         "partial_fraction",
         "fp_range_m",
+        "min_instance_height_m",
         "chunk_points",
     }
     unknown = sorted(set(settings) - valid)

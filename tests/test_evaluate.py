@@ -476,3 +476,34 @@ def test_split_tree_gives_one_strict_fp(tmp_path, images):
     assert row["instances"] == 2
     assert (row["tp"], row["fp"], row["fn"]) == (1, 0, 0)
     assert (row["strict_tp"], row["strict_fp"], row["strict_fn"]) == (1, 1, 0)
+
+
+def test_drop_short_instances_keeps_vertical_stems_only() -> None:
+    from cubeseg.evaluate import drop_short_instances
+
+    inst = np.array([0, 0, 0, 1, 1, 2, 2, -1])
+    z = np.array([0.0, 1.0, 2.5, 0.0, 0.4, 3.0, 4.1, 9.0])
+    out = drop_short_instances(inst, z, 1.0)
+    # instance 1 spans 0.4 m: dropped; 0 and 2 kept and renumbered 0, 1
+    assert out.tolist() == [0, 0, 0, -1, -1, 1, 1, -1]
+    assert drop_short_instances(inst, z, 0.0).tolist() == inst.tolist()
+
+
+def test_flat_false_detections_are_not_counted_as_trees(tmp_path) -> None:
+    """A flat patch of stem labels on the ground is a FP at height 0 and nothing at 1 m."""
+    from cubeseg.evaluate import _count_trees, _ScanPoints
+
+    rng = np.random.default_rng(0)
+    stem = np.c_[np.full(200, 5.0), np.zeros(200), np.linspace(0, 4, 200)]
+    patch = np.c_[rng.uniform(8, 9, 200), rng.uniform(0, 1, 200), rng.uniform(0, 0.1, 200)]
+    xyz = np.r_[stem, patch]
+    gt = np.r_[np.ones(200, bool), np.zeros(200, bool)]
+    tree_id = np.r_[np.ones(200, np.int64), np.zeros(200, np.int64)]
+    pts = _ScanPoints(xyz=xyz, gt=gt, pred=np.ones(400, bool), tree_id=tree_id, n_points=400,
+                      point_intersection=0, point_union=0, gt_points_in_range=0,
+                      pred_points_in_range=0)  # fmt: skip
+    kw = dict(detection_range_m=15.0, cluster_distance_m=0.3, min_cluster_points=10,
+              partial_fraction=0.6, fp_range_m=None)  # fmt: skip
+    assert _count_trees(pts, **kw, min_instance_height_m=0.0)["fp"] == 1
+    counts = _count_trees(pts, **kw, min_instance_height_m=1.0)
+    assert counts["fp"] == 0 and counts["tp"] == 1
