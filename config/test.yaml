@@ -8,7 +8,7 @@ scans:
 
 photos:
   tinyphotos:
-    synthetic: {seed: 500, count: 24, width: 160, height: 120}
+    synthetic: {seed: 500, count: 32, width: 160, height: 120}
 
 datasets:
   dataset1: {photos: tinyphotos, augment: false}
@@ -24,7 +24,7 @@ model:
   encoder_weights: null
   decoder_channels: [64, 32, 16, 16, 8]
   train_size: 96
-  epochs: 4
+  epochs: 16
   batch_size: 8
   learning_rate: 0.002
 

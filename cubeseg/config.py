@@ -160,7 +160,5 @@ def resolve_config(
     for group, names in (("scans", scans), ("photos", photos), ("datasets", datasets)):
         for n in names:
             if not re.fullmatch(NAME_PATTERN, n):
-                raise ConfigError(
-                    f"{group}: name {n!r} may hold only letters, digits, '_' and '-'"
-                )
+                raise ConfigError(f"{group}: name {n!r} may hold only letters, digits, '_' and '-'")
     return ResolvedConfig(scans=scans, photos=photos, datasets=datasets)

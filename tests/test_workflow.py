@@ -10,8 +10,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
+import zarr
 
 REPO = Path(__file__).resolve().parents[1]
 SNAKEMAKE = [sys.executable, "-m", "snakemake"]
@@ -54,7 +56,9 @@ def planned_rules(proc: subprocess.CompletedProcess) -> set[str]:
 
 @pytest.mark.parametrize("config_name", ["config.yaml", "paper.yaml", "test.yaml"])
 def test_dry_run_plans_the_whole_method(tmp_path: Path, config_name: str) -> None:
-    proc = snakemake(tmp_path, "-n", "results/metrics.csv", configfile=REPO / "config" / config_name)
+    proc = snakemake(
+        tmp_path, "-n", "results/metrics.csv", configfile=REPO / "config" / config_name
+    )
     rules = planned_rules(proc)
     expected = {
         "synthetic_scan", "synthetic_photos", "spherical", "cubemap", "dataset", "train",
@@ -109,14 +113,23 @@ def test_tiny_run_writes_complete_tables(tiny_run: Path) -> None:
 
 
 def test_tiny_run_learns_more_than_all_background(tiny_run: Path) -> None:
-    """All-background labels give no TP, f1 0 and point IoU 0: the trained nets must beat it."""
+    """All-background labels give no TP, f1 0 and point IoU 0: the trained nets must beat it.
+
+    They must also beat labelling every pixel stem, whose IoU per face is the share of stem
+    pixels among the face's non-empty pixels: real learning, not a constant answer.
+    """
     metrics = pd.read_csv(tiny_run / "results" / "metrics.csv").set_index(["dataset", "scan"])
+    faces = zarr.open_group(str(tiny_run / "results" / "faces" / "tiny.zarr"), mode="r")
+    gt = np.asarray(faces["gt_mask"]) > 0
+    seen = np.asarray(faces["point_index"]) >= 0
+    all_stem_iou = float(np.mean([gt[0, f][seen[0, f]].mean() for f in range(gt.shape[1])]))
+    assert 0 < all_stem_iou < 0.5
     for model in ("dataset1", "dataset2"):
         row = metrics.loc[(model, "all")]
         assert row["tp"] > 0, row
         assert row["f1"] > 0, row
         assert row["point_iou"] > 0 and not math.isnan(row["point_iou"]), row
-        assert row["image_iou_max"] > 0, row
+        assert row["image_iou_mean"] > all_stem_iou, (row, all_stem_iou)
 
 
 def test_tiny_run_outputs_exist(tiny_run: Path) -> None:
