@@ -1,5 +1,6 @@
 # cubeseg: the two commands of the README.
 #   make run    creates .venv if missing, then runs the workflow on the embedded default
+#               (results/metrics.csv and the report's figures) and writes results/report.html
 #   make test   creates .venv if missing, then runs the linters and the test suite
 PYTHON ?= python3
 VENV ?= .venv
@@ -18,7 +19,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/snakemake -c$(CORES) results/metrics.csv
+	$(BIN)/snakemake -c$(CORES)
+	$(BIN)/snakemake --report results/report.html
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
