@@ -49,7 +49,9 @@ def planned_rules(proc: subprocess.CompletedProcess) -> set[str]:
         if parts[:2] == ["job", "count"]:
             in_table = True
             continue
-        if in_table and len(parts) == 2 and parts[1].isdigit() and parts[0] != "total":
+        if in_table and parts[:1] == ["total"]:
+            break
+        if in_table and len(parts) == 2 and parts[1].isdigit():
             rules.add(parts[0])
     return rules
 
