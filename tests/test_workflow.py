@@ -171,3 +171,26 @@ def test_tiny_run_is_cached_and_reruns_only_what_a_change_touches(tiny_run: Path
     rules = planned_rules(proc)
     assert {"cubemap", "infer", "reproject", "evaluate"} <= rules, proc.stdout
     assert not rules & {"train", "synthetic_scan", "spherical", "dataset"}, proc.stdout
+
+
+def test_real_e57_scan_runs_through_the_dag(tmp_path: Path) -> None:
+    """A user's scan file (the real E57 of tests/data) goes through spherical, cubemap and
+    reprojection (with the colour baseline) to a labelled LAZ keeping every point."""
+    import laspy
+
+    e57 = REPO / "tests" / "data" / "e57-pump" / "pumpAVisualReferenceImage.e57"
+    cfg = tmp_path / "e57.yaml"
+    cfg.write_text(
+        f"scans:\n  pump: {{path: '{e57}'}}\n"
+        "photos:\n  p: {synthetic: {seed: 3, count: 4, width: 64, height: 48}}\n"
+        "datasets:\n  d: {photos: p}\n"
+        "projection: {face_size: 64, faces: [px, py, nx, ny, pz, nz]}\n"
+    )
+    snakemake(tmp_path, "-c2", "results/labeled/color_baseline/pump.laz", configfile=cfg)
+    faces = zarr.open_group(str(tmp_path / "results" / "faces" / "pump.zarr"), mode="r")
+    assert faces["rgb"].shape == (1, 6, 64, 64, 3)
+    assert "gt_mask" not in faces
+    las = laspy.read(tmp_path / "results" / "labeled" / "color_baseline" / "pump.laz")
+    assert len(las.points) == 155_201
+    assert {"stem_prob", "stem_label", "n_views"} <= set(las.point_format.extra_dimension_names)
+    assert int(np.asarray(las.n_views).min()) == 1  # six faces: every valid point is seen
