@@ -29,6 +29,7 @@ from PIL import Image
 
 from cubeseg import __version__
 from cubeseg._io import atomic_output
+from cubeseg.cubemap import open_face_images
 from cubeseg.errors import ConfigError, FormatError, PhotoSetError
 
 __all__ = [
@@ -253,24 +254,7 @@ def predict_color_baseline(
     at a time.  Written atomically.
     """
     table, bins = load_color_baseline(model_path)
-    try:
-        faces = zarr.open_group(str(faces_zarr), mode="r")
-    except (FileNotFoundError, zarr.errors.GroupNotFoundError) as exc:
-        raise FormatError(
-            f"{faces_zarr}: cannot open the faces store ({exc}); rerun the cubemap rule."
-        ) from exc
-    for name in ("rgb", "point_index"):
-        if name not in faces:
-            raise FormatError(
-                f"{faces_zarr}: array '{name}' is missing; expected a faces store written by "
-                "the cubemap rule. Rerun it."
-            )
-    rgb, point_index = faces["rgb"], faces["point_index"]
-    if len(rgb.shape) != 5 or rgb.shape[-1] != 3 or tuple(rgb.shape[:4]) != point_index.shape:
-        raise FormatError(
-            f"{faces_zarr}: rgb has shape {rgb.shape} and point_index {point_index.shape}; "
-            "expected (V, F, S, S, 3) and (V, F, S, S). Rerun the cubemap rule."
-        )
+    faces, rgb, point_index = open_face_images(faces_zarr)
     n_views, n_faces, s, _ = point_index.shape
     attrs = dict(faces.attrs)
     pixels = stem_pixels = 0

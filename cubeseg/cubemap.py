@@ -61,6 +61,7 @@ __all__ = [
     "rasterize_nearest",
     "FaceRaster",
     "write_faces",
+    "open_face_images",
 ]
 
 logger = logging.getLogger(__name__)
@@ -683,6 +684,41 @@ def _overview(rows: list[list[Any]], faces: tuple[str, ...], yaws: list[float], 
             small = img if tile == size else img.resize((tile, tile), Image.Resampling.BOX)
             sheet.paste(small, (x0, y0 + label_h))
     sheet.save(path, compress_level=1)
+
+
+def open_face_images(faces_zarr: str | os.PathLike[str]) -> tuple[Any, Any, Any]:
+    """Open a faces store for reading its images: ``(group, rgb, point_index)``.
+
+    ``rgb`` (V, F, S, S, 3) and ``point_index`` (V, F, S, S) are returned as lazy Zarr
+    arrays (read a face at a time). Raises :class:`~cubeseg.errors.FormatError` naming the
+    store when it cannot be opened, lacks one of the two arrays, or their shapes disagree.
+    """
+    import zarr
+
+    where = f"faces store {str(faces_zarr)!r}"
+    hint = "expected a faces Zarr v3 store written by the cubemap rule; rerun it"
+    try:
+        group = zarr.open_group(str(faces_zarr), mode="r")
+    except (FileNotFoundError, ValueError, zarr.errors.GroupNotFoundError) as exc:
+        raise FormatError(
+            f"{where}: cannot open arrays 'rgb' and 'point_index' ({exc}); {hint}."
+        ) from exc
+    for name in ("rgb", "point_index"):
+        if name not in group:
+            raise FormatError(
+                f"{where}: cannot open arrays 'rgb' and 'point_index' ('{name}' is missing); {hint}."
+            )
+    rgb, point_index = group["rgb"], group["point_index"]
+    if rgb.ndim != 5 or rgb.shape[-1] != 3 or rgb.shape[2] != rgb.shape[3]:
+        raise FormatError(
+            f"{where}: 'rgb' has shape {rgb.shape}; expected (V, F, S, S, 3); {hint}."
+        )
+    if tuple(point_index.shape) != tuple(rgb.shape[:4]):
+        raise FormatError(
+            f"{where}: 'point_index' has shape {point_index.shape}; expected "
+            f"{tuple(rgb.shape[:4])} like 'rgb'; {hint}."
+        )
+    return group, rgb, point_index
 
 
 def write_faces(

@@ -19,7 +19,8 @@ import torch
 import torch.nn.functional as F
 
 from cubeseg._io import atomic_output
-from cubeseg.errors import ConfigError, FormatError
+from cubeseg.cubemap import open_face_images
+from cubeseg.errors import ConfigError
 from cubeseg.model import normalize
 from cubeseg.train import load_model
 
@@ -141,25 +142,7 @@ def predict_faces(
     if int(batch_size) < 1:
         raise ConfigError(f"inference.batch_size: got {batch_size!r}; expected an integer >= 1.")
     batch_size = int(batch_size)
-    try:
-        src = zarr.open_group(str(faces_zarr), mode="r")
-        rgb_arr = src["rgb"]
-        idx_arr = src["point_index"]
-    except (KeyError, FileNotFoundError, ValueError, zarr.errors.GroupNotFoundError) as exc:
-        raise FormatError(
-            f"faces store {str(faces_zarr)!r}: cannot open arrays 'rgb' and 'point_index' "
-            f"({exc}); expected a faces Zarr v3 store written by the cubemap rule."
-        ) from exc
-    if rgb_arr.ndim != 5 or rgb_arr.shape[-1] != 3 or rgb_arr.shape[2] != rgb_arr.shape[3]:
-        raise FormatError(
-            f"faces store {str(faces_zarr)!r}: 'rgb' has shape {rgb_arr.shape}; expected "
-            "(V, F, S, S, 3)."
-        )
-    if tuple(idx_arr.shape) != tuple(rgb_arr.shape[:4]):
-        raise FormatError(
-            f"faces store {str(faces_zarr)!r}: 'point_index' has shape {idx_arr.shape}; "
-            f"expected {tuple(rgb_arr.shape[:4])} like 'rgb'."
-        )
+    src, rgb_arr, idx_arr = open_face_images(faces_zarr)
     n_views, n_faces, s = (int(v) for v in rgb_arr.shape[:3])
     attrs = dict(src.attrs)
 

@@ -12,6 +12,7 @@ import zarr
 from PIL import Image
 
 from cubeseg._io import atomic_output
+from cubeseg.cubemap import open_face_images
 from cubeseg.errors import FormatError
 
 __all__ = ["overlay_image", "write_overlays", "collect_runtimes"]
@@ -47,14 +48,10 @@ def write_overlays(
 
     Returns the names of the written files.
     """
-    faces = zarr.open_group(str(faces_zarr), mode="r")
+    faces, rgb_all, _ = open_face_images(faces_zarr)
     preds = zarr.open_group(str(predictions_zarr), mode="r")
-    if "rgb" not in faces or "prob" not in preds:
-        raise FormatError(
-            f"{faces_zarr} must hold 'rgb' and {predictions_zarr} must hold 'prob'; "
-            "rerun the cubemap and infer rules"
-        )
-    rgb_all = faces["rgb"]
+    if "prob" not in preds:
+        raise FormatError(f"{predictions_zarr} must hold 'prob'; rerun the infer rule")
     prob_all = preds["prob"]
     if tuple(rgb_all.shape[:4]) != tuple(prob_all.shape):
         raise FormatError(

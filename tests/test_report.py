@@ -20,6 +20,7 @@ def _stores(tmp_path: Path, with_gt: bool = True, pred_shape=None) -> tuple[Path
     g = zarr.open_group(str(faces_path), mode="w")
     rgb = np.full((1, 2, size, size, 3), 100, dtype=np.uint8)
     g.create_array("rgb", data=rgb)
+    g.create_array("point_index", data=np.zeros((1, 2, size, size), dtype=np.int64))
     if with_gt:
         gt = np.zeros((1, 2, size, size), dtype=np.uint8)
         gt[0, 0, :, 4:8] = 1
