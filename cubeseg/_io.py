@@ -15,7 +15,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-__all__ = ["atomic_output", "sha256_file"]
+__all__ = ["atomic_output", "log_to_file", "sha256_file"]
 
 
 @contextlib.contextmanager
@@ -65,3 +65,22 @@ def sha256_file(path: str | os.PathLike[str], chunk_size: int = 1 << 22) -> str:
         while block := fh.read(chunk_size):
             h.update(block)
     return h.hexdigest()
+
+
+def log_to_file(path: str | os.PathLike[str]) -> None:
+    """Send this process's logging and stderr to ``path`` (a Snakemake rule's ``log:``).
+
+    Used by the thin ``workflow/scripts``: warnings, tracebacks and the library's INFO lines
+    all end up in the rule's log file.
+    """
+    import logging
+    import sys
+
+    stream = open(path, "w")  # noqa: SIM115 - kept open for the life of the process
+    sys.stderr = stream
+    logging.basicConfig(
+        stream=stream,
+        level=logging.INFO,
+        format="%(asctime)s %(levelname)s %(message)s",
+        force=True,
+    )

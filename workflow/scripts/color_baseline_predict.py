@@ -4,12 +4,8 @@ input:  model (results/models/color_baseline.npz), faces (results/faces/{scan}.z
 output: predictions (results/predictions/color_baseline/{scan}.zarr)
 """
 
-import logging
-import sys
-
+from cubeseg._io import log_to_file
 from cubeseg.baseline import predict_color_baseline
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 predict_color_baseline(snakemake.input.model, snakemake.input.faces, snakemake.output.predictions)

@@ -5,14 +5,10 @@ params: settings: {"bins": 32} (optional)
 output: model (results/models/color_baseline.npz)
 """
 
-import logging
-import sys
-
+from cubeseg._io import log_to_file
 from cubeseg.baseline import train_color_baseline
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 train_color_baseline(
     snakemake.input.photos, snakemake.output.model, **snakemake.params.get("settings", {})
 )

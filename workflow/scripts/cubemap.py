@@ -5,16 +5,12 @@ Expects ``input.parquet``, ``output.zarr`` and ``output.previews`` (PNG folder),
 ``projection`` section of the config); calls :func:`cubeseg.cubemap.write_faces`.
 """
 
-import logging
-import sys
-
 import numba
 
+from cubeseg._io import log_to_file
 from cubeseg.cubemap import write_faces
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 numba.set_num_threads(max(1, min(int(snakemake.threads), numba.config.NUMBA_NUM_THREADS)))
 write_faces(
     snakemake.input.parquet,

@@ -1,13 +1,9 @@
 """Snakemake wrapper of rule `dataset`: photo set -> training set (cubeseg.dataset.build_dataset)."""
 
-import logging
-import sys
-
+from cubeseg._io import log_to_file
 from cubeseg.dataset import build_dataset
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 build_dataset(
     snakemake.input.photos,
     snakemake.output.dataset,

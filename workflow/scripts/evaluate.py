@@ -7,14 +7,10 @@ params: datasets, scans: parallel lists naming those items; origins (optional): 
 output: metrics (results/metrics.csv), image_iou (results/image_iou.csv)
 """
 
-import logging
-import sys
-
+from cubeseg._io import log_to_file
 from cubeseg.evaluate import evaluate_all, make_entries
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 entries = make_entries(
     list(snakemake.params.datasets),
     list(snakemake.params.scans),

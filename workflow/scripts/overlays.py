@@ -1,13 +1,9 @@
 """Rule overlays: face images with the predicted and the ground-truth stems tinted."""
 
-import logging
-import sys
-
+from cubeseg._io import log_to_file
 from cubeseg.report import write_overlays
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 
 write_overlays(
     snakemake.input.faces,

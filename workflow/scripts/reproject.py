@@ -7,14 +7,10 @@ params: settings (config reprojection: mode, depth_tolerance, threshold, neighbo
         read (the scan's reader settings; only scan_index is used here)
 """
 
-import logging
-import sys
-
+from cubeseg._io import log_to_file
 from cubeseg.reproject import label_scan
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 label_scan(
     snakemake.input.parquet,
     snakemake.input.faces,

@@ -1,14 +1,11 @@
 """Rule runtimes: the benchmark: files of every rule gathered into one table and chart."""
 
-import logging
-import sys
 from pathlib import Path
 
+from cubeseg._io import log_to_file
 from cubeseg.report import collect_runtimes
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 
 root = Path("results/benchmarks")
 collect_runtimes(

@@ -7,14 +7,10 @@ config entry, ``min_range`` from ``projection``); the scan name is the
 ``scan`` wildcard.
 """
 
-import logging
-import sys
-
+from cubeseg._io import log_to_file
 from cubeseg.spherical import write_spherical
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 write_spherical(
     snakemake.input.scan,
     snakemake.output.parquet,

@@ -1,13 +1,9 @@
 """Snakemake wrapper of rule `train`: training set -> U-Net checkpoint (cubeseg.train.train_model)."""
 
-import logging
-import sys
-
+from cubeseg._io import log_to_file
 from cubeseg.train import train_model
 
-log = open(snakemake.log[0], "w")
-sys.stderr = log
-logging.basicConfig(stream=log, level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+log_to_file(snakemake.log[0])
 train_model(
     snakemake.input.dataset,
     snakemake.output.model,
