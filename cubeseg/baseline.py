@@ -24,12 +24,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zarr
 from PIL import Image
 
 from cubeseg import __version__
 from cubeseg._io import atomic_output
-from cubeseg.cubemap import open_face_images
+from cubeseg.cubemap import create_prob_store, open_face_images
 from cubeseg.errors import ConfigError, FormatError, PhotoSetError
 
 __all__ = [
@@ -256,16 +255,18 @@ def predict_color_baseline(
     table, bins = load_color_baseline(model_path)
     faces, rgb, point_index = open_face_images(faces_zarr)
     n_views, n_faces, s, _ = point_index.shape
-    attrs = dict(faces.attrs)
     pixels = stem_pixels = 0
     with atomic_output(out_zarr, directory=True) as tmp:
-        root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
-        prob = root.create_array(
-            "prob",
-            shape=(n_views, n_faces, s, s),
-            chunks=(1, 1, s, s),
-            dtype="float32",
-            fill_value=np.nan,
+        prob = create_prob_store(
+            tmp,
+            faces,
+            faces_zarr,
+            dataset=BASELINE_DATASET,
+            model=str(model_path),
+            encoder=BASELINE_ENCODER,
+            inference_size="native",
+            cubeseg_version=__version__,
+            bins=bins,
         )
         for v in range(n_views):
             for f in range(n_faces):
@@ -275,21 +276,6 @@ def predict_color_baseline(
                 prob[v, f] = p
                 pixels += int(np.count_nonzero(~empty))
                 stem_pixels += int(np.count_nonzero(p >= 0.5))
-        root.attrs.update(
-            {
-                "dataset": BASELINE_DATASET,
-                "model": str(model_path),
-                "encoder": BASELINE_ENCODER,
-                "inference_size": "native",
-                "faces": list(attrs.get("faces", [])),
-                "yaw_offsets_deg": list(attrs.get("yaw_offsets_deg", [])),
-                "face_size": int(attrs.get("face_size", s)),
-                "scan": str(attrs.get("scan", Path(faces_zarr).stem)),
-                "source_sha256": str(attrs.get("source_sha256", "")),
-                "cubeseg_version": __version__,
-                "bins": bins,
-            }
-        )
     log.info(
         "colour baseline: %d images, %d non-empty pixels, %d stem pixels -> %s",
         n_views * n_faces,

@@ -62,6 +62,7 @@ __all__ = [
     "FaceRaster",
     "write_faces",
     "open_face_images",
+    "create_prob_store",
 ]
 
 logger = logging.getLogger(__name__)
@@ -719,6 +720,44 @@ def open_face_images(faces_zarr: str | os.PathLike[str]) -> tuple[Any, Any, Any]
             f"{tuple(rgb.shape[:4])} like 'rgb'; {hint}."
         )
     return group, rgb, point_index
+
+
+def create_prob_store(
+    out_path: str | os.PathLike[str],
+    faces: Any,
+    faces_zarr: str | os.PathLike[str],
+    **attrs: Any,
+) -> Any:
+    """Create a predictions store at ``out_path`` and return its empty ``prob`` array.
+
+    ``prob`` has the faces store's (V, F, S, S) shape, one chunk per face image, float32 and
+    NaN until written. The store's attributes repeat the faces store's geometry (``faces``,
+    ``yaw_offsets_deg``, ``face_size``, ``scan``, ``source_sha256``), so that reprojection
+    can check the two belong together, plus the given ``attrs`` (the model's description).
+    """
+    import zarr
+
+    n_views, n_faces, s = (int(v) for v in faces["point_index"].shape[:3])
+    src = dict(faces.attrs)
+    root = zarr.open_group(str(out_path), mode="w", zarr_format=3)
+    prob = root.create_array(
+        "prob",
+        shape=(n_views, n_faces, s, s),
+        chunks=(1, 1, s, s),
+        dtype="float32",
+        fill_value=math.nan,
+    )
+    root.attrs.update(
+        {
+            **attrs,
+            "faces": list(src.get("faces", [])),
+            "yaw_offsets_deg": list(src.get("yaw_offsets_deg", [])),
+            "face_size": int(src.get("face_size", s)),
+            "scan": str(src.get("scan", Path(faces_zarr).stem)),
+            "source_sha256": str(src.get("source_sha256", "")),
+        }
+    )
+    return prob
 
 
 def write_faces(

@@ -11,7 +11,6 @@ import logging
 import math
 import os
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from cubeseg._io import atomic_output
-from cubeseg.cubemap import open_face_images
+from cubeseg.cubemap import create_prob_store, open_face_images
 from cubeseg.errors import ConfigError
 from cubeseg.model import normalize
 from cubeseg.train import load_model
@@ -133,7 +132,6 @@ def predict_faces(
     ``batch_size * S^2 * (3 + 8 + 4)`` bytes of inputs plus the network's
     activations (resnet18 U-Net at 512: roughly 0.3 GB per face on CPU).
     """
-    import zarr
 
     if size not in INFERENCE_SIZES:
         raise ConfigError(
@@ -144,7 +142,6 @@ def predict_faces(
     batch_size = int(batch_size)
     src, rgb_arr, idx_arr = open_face_images(faces_zarr)
     n_views, n_faces, s = (int(v) for v in rgb_arr.shape[:3])
-    attrs = dict(src.attrs)
 
     old_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, int(threads)))
@@ -154,13 +151,16 @@ def predict_faces(
         model, settings = load_model(model_path, map_location=device)
         multiple = 2 ** len(settings["decoder_channels"])
         with atomic_output(out_zarr, directory=True) as tmp:
-            out = zarr.open_group(str(tmp), mode="w", zarr_format=3)
-            prob_arr = out.create_array(
-                "prob",
-                shape=(n_views, n_faces, s, s),
-                chunks=(1, 1, s, s),
-                dtype="float32",
-                fill_value=math.nan,
+            prob_arr = create_prob_store(
+                tmp,
+                src,
+                faces_zarr,
+                dataset=str(settings.get("dataset", "")),
+                model=str(model_path),
+                encoder=str(settings["encoder"]),
+                inference_size=size,
+                train_size=int(settings["train_size"]),
+                cubeseg_version=str(settings.get("cubeseg_version", "")),
             )
             for v in range(n_views):
                 for f0 in range(0, n_faces, batch_size):
@@ -177,21 +177,6 @@ def predict_faces(
                     )
                     prob[empty] = np.nan
                     prob_arr[v, f0:f1] = prob
-            out.attrs.update(
-                {
-                    "dataset": str(settings.get("dataset", "")),
-                    "model": str(model_path),
-                    "encoder": str(settings["encoder"]),
-                    "inference_size": size,
-                    "train_size": int(settings["train_size"]),
-                    "faces": list(attrs.get("faces", [])),
-                    "yaw_offsets_deg": list(attrs.get("yaw_offsets_deg", [])),
-                    "face_size": int(attrs.get("face_size", s)),
-                    "scan": str(attrs.get("scan", Path(faces_zarr).stem)),
-                    "source_sha256": str(attrs.get("source_sha256", "")),
-                    "cubeseg_version": str(settings.get("cubeseg_version", "")),
-                }
-            )
     finally:
         torch.set_num_threads(old_threads)
     seconds = time.perf_counter() - t0
