@@ -416,6 +416,17 @@ def _interval(ox, oy, oz, dx, dy, dz, VF, VI, v, t_max):
     return max(t_lo - pad, 1e-6), min(t_hi + pad, t_max)
 
 
+@njit(cache=True, inline="always")
+def _dda_axis(p, d, i, cell, t_lo):
+    """Grid-walk set-up along one axis: step sign, ray parameter of the first cell
+    boundary, and the parameter span of one cell (1e30 when the ray is parallel)."""
+    if d > 0.0:
+        return 1, t_lo + ((i + 1) * cell - p) / d, cell / d
+    if d < 0.0:
+        return -1, t_lo + (i * cell - p) / d, -cell / d
+    return 0, 1e30, 1e30
+
+
 @njit(cache=True)
 def _hit_volume(ox, oy, oz, dx, dy, dz, VF, VI, v, t_max, seed):
     """First foliage clump of volume v along the ray: (t, cx, cy, cz), t = -1 on a miss.
@@ -435,43 +446,9 @@ def _hit_volume(ox, oy, oz, dx, dy, dz, VF, VI, v, t_max, seed):
     ix = np.int64(math.floor(px / cell))
     iy = np.int64(math.floor(py / cell))
     iz = np.int64(math.floor(pz / cell))
-    big = 1e30
-    if dx > 0.0:
-        sx = 1
-        tmx = t_lo + ((ix + 1) * cell - px) / dx
-        tdx = cell / dx
-    elif dx < 0.0:
-        sx = -1
-        tmx = t_lo + (ix * cell - px) / dx
-        tdx = -cell / dx
-    else:
-        sx = 0
-        tmx = big
-        tdx = big
-    if dy > 0.0:
-        sy = 1
-        tmy = t_lo + ((iy + 1) * cell - py) / dy
-        tdy = cell / dy
-    elif dy < 0.0:
-        sy = -1
-        tmy = t_lo + (iy * cell - py) / dy
-        tdy = -cell / dy
-    else:
-        sy = 0
-        tmy = big
-        tdy = big
-    if dz > 0.0:
-        sz = 1
-        tmz = t_lo + ((iz + 1) * cell - pz) / dz
-        tdz = cell / dz
-    elif dz < 0.0:
-        sz = -1
-        tmz = t_lo + (iz * cell - pz) / dz
-        tdz = -cell / dz
-    else:
-        sz = 0
-        tmz = big
-        tdz = big
+    sx, tmx, tdx = _dda_axis(px, dx, ix, cell, t_lo)
+    sy, tmy, tdy = _dda_axis(py, dy, iy, cell, t_lo)
+    sz, tmz, tdz = _dda_axis(pz, dz, iz, cell, t_lo)
     for _ in range(100000):
         present, cx, cy, cz, rb = _clump(ix, iy, iz, VF, VI, v, seed)
         if present:
