@@ -162,25 +162,31 @@ def write_laz(scan: dict[str, np.ndarray], path: Path) -> None:
 
 
 _CHILD = r"""
-import json, resource, sys, time
+import json, os, resource, sys, time
 mode, laz, work = sys.argv[1], sys.argv[2], sys.argv[3]
 out = {}
+# imports before the clock, for both sides: the baseline's clock starts after `import laspy`
 if mode == "laspy":
     import laspy
-    t = time.perf_counter(); las = laspy.read(laz); out["read_s"] = time.perf_counter() - t
+    t, c = time.perf_counter(), os.times()
+    las = laspy.read(laz)
     out["n"] = len(las.points)
-else:
+elif mode == "spherical":
     from cubeseg.spherical import write_spherical
+    t, c = time.perf_counter(), os.times()
+    out["n"] = write_spherical(laz, work + "/s.parquet", scan_name="bench")["n_points"]
+else:
+    import zarr  # noqa: F401 - imported by the rule's script before the call as well
     from cubeseg.cubemap import write_faces
-    t = time.perf_counter()
-    write_spherical(laz, work + "/s.parquet", scan_name="bench")
-    out["spherical_s"] = time.perf_counter() - t
-    t = time.perf_counter()
     prev = sys.argv[4] if len(sys.argv) > 4 else work + "/prev"
-    s = write_faces(work + "/s.parquet", work + "/f.zarr", preview_dir=prev)
-    out["faces_s"] = time.perf_counter() - t
-    out["n"] = s["n_points"]
+    t, c = time.perf_counter(), os.times()
+    out["n"] = write_faces(work + "/s.parquet", work + "/f.zarr", preview_dir=prev)["n_points"]
+out["s"] = time.perf_counter() - t
+c2 = os.times()
+out["cpu_s"] = sum(c2[:4]) - sum(c[:4])  # this process and its finished children
 out["maxrss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
+out["maxrss_children_gb"] = kids
 with open("/proc/self/status") as fh:
     hwm = [line.split()[1] for line in fh if line.startswith("VmHWM:")]
 out["vmhwm_gb"] = int(hwm[0]) / 2**20 if hwm else float("nan")
@@ -197,6 +203,7 @@ sys.exit(subprocess.run([sys.executable, "-c", *sys.argv[1:]]).returncode)
 
 
 def run_child(mode: str, laz: Path, work: Path, previews: str | None = None) -> dict:
+    """Run one stage in a fresh process, as Snakemake runs each rule in a job of its own."""
     extra = [previews] if previews else []
     proc = subprocess.run(
         [sys.executable, "-c", _LAUNCHER, _CHILD, mode, str(laz), str(work), *extra],
@@ -210,6 +217,57 @@ def run_child(mode: str, laz: Path, work: Path, previews: str | None = None) -> 
     raise RuntimeError(f"{mode} child failed:\n{proc.stdout}\n{proc.stderr}")
 
 
+def bench_laz(laz: Path, work: Path, repeat: int, previews: str | None) -> dict:
+    """(b) and (c): best of ``repeat`` rounds, each round laspy.read, spherical, cubemap."""
+    best: dict[str, dict] = {}
+    for _ in range(repeat):
+        for mode in ("laspy", "spherical", "cubemap"):
+            r = run_child(mode, laz, work, previews if mode == "cubemap" else None)
+            if mode not in best or r["s"] < best[mode]["s"]:
+                best[mode] = r
+            best.setdefault("peak", {})
+            for k in ("maxrss_gb", "maxrss_children_gb"):
+                key = f"{mode}_{k}"
+                best["peak"][key] = max(best["peak"].get(key, 0.0), r[k])
+    return best
+
+
+def laz_rows(r: dict, repeat: int) -> tuple[list, list[str]]:
+    """Table rows and notes of (b) and (c) from :func:`bench_laz`."""
+    rows, extra = [], []
+    base, sph, cub = r["laspy"], r["spherical"], r["cubemap"]
+    t_b = sph["s"] + cub["s"]
+    rows.append(("(b) LAZ -> Parquet -> Zarr", t_b, base["s"], t_b / base["s"],
+                 "<= 1.5x laspy.read", t_b / base["s"] <= 1.5))  # fmt: skip
+    extra.append(f"(b) spherical {sph['s']:.2f} s (CPU {sph['cpu_s']:.2f} s incl. "
+                 f"its decompression worker) + cubemap {cub['s']:.2f} s (CPU "
+                 f"{cub['cpu_s']:.2f} s); laspy.read {base['s']:.2f} s (CPU "
+                 f"{base['cpu_s']:.2f} s); best of {repeat}, each stage in a "
+                 "fresh process")  # fmt: skip
+    pk = r["peak"]
+    # the spherical process and its worker run at once: count both (their shared buffer twice)
+    peak = max(pk["spherical_maxrss_gb"] + pk["spherical_maxrss_children_gb"],
+               pk["cubemap_maxrss_gb"])  # fmt: skip
+    extra.append(f"(c) peak RSS (ru_maxrss): spherical {pk['spherical_maxrss_gb']:.2f}"
+                 f" GB (its worker {pk['spherical_maxrss_children_gb']:.2f} GB), "
+                 f"cubemap {pk['cubemap_maxrss_gb']:.2f} GB, laspy.read "
+                 f"{pk['laspy_maxrss_gb']:.2f} GB")  # fmt: skip
+    rows.append(("(c) peak RSS of (b), GB", peak, pk["laspy_maxrss_gb"],
+                 peak / pk["laspy_maxrss_gb"], "<= 3 GB", peak <= 3.0))  # fmt: skip
+
+    return rows, extra
+
+
+def print_rows(rows: list, extra: list[str]) -> None:
+    print()
+    print("ratio: (a) baseline / ours (speed-up); (b), (c) ours / baseline")
+    print(f"{'measure':32s} {'ours':>9s} {'baseline':>9s} {'ratio':>8s}  {'goal':20s} ok")
+    for name, a, b, ratio, goal, ok in rows:
+        print(f"{name:32s} {a:9.3f} {b:9.3f} {ratio:8.2f}  {goal:20s} {'yes' if ok else 'NO'}")
+    for line in extra:
+        print(line)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--points", type=int, default=20_000_000)
@@ -217,7 +275,14 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--skip-laz", action="store_true", help="only (a)")
     ap.add_argument("--previews", help="keep the PNG previews of (b) in this folder")
+    ap.add_argument("--laz", type=Path, help="only (b)/(c), on this existing LAZ file")
     args = ap.parse_args()
+    if args.laz is not None:
+        with tempfile.TemporaryDirectory(prefix="bench_projection_") as tmp:
+            r = bench_laz(args.laz, Path(tmp), args.repeat, args.previews)
+        rows, extra = laz_rows(r, args.repeat)
+        print_rows(rows, extra)
+        return
     n = 2_000_000 if args.quick else args.points
     load = os.getloadavg()
     import numba
@@ -259,33 +324,18 @@ def main() -> None:
                 small = work / "small"
                 small.mkdir()
                 write_laz({k: v[:20_000] for k, v in scan.items()}, small / "scan.laz")
-                run_child("cubeseg", small / "scan.laz", small)
+                for mode in ("spherical", "cubemap"):
+                    run_child(mode, small / "scan.laz", small)
                 del scan, idx, cnt, idx_np, cnt_np, d_ours, d_np
                 print(f"LAZ written in {time.perf_counter() - t:.1f} s "
                       f"({laz.stat().st_size / 2**20:.0f} MiB)")  # fmt: skip
-                base = run_child("laspy", laz, work)
-                ours_b = run_child("cubeseg", laz, work, args.previews)
-                t_b = ours_b["spherical_s"] + ours_b["faces_s"]
-                rows.append(("(b) LAZ -> Parquet -> Zarr", t_b, base["read_s"],
-                             t_b / base["read_s"], "<= 1.5x laspy.read",
-                             t_b / base["read_s"] <= 1.5))  # fmt: skip
-                extra.append(f"(b) spherical {ours_b['spherical_s']:.2f} s + write_faces "
-                             f"{ours_b['faces_s']:.2f} s; laspy.read {base['read_s']:.2f} s")  # fmt: skip
-                extra.append(f"(c) peak RSS (ru_maxrss / VmHWM): pipeline "
-                             f"{ours_b['maxrss_gb']:.2f} / {ours_b['vmhwm_gb']:.2f} GB, laspy.read "
-                             f"{base['maxrss_gb']:.2f} / {base['vmhwm_gb']:.2f} GB")  # fmt: skip
-                rows.append(("(c) peak RSS of (b), GB", ours_b["maxrss_gb"],
-                             base["maxrss_gb"], ours_b["maxrss_gb"] / base["maxrss_gb"],
-                             "<= 3 GB", ours_b["maxrss_gb"] <= 3.0))  # fmt: skip
+                r = bench_laz(laz, work, args.repeat, args.previews)
+                rows_b, extra_b = laz_rows(r, args.repeat)
+                rows += rows_b
+                extra += extra_b
 
-    print()
     print(f"load average before the run: {load[0]:.2f} (1 min) on {os.cpu_count()} cpus")
-    print("ratio: (a) baseline / ours (speed-up); (b), (c) ours / baseline")
-    print(f"{'measure':32s} {'ours':>9s} {'baseline':>9s} {'ratio':>8s}  {'goal':20s} ok")
-    for name, a, b, ratio, goal, ok in rows:
-        print(f"{name:32s} {a:9.3f} {b:9.3f} {ratio:8.2f}  {goal:20s} {'yes' if ok else 'NO'}")
-    for line in extra:
-        print(line)
+    print_rows(rows, extra)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ Colour rules are described in docs/spherical.md.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import io
 import logging
@@ -40,7 +41,9 @@ from typing import Any
 
 import laspy
 import numpy as np
+from numba import njit
 
+from cubeseg import _lazworker
 from cubeseg.errors import ConfigError, EmptyScanError, MissingColorError, ScanReadError
 
 __all__ = [
@@ -145,6 +148,75 @@ def _low_byte(v: np.ndarray) -> np.ndarray:
     return np.asarray(v).astype(np.uint8)
 
 
+@njit(cache=True, nogil=True)
+def _unpack_kernel(
+    X, Y, Z, scale, offset, R, G, B, inten_in, e1_in, e2_in, x, y, z, rgb, inten, e1, e2
+):  # pragma: no cover - compiled by numba
+    """One pass over LAS point records (strided field views) into contiguous arrays.
+
+    Optional inputs are given as empty arrays. Returns the largest colour value seen.
+    """
+    n = X.shape[0]
+    has_rgb = R.shape[0] == n
+    has_i = inten_in.shape[0] == n
+    has_e1 = e1_in.shape[0] == n
+    has_e2 = e2_in.shape[0] == n
+    peak = 0
+    for i in range(n):
+        x[i] = X[i] * scale[0] + offset[0]  # laspy's X * scale + offset, bit for bit
+        y[i] = Y[i] * scale[1] + offset[1]
+        z[i] = Z[i] * scale[2] + offset[2]
+        if has_rgb:
+            r, g, b = R[i], G[i], B[i]
+            rgb[0, i] = r
+            rgb[1, i] = g
+            rgb[2, i] = b
+            peak = max(peak, r, g, b)
+        if has_i:
+            inten[i] = inten_in[i]
+        if has_e1:
+            e1[i] = e1_in[i]
+        if has_e2:
+            e2[i] = e2_in[i]
+    return peak
+
+
+def _unpack_las(
+    pts: Any, scales: np.ndarray, offsets: np.ndarray, *, rgb: bool, intensity: bool,
+    extra: tuple[str, ...],
+) -> tuple[dict[str, np.ndarray], int]:  # fmt: skip
+    """Copy what the spherical stage needs out of a chunk of LAS point records, in one pass.
+
+    Reading each field of a packed record array on its own streams the whole array through
+    the cache once per field (nine times for x, y, z, colour, intensity and ground truth);
+    this reads every record once. Returns the arrays (x, y, z float64 scaled as laspy does;
+    ``red16``, ``green16``, ``blue16`` uint16; ``intensity`` float32; the ``extra`` dimensions
+    as uint8 / int32 for gt_label / tree_id) and the largest colour value.
+    """
+    a = pts.array
+    n = len(a)
+    empty = np.empty(0, dtype=np.uint16)
+    out = {k: np.empty(n, dtype=np.float64) for k in ("x", "y", "z")}
+    rgb16 = np.empty((3, n) if rgb else (3, 0), dtype=np.uint16)
+    inten = np.empty(n if intensity else 0, dtype=np.float32)
+    kinds = {"gt_label": np.uint8, "tree_id": np.int32}
+    ext = [np.empty(n, dtype=kinds[k]) for k in extra] + [np.empty(0, np.uint8)] * 2
+    src = [a[k] for k in extra] + [np.empty(0, np.uint8)] * 2
+    peak = _unpack_kernel(
+        a["X"], a["Y"], a["Z"], np.asarray(scales, np.float64), np.asarray(offsets, np.float64),
+        a["red"] if rgb else empty, a["green"] if rgb else empty, a["blue"] if rgb else empty,
+        a["intensity"] if intensity else empty, src[0], src[1],
+        out["x"], out["y"], out["z"], rgb16, inten, ext[0], ext[1],
+    )  # fmt: skip
+    if rgb:
+        out["red16"], out["green16"], out["blue16"] = rgb16[0], rgb16[1], rgb16[2]
+    if intensity:
+        out["intensity"] = inten
+    for k, v in zip(extra, ext, strict=False):
+        out[k] = v
+    return out, int(peak)
+
+
 def _grey(chunk: Chunk, lo: float, hi: float) -> None:
     """In place: red = green = blue = intensity scaled from ``[lo, hi]`` to 0..255."""
     g = _scale_to_u8(chunk["intensity"], lo, hi)
@@ -221,6 +293,11 @@ class ScanSource:
         Index of the scan within the file (0 for LAS).
     chunk_size
         Points per chunk.
+    laz_worker
+        LAZ decompression in a worker process: None (automatic: compressed files of more
+        than two chunks, on POSIX), True or False.
+    threads
+        Decompression threads (None: every CPU, lazrs' default).
     """
 
     path: Path
@@ -233,6 +310,8 @@ class ScanSource:
     color: str
     scan_index: int
     chunk_size: int
+    laz_worker: bool | None = None
+    threads: int | None = None
     _backend: Any = field(repr=False, default=None)
 
     def chunks(self, *, frame: str = "file") -> Iterator[Chunk]:
@@ -299,6 +378,9 @@ class _LasBackend:
                 self.point_size = int(header.point_format.size)
                 self.offset_to_points = int(header.offset_to_point_data)
                 self.point_format_id = int(header.point_format.id)
+                self.scales = np.array(header.scales, dtype=np.float64)
+                self.offsets = np.array(header.offsets, dtype=np.float64)
+                extra_dims = {d.name: d for d in header.point_format.extra_dimensions}
         except Exception as exc:  # noqa: BLE001
             raise ScanReadError(
                 f"{path}: not a readable LAS/LAZ file ({type(exc).__name__}: {exc}). Check that "
@@ -316,6 +398,16 @@ class _LasBackend:
         self.has_intensity = "intensity" in dims
         self.has_gt = "gt_label" in dims
         self.has_tree = "tree_id" in dims
+        for name in ("gt_label", "tree_id"):
+            d = extra_dims.get(name)
+            if d is not None and (
+                d.num_elements != 1 or d.scales is not None or d.kind.name == "FloatingPoint"
+            ):
+                raise ScanReadError(
+                    f"{path}: the extra dimension {name!r} is {d.num_elements} x {d.kind.name} "
+                    f"({d.num_bits} bits, scales {d.scales}); cubeseg reads {name} as ground truth "
+                    "and needs one unscaled integer per point. Rename or drop that dimension."
+                )
         self.color_shift: int | None = None  # 0: 8-bit values as they are, 8: >> 8
         self.intensity_limits: tuple[float, float] | None = None
 
@@ -365,6 +457,63 @@ class _LasBackend:
             self.intensity_limits = _percentiles_from_histogram(hist)
         return self.intensity_limits
 
+    def _selection(self, use_rgb: bool) -> laspy.DecompressionSelection:
+        """The LAZ layers :meth:`iter_chunks` uses; the others are not decompressed."""
+        DS = laspy.DecompressionSelection
+        sel = DS.base() | DS.Z  # base() is x, y and the return numbers only
+        if use_rgb:
+            sel |= DS.RGB
+        if self.has_intensity:
+            sel |= DS.INTENSITY
+        if self.has_gt or self.has_tree:
+            sel |= DS.ALL_EXTRA_BYTES
+        return sel
+
+    def _warm_up(self, use_rgb: bool) -> None:
+        """Run :func:`_unpack_las` on two records, so that numba has its kernel ready."""
+        with laspy.open(self.path) as reader:
+            header = reader.header
+        pts = laspy.ScaleAwarePointRecord.zeros(2, header=header)
+        extra = tuple(
+            k for k, has in (("gt_label", self.has_gt), ("tree_id", self.has_tree)) if has
+        )
+        _unpack_las(
+            pts, self.scales, self.offsets, rgb=use_rgb, intensity=self.has_intensity, extra=extra
+        )
+
+    def _records(self, src: ScanSource, use_rgb: bool) -> Iterator[Any]:
+        """Point records in file order, ``src.chunk_size`` at a time, each valid until the next.
+
+        Compressed files of more than two chunks are decompressed by a worker process
+        (:mod:`cubeseg._lazworker`; lazrs holds the GIL, so in this process the caller's
+        work could not overlap with it), unless ``src.laz_worker`` says otherwise.
+        """
+        sel = self._selection(use_rgb)
+        use_worker = src.laz_worker
+        if use_worker is None:
+            use_worker = self.n_points > 2 * src.chunk_size
+        if self.is_compressed and use_worker and _lazworker.available():
+            worker = _lazworker.LazWorker(
+                self.path, chunk_size=src.chunk_size, selection=int(sel), threads=src.threads
+            )
+            try:
+                self._warm_up(use_rgb)  # loads the numba kernel while the worker starts
+                yield from worker
+            except _lazworker.WorkerExited as exc:
+                raise ScanReadError(
+                    f"{self.path}: {exc}. This is not a problem of the file: the process was "
+                    "stopped from outside (out of memory? killed?). Run the step again; "
+                    "open_scan(..., laz_worker=False) reads in this process instead."
+                ) from exc
+            finally:
+                worker.close()
+            return
+        self._warm_up(use_rgb)
+        with laspy.open(
+            self.path, laz_backend=laspy.LazBackend.LazrsParallel, decompression_selection=sel
+        ) as reader:
+            yield from reader.chunk_iterator(src.chunk_size)
+
     def iter_chunks(self, src: ScanSource, *, frame: str, optimistic: bool) -> Iterator[Chunk]:
         n_chunk = src.chunk_size
         use_rgb = src.color == "rgb"
@@ -373,23 +522,21 @@ class _LasBackend:
         limits = None if use_rgb else self._ensure_intensity_limits(n_chunk)
         seen = 0
         assumed_8bit = False
-        with laspy.open(self.path, laz_backend=laspy.LazBackend.LazrsParallel) as reader:
-            for pts in reader.chunk_iterator(n_chunk):
+        extra = tuple(
+            k for k, has in (("gt_label", self.has_gt), ("tree_id", self.has_tree)) if has
+        )
+        scales, offsets = self.scales, self.offsets
+        with contextlib.closing(self._records(src, use_rgb)) as records:
+            for pts in records:
                 n = len(pts)
                 if n == 0:
                     continue
-                out: Chunk = {
-                    "x": np.asarray(pts.x, dtype=np.float64),
-                    "y": np.asarray(pts.y, dtype=np.float64),
-                    "z": np.asarray(pts.z, dtype=np.float64),
-                }
-                if self.has_intensity:
-                    out["intensity"] = np.asarray(pts.intensity).astype(np.float32)
+                out, peak = _unpack_las(
+                    pts, scales, offsets, rgb=use_rgb, intensity=self.has_intensity, extra=extra
+                )
                 if use_rgb:
-                    r, g, b = np.asarray(pts.red), np.asarray(pts.green), np.asarray(pts.blue)
                     shift = self.color_shift
                     if shift is None:  # optimistic guess, decided on the data seen so far
-                        peak = max(int(r.max()), int(g.max()), int(b.max()))
                         if peak > 255:
                             if assumed_8bit:
                                 self.color_shift = 8
@@ -399,15 +546,12 @@ class _LasBackend:
                             assumed_8bit = True
                             shift = 0
                     conv = _high_byte if shift else _low_byte
-                    out["red"], out["green"], out["blue"] = conv(r), conv(g), conv(b)
+                    for c in ("red", "green", "blue"):
+                        out[c] = conv(out.pop(c + "16"))
                 else:
                     assert limits is not None
                     _grey(out, *limits)
                 out["valid"] = np.ones(n, dtype=bool)
-                if self.has_gt:
-                    out["gt_label"] = np.asarray(pts["gt_label"]).astype(np.uint8, copy=False)
-                if self.has_tree:
-                    out["tree_id"] = np.asarray(pts["tree_id"]).astype(np.int32, copy=False)
                 seen += n
                 yield {k: out[k] for k in src.fields}
         if assumed_8bit and self.color_shift is None:
@@ -975,6 +1119,8 @@ def open_scan(
     color: str = "rgb",
     scan_index: int | None = None,
     chunk_size: int = 1_000_000,
+    laz_worker: bool | None = None,
+    threads: int | None = None,
 ) -> ScanSource:
     """Open one scan of a LAS/LAZ, E57 or PTX file for streaming.
 
@@ -990,6 +1136,12 @@ def open_scan(
         Which scan of a multi-scan E57/PTX file; None is allowed for files with one scan.
     chunk_size
         Points per chunk yielded by :meth:`ScanSource.chunks`.
+    laz_worker
+        Decompress LAZ in a worker process (:mod:`cubeseg._lazworker`) so that the
+        caller's work on one chunk overlaps with the decompression of the next. None
+        (default): for compressed files of more than two chunks, on POSIX systems.
+    threads
+        LAZ decompression threads; None lets lazrs use every CPU.
 
     Returns
     -------
@@ -1015,6 +1167,8 @@ def open_scan(
         raise ConfigError(f"color must be one of {', '.join(COLOR_MODES)}; got {color!r}")
     if not isinstance(chunk_size, int | np.integer) or chunk_size < 1:
         raise ConfigError(f"chunk_size must be a positive integer; got {chunk_size!r}")
+    if threads is not None and (not isinstance(threads, int | np.integer) or threads < 1):
+        raise ConfigError(f"threads must be a positive integer or None; got {threads!r}")
     p = _check_path(path)
     fmt = _format_of(p)
     backend: _LasBackend | _E57Backend | _PtxBackend
@@ -1059,5 +1213,7 @@ def open_scan(
         color=color,
         scan_index=index,
         chunk_size=int(chunk_size),
+        laz_worker=laz_worker,
+        threads=None if threads is None else int(threads),
         _backend=backend,
     )

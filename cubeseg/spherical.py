@@ -192,6 +192,11 @@ class _RowGroupWriter:
             schema,
             compression=compression,
             use_dictionary=False,
+            # min/max only where row groups (scan-order blocks) can be told apart by them:
+            # point_id and azimuth (a row group is a sector of columns). On the other columns
+            # every row group spans the whole range, and their statistics cost a third of
+            # the writer's CPU (measured: 0.86 vs 0.57 s user for 20 M rows).
+            write_statistics=[c for c in ("point_id", "azimuth") if c in schema.names],
             store_schema=False,  # every type is native Parquet; keeps key-value metadata visible
         )
         self.schema = schema
@@ -342,6 +347,7 @@ def write_spherical(
     min_range: float = 0.1,
     chunk_size: int = 1_000_000,
     compression: str = PARQUET_COMPRESSION,
+    threads: int | None = None,
 ) -> dict[str, Any]:
     """Convert one scan to the spherical Parquet file (paper Eq. 1-3), streaming.
 
@@ -367,6 +373,8 @@ def write_spherical(
         Points read per chunk.
     compression
         Parquet codec (``"none"``, ``"snappy"``, ``"lz4"``, ``"zstd"``).
+    threads
+        LAZ decompression threads (the rule's ``threads``); None: every CPU.
 
     Returns
     -------
@@ -394,9 +402,13 @@ def write_spherical(
     0.4 GB peak RSS at the default chunk size (measured on 5 M and 20 M
     points). The file is read once (LAS/LAZ colour whose bit depth is only
     revealed late in the file causes one restart, see docs/spherical.md).
-    Threads: the caller's thread decompresses/parses; a writer thread
-    computes Eq. 1-3 and encodes Parquet (numpy and Arrow release the GIL);
-    a third hashes the file.
+    Processes and threads: a compressed LAZ of more than two chunks is
+    decompressed by a worker process (:mod:`cubeseg._lazworker`; lazrs holds
+    the GIL, so in this process nothing could run beside it) into shared
+    memory, two chunks ahead; the caller's thread unpacks the records (E57
+    and PTX: decompresses/parses them); a writer thread computes Eq. 1-3
+    and encodes Parquet (numpy and Arrow release the GIL); a third hashes
+    the file.
     """
     t0 = time.perf_counter()
     if color not in COLOR_MODES:
@@ -415,7 +427,9 @@ def write_spherical(
     if compression not in codecs:
         raise ConfigError(f"compression must be one of {', '.join(codecs)}; got {compression!r}")
 
-    source = open_scan(scan_path, color=color, scan_index=scan_index, chunk_size=chunk_size)
+    source = open_scan(
+        scan_path, color=color, scan_index=scan_index, chunk_size=chunk_size, threads=threads
+    )
     from cubeseg import __version__
 
     with ThreadPoolExecutor(max_workers=1) as pool:

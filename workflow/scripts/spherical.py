@@ -3,8 +3,8 @@
 Expects ``input.scan`` (LAS/LAZ/E57/PTX), ``output.parquet``, ``log[0]`` and
 ``params.settings``: a dict of :func:`cubeseg.spherical.write_spherical` keyword
 arguments (``origin``, ``yaw_deg``, ``color``, ``scan_index`` from the scan's
-config entry, ``min_range`` from ``projection``); the scan name is the
-``scan`` wildcard.
+config entry, ``min_range`` from ``projection``) and ``threads`` (LAZ decompression
+threads); the scan name is the ``scan`` wildcard.
 """
 
 from cubeseg._io import log_to_file
@@ -15,5 +15,6 @@ write_spherical(
     snakemake.input.scan,
     snakemake.output.parquet,
     scan_name=snakemake.wildcards.scan,
+    threads=int(snakemake.threads),
     **dict(snakemake.params.settings),
 )
