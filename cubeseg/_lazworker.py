@@ -6,8 +6,10 @@ on 2 cores: a Python thread runs at about 5 % of its normal speed while
 alternates between decompressing (both cores) and converting and writing the Parquet (about
 one core), and the two never overlap. With the decompression in a worker process they do.
 
-:class:`LazWorker` is the caller's side; running this module (``python -m
-cubeseg._lazworker``) is the worker's side. The worker imports only numpy and laspy.
+:class:`LazWorker` is the caller's side; running this file (``python -P
+.../cubeseg/_lazworker.py``) is the worker's side. The worker imports only lazrs (the caller
+reads the header and passes what the worker needs on its command line), so it is ready in a
+few milliseconds.
 
 Protocol (every integer a little-endian int64):
 
@@ -48,6 +50,19 @@ class WorkerExited(RuntimeError):
 def available() -> bool:
     """True where the worker can run: POSIX (file descriptors can be passed to a child)."""
     return os.name == "posix"
+
+
+def _lazrs_selection(selection: int) -> int:
+    """``laspy.DecompressionSelection`` as an int -> lazrs' own bits (they differ)."""
+    import laspy
+    import lazrs
+
+    sel = laspy.DecompressionSelection(selection)
+    bits = 0
+    for member in laspy.DecompressionSelection:
+        if sel.is_set(member):
+            bits |= int(getattr(lazrs, "SELECTIVE_DECOMPRESS_" + member.name))
+    return bits
 
 
 def _shared_file(nbytes: int) -> int:
@@ -117,18 +132,21 @@ class LazWorker:
         self.chunk_size = max(1, min(int(chunk_size), n_points or 1))
         self.slots = max(2, int(slots))
         self.slot_bytes = self.chunk_size * self.point_size
+        zip_vlrs = self.header.vlrs.get("LasZipVlr")
+        if not zip_vlrs:
+            raise ValueError(f"{self.path}: not LAZ-compressed (no LasZip VLR)")
         self._fd = _shared_file(self.slots * self.slot_bytes)
         self._errors = tempfile.TemporaryFile()
         self._shared: mmap.mmap | None = None
         self._proc: subprocess.Popen[bytes] | None = None
         env = dict(os.environ)
-        # the worker imports this module by name: give it the caller's module search path
-        # (as multiprocessing does), so that it works from a source tree too
-        env["PYTHONPATH"] = os.pathsep.join(p for p in sys.path if p)
         if threads is not None:
             env["RAYON_NUM_THREADS"] = str(max(1, int(threads)))
-        argv = [sys.executable, "-m", "cubeseg._lazworker", str(self.path), str(self._fd)]
-        argv += [str(self.slots), str(self.chunk_size), str(int(selection))]
+        # -P: the script's folder (cubeseg/) is not put on the module path
+        argv = [sys.executable, "-P", str(Path(__file__).resolve()), str(self.path)]
+        argv += [str(self._fd), str(self.slots), str(self.chunk_size), str(self.point_size)]
+        argv += [str(n_points), str(int(self.header.offset_to_point_data))]
+        argv += [str(_lazrs_selection(selection)), bytes(zip_vlrs[0].record_data).hex()]
         try:
             self._shared = mmap.mmap(self._fd, self.slots * self.slot_bytes)
             self._proc = subprocess.Popen(
@@ -221,28 +239,24 @@ class LazWorker:
         self._errors.close()
 
 
-def _worker(path: str, fd: int, slots: int, chunk_size: int, selection: int) -> int:
-    """The worker's side: decompress ``path`` chunk by chunk straight into the shared slots.
+def _worker(argv: list[str]) -> int:
+    """The worker's side: decompress the points chunk by chunk straight into the shared slots.
 
     lazrs (the engine laspy's ``LazrsParallel`` backend drives in the same way) writes into
     the shared memory itself: no intermediate buffer per chunk and no copy.
     """
-    import laspy
     import lazrs
 
+    path, fd, slots, chunk_size, size, left, offset, selection = argv[:8]
+    fd, slots, chunk_size, size = int(fd), int(slots), int(chunk_size), int(size)
+    left, offset, vlr = int(left), int(offset), bytes.fromhex(argv[8])
     out = os.fdopen(1, "wb", buffering=0)
     inp = os.fdopen(0, "rb", buffering=0)
     try:
         with open(path, "rb") as fh:
-            header = laspy.LasHeader.read_from(fh)
-            size = int(header.point_format.size)
-            left = int(header.point_count)
-            zip_vlrs = header.vlrs.get("LasZipVlr")
-            if not zip_vlrs:
-                raise ValueError("the file is not LAZ-compressed (no LasZip VLR)")
-            fh.seek(header.offset_to_point_data)
+            fh.seek(offset)
             decompressor = lazrs.ParLasZipDecompressor(
-                fh, zip_vlrs[0].record_data, laspy.DecompressionSelection(selection).to_lazrs()
+                fh, vlr, lazrs.DecompressionSelection(int(selection))
             )
             shared = mmap.mmap(fd, slots * chunk_size * size)
             view = memoryview(shared)
@@ -277,5 +291,4 @@ def _worker(path: str, fd: int, slots: int, chunk_size: int, selection: int) -> 
 
 
 if __name__ == "__main__":
-    a = sys.argv[1:]
-    sys.exit(_worker(a[0], int(a[1]), int(a[2]), int(a[3]), int(a[4])))
+    sys.exit(_worker(sys.argv[1:]))

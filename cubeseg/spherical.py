@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+from numba import njit
 
 from cubeseg._io import atomic_output, sha256_file
 from cubeseg.errors import ConfigError, EmptyScanError
@@ -109,6 +110,20 @@ def to_scanner_frame(
     return x, y, z
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _range_cos_kernel(x, y, z, r32, cos_polar):  # pragma: no cover - compiled by numba
+    """range (float32) and z / range clipped to [-1, 1] (float64, NaN kept), in one pass."""
+    for i in range(x.shape[0]):
+        r = math.sqrt(x[i] * x[i] + y[i] * y[i] + z[i] * z[i])  # numpy's order, no FMA
+        r32[i] = np.float32(r)
+        c = z[i] / r
+        if c > 1.0:
+            c = 1.0
+        elif c < -1.0:
+            c = -1.0
+        cos_polar[i] = c
+
+
 def cartesian_to_spherical(
     x: np.ndarray, y: np.ndarray, z: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -117,7 +132,7 @@ def cartesian_to_spherical(
     Parameters
     ----------
     x, y, z
-        Scanner-centred coordinates (m), float64.
+        Scanner-centred coordinates (m), float64, one shape.
 
     Returns
     -------
@@ -132,17 +147,19 @@ def cartesian_to_spherical(
 
     Notes
     -----
-    Computed in float64 and rounded once to float32; temporaries of a few
-    float64 arrays of the input's length.
+    Computed in float64 and rounded once to float32. The range and ``z / range`` come
+    from one numba pass (no temporaries); ``arctan2`` and ``arccos`` are numpy's
+    vectorised ones. Results are identical to the plain numpy expressions.
     """
-    r64 = np.sqrt(x * x + y * y + z * z)
+    shape = np.shape(x)
+    x, y, z = (np.ascontiguousarray(a, dtype=np.float64).reshape(-1) for a in (x, y, z))
+    r32 = np.empty(x.shape, dtype=np.float32)
+    c = np.empty(x.shape, dtype=np.float64)
+    _range_cos_kernel(x, y, z, r32, c)
     az = np.arctan2(y, x).astype(np.float32)
     az[az >= _PI32] = -_PI32
-    with np.errstate(invalid="ignore", divide="ignore"):
-        c = z / r64
-    np.clip(c, -1.0, 1.0, out=c)
     polar = np.arccos(c).astype(np.float32)
-    return r64.astype(np.float32), az, polar
+    return r32.reshape(shape), az.reshape(shape), polar.reshape(shape)
 
 
 def spherical_to_cartesian(
