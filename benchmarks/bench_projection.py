@@ -218,7 +218,16 @@ def run_child(mode: str, laz: Path, work: Path, previews: str | None = None) -> 
 
 
 def bench_laz(laz: Path, work: Path, repeat: int, previews: str | None) -> dict:
-    """(b) and (c): best of ``repeat`` rounds, each round laspy.read, spherical, cubemap."""
+    """(b) and (c): best of ``repeat`` rounds, each round laspy.read, spherical, cubemap.
+
+    A fresh process first runs both stages on a small LAZ, so that the numba caches hold
+    every specialisation (also the read-only arrays of a memory-mapped Parquet).
+    """
+    small = work / "small"
+    small.mkdir(exist_ok=True)
+    write_laz(make_scan(20_000), small / "scan.laz")
+    for mode in ("spherical", "cubemap"):
+        run_child(mode, small / "scan.laz", small)
     best: dict[str, dict] = {}
     for _ in range(repeat):
         for mode in ("laspy", "spherical", "cubemap"):
@@ -319,13 +328,6 @@ def main() -> None:
                 laz = work / "scan.laz"
                 t = time.perf_counter()
                 write_laz(scan, laz)
-                # warm-up: a fresh process runs the pipeline on a small LAZ first, so that the
-                # numba caches hold every specialisation (read-only Arrow-backed arrays too)
-                small = work / "small"
-                small.mkdir()
-                write_laz({k: v[:20_000] for k, v in scan.items()}, small / "scan.laz")
-                for mode in ("spherical", "cubemap"):
-                    run_child(mode, small / "scan.laz", small)
                 del scan, idx, cnt, idx_np, cnt_np, d_ours, d_np
                 print(f"LAZ written in {time.perf_counter() - t:.1f} s "
                       f"({laz.stat().st_size / 2**20:.0f} MiB)")  # fmt: skip

@@ -816,6 +816,7 @@ def write_faces(
     number of points: a 20 M point scan peaks at about 0.5 GB (benchmarks/
     bench_projection.py).
     """
+    t_start = time.perf_counter()
     import pyarrow.parquet as pq
     import zarr
     from zarr.codecs import BloscCodec
@@ -933,6 +934,7 @@ def write_faces(
             w.result()
         clock["wait_write"] += time.perf_counter() - t
         clock["points_total"] = time.perf_counter() - t0
+        clock["set_up"] = t0 - t_start
         logger.info(
             "cubemap %s: per-point pass %s", scan, {k: round(v, 3) for k, v in clock.items()}
         )
@@ -1000,6 +1002,7 @@ def write_faces(
             pending.append(pool.submit(_overview, previews, faces, yaws, tmp_prev / "overview.png"))
             for job in pending:
                 job.result()  # re-raises a failed PNG write
+        t_images = time.perf_counter()
         root.attrs.update(
             {
                 "faces": list(faces),
@@ -1025,5 +1028,9 @@ def write_faces(
         "filled_fraction": filled,
         "has_gt": has_gt,
     }
+    logger.info(
+        "cubemap %s: images and previews %.3f s, store finished %.3f s",
+        scan, t_images - t0 - clock["points_total"], time.perf_counter() - t_images,
+    )  # fmt: skip
     logger.info("cubemap %s done: %s", scan, json.dumps(summary))
     return summary

@@ -180,9 +180,14 @@ def spherical_schema(fields: Sequence[str]) -> pa.Schema:
 
 
 def _to_arrow(values: np.ndarray, type_: pa.DataType) -> pa.Array:
-    """Zero-copy Arrow view of a numeric numpy array (``pa.array`` copies float64 here)."""
+    """Arrow array of a numpy array: a zero-copy view (numeric) or bit-packed (bool).
+
+    ``pa.array`` is avoided: it copies float64 here, and its first call imports pandas
+    (measured 0.15 s per process) to check whether the input is a pandas object.
+    """
     if type_ == pa.bool_():
-        return pa.array(values, type=type_)
+        bits = np.packbits(np.asarray(values, dtype=np.bool_), bitorder="little")
+        return pa.Array.from_buffers(type_, len(values), [None, pa.py_buffer(bits)])
     values = np.ascontiguousarray(values, dtype=type_.to_pandas_dtype())
     return pa.Array.from_buffers(type_, len(values), [None, pa.py_buffer(values)])
 
