@@ -492,10 +492,20 @@ class _LasBackend:
         use_worker = src.laz_worker
         if use_worker is None:
             use_worker = self.n_points > 2 * src.chunk_size
+        worker = None
         if self.is_compressed and use_worker and _lazworker.available():
-            worker = _lazworker.LazWorker(
-                self.path, chunk_size=src.chunk_size, selection=int(sel), threads=src.threads
-            )
+            try:
+                worker = _lazworker.LazWorker(
+                    self.path, chunk_size=src.chunk_size, selection=int(sel), threads=src.threads
+                )
+            except OSError as exc:  # no process or shared memory to be had: read here
+                log.warning(
+                    "%s: could not start the LAZ decompression worker (%s); decompressing in "
+                    "this process instead (slower: nothing overlaps with it)",
+                    self.path,
+                    exc,
+                )
+        if worker is not None:
             try:
                 self._warm_up(use_rgb)  # loads the numba kernel while the worker starts
                 yield from worker

@@ -177,6 +177,21 @@ def test_killed_worker_is_a_read_error(tmp_path):
         list(it)
 
 
+def test_worker_that_cannot_start_falls_back_to_this_process(tmp_path, monkeypatch, caplog):
+    path = _rich_laz(tmp_path / "a.laz")
+
+    def no_process(*a, **k):
+        raise OSError(11, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(_lazworker.subprocess, "Popen", no_process)
+    with caplog.at_level("WARNING"):
+        a = _collect(open_scan(path, chunk_size=1000, laz_worker=True))
+    assert "could not start the LAZ decompression worker" in caplog.text
+    b = _collect(open_scan(path, chunk_size=1000, laz_worker=False))
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
 def test_worker_selection_skips_unused_layers(tmp_path):
     """Fields the stage does not use (gps_time, classification, ...) are not decompressed,
     and the ones it uses are exact whatever else the file holds."""
