@@ -214,6 +214,7 @@ class _RowGroupWriter:
             schema,
             compression=compression,
             use_dictionary=False,
+            write_batch_size=131_072,
             # min/max only where row groups (scan-order blocks) can be told apart by them:
             # point_id and azimuth (a row group is a sector of columns). On the other columns
             # every row group spans the whole range, and their statistics cost a third of
