@@ -162,9 +162,21 @@ def write_laz(scan: dict[str, np.ndarray], path: Path) -> None:
 
 
 _CHILD = r"""
-import json, os, resource, sys, time
+import json, os, resource, sys, threading, time
 mode, laz, work = sys.argv[1], sys.argv[2], sys.argv[3]
 out = {}
+peak_anon = [0]  # RssAnon (kB) sampled every 20 ms: RSS without file-backed (mmap) pages
+stop = threading.Event()
+def sample():
+    while not stop.wait(0.02):
+        try:
+            with open("/proc/self/status") as fh:
+                for line in fh:
+                    if line.startswith("RssAnon:"):
+                        peak_anon[0] = max(peak_anon[0], int(line.split()[1]))
+        except OSError:
+            return
+threading.Thread(target=sample, daemon=True).start()
 # imports before the clock, for both sides: the baseline's clock starts after `import laspy`
 if mode == "laspy":
     import laspy
@@ -183,6 +195,8 @@ else:
     out["n"] = write_faces(work + "/s.parquet", work + "/f.zarr", preview_dir=prev)["n_points"]
 out["s"] = time.perf_counter() - t
 c2 = os.times()
+stop.set()
+out["anon_gb"] = peak_anon[0] / 2**20
 out["cpu_s"] = sum(c2[:4]) - sum(c[:4])  # this process and its finished children
 out["maxrss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 kids = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20
@@ -235,7 +249,7 @@ def bench_laz(laz: Path, work: Path, repeat: int, previews: str | None) -> dict:
             if mode not in best or r["s"] < best[mode]["s"]:
                 best[mode] = r
             best.setdefault("peak", {})
-            for k in ("maxrss_gb", "maxrss_children_gb"):
+            for k in ("maxrss_gb", "maxrss_children_gb", "anon_gb"):
                 key = f"{mode}_{k}"
                 best["peak"][key] = max(best["peak"].get(key, 0.0), r[k])
     return best
@@ -260,7 +274,10 @@ def laz_rows(r: dict, repeat: int) -> tuple[list, list[str]]:
     extra.append(f"(c) peak RSS (ru_maxrss): spherical {pk['spherical_maxrss_gb']:.2f}"
                  f" GB (its worker {pk['spherical_maxrss_children_gb']:.2f} GB), "
                  f"cubemap {pk['cubemap_maxrss_gb']:.2f} GB, laspy.read "
-                 f"{pk['laspy_maxrss_gb']:.2f} GB")  # fmt: skip
+                 f"{pk['laspy_maxrss_gb']:.2f} GB; without file-backed pages (RssAnon "
+                 f"sampled every 20 ms): spherical {pk['spherical_anon_gb']:.2f}, cubemap "
+                 f"{pk['cubemap_anon_gb']:.2f} (it maps the Parquet), laspy.read "
+                 f"{pk['laspy_anon_gb']:.2f} GB")  # fmt: skip
     rows.append(("(c) peak RSS of (b), GB", peak, pk["laspy_maxrss_gb"],
                  peak / pk["laspy_maxrss_gb"], "<= 3 GB", peak <= 3.0))  # fmt: skip
 
