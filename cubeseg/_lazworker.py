@@ -94,7 +94,7 @@ class LazWorker:
     """A running worker process that decompresses one LAZ file (see the module docstring).
 
     The process starts when the object is made, so the caller can do its own set-up while
-    the worker imports laspy and decompresses the first chunks. Iterate once over the object
+    the worker starts and decompresses the first chunks. Iterate once over the object
     for the records; :meth:`close` (or the end of the iteration) stops the worker and frees
     the shared memory.
 
@@ -105,7 +105,8 @@ class LazWorker:
     chunk_size
         Points per chunk (the last chunk may be shorter).
     selection
-        ``int(laspy.DecompressionSelection)`` of the fields to decompress; the others read 0.
+        ``int(laspy.DecompressionSelection)`` of the fields to decompress; the others read 0
+        (the shared memory starts zeroed and only the selected fields are ever written).
     slots
         Chunks held in shared memory (>= 2); ``slots - 1`` chunks are decompressed ahead.
     threads

@@ -297,7 +297,7 @@ class ScanSource:
         LAZ decompression in a worker process: None (automatic: compressed files of more
         than two chunks, on POSIX), True or False.
     threads
-        Decompression threads (None: every CPU, lazrs' default).
+        Decompression threads of the LAZ worker (None: every CPU, lazrs' default).
     """
 
     path: Path
@@ -1151,7 +1151,8 @@ def open_scan(
         caller's work on one chunk overlaps with the decompression of the next. None
         (default): for compressed files of more than two chunks, on POSIX systems.
     threads
-        LAZ decompression threads; None lets lazrs use every CPU.
+        Decompression threads of the LAZ worker; None lets lazrs use every CPU (as it
+        always does when decompressing in this process).
 
     Returns
     -------

@@ -397,7 +397,7 @@ def write_spherical(
     compression
         Parquet codec (``"none"``, ``"snappy"``, ``"lz4"``, ``"zstd"``).
     threads
-        LAZ decompression threads (the rule's ``threads``); None: every CPU.
+        Decompression threads of the LAZ worker (the rule's ``threads``); None: every CPU.
 
     Returns
     -------
