@@ -8,8 +8,11 @@ failure never leaves a half-written file or folder at the output path.
 from __future__ import annotations
 
 import contextlib
+import glob
 import hashlib
+import logging
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -31,7 +34,10 @@ def atomic_output(path: str | os.PathLike[str], *, directory: bool = False) -> I
         image folders) instead of leaving it absent (for files).
 
     On any exception the temporary path is removed and ``path`` is left as it
-    was before (absent, when Snakemake runs the rule).
+    was before (absent, when Snakemake runs the rule). A process killed outright
+    (SIGKILL, out of memory) cannot clean up: its temporary sibling
+    ``.{name}.*.tmp`` is removed by the next write of the same output (one
+    writer per output at a time, as Snakemake guarantees).
 
     Examples
     --------
@@ -44,6 +50,13 @@ def atomic_output(path: str | os.PathLike[str], *, directory: bool = False) -> I
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
+    # exactly the names mkdtemp gives below (8 random characters): ".plot1.*.tmp" alone would
+    # also match the live ".plot1.zarr.xxxxxxxx.tmp" of a sibling output
+    own = re.compile(rf"\.{re.escape(final.name)}\.[a-z0-9_]{{8}}\.tmp")
+    for stale in final.parent.glob(f".{glob.escape(final.name)}.*.tmp"):
+        if own.fullmatch(stale.name):
+            logging.getLogger(__name__).info("removing %s, left by a killed earlier run", stale)
+            shutil.rmtree(stale, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
     target = tmp if directory else tmp / final.name
     try:
