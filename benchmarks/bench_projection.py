@@ -231,6 +231,26 @@ def run_child(mode: str, laz: Path, work: Path, previews: str | None = None) -> 
     raise RuntimeError(f"{mode} child failed:\n{proc.stdout}\n{proc.stderr}")
 
 
+def write_probe(work: Path, nbytes: int) -> float:
+    """Seconds to write (and sync) a new file of ``nbytes``: the machine's page-cache state.
+
+    On this project's VM, writing a new file is sometimes 25x slower in the kernel than at
+    other times (e.g. 9.9 s vs 0.36 s for 1.36 GB with dd, back to back), while anonymous
+    memory is not affected. The spherical stage writes a file that size and laspy.read writes
+    nothing, so the probe is printed beside (b).
+    """
+    path = work / "probe.bin"
+    block = b"\0" * (4 << 20)
+    t = time.perf_counter()
+    with open(path, "wb") as fh:
+        for _ in range(max(1, nbytes // len(block))):
+            fh.write(block)
+    os.sync()
+    dt = time.perf_counter() - t
+    path.unlink()
+    return dt
+
+
 def bench_laz(laz: Path, work: Path, repeat: int, previews: str | None) -> dict:
     """(b) and (c): best of ``repeat`` rounds, each round laspy.read, spherical, cubemap.
 
@@ -243,15 +263,34 @@ def bench_laz(laz: Path, work: Path, repeat: int, previews: str | None) -> dict:
     for mode in ("spherical", "cubemap"):
         run_child(mode, small / "scan.laz", small)
     best: dict[str, dict] = {}
+    rounds: dict[str, list[float]] = {}
     for _ in range(repeat):
         for mode in ("laspy", "spherical", "cubemap"):
+            # flush dirty pages first: the write-back of an earlier round's 1.1 GB Parquet must
+            # not fall into a later measurement (this disk is virtual and slow to write)
+            t = time.perf_counter()
+            os.sync()
+            sync_s = time.perf_counter() - t
+            if mode == "cubemap":  # the spherical output just written
+                best.setdefault("sync_after_spherical_s", []).append(round(sync_s, 2))
             r = run_child(mode, laz, work, previews if mode == "cubemap" else None)
+            rounds.setdefault(mode, []).append(r["s"])
             if mode not in best or r["s"] < best[mode]["s"]:
                 best[mode] = r
             best.setdefault("peak", {})
             for k in ("maxrss_gb", "maxrss_children_gb", "anon_gb"):
                 key = f"{mode}_{k}"
                 best["peak"][key] = max(best["peak"].get(key, 0.0), r[k])
+    # a round's three processes run within seconds of each other, under the same machine
+    # state; the ratio per round is the paired comparison (this shared machine's speed
+    # changes by up to 2x within minutes)
+    parquet_bytes = (work / "s.parquet").stat().st_size
+    best["probe_s"] = [write_probe(work, parquet_bytes) for _ in range(2)]
+    best["parquet_gb"] = parquet_bytes / 1e9
+    best["round_ratios"] = [
+        (s + c) / b
+        for b, s, c in zip(rounds["laspy"], rounds["spherical"], rounds["cubemap"], strict=True)
+    ]
     return best
 
 
@@ -267,6 +306,14 @@ def laz_rows(r: dict, repeat: int) -> tuple[list, list[str]]:
                  f"{cub['cpu_s']:.2f} s); laspy.read {base['s']:.2f} s (CPU "
                  f"{base['cpu_s']:.2f} s); best of {repeat}, each stage in a "
                  "fresh process")  # fmt: skip
+    extra.append(f"(b) machine state after the rounds: writing a new {r['parquet_gb']:.2f} GB file (the "
+                 f"Parquet's size) and syncing took {r['probe_s'][0]:.2f} s, then {r['probe_s'][1]:.2f} s "
+                 "(fast state: about 1 s; see write_probe)")  # fmt: skip
+    rr = sorted(r["round_ratios"])
+    extra.append(f"(b) ratio per round (paired, same moment): {', '.join(f'{x:.2f}' for x in r['round_ratios'])}; median {rr[len(rr) // 2]:.2f}")  # fmt: skip
+    extra.append(f"(b) each stage starts after os.sync(); writing the spherical Parquet to disk "
+                 f"took {r['sync_after_spherical_s']} s of sync after the spherical rounds (the "
+                 "kernel does this in the background; not counted)")  # fmt: skip
     pk = r["peak"]
     # the spherical process and its worker run at once: count both (their shared buffer twice)
     peak = max(pk["spherical_maxrss_gb"] + pk["spherical_maxrss_children_gb"],
