@@ -251,11 +251,18 @@ def write_probe(work: Path, nbytes: int) -> float:
     return dt
 
 
-def bench_laz(laz: Path, work: Path, repeat: int, previews: str | None) -> dict:
+def bench_laz(
+    laz: Path, work: Path, repeat: int, previews: str | None, recycle: bool = False
+) -> dict:
     """(b) and (c): best of ``repeat`` rounds, each round laspy.read, spherical, cubemap.
 
     A fresh process first runs both stages on a small LAZ, so that the numba caches hold
     every specialisation (also the read-only arrays of a memory-mapped Parquet).
+
+    ``recycle``: before each measured process (the baseline's too), write and delete a file
+    of the Parquet's size, so that the page cache the stage writes into is made of pages the
+    kernel has just freed, not of fresh pages that this VM may have handed back to its host
+    (see :func:`write_probe`). It isolates the cost of our code from that of the VM.
     """
     small = work / "small"
     small.mkdir(exist_ok=True)
@@ -271,6 +278,8 @@ def bench_laz(laz: Path, work: Path, repeat: int, previews: str | None) -> dict:
             t = time.perf_counter()
             os.sync()
             sync_s = time.perf_counter() - t
+            if recycle:
+                write_probe(work, int(1.4e9))
             if mode == "cubemap":  # the spherical output just written
                 best.setdefault("sync_after_spherical_s", []).append(round(sync_s, 2))
             r = run_child(mode, laz, work, previews if mode == "cubemap" else None)
@@ -349,10 +358,15 @@ def main() -> None:
     ap.add_argument("--skip-laz", action="store_true", help="only (a)")
     ap.add_argument("--previews", help="keep the PNG previews of (b) in this folder")
     ap.add_argument("--laz", type=Path, help="only (b)/(c), on this existing LAZ file")
+    ap.add_argument(
+        "--recycle-page-cache",
+        action="store_true",
+        help="(b): write and delete a 1.4 GB file before each measured process (see bench_laz)",
+    )
     args = ap.parse_args()
     if args.laz is not None:
         with tempfile.TemporaryDirectory(prefix="bench_projection_") as tmp:
-            r = bench_laz(args.laz, Path(tmp), args.repeat, args.previews)
+            r = bench_laz(args.laz, Path(tmp), args.repeat, args.previews, args.recycle_page_cache)
         rows, extra = laz_rows(r, args.repeat)
         print_rows(rows, extra)
         return
@@ -395,7 +409,7 @@ def main() -> None:
                 del scan, idx, cnt, idx_np, cnt_np, d_ours, d_np
                 print(f"LAZ written in {time.perf_counter() - t:.1f} s "
                       f"({laz.stat().st_size / 2**20:.0f} MiB)")  # fmt: skip
-                r = bench_laz(laz, work, args.repeat, args.previews)
+                r = bench_laz(laz, work, args.repeat, args.previews, args.recycle_page_cache)
                 rows_b, extra_b = laz_rows(r, args.repeat)
                 rows += rows_b
                 extra += extra_b
