@@ -273,7 +273,7 @@ def bench_laz(
     rounds: dict[str, list[float]] = {}
     for _ in range(repeat):
         for mode in ("laspy", "spherical", "cubemap"):
-            # flush dirty pages first: the write-back of an earlier round's 1.1 GB Parquet must
+            # flush dirty pages first: the write-back of an earlier round's 1.4 GB Parquet must
             # not fall into a later measurement (this disk is virtual and slow to write)
             t = time.perf_counter()
             os.sync()
