@@ -136,19 +136,22 @@ class LazWorker:
         zip_vlrs = self.header.vlrs.get("LasZipVlr")
         if not zip_vlrs:
             raise ValueError(f"{self.path}: not LAZ-compressed (no LasZip VLR)")
-        self._fd = _shared_file(self.slots * self.slot_bytes)
-        self._errors = tempfile.TemporaryFile()
-        self._shared: mmap.mmap | None = None
-        self._proc: subprocess.Popen[bytes] | None = None
+        facts = [str(self.slots), str(self.chunk_size), str(self.point_size), str(n_points)]
+        facts += [str(int(self.header.offset_to_point_data)), str(_lazrs_selection(selection))]
+        facts.append(bytes(zip_vlrs[0].record_data).hex())
         env = dict(os.environ)
         if threads is not None:
             env["RAYON_NUM_THREADS"] = str(max(1, int(threads)))
-        # -P: the script's folder (cubeseg/) is not put on the module path
-        argv = [sys.executable, "-P", str(Path(__file__).resolve()), str(self.path)]
-        argv += [str(self._fd), str(self.slots), str(self.chunk_size), str(self.point_size)]
-        argv += [str(n_points), str(int(self.header.offset_to_point_data))]
-        argv += [str(_lazrs_selection(selection)), bytes(zip_vlrs[0].record_data).hex()]
+        self._fd = -1
+        self._errors: IO[bytes] | None = None
+        self._shared: mmap.mmap | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
         try:
+            self._fd = _shared_file(self.slots * self.slot_bytes)
+            self._errors = tempfile.TemporaryFile()
+            # -P: the script's folder (cubeseg/) is not put on the module path
+            argv = [sys.executable, "-P", str(Path(__file__).resolve()), str(self.path)]
+            argv += [str(self._fd), *facts]
             self._shared = mmap.mmap(self._fd, self.slots * self.slot_bytes)
             self._proc = subprocess.Popen(
                 argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._errors,
@@ -204,7 +207,7 @@ class LazWorker:
 
     def _exited(self) -> None:
         """Raise :class:`WorkerExited` with the worker's exit code and the end of its stderr."""
-        assert self._proc is not None
+        assert self._proc is not None and self._errors is not None
         code = self._proc.wait()
         self._errors.seek(0)
         tail = self._errors.read().decode("utf-8", "replace").strip()[-2000:]
@@ -237,7 +240,8 @@ class LazWorker:
         if self._fd >= 0:
             os.close(self._fd)
             self._fd = -1
-        self._errors.close()
+        if self._errors is not None:
+            self._errors.close()
 
 
 def _worker(argv: list[str]) -> int:
@@ -248,7 +252,7 @@ def _worker(argv: list[str]) -> int:
     """
     import lazrs
 
-    path, fd, slots, chunk_size, size, left, offset, selection = argv[:8]
+    path, fd, slots, chunk_size, size, left, offset, selection = argv[:8]  # see LazWorker
     fd, slots, chunk_size, size = int(fd), int(slots), int(chunk_size), int(size)
     left, offset, vlr = int(left), int(offset), bytes.fromhex(argv[8])
     out = os.fdopen(1, "wb", buffering=0)

@@ -192,6 +192,23 @@ def test_worker_that_cannot_start_falls_back_to_this_process(tmp_path, monkeypat
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+def test_threads_become_the_workers_rayon_threads(tmp_path, monkeypatch):
+    path = _rich_laz(tmp_path / "a.laz")
+    seen = []
+    real = _lazworker.subprocess.Popen
+
+    def spy(argv, **kw):
+        seen.append(kw["env"].get("RAYON_NUM_THREADS"))
+        return real(argv, **kw)
+
+    monkeypatch.setattr(_lazworker.subprocess, "Popen", spy)
+    monkeypatch.delenv("RAYON_NUM_THREADS", raising=False)
+    a = _collect(open_scan(path, chunk_size=1000, laz_worker=True, threads=1))
+    _collect(open_scan(path, chunk_size=1000, laz_worker=True))
+    assert seen == ["1", None]
+    assert len(a["x"]) == N
+
+
 def test_worker_selection_skips_unused_layers(tmp_path):
     """Fields the stage does not use (gps_time, classification, ...) are not decompressed,
     and the ones it uses are exact whatever else the file holds."""
