@@ -317,7 +317,7 @@ def laz_rows(r: dict, repeat: int) -> tuple[list, list[str]]:
                  "fresh process")  # fmt: skip
     extra.append(f"(b) machine state after the rounds: writing a new {r['parquet_gb']:.2f} GB file (the "
                  f"Parquet's size) and syncing took {r['probe_s'][0]:.2f} s, then {r['probe_s'][1]:.2f} s "
-                 "(fast state: about 1 s; see write_probe)")  # fmt: skip
+                 "(about 0.7 s per GB when this VM's page cache is fast; see write_probe)")  # fmt: skip
     rr = sorted(r["round_ratios"])
     extra.append(f"(b) ratio per round (paired, same moment): {', '.join(f'{x:.2f}' for x in r['round_ratios'])}; median {rr[len(rr) // 2]:.2f}")  # fmt: skip
     extra.append(f"(b) each stage starts after os.sync(); writing the spherical Parquet to disk "
