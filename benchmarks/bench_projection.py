@@ -184,7 +184,9 @@ if mode == "laspy":
     las = laspy.read(laz)
     out["n"] = len(las.points)
 elif mode == "spherical":
+    from cubeseg._io import keep_freed_memory
     from cubeseg.spherical import write_spherical
+    keep_freed_memory()  # as workflow/scripts/spherical.py does
     t, c = time.perf_counter(), os.times()
     out["n"] = write_spherical(laz, work + "/s.parquet", scan_name="bench")["n_points"]
 else:

@@ -1,10 +1,12 @@
-"""cubeseg._io.atomic_output: complete outputs or none, and no litter from killed runs."""
+"""cubeseg._io: complete outputs or none, no litter from killed runs, malloc set-up."""
 
 from __future__ import annotations
 
+import sys
+
 import pytest
 
-from cubeseg._io import atomic_output
+from cubeseg._io import atomic_output, keep_freed_memory
 
 
 def test_output_appears_only_when_complete(tmp_path):
@@ -52,3 +54,11 @@ def test_a_sibling_outputs_live_temporary_folder_is_not_touched(tmp_path):
         assert (store / "zarr.json").exists()
     assert (tmp_path / "plot1.zarr" / "zarr.json").exists()
     assert (tmp_path / "plot1" / "overview.png").exists()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_keep_freed_memory_applies_on_glibc():
+    import platform
+
+    applied = keep_freed_memory()
+    assert applied == (platform.libc_ver()[0] == "glibc")

@@ -7,10 +7,11 @@ config entry, ``min_range`` from ``projection``) and ``threads`` (LAZ decompress
 threads); the scan name is the ``scan`` wildcard.
 """
 
-from cubeseg._io import log_to_file
+from cubeseg._io import keep_freed_memory, log_to_file
 from cubeseg.spherical import write_spherical
 
 log_to_file(snakemake.log[0])
+keep_freed_memory()  # a job process of its own: fewer fresh pages per chunk (see _io)
 write_spherical(
     snakemake.input.scan,
     snakemake.output.parquet,
