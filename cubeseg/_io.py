@@ -21,6 +21,8 @@ from pathlib import Path
 
 __all__ = ["atomic_output", "keep_freed_memory", "log_to_file", "sha256_file"]
 
+log = logging.getLogger(__name__)
+
 
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike[str], *, directory: bool = False) -> Iterator[Path]:
@@ -56,7 +58,7 @@ def atomic_output(path: str | os.PathLike[str], *, directory: bool = False) -> I
     own = re.compile(rf"\.{re.escape(final.name)}\.[a-z0-9_]{{8}}\.tmp")
     for stale in final.parent.glob(f".{glob.escape(final.name)}.*.tmp"):
         if own.fullmatch(stale.name):
-            logging.getLogger(__name__).info("removing %s, left by a killed earlier run", stale)
+            log.info("removing %s, left by a killed earlier run", stale)
             shutil.rmtree(stale, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
     target = tmp if directory else tmp / final.name
@@ -87,9 +89,6 @@ def log_to_file(path: str | os.PathLike[str]) -> None:
     Used by the thin ``workflow/scripts``: warnings, tracebacks and the library's INFO lines
     all end up in the rule's log file.
     """
-    import logging
-    import sys
-
     stream = open(path, "w")  # noqa: SIM115 - kept open for the life of the process
     sys.stderr = stream
     logging.basicConfig(

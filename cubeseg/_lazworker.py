@@ -112,6 +112,9 @@ class LazWorker:
     threads
         Decompression threads of the worker (``RAYON_NUM_THREADS``); None keeps the
         environment's setting (lazrs then uses every CPU).
+    header
+        The file's ``laspy.LasHeader`` when the caller has read it already (it must still
+        hold the LasZip VLR, as a header from ``laspy.open`` does before reading points).
     """
 
     def __init__(
@@ -122,12 +125,15 @@ class LazWorker:
         selection: int,
         slots: int = 3,
         threads: int | None = None,
+        header: Any = None,
     ) -> None:
         import laspy
 
         self.path = Path(path)
-        with laspy.open(self.path) as reader:
-            self.header = reader.header
+        if header is None:
+            with laspy.open(self.path) as reader:
+                header = reader.header
+        self.header = header
         n_points = int(self.header.point_count)
         self.point_size = int(self.header.point_format.size)
         self.chunk_size = max(1, min(int(chunk_size), n_points or 1))

@@ -380,6 +380,7 @@ class _LasBackend:
                 self.point_format_id = int(header.point_format.id)
                 self.scales = np.array(header.scales, dtype=np.float64)
                 self.offsets = np.array(header.offsets, dtype=np.float64)
+                self.header = header  # kept for the chunk readers: no second header read
                 extra_dims = {d.name: d for d in header.point_format.extra_dimensions}
         except Exception as exc:  # noqa: BLE001
             raise ScanReadError(
@@ -398,7 +399,9 @@ class _LasBackend:
         self.has_intensity = "intensity" in dims
         self.has_gt = "gt_label" in dims
         self.has_tree = "tree_id" in dims
-        for name in ("gt_label", "tree_id"):
+        #: the ground-truth extra dimensions present, in field order
+        self.gt_fields = tuple(k for k in ("gt_label", "tree_id") if k in dims)
+        for name in self.gt_fields:
             d = extra_dims.get(name)
             if d is not None and (
                 d.num_elements != 1 or d.scales is not None or d.kind.name == "FloatingPoint"
@@ -465,21 +468,17 @@ class _LasBackend:
             sel |= DS.RGB
         if self.has_intensity:
             sel |= DS.INTENSITY
-        if self.has_gt or self.has_tree:
+        if self.gt_fields:
             sel |= DS.ALL_EXTRA_BYTES
         return sel
 
     def _warm_up(self, use_rgb: bool) -> None:
         """Run :func:`_unpack_las` on two records, so that numba has its kernel ready."""
-        with laspy.open(self.path) as reader:
-            header = reader.header
-        pts = laspy.ScaleAwarePointRecord.zeros(2, header=header)
-        extra = tuple(
-            k for k, has in (("gt_label", self.has_gt), ("tree_id", self.has_tree)) if has
-        )
+        pts = laspy.ScaleAwarePointRecord.zeros(2, header=self.header)
         _unpack_las(
-            pts, self.scales, self.offsets, rgb=use_rgb, intensity=self.has_intensity, extra=extra
-        )
+            pts, self.scales, self.offsets, rgb=use_rgb, intensity=self.has_intensity,
+            extra=self.gt_fields,
+        )  # fmt: skip
 
     def _records(self, src: ScanSource, use_rgb: bool) -> Iterator[Any]:
         """Point records in file order, ``src.chunk_size`` at a time, each valid until the next.
@@ -496,8 +495,9 @@ class _LasBackend:
         if self.is_compressed and use_worker and _lazworker.available():
             try:
                 worker = _lazworker.LazWorker(
-                    self.path, chunk_size=src.chunk_size, selection=int(sel), threads=src.threads
-                )
+                    self.path, chunk_size=src.chunk_size, selection=int(sel),
+                    threads=src.threads, header=self.header,
+                )  # fmt: skip
             except OSError as exc:  # no process or shared memory to be had: read here
                 log.warning(
                     "%s: could not start the LAZ decompression worker (%s); decompressing in "
@@ -532,10 +532,7 @@ class _LasBackend:
         limits = None if use_rgb else self._ensure_intensity_limits(n_chunk)
         seen = 0
         assumed_8bit = False
-        extra = tuple(
-            k for k, has in (("gt_label", self.has_gt), ("tree_id", self.has_tree)) if has
-        )
-        scales, offsets = self.scales, self.offsets
+        extra, scales, offsets = self.gt_fields, self.scales, self.offsets
         with contextlib.closing(self._records(src, use_rgb)) as records:
             for pts in records:
                 n = len(pts)
