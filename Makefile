@@ -2,6 +2,7 @@
 #   make run    creates .venv if missing, then runs the workflow on the embedded default
 #               (results/metrics.csv and the report's figures) and writes results/report.html
 #   make test   creates .venv if missing, then runs the linters and the test suite
+#   (the install step compiles the C kernels, cubeseg/_ckernels.c, and runs again when they change)
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -12,7 +13,7 @@ STAMP := $(VENV)/.cubeseg-installed
 
 env: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py cubeseg/_ckernels.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'

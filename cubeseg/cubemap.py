@@ -48,8 +48,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numba import njit, prange
 
+from cubeseg import _kernels
 from cubeseg._io import atomic_output
 from cubeseg.errors import ConfigError, EmptyScanError, FormatError
 
@@ -89,159 +89,8 @@ _REQUIRED_COLUMNS = ("x", "y", "z", "range", "valid", "red", "green", "blue")
 _POINT_CHUNK = 1_000_000
 
 
-# --------------------------------------------------------------------------------------
-# numba kernels
-# --------------------------------------------------------------------------------------
-
-
-@njit(cache=True, parallel=True, nogil=True)
-def _assign_kernel(
-    x, y, z, valid, cos_a, sin_a, face_map, size, out_face, out_pixel
-):  # pragma: no cover - compiled
-    n = x.shape[0]
-    for i in prange(n):
-        out_face[i] = -1
-        out_pixel[i] = -1
-        if not valid[i]:
-            continue
-        xi = x[i]
-        yi = y[i]
-        xr = xi * cos_a + yi * sin_a
-        yr = yi * cos_a - xi * sin_a
-        zr = z[i]
-        ax = abs(xr)
-        ay = abs(yr)
-        az = abs(zr)
-        # first maximum: x before y before z; NaN fails every comparison -> skipped below
-        if ax >= ay and ax >= az:
-            m = ax
-            full = 0 if xr > 0 else 1
-        elif ay >= az:
-            m = ay
-            full = 2 if yr > 0 else 3
-        else:
-            m = az
-            full = 4 if zr > 0 else 5
-        if not (m > 0.0) or not (m < np.inf):
-            continue
-        f = face_map[full]
-        if f < 0:
-            continue
-        inv = 1.0 / m
-        if full == 0:  # px: right -y, up +z
-            u = -yr * inv
-            v = zr * inv
-        elif full == 1:  # nx: right +y, up +z
-            u = yr * inv
-            v = zr * inv
-        elif full == 2:  # py: right +x, up +z
-            u = xr * inv
-            v = zr * inv
-        elif full == 3:  # ny: right -x, up +z
-            u = -xr * inv
-            v = zr * inv
-        elif full == 4:  # pz: right +y, up +x
-            u = yr * inv
-            v = xr * inv
-        else:  # nz: right -y, up +x
-            u = -yr * inv
-            v = xr * inv
-        col = int(math.floor((u + 1.0) * 0.5 * size))
-        row = int(math.floor((1.0 - v) * 0.5 * size))
-        if col < 0:
-            col = 0
-        elif col >= size:
-            col = size - 1
-        if row < 0:
-            row = 0
-        elif row >= size:
-            row = size - 1
-        out_face[i] = f
-        out_pixel[i] = row * size + col
-
-
 _EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
 _MAX_POINTS = 0xFFFFFFFF  # point indices are packed into 32 bits of the pixel key
-
-
-@njit(cache=True, parallel=True, nogil=True)
-def _raster_kernel(
-    face, pixel, rbits, start, n_faces, size, key, count, src, dst
-):  # pragma: no cover - compiled
-    # Nearest-point rasterisation of one chunk into ``key`` / ``count`` (F*S*S each).
-    #
-    # ``key[k] = (float32 bits of the range) << 32 | point index``: for non-negative finite
-    # floats the bit pattern orders like the value, so the smallest key is the nearest point
-    # and, among exact range ties, the lowest index -- one 8-byte compare-and-store per point
-    # and no separate best-range array. One thread per face (prange over faces): a face's
-    # pixels are written by one thread only, so no atomics are needed; each thread scans the
-    # chunk's int8 face array. ``src`` (n, c) uint8 attributes of a point (colour, gt) are
-    # copied to ``dst`` (F*S*S, c) when it becomes its pixel's winner (c may be 0).
-    # Returns the number of points with a face in range but a pixel outside [0, npix).
-    #
-    # The raster is stored column-major per face (k = face * S * S + col * S + row): a TLS
-    # sweeps vertical lines, so consecutive points fall in neighbouring rows of one column
-    # and hit neighbouring memory instead of one cache line / page per point.
-    n = face.shape[0]
-    nc = src.shape[1]
-    npix = size * size
-    inv = 1.0 / size
-    bad = 0
-    for f in prange(n_faces):
-        base = f * npix
-        for i in range(n):
-            if face[i] != f:
-                continue
-            b = rbits[i]
-            if b >= 0x7F800000:  # negative, inf or NaN range: never enters an image
-                continue
-            p = pixel[i]
-            if p < 0 or p >= npix:
-                bad += 1
-                continue
-            row = int(p * inv)  # p // size without an integer division, corrected below
-            if row * size > p:
-                row -= 1
-            elif (row + 1) * size <= p:
-                row += 1
-            k = base + (p - row * size) * size + row
-            count[k] += 1
-            kk = (np.uint64(b) << np.uint64(32)) | np.uint64(start + i)
-            if kk < key[k]:
-                key[k] = kk
-                for c in range(nc):
-                    dst[k, c] = src[i, c]
-    return bad
-
-
-@njit(cache=True, nogil=True)
-def _finish_kernel(
-    key, halves, count, n_faces, size, out_index, out_depth, out_count
-):  # pragma: no cover - compiled
-    # Unpack the column-major keys into row-major (F, S, S) point index / depth / count.
-    # ``halves`` is ``key.view(float32)``: element 2k+1 is the high word, the range
-    # (little-endian, checked by the caller).
-    # Blocked transpose (32 x 32 tiles) so that neither side is walked with a large stride.
-    tile = 32
-    nt = (size + tile - 1) // tile
-    for job in range(n_faces * nt):
-        f = job // nt
-        r0 = (job - f * nt) * tile
-        r1 = min(r0 + tile, size)
-        base = f * size * size
-        for c0 in range(0, size, tile):
-            c1 = min(c0 + tile, size)
-            for col in range(c0, c1):
-                for row in range(r0, r1):
-                    k = base + col * size + row
-                    kk = key[k]
-                    out_count[f, row, col] = count[k]
-                    if kk == 0xFFFFFFFFFFFFFFFF:
-                        out_index[f, row, col] = -1
-                        out_depth[f, row, col] = np.nan
-                    else:
-                        out_index[f, row, col] = np.int64(kk & np.uint64(0xFFFFFFFF))
-                        out_depth[f, row, col] = halves[2 * k + 1]
 
 
 # --------------------------------------------------------------------------------------
@@ -324,7 +173,8 @@ def project_to_faces(
     -----
     Ties of the largest absolute component go to x before y before z (first maximum):
     a point with ``|x| == |y|`` lies on px/nx, one with ``|y| == |z| > |x|`` on py/ny.
-    Memory: the two outputs, 5 bytes per point; the kernel runs in parallel (numba).
+    Memory: the two outputs, 5 bytes per point; the kernel runs in parallel
+    (:func:`cubeseg._kernels.set_num_threads`).
     """
     faces = _check_faces(faces)
     size = _check_size(face_size)
@@ -347,7 +197,7 @@ def project_to_faces(
         cos_a, sin_a = math.cos(a), math.sin(a)
     out_face = np.empty(n, dtype=np.int8)
     out_pixel = np.empty(n, dtype=np.int32)
-    _assign_kernel(x, y, z, valid, cos_a, sin_a, _face_map(faces), size, out_face, out_pixel)
+    _kernels.assign(x, y, z, valid, cos_a, sin_a, _face_map(faces), size, out_face, out_pixel)
     return out_face, out_pixel
 
 
@@ -429,7 +279,7 @@ class FaceRaster:
                 "same faces as the raster"
             )
         npix = self.face_size * self.face_size
-        bad = _raster_kernel(
+        bad = _kernels.raster(
             face, pixel, rng.view(np.uint32), int(start), self.n_faces, self.face_size,
             self._key, self._count, attributes, self._attr,
         )  # fmt: skip
@@ -464,9 +314,7 @@ class FaceRaster:
             depth[empty] = np.nan
             count[:] = self._count.reshape(F, S, S).swapaxes(1, 2)
         else:
-            _finish_kernel(
-                self._key, self._key.view(np.float32), self._count, F, S, idx, depth, count
-            )
+            _kernels.finish(self._key, self._count, F, S, idx, depth, count)
         return idx, depth, count
 
     @property
@@ -884,7 +732,7 @@ def write_faces(
         )  # fmt: skip
         # Pipeline on 2 threads besides the main one: the reader prefetches the next batch
         # and the writer compresses/stores the per-point arrays of the previous one while
-        # the (GIL-free) numba kernels project and rasterise the current batch.
+        # the (GIL-free) compiled kernels project and rasterise the current batch.
         reader_pool = stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix="read"))
         writer_pool = stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix="write"))
         batches = _batches(pf, columns, chunk_size)

@@ -41,9 +41,8 @@ from typing import Any
 
 import laspy
 import numpy as np
-from numba import njit
 
-from cubeseg import _lazworker
+from cubeseg import _kernels, _lazworker
 from cubeseg.errors import ConfigError, EmptyScanError, MissingColorError, ScanReadError
 
 __all__ = [
@@ -148,39 +147,6 @@ def _low_byte(v: np.ndarray) -> np.ndarray:
     return np.asarray(v).astype(np.uint8)
 
 
-@njit(cache=True, nogil=True)
-def _unpack_kernel(
-    X, Y, Z, scale, offset, R, G, B, inten_in, e1_in, e2_in, x, y, z, rgb, inten, e1, e2
-):  # pragma: no cover - compiled by numba
-    """One pass over LAS point records (strided field views) into contiguous arrays.
-
-    Optional inputs are given as empty arrays. Returns the largest colour value seen.
-    """
-    n = X.shape[0]
-    has_rgb = R.shape[0] == n
-    has_i = inten_in.shape[0] == n
-    has_e1 = e1_in.shape[0] == n
-    has_e2 = e2_in.shape[0] == n
-    peak = 0
-    for i in range(n):
-        x[i] = X[i] * scale[0] + offset[0]  # laspy's X * scale + offset, bit for bit
-        y[i] = Y[i] * scale[1] + offset[1]
-        z[i] = Z[i] * scale[2] + offset[2]
-        if has_rgb:
-            r, g, b = R[i], G[i], B[i]
-            rgb[0, i] = r
-            rgb[1, i] = g
-            rgb[2, i] = b
-            peak = max(peak, r, g, b)
-        if has_i:
-            inten[i] = inten_in[i]
-        if has_e1:
-            e1[i] = e1_in[i]
-        if has_e2:
-            e2[i] = e2_in[i]
-    return peak
-
-
 def _unpack_las(
     pts: Any, scales: np.ndarray, offsets: np.ndarray, *, rgb: bool, intensity: bool,
     extra: tuple[str, ...],
@@ -202,7 +168,7 @@ def _unpack_las(
     kinds = {"gt_label": np.uint8, "tree_id": np.int32}
     ext = [np.empty(n, dtype=kinds[k]) for k in extra] + [np.empty(0, np.uint8)] * 2
     src = [a[k] for k in extra] + [np.empty(0, np.uint8)] * 2
-    peak = _unpack_kernel(
+    peak = _kernels.unpack(
         a["X"], a["Y"], a["Z"], np.asarray(scales, np.float64), np.asarray(offsets, np.float64),
         a["red"] if rgb else empty, a["green"] if rgb else empty, a["blue"] if rgb else empty,
         a["intensity"] if intensity else empty, src[0], src[1],
@@ -473,7 +439,7 @@ class _LasBackend:
         return sel
 
     def _warm_up(self, use_rgb: bool) -> None:
-        """Run :func:`_unpack_las` on two records, so that numba has its kernel ready."""
+        """Run :func:`_unpack_las` on two records, so that its kernel is ready (numba's loads)."""
         pts = laspy.ScaleAwarePointRecord.zeros(2, header=self.header)
         _unpack_las(
             pts, self.scales, self.offsets, rgb=use_rgb, intensity=self.has_intensity,
@@ -507,7 +473,7 @@ class _LasBackend:
                 )
         if worker is not None:
             try:
-                self._warm_up(use_rgb)  # loads the numba kernel while the worker starts
+                self._warm_up(use_rgb)  # numba fallback: loads its kernel while the worker starts
                 yield from worker
             except _lazworker.WorkerExited as exc:
                 raise ScanReadError(

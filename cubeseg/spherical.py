@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from numba import njit
 
+from cubeseg import _kernels
 from cubeseg._io import atomic_output, sha256_file
 from cubeseg.errors import ConfigError, EmptyScanError
 from cubeseg.readers import COLOR_MODES, ScanSource, _ColorRuleChanged, open_scan
@@ -110,20 +110,6 @@ def to_scanner_frame(
     return x, y, z
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def _range_cos_kernel(x, y, z, r32, cos_polar):  # pragma: no cover - compiled by numba
-    """range (float32) and z / range clipped to [-1, 1] (float64, NaN kept), in one pass."""
-    for i in range(x.shape[0]):
-        r = math.sqrt(x[i] * x[i] + y[i] * y[i] + z[i] * z[i])  # numpy's order, no FMA
-        r32[i] = np.float32(r)
-        c = z[i] / r
-        if c > 1.0:
-            c = 1.0
-        elif c < -1.0:
-            c = -1.0
-        cos_polar[i] = c
-
-
 def cartesian_to_spherical(
     x: np.ndarray, y: np.ndarray, z: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -148,14 +134,14 @@ def cartesian_to_spherical(
     Notes
     -----
     Computed in float64 and rounded once to float32. The range and ``z / range`` come
-    from one numba pass (no temporaries); ``arctan2`` and ``arccos`` are numpy's
+    from one compiled pass (no temporaries; :mod:`cubeseg._kernels`); ``arctan2`` and ``arccos`` are numpy's
     vectorised ones. Results are identical to the plain numpy expressions.
     """
     shape = np.shape(x)
     x, y, z = (np.ascontiguousarray(a, dtype=np.float64).reshape(-1) for a in (x, y, z))
     r32 = np.empty(x.shape, dtype=np.float32)
     c = np.empty(x.shape, dtype=np.float64)
-    _range_cos_kernel(x, y, z, r32, c)
+    _kernels.range_cos(x, y, z, r32, c)
     az = np.arctan2(y, x).astype(np.float32)
     az[az >= _PI32] = -_PI32
     polar = np.arccos(c).astype(np.float32)

@@ -5,13 +5,12 @@ Expects ``input.parquet``, ``output.zarr`` and ``output.previews`` (PNG folder),
 ``projection`` section of the config); calls :func:`cubeseg.cubemap.write_faces`.
 """
 
-import numba
-
+from cubeseg import _kernels
 from cubeseg._io import log_to_file
 from cubeseg.cubemap import write_faces
 
 log_to_file(snakemake.log[0])
-numba.set_num_threads(max(1, min(int(snakemake.threads), numba.config.NUMBA_NUM_THREADS)))
+_kernels.set_num_threads(int(snakemake.threads))
 write_faces(
     snakemake.input.parquet,
     snakemake.output.zarr,
