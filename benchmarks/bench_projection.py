@@ -3,7 +3,7 @@
 Measures, in one run, on a synthetic TLS-like scan built in memory (a 360 x 100 degree
 range-image grid in scan order, ranges 2-60 m, colour):
 
-(a) ``project_to_faces`` + ``rasterize_nearest`` (numba) against the common numpy method
+(a) ``project_to_faces`` + ``rasterize_nearest`` (compiled kernels) against the common numpy method
     (vectorised face/pixel, argsort by range descending, ``img[pix] = idx`` last write wins),
     default 4 faces of 512 x 512; goal >= 10x.
 (b) LAZ -> spherical Parquet -> Faces Zarr (``cubeseg.spherical.write_spherical`` then
@@ -258,8 +258,9 @@ def bench_laz(
 ) -> dict:
     """(b) and (c): best of ``repeat`` rounds, each round laspy.read, spherical, cubemap.
 
-    A fresh process first runs both stages on a small LAZ, so that the numba caches hold
-    every specialisation (also the read-only arrays of a memory-mapped Parquet).
+    A fresh process first runs both stages on a small LAZ, so that with the numba fallback
+    kernels (``CUBESEG_KERNELS=numba``) numba's cache holds every specialisation (also the
+    read-only arrays of a memory-mapped Parquet); the C kernels need no warm-up.
 
     ``recycle``: before each measured process (the baseline's too), write and delete a file
     of the Parquet's size, so that the page cache the stage writes into is made of pages the
@@ -374,15 +375,15 @@ def main() -> None:
         return
     n = 2_000_000 if args.quick else args.points
     load = os.getloadavg()
-    import numba
+    from cubeseg import _kernels
 
-    print(f"points {n:,}  faces {FACES} S={SIZE}  numba threads {numba.get_num_threads()}  "
-          f"cpus {os.cpu_count()}")  # fmt: skip
+    print(f"points {n:,}  faces {FACES} S={SIZE}  kernels {_kernels.backend()}, "
+          f"{_kernels.get_num_threads()} threads  cpus {os.cpu_count()}")  # fmt: skip
     t = time.perf_counter()
     scan = make_scan(n)
     print(f"scan built in {time.perf_counter() - t:.1f} s; ranges "
           f"{scan['range'].min():.1f}-{scan['range'].max():.1f} m")  # fmt: skip
-    ours({k: v[:1000] for k, v in scan.items()})  # compile / load the numba cache
+    ours({k: v[:1000] for k, v in scan.items()})  # numba fallback: compile / load its cache
     rows = []
     t_ours, c_ours, (idx, cnt) = best_of(ours, scan, args.repeat)
     t_np, c_np, (idx_np, cnt_np) = best_of(numpy_baseline, scan, max(1, args.repeat - 1))

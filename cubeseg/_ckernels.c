@@ -207,50 +207,70 @@ static PyObject *unpack(PyObject *self, PyObject *args) {
     }
     int64_t peak = 0;
     {
-        const double *s = (const double *)sc.view.buf, *a = (const double *)off.view.buf;
+        double scale[3], add[3];
+        memcpy(scale, sc.view.buf, sizeof scale);
+        memcpy(add, off.view.buf, sizeof add);
         double *out[3] = {(double *)x.view.buf, (double *)y.view.buf, (double *)z.view.buf};
         uint16_t *c = (uint16_t *)rgb.view.buf;
         float *fi = (float *)it.view.buf;
         uint8_t *u1 = (uint8_t *)e1.view.buf;
         int32_t *i2 = (int32_t *)e2.view.buf;
         int64_t tmp[BLOCK];
+        uint16_t cmax = 0;
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t j0 = 0; j0 < n; j0 += BLOCK) {
             Py_ssize_t m = n - j0 < BLOCK ? n - j0 : BLOCK;
-            for (int k = 0; k < 9; k++) {
+            for (int k = 0; k < 3; k++) { /* int32 -> float64, laspy's X * scale + offset */
+                const char *p = (const char *)in[k].view.buf + j0 * in[k].view.strides[0];
+                const Py_ssize_t st = in[k].view.strides[0];
+                const double sk = scale[k], ak = add[k];
+                double *restrict d = out[k] + j0;
+                for (Py_ssize_t j = 0; j < m; j++) {
+                    int32_t v;
+                    memcpy(&v, p + j * st, 4);
+                    d[j] = (double)v * sk + ak;
+                }
+            }
+            for (int k = 3; k < 7; k++) { /* uint16 colour (peak tracked) and intensity */
                 if (!has[k]) {
                     continue;
                 }
-                read_block(&in[k], kind[k], size[k], j0, m, tmp);
-                if (k < 3) {
-                    double *d = out[k] + j0;
+                const char *p = (const char *)in[k].view.buf + j0 * in[k].view.strides[0];
+                const Py_ssize_t st = in[k].view.strides[0];
+                if (k < 6) {
+                    uint16_t *restrict d = c + (k - 3) * n + j0;
+                    uint16_t mx = cmax;
                     for (Py_ssize_t j = 0; j < m; j++) {
-                        d[j] = (double)tmp[j] * s[k] + a[k]; /* laspy's X * scale + offset */
+                        uint16_t v;
+                        memcpy(&v, p + j * st, 2);
+                        d[j] = v;
+                        mx = v > mx ? v : mx;
                     }
-                } else if (k < 6) {
-                    uint16_t *d = c + (k - 3) * n + j0;
-                    for (Py_ssize_t j = 0; j < m; j++) {
-                        d[j] = (uint16_t)tmp[j];
-                        if (tmp[j] > peak) {
-                            peak = tmp[j];
-                        }
-                    }
-                } else if (k == 6) {
-                    for (Py_ssize_t j = 0; j < m; j++) {
-                        fi[j0 + j] = (float)tmp[j];
-                    }
-                } else if (k == 7) {
-                    for (Py_ssize_t j = 0; j < m; j++) {
-                        u1[j0 + j] = (uint8_t)tmp[j];
-                    }
+                    cmax = mx;
                 } else {
+                    float *restrict d = fi + j0;
                     for (Py_ssize_t j = 0; j < m; j++) {
-                        i2[j0 + j] = (int32_t)(uint32_t)(uint64_t)tmp[j];
+                        uint16_t v;
+                        memcpy(&v, p + j * st, 2);
+                        d[j] = (float)v;
                     }
+                }
+            }
+            if (has[7]) { /* ground truth: any integer type, cast as numpy's astype does */
+                read_block(&in[7], kind[7], size[7], j0, m, tmp);
+                for (Py_ssize_t j = 0; j < m; j++) {
+                    u1[j0 + j] = (uint8_t)tmp[j];
+                }
+            }
+            if (has[8]) {
+                read_block(&in[8], kind[8], size[8], j0, m, tmp);
+                for (Py_ssize_t j = 0; j < m; j++) {
+                    i2[j0 + j] = (int32_t)(uint32_t)(uint64_t)tmp[j];
                 }
             }
         }
         Py_END_ALLOW_THREADS
+        peak = cmax;
     }
     result = PyLong_FromLongLong(peak);
 done:
