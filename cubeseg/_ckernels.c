@@ -138,7 +138,8 @@ PyDoc_STRVAR(unpack_doc,
              "       x, y, z, rgb, inten, e1, e2) -> peak colour value\n\n"
              "X, Y, Z: int32 field views (n,); scale, offset: 3 float64; R, G, B, inten_in:\n"
              "uint16 views of n or 0 items (absent); e1_in, e2_in: integer views (n or 0).\n"
-             "x, y, z: float64 (n,) out (X * scale + offset); rgb: uint16 (3, n) or (3, 0);\n"
+             "x, y, z: float64 (n,) out (X * scale + offset); rgb: uint8 (2, 3, n) or empty, the\n"
+             "high (rgb[0]) and low (rgb[1]) bytes of the colour;\n"
              "inten: float32 (n or 0); e1: uint8 (n or 0); e2: int32 (n or 0).");
 
 static PyObject *unpack(PyObject *self, PyObject *args) {
@@ -199,7 +200,7 @@ static PyObject *unpack(PyObject *self, PyObject *args) {
     if (get_contig(o[3], &sc, 3, 8, 0, "scale") < 0 || get_contig(o[4], &off, 3, 8, 0, "offset") < 0 ||
         get_contig(o[11], &x, n, 8, 1, "x") < 0 || get_contig(o[12], &y, n, 8, 1, "y") < 0 ||
         get_contig(o[13], &z, n, 8, 1, "z") < 0 ||
-        get_contig(o[14], &rgb, has[3] ? 3 * n : 0, 2, 1, "rgb") < 0 ||
+        get_contig(o[14], &rgb, has[3] ? 6 * n : 0, 1, 1, "rgb") < 0 ||
         get_contig(o[15], &it, has[6] ? n : 0, 4, 1, "inten") < 0 ||
         get_contig(o[16], &e1, has[7] ? n : 0, 1, 1, "e1") < 0 ||
         get_contig(o[17], &e2, has[8] ? n : 0, 4, 1, "e2") < 0) {
@@ -211,7 +212,7 @@ static PyObject *unpack(PyObject *self, PyObject *args) {
         memcpy(scale, sc.view.buf, sizeof scale);
         memcpy(add, off.view.buf, sizeof add);
         double *out[3] = {(double *)x.view.buf, (double *)y.view.buf, (double *)z.view.buf};
-        uint16_t *c = (uint16_t *)rgb.view.buf;
+        uint8_t *c = (uint8_t *)rgb.view.buf;
         float *fi = (float *)it.view.buf;
         uint8_t *u1 = (uint8_t *)e1.view.buf;
         int32_t *i2 = (int32_t *)e2.view.buf;
@@ -237,13 +238,15 @@ static PyObject *unpack(PyObject *self, PyObject *args) {
                 }
                 const char *p = (const char *)in[k].view.buf + j0 * in[k].view.strides[0];
                 const Py_ssize_t st = in[k].view.strides[0];
-                if (k < 6) {
-                    uint16_t *restrict d = c + (k - 3) * n + j0;
+                if (k < 6) { /* high bytes to rgb[0, k - 3], low bytes to rgb[1, k - 3] */
+                    uint8_t *restrict hi = c + (k - 3) * n + j0;
+                    uint8_t *restrict lo = c + (k - 3 + 3) * n + j0;
                     uint16_t mx = cmax;
                     for (Py_ssize_t j = 0; j < m; j++) {
                         uint16_t v;
                         memcpy(&v, p + j * st, 2);
-                        d[j] = v;
+                        hi[j] = (uint8_t)(v >> 8);
+                        lo[j] = (uint8_t)(v & 0xFF);
                         mx = v > mx ? v : mx;
                     }
                     cmax = mx;

@@ -19,7 +19,9 @@ def _unpack_kernel(
 ):  # pragma: no cover - compiled by numba
     """One pass over LAS point records (strided field views) into contiguous arrays.
 
-    Optional inputs are given as empty arrays. Returns the largest colour value seen.
+    Optional inputs are given as empty arrays. ``rgb`` (2, 3, n) uint8 receives the high
+    (``rgb[0]``) and low (``rgb[1]``) bytes of the 16-bit colour. Returns the largest colour
+    value seen.
     """
     n = X.shape[0]
     has_rgb = R.shape[0] == n
@@ -33,9 +35,12 @@ def _unpack_kernel(
         z[i] = Z[i] * scale[2] + offset[2]
         if has_rgb:
             r, g, b = R[i], G[i], B[i]
-            rgb[0, i] = r
-            rgb[1, i] = g
-            rgb[2, i] = b
+            rgb[0, 0, i] = r >> 8
+            rgb[0, 1, i] = g >> 8
+            rgb[0, 2, i] = b >> 8
+            rgb[1, 0, i] = r & 0xFF
+            rgb[1, 1, i] = g & 0xFF
+            rgb[1, 2, i] = b & 0xFF
             peak = max(peak, r, g, b)
         if has_i:
             inten[i] = inten_in[i]

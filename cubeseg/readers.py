@@ -135,18 +135,6 @@ def _scale_to_u8(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return out.astype(np.uint8)
 
 
-def _high_byte(v: np.ndarray) -> np.ndarray:
-    """``v >> 8`` of uint16 values as uint8, in one pass."""
-    v = np.ascontiguousarray(v, dtype=np.uint16)  # native byte order
-    hi = 1 if np.little_endian else 0
-    return np.ascontiguousarray(v.view(np.uint8)[hi::2])
-
-
-def _low_byte(v: np.ndarray) -> np.ndarray:
-    """uint16 values known to be <= 255 as uint8."""
-    return np.asarray(v).astype(np.uint8)
-
-
 def _unpack_las(
     pts: Any, scales: np.ndarray, offsets: np.ndarray, *, rgb: bool, intensity: bool,
     extra: tuple[str, ...],
@@ -156,14 +144,15 @@ def _unpack_las(
     Reading each field of a packed record array on its own streams the whole array through
     the cache once per field (nine times for x, y, z, colour, intensity and ground truth);
     this reads every record once. Returns the arrays (x, y, z float64 scaled as laspy does;
-    ``red16``, ``green16``, ``blue16`` uint16; ``intensity`` float32; the ``extra`` dimensions
-    as uint8 / int32 for gt_label / tree_id) and the largest colour value.
+    ``rgb_bytes`` uint8 (2, 3, n): the high and the low bytes of the 16-bit red, green and
+    blue, so that either 8-bit rule is a view; ``intensity`` float32; the ``extra``
+    dimensions as uint8 / int32 for gt_label / tree_id) and the largest colour value.
     """
     a = pts.array
     n = len(a)
     empty = np.empty(0, dtype=np.uint16)
     out = {k: np.empty(n, dtype=np.float64) for k in ("x", "y", "z")}
-    rgb16 = np.empty((3, n) if rgb else (3, 0), dtype=np.uint16)
+    rgb_bytes = np.empty((2, 3, n) if rgb else (2, 3, 0), dtype=np.uint8)
     inten = np.empty(n if intensity else 0, dtype=np.float32)
     kinds = {"gt_label": np.uint8, "tree_id": np.int32}
     ext = [np.empty(n, dtype=kinds[k]) for k in extra] + [np.empty(0, np.uint8)] * 2
@@ -172,10 +161,10 @@ def _unpack_las(
         a["X"], a["Y"], a["Z"], np.asarray(scales, np.float64), np.asarray(offsets, np.float64),
         a["red"] if rgb else empty, a["green"] if rgb else empty, a["blue"] if rgb else empty,
         a["intensity"] if intensity else empty, src[0], src[1],
-        out["x"], out["y"], out["z"], rgb16, inten, ext[0], ext[1],
+        out["x"], out["y"], out["z"], rgb_bytes, inten, ext[0], ext[1],
     )  # fmt: skip
     if rgb:
-        out["red16"], out["green16"], out["blue16"] = rgb16[0], rgb16[1], rgb16[2]
+        out["rgb_bytes"] = rgb_bytes
     if intensity:
         out["intensity"] = inten
     for k, v in zip(extra, ext, strict=False):
@@ -518,9 +507,10 @@ class _LasBackend:
                         else:
                             assumed_8bit = True
                             shift = 0
-                    conv = _high_byte if shift else _low_byte
-                    for c in ("red", "green", "blue"):
-                        out[c] = conv(out.pop(c + "16"))
+                    # 16-bit colour: the high bytes (v >> 8); 8-bit values in the 16-bit
+                    # field (all <= 255): the low bytes. Both are views, no pass.
+                    planes = out.pop("rgb_bytes")[0 if shift else 1]
+                    out["red"], out["green"], out["blue"] = planes[0], planes[1], planes[2]
                 else:
                     assert limits is not None
                     _grey(out, *limits)

@@ -220,7 +220,9 @@ def test_unpack_same_in_both(backend, tmp_path, fmt, gt_types):
     assert_same(res)
     out, peak = _unpack_las(las.points, scales, offsets, rgb=True, intensity=True, extra=names)
     np.testing.assert_array_equal(out["x"], las.x)  # laspy's scaling, bit for bit
-    np.testing.assert_array_equal(out["red16"], las.red)
+    for c, name in enumerate(("red", "green", "blue")):
+        np.testing.assert_array_equal(out["rgb_bytes"][0, c], las[name] >> 8)
+        np.testing.assert_array_equal(out["rgb_bytes"][1, c], las[name] & 0xFF)
     assert peak == max(int(las.red.max()), int(las.green.max()), int(las.blue.max()))
     for k in names:
         np.testing.assert_array_equal(out[k], np.asarray(las[k]).astype(out[k].dtype))
