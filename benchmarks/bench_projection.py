@@ -191,7 +191,9 @@ elif mode == "spherical":
     out["n"] = write_spherical(laz, work + "/s.parquet", scan_name="bench")["n_points"]
 else:
     import zarr  # noqa: F401 - imported by the rule's script before the call as well
+    from cubeseg._io import keep_freed_memory
     from cubeseg.cubemap import write_faces
+    keep_freed_memory()  # as workflow/scripts/cubemap.py does
     prev = sys.argv[4] if len(sys.argv) > 4 else work + "/prev"
     t, c = time.perf_counter(), os.times()
     out["n"] = write_faces(work + "/s.parquet", work + "/f.zarr", preview_dir=prev)["n_points"]

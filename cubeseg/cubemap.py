@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import importlib
 import json
 import logging
 import math
@@ -735,6 +736,10 @@ def write_faces(
         # the (GIL-free) compiled kernels project and rasterise the current batch.
         reader_pool = stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix="read"))
         writer_pool = stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix="write"))
+        # PNG previews at the end: two threads (zlib releases the GIL), which import PIL
+        # now, while the compiled kernels below leave the GIL free (measured 0.05 s).
+        pool = stack.enter_context(ThreadPoolExecutor(2, thread_name_prefix="preview"))
+        pil = pool.submit(importlib.import_module, "PIL.ImageDraw") if tmp_prev else None
         batches = _batches(pf, columns, chunk_size)
         ahead = reader_pool.submit(next, batches, None)
         writes: collections.deque[Any] = collections.deque()
@@ -825,27 +830,29 @@ def write_faces(
         filled: list[list[float]] = []
         previews: list[list[Any]] = []
         pending: list[Any] = []
-        pool = stack.enter_context(ThreadPoolExecutor(max_workers=2))
+        if pil is not None:
+            pil.result()
         for v, raster in enumerate(rasters):
             attrs = raster.attributes
             idx, depth, count = raster.images()
             empty = idx < 0
             rgb = np.ascontiguousarray(attrs[..., :3])
             rgb[empty] = 0
-            rgb_arr[v] = rgb
-            depth_arr[v] = depth
-            idx_arr[v] = idx
-            count_arr[v] = count
             gt = None
             if gt_arr is not None:
                 gt = (attrs[..., 3] == 1).astype(np.uint8)
                 gt[empty] = 0
-                gt_arr[v] = gt
-            filled.append([float(1.0 - e.mean()) for e in empty])
-            if tmp_prev is not None:
+            if tmp_prev is not None:  # first, so that the PNGs encode while Zarr writes
                 tiles, jobs = _preview_images(rgb, gt, faces, v, tmp_prev, pool)
                 previews.append(tiles)
                 pending.extend(jobs)
+            rgb_arr[v] = rgb
+            depth_arr[v] = depth
+            idx_arr[v] = idx
+            count_arr[v] = count
+            if gt_arr is not None:
+                gt_arr[v] = gt
+            filled.append([float(1.0 - e.mean()) for e in empty])
         if tmp_prev is not None:
             pending.append(pool.submit(_overview, previews, faces, yaws, tmp_prev / "overview.png"))
             for job in pending:

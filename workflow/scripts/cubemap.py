@@ -6,10 +6,11 @@ Expects ``input.parquet``, ``output.zarr`` and ``output.previews`` (PNG folder),
 """
 
 from cubeseg import _kernels
-from cubeseg._io import log_to_file
+from cubeseg._io import keep_freed_memory, log_to_file
 from cubeseg.cubemap import write_faces
 
 log_to_file(snakemake.log[0])
+keep_freed_memory()  # a job process of its own: fewer fresh pages per batch (see _io)
 _kernels.set_num_threads(int(snakemake.threads))
 write_faces(
     snakemake.input.parquet,
