@@ -53,6 +53,15 @@ def _cpus() -> int:
 _state: dict[str, Any] = {"backend": "c", "threads": _cpus(), "pool": None}
 
 
+def _forget_pool() -> None:
+    # a forked child has none of the parent's threads: it starts its own pool when needed
+    _state["pool"] = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
 def use(name: str) -> str:
     """Select the kernels: ``"c"``, ``"numba"`` or ``"auto"``; returns the one in use.
 
@@ -81,11 +90,10 @@ def backend() -> str:
 def set_num_threads(n: int) -> None:
     """Threads of the parallel kernels (both implementations); at least 1."""
     n = max(1, int(n))
-    _state["threads"] = n
-    pool = _state["pool"]
-    if pool is not None and pool._max_workers != n:
-        pool.shutdown(wait=True)
+    if n != _state["threads"] and _state["pool"] is not None:
+        _state["pool"].shutdown(wait=True)
         _state["pool"] = None
+    _state["threads"] = n
     if "cubeseg._numba_kernels" in sys.modules:  # numba itself only where it is used
         import numba
 

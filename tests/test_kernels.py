@@ -8,6 +8,8 @@ negative ranges, pixels out of range), and the whole cubemap stage is run with e
 from __future__ import annotations
 
 import os
+import signal
+import time
 
 import laspy
 import numpy as np
@@ -275,3 +277,30 @@ def test_both_stages_same_in_both(backend, tmp_path):
         assert sorted(store.array_keys()) == sorted(stores[0].array_keys())
         for key in stores[0].array_keys():
             np.testing.assert_array_equal(stores[0][key][...], store[key][...])
+
+
+def test_thread_pool_resized_and_reset_after_fork(backend):
+    """set_num_threads takes effect at once; a forked child does not reuse dead threads."""
+    x, y, z, valid = _points(200_000, seed=2)
+    backend("c", 2)
+    ref = project_to_faces(x, y, z, valid)
+    assert _kernels._state["pool"] is not None
+    _kernels.set_num_threads(1)
+    assert _kernels._state["pool"] is None
+    _kernels.set_num_threads(2)
+    project_to_faces(x, y, z, valid)
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child reports through its exit status
+        try:
+            face, pixel = project_to_faces(x, y, z, valid)
+            os._exit(0 if np.array_equal(face, ref[0]) and np.array_equal(pixel, ref[1]) else 1)
+        except BaseException:
+            os._exit(2)
+    deadline = time.monotonic() + 60
+    while (done := os.waitpid(pid, os.WNOHANG))[0] == 0:
+        if time.monotonic() > deadline:  # a child waiting on the parent's dead threads
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            pytest.fail("the forked child hung in the kernels' thread pool")
+        time.sleep(0.05)
+    assert os.waitstatus_to_exitcode(done[1]) == 0
