@@ -190,7 +190,9 @@ elif mode == "spherical":
     t, c = time.perf_counter(), os.times()
     out["n"] = write_spherical(laz, work + "/s.parquet", scan_name="bench")["n_points"]
 else:
-    import zarr  # noqa: F401 - imported by the rule's script before the call as well
+    # exactly the imports of workflow/scripts/cubemap.py: what write_faces imports itself
+    # (pyarrow.parquet, zarr, PIL) is inside the clock, as it is in the rule's job
+    from cubeseg import _kernels  # noqa: F401
     from cubeseg._io import keep_freed_memory
     from cubeseg.cubemap import write_faces
     keep_freed_memory()  # as workflow/scripts/cubemap.py does

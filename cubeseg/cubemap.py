@@ -432,7 +432,34 @@ def _result(future: Any, path: Path) -> Any:
         ) from exc
 
 
-def _store(face_arr: Any, pixel_arr: Any, sl: tuple[int, slice], fc: Any, px: Any) -> None:
+def _open_store(path: Path, n_views: int, n: int, point_chunk: int) -> tuple[Any, Any, Any, Any]:
+    """Create the faces store with its per-point arrays: ``(root, face, pixel, codec)``.
+
+    Runs as the first job of ``write_faces``' writer thread, so that importing zarr (about
+    0.3 s) overlaps with the first batches' kernels, which leave the GIL free.
+    """
+    import zarr
+    from zarr.codecs import BloscCodec
+
+    comp = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
+    root = zarr.open_group(str(path), mode="w", zarr_format=3)
+    arrays = [
+        root.create_array(
+            name,
+            shape=(n_views, n),
+            chunks=(1, point_chunk),
+            dtype=dtype,
+            fill_value=-1,
+            compressors=comp,
+            dimension_names=("view", "point"),
+        )  # fmt: skip
+        for name, dtype in (("face", "int8"), ("pixel", "int32"))
+    ]
+    return root, arrays[0], arrays[1], comp
+
+
+def _store(store: Any, sl: tuple[int, slice], fc: Any, px: Any) -> None:
+    _, face_arr, pixel_arr, _ = store.result()  # the writer's first job: done by now
     face_arr[sl] = fc
     pixel_arr[sl] = px
 
@@ -659,16 +686,15 @@ def write_faces(
     Notes
     -----
     Memory: the Parquet is streamed in batches of ``chunk_size`` points (about 45 bytes
-    per point, 45 MB at 1 M; up to three batches are alive: the one being projected, the
-    one read ahead, the per-point results being written); per view the rasteriser holds
-    15-16 bytes per pixel (16 MB for 4 faces of 512 x 512). Nothing scales with the
-    number of points: a 20 M point scan peaks at about 0.5 GB (benchmarks/
-    bench_projection.py).
+    per point, 45 MB at 1 M; two batches are alive: the one being projected and the one
+    read ahead), and up to ``max(2 * views, 8)`` batches of per-point results (5 bytes per
+    point) wait for the writer thread; per view the rasteriser holds 15-16 bytes per
+    pixel (16 MB for 4 faces of 512 x 512). Nothing scales with the number of points: a
+    20 M point scan peaks at 0.2-0.3 GB of anonymous memory, plus the pages of the
+    memory-mapped Parquet it touches (benchmarks/bench_projection.py).
     """
     t_start = time.perf_counter()
     import pyarrow.parquet as pq
-    import zarr
-    from zarr.codecs import BloscCodec
 
     from cubeseg import __version__
 
@@ -714,7 +740,6 @@ def write_faces(
     on_faces = [0] * V
     n_valid = 0
     point_chunk = min(chunk_size, n)
-    comp = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
     logger.info("cubemap %s: %d points, faces %s, S=%d, views %s", scan, n, faces, S, yaws)
 
     with contextlib.ExitStack() as stack:
@@ -722,20 +747,13 @@ def write_faces(
         tmp_prev = None
         if preview_dir is not None:
             tmp_prev = stack.enter_context(atomic_output(preview_dir, directory=True))
-        root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
-        face_arr = root.create_array(
-            "face", shape=(V, n), chunks=(1, point_chunk), dtype="int8", fill_value=-1,
-            compressors=comp, dimension_names=("view", "point"),
-        )  # fmt: skip
-        pixel_arr = root.create_array(
-            "pixel", shape=(V, n), chunks=(1, point_chunk), dtype="int32", fill_value=-1,
-            compressors=comp, dimension_names=("view", "point"),
-        )  # fmt: skip
         # Pipeline on 2 threads besides the main one: the reader prefetches the next batch
         # and the writer compresses/stores the per-point arrays of the previous one while
-        # the (GIL-free) compiled kernels project and rasterise the current batch.
+        # the (GIL-free) compiled kernels project and rasterise the current batch. The
+        # writer's first job creates the store.
         reader_pool = stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix="read"))
         writer_pool = stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix="write"))
+        store = writer_pool.submit(_open_store, tmp, V, n, point_chunk)
         # PNG previews at the end: two threads (zlib releases the GIL), which import PIL
         # now, while the compiled kernels below leave the GIL free (measured 0.05 s).
         pool = stack.enter_context(ThreadPoolExecutor(2, thread_name_prefix="preview"))
@@ -774,8 +792,8 @@ def write_faces(
                 on_faces[v] += int(np.count_nonzero(fc >= 0))
                 t2 = time.perf_counter()
                 sl = (v, slice(start, start + m))
-                writes.append(writer_pool.submit(_store, face_arr, pixel_arr, sl, fc, px))
-                while len(writes) > 2 * V:  # bound the memory held by queued writes
+                writes.append(writer_pool.submit(_store, store, sl, fc, px))
+                while len(writes) > max(2 * V, 8):  # bound the memory of queued writes (5 B/point)
                     writes.popleft().result()
                 clock["project"] += t1 - t
                 clock["raster"] += t2 - t1
@@ -785,6 +803,7 @@ def write_faces(
         t = time.perf_counter()
         for w in writes:
             w.result()
+        root, _, _, comp = store.result()  # raises what creating the store raised
         clock["wait_write"] += time.perf_counter() - t
         clock["points_total"] = time.perf_counter() - t0
         clock["set_up"] = t0 - t_start

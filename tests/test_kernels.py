@@ -304,3 +304,29 @@ def test_thread_pool_resized_and_reset_after_fork(backend):
             pytest.fail("the forked child hung in the kernels' thread pool")
         time.sleep(0.05)
     assert os.waitstatus_to_exitcode(done[1]) == 0
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"), [("numba", "numba"), ("auto", "c"), ("", "c"), (" C ", "c")]
+)
+def test_environment_variable_selects_the_kernels(value, expected):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "CUBESEG_KERNELS": value}
+    code = "from cubeseg import _kernels; print(_kernels.backend())"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == expected
+
+
+def test_environment_variable_rejects_unknown_value():
+    import subprocess
+    import sys
+
+    env = {**os.environ, "CUBESEG_KERNELS": "fortran"}
+    out = subprocess.run(
+        [sys.executable, "-c", "import cubeseg.cubemap"], env=env, capture_output=True, text=True
+    )
+    assert out.returncode != 0
+    assert "CUBESEG_KERNELS is 'fortran'; expected one of auto, c, numba" in out.stderr
