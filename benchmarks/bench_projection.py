@@ -25,6 +25,7 @@ import argparse
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -266,6 +267,9 @@ def bench_laz(
     kernels (``CUBESEG_KERNELS=numba``) numba's cache holds every specialisation (also the
     read-only arrays of a memory-mapped Parquet); the C kernels need no warm-up.
 
+    Before each stage its outputs of the previous round are deleted, as Snakemake deletes a
+    job's existing outputs before it runs the job (``Job.prepare``).
+
     ``recycle``: before each measured process (the baseline's too), write and delete a file
     of the Parquet's size, so that the page cache the stage writes into is made of pages the
     kernel has just freed, not of fresh pages that this VM may have handed back to its host
@@ -289,6 +293,15 @@ def bench_laz(
                 write_probe(work, int(1.4e9))
             if mode == "cubemap":  # the spherical output just written
                 best.setdefault("sync_after_spherical_s", []).append(round(sync_s, 2))
+            outputs = {"spherical": ["s.parquet"], "cubemap": ["f.zarr", "prev"]}.get(mode, [])
+            if mode == "cubemap" and previews:
+                outputs.append(previews)
+            for name in outputs:  # Snakemake removes a job's old outputs before the job
+                path = work / name
+                if path.is_dir():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink(missing_ok=True)
             r = run_child(mode, laz, work, previews if mode == "cubemap" else None)
             rounds.setdefault(mode, []).append(r["s"])
             if mode not in best or r["s"] < best[mode]["s"]:
@@ -307,6 +320,7 @@ def bench_laz(
         (s + c) / b
         for b, s, c in zip(rounds["laspy"], rounds["spherical"], rounds["cubemap"], strict=True)
     ]
+    best["rounds"] = rounds
     return best
 
 
@@ -327,6 +341,10 @@ def laz_rows(r: dict, repeat: int) -> tuple[list, list[str]]:
                  "(about 0.7 s per GB when this VM's page cache is fast; see write_probe)")  # fmt: skip
     rr = sorted(r["round_ratios"])
     extra.append(f"(b) ratio per round (paired, same moment): {', '.join(f'{x:.2f}' for x in r['round_ratios'])}; median {rr[len(rr) // 2]:.2f}")  # fmt: skip
+    per_round = zip(
+        r["rounds"]["laspy"], r["rounds"]["spherical"], r["rounds"]["cubemap"], strict=True
+    )
+    extra.append("(b) rounds, laspy.read / spherical + cubemap, s: " + "; ".join(f"{b:.2f} / {s:.2f} + {c:.2f}" for b, s, c in per_round))  # fmt: skip
     extra.append(f"(b) each stage starts after os.sync(); writing the spherical Parquet to disk "
                  f"took {r['sync_after_spherical_s']} s of sync after the spherical rounds (the "
                  "kernel does this in the background; not counted)")  # fmt: skip
