@@ -94,10 +94,14 @@ def set_num_threads(n: int) -> None:
         _state["pool"].shutdown(wait=True)
         _state["pool"] = None
     _state["threads"] = n
-    if "cubeseg._numba_kernels" in sys.modules:  # numba itself only where it is used
-        import numba
+    if "cubeseg._numba_kernels" in sys.modules:  # else _numba() applies it on first use
+        _numba_threads(n)
 
-        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+
+def _numba_threads(n: int) -> None:
+    import numba
+
+    numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
 
 
 def get_num_threads() -> int:
@@ -106,9 +110,11 @@ def get_num_threads() -> int:
 
 
 def _numba() -> ModuleType:
-    from cubeseg import _numba_kernels
+    if "cubeseg._numba_kernels" not in sys.modules:  # first use: numba is imported now
+        from cubeseg import _numba_kernels  # noqa: F401
 
-    return _numba_kernels
+        _numba_threads(_state["threads"])
+    return sys.modules["cubeseg._numba_kernels"]
 
 
 def _run_parts(fn: Any, parts: list[tuple[int, int]]) -> list[Any]:

@@ -330,3 +330,23 @@ def test_environment_variable_rejects_unknown_value():
     )
     assert out.returncode != 0
     assert "CUBESEG_KERNELS is 'fortran'; expected one of auto, c, numba" in out.stderr
+
+
+def test_numba_fallback_gets_the_thread_count_set_before_its_first_use():
+    import subprocess
+    import sys
+
+    code = (
+        "import numpy as np, sys\n"
+        "from cubeseg import _kernels\n"
+        "from cubeseg.cubemap import project_to_faces\n"
+        "_kernels.set_num_threads(1)\n"
+        "assert 'numba' not in sys.modules\n"
+        "project_to_faces(np.ones(4), np.ones(4), np.ones(4), np.ones(4, bool))\n"
+        "import numba\n"
+        "print(_kernels.backend(), numba.get_num_threads())\n"
+    )
+    env = {**os.environ, "CUBESEG_KERNELS": "numba"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["numba", "1"]
