@@ -24,6 +24,10 @@
 
 #define BLOCK 512 /* records per block of the unpack pass: 512 x 41 B stays in L1/L2 */
 
+#if defined(_MSC_VER) && !defined(__clang__)
+#define restrict __restrict /* MSVC's C mode knows restrict only with /std:c11 */
+#endif
+
 /* ---------------------------------------------------------------------------------- */
 /* buffer helpers                                                                      */
 /* ---------------------------------------------------------------------------------- */

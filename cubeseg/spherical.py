@@ -134,8 +134,9 @@ def cartesian_to_spherical(
     Notes
     -----
     Computed in float64 and rounded once to float32. The range and ``z / range`` come
-    from one compiled pass (no temporaries; :mod:`cubeseg._kernels`); ``arctan2`` and ``arccos`` are numpy's
-    vectorised ones. Results are identical to the plain numpy expressions.
+    from one compiled pass (no temporaries; :mod:`cubeseg._kernels`); ``arctan2`` and
+    ``arccos`` are numpy's vectorised ones. Results are identical to the plain numpy
+    expressions.
     """
     shape = np.shape(x)
     x, y, z = (np.ascontiguousarray(a, dtype=np.float64).reshape(-1) for a in (x, y, z))
