@@ -334,7 +334,7 @@ done:
 }
 
 /* ---------------------------------------------------------------------------------- */
-/* assign: cube face and pixel of points lo..hi (see cubemap._numba_kernels)           */
+/* assign: cube face and pixel of points lo..hi (the rules: cubemap.project_to_faces)   */
 /* ---------------------------------------------------------------------------------- */
 
 static PyObject *assign(PyObject *self, PyObject *args) {
