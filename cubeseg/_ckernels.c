@@ -76,14 +76,11 @@ static int get_strided_int(PyObject *obj, buf_t *b, Py_ssize_t n, int *kind, int
     }
     const char *f = b->view.format ? b->view.format : "B";
     if (*f == '@' || *f == '=' || *f == '<' || *f == '>' || *f == '!') {
-        int little = (*f == '<');
-        int native = (*f == '@' || *f == '=');
 #if PY_LITTLE_ENDIAN
-        int ok = native || little;
+        int ok = (*f != '>' && *f != '!');
 #else
-        int ok = native || (*f == '>' || *f == '!');
+        int ok = (*f != '<');
 #endif
-        (void)little;
         if (!ok) {
             PyErr_Format(PyExc_ValueError, "%s: non-native byte order (%s)", name,
                          b->view.format);
@@ -160,18 +157,9 @@ static PyObject *unpack(PyObject *self, PyObject *args) {
           e2 = {0};
     PyObject *result = NULL;
     static const char *names[9] = {"X", "Y", "Z", "R", "G", "B", "inten_in", "e1_in", "e2_in"};
-    Py_ssize_t n;
-    {
-        /* n from X */
-        if (PyObject_GetBuffer(o[0], &in[0].view, PyBUF_STRIDED_RO | PyBUF_FORMAT) < 0) {
-            return NULL;
-        }
-        n = in[0].view.ndim == 1 ? in[0].view.shape[0] : -1;
-        PyBuffer_Release(&in[0].view);
-        if (n < 0) {
-            PyErr_SetString(PyExc_ValueError, "X: expected a 1-D buffer");
-            return NULL;
-        }
+    Py_ssize_t n = PyObject_Length(o[0]); /* X; its shape is checked below */
+    if (n < 0) {
+        return NULL;
     }
     int has[9];
     for (int k = 0; k < 9; k++) {
@@ -210,7 +198,7 @@ static PyObject *unpack(PyObject *self, PyObject *args) {
         get_contig(o[17], &e2, has[8] ? n : 0, 4, 1, "e2") < 0) {
         goto done;
     }
-    int64_t peak = 0;
+    uint16_t cmax = 0; /* the largest colour value */
     {
         double scale[3], add[3];
         memcpy(scale, sc.view.buf, sizeof scale);
@@ -221,7 +209,6 @@ static PyObject *unpack(PyObject *self, PyObject *args) {
         uint8_t *u1 = (uint8_t *)e1.view.buf;
         int32_t *i2 = (int32_t *)e2.view.buf;
         int64_t tmp[BLOCK];
-        uint16_t cmax = 0;
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t j0 = 0; j0 < n; j0 += BLOCK) {
             Py_ssize_t m = n - j0 < BLOCK ? n - j0 : BLOCK;
@@ -277,9 +264,8 @@ static PyObject *unpack(PyObject *self, PyObject *args) {
             }
         }
         Py_END_ALLOW_THREADS
-        peak = cmax;
     }
-    result = PyLong_FromLongLong(peak);
+    result = PyLong_FromLong(cmax);
 done:
     for (int k = 0; k < 9; k++) {
         release(&in[k]);

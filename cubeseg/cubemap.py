@@ -452,7 +452,7 @@ def _open_store(path: Path, n_views: int, n: int, point_chunk: int) -> tuple[Any
             fill_value=-1,
             compressors=comp,
             dimension_names=("view", "point"),
-        )  # fmt: skip
+        )
         for name, dtype in (("face", "int8"), ("pixel", "int32"))
     ]
     return root, arrays[0], arrays[1], comp
