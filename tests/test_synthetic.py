@@ -110,7 +110,7 @@ def test_ground_truth_consistency(scan05):
 def test_geometry_ranges_fov_and_coverage(scan05):
     s = scan05
     r = np.sqrt(s["x"] ** 2 + s["y"] ** 2 + s["z"] ** 2)
-    assert r.max() < 80.0
+    assert r.max() < 100.0
     assert r.min() > 0.5  # the tripod stands 1.5 m above the ground
     el = np.degrees(np.arcsin(s["z"] / r))
     assert el.min() >= -40.0 - 1e-6 and el.max() <= 60.0 + 1e-6
@@ -324,3 +324,197 @@ def test_ground_truth_table_matches_stem_points(scan05):
         checked += 1
     assert checked >= 3
     assert s["summary"]["n_trees_within_15m"] == int(np.sum(gt["distance_m"] <= 15))
+
+
+# ----------------------------------------------------------------------------- the forest goes on
+def _band_return_share(s: dict, step: float, lo: float = -5.0, hi: float = 3.0) -> float:
+    """Share of the scanner's rays with elevations in [lo, hi] that gave a point."""
+    from cubeseg.synthetic import scan_geometry
+
+    az, el = scan_geometry(step, (-40, 60))
+    r = np.sqrt(s["x"] ** 2 + s["y"] ** 2 + s["z"] ** 2)
+    e = np.degrees(np.arcsin(s["z"] / r))
+    n_rays = np.count_nonzero((el >= lo) & (el <= hi)) * az.size
+    return float(np.count_nonzero((e >= lo) & (e <= hi)) / n_rays)
+
+
+def test_forest_continues_beyond_the_plot(scan05):
+    """Near the horizon almost every ray returns; a forest that ends at the plot does not."""
+    full = _band_return_share(scan05, 0.5)
+    cut = scan_synthetic(seed=11, angular_step_deg=0.5, outer_radius_m=40.0, camera_shots=0)
+    assert full >= 0.9, full
+    assert _band_return_share(cut, 0.5) < full - 0.1
+    # The ring's trees are real trees with ground truth, beyond the plot.
+    trees = scan05["trees"]
+    ring = ~trees["in_plot"]
+    assert ring.sum() > 2 * trees["in_plot"].sum()
+    seen_far = np.unique(
+        scan05["tree_id"][(scan05["gt_label"] == 1) & (np.hypot(scan05["x"], scan05["y"]) > 45)]
+    )
+    assert seen_far.size > 20
+
+
+def test_outer_ring_does_not_move_the_plot():
+    inner = make_scene(3)
+    both = make_scene(3, outer_radius_m=90.0)
+    n = inner.n_trees
+    assert both.n_trees > 3 * n
+    np.testing.assert_array_equal(both.tree_xy[:n], inner.tree_xy)
+    np.testing.assert_array_equal(both.tree_dbh_m[:n], inner.tree_dbh_m)
+    np.testing.assert_array_equal(both.pole_xy, inner.pole_xy)
+    d_ring = np.hypot(both.tree_xy[n:, 0], both.tree_xy[n:, 1])
+    assert d_ring.min() >= 40.0 - 1e-9 and d_ring.max() <= 90.0 + 1e-9
+    with pytest.raises(ConfigError, match="outer_radius_m"):
+        make_scene(3, outer_radius_m=20.0)
+
+
+# ----------------------------------------------------------------------------- the scanner's camera
+def test_camera_changes_colour_not_geometry():
+    cam = scan_synthetic(seed=6, angular_step_deg=COARSE)
+    true = scan_synthetic(seed=6, angular_step_deg=COARSE, camera_shots=0)
+    for k in ("x", "y", "z", "gt_label", "tree_id", "classification", "intensity"):
+        np.testing.assert_array_equal(cam[k], true[k], err_msg=k)
+    assert not np.array_equal(cam["red"], true["red"])
+    assert cam["summary"]["camera_images"] == 8
+    assert true["summary"]["camera_shots"] == 0
+
+
+def test_each_shot_has_its_own_exposure_and_seams_show():
+    """Per shot, camera colour / true colour differs: the colour jumps where shots meet."""
+    from cubeseg.synthetic.tlscamera import CAMERA_DEFAULTS, ScannerCamera, shot_index
+
+    kw = dict(seed=8, angular_step_deg=0.5, camera_vignetting=0.0, camera_misregistration_deg=0.0)
+    cam = scan_synthetic(camera_exposure_ev=(-1.0, 1.0), **kw)
+    true = scan_synthetic(camera_shots=0, **kw)
+    lum_c = cam["red"] + cam["green"].astype(np.float64) + cam["blue"]
+    lum_t = true["red"] + true["green"].astype(np.float64) + true["blue"]
+    r = np.sqrt(cam["x"] ** 2 + cam["y"] ** 2 + cam["z"] ** 2)
+    az = np.degrees(np.arctan2(cam["y"], cam["x"])) % 360
+    el = np.degrees(np.arcsin(cam["z"] / r))
+    shot = shot_index(ScannerCamera.from_settings(CAMERA_DEFAULTS), (-40, 60), az, el)
+    ok = lum_t > 3000
+    ratio = [np.median(lum_c[ok & (shot == k)] / lum_t[ok & (shot == k)]) for k in range(8)]
+    assert np.std(np.log(ratio)) > 0.15, ratio
+    # Ground points within 1 deg either side of a seam: a step in brightness.
+    ground = ok & (true["classification"] == 2) & (el < -10)
+    steps = []
+    for k in range(8):
+        seam = (k * 45.0 + 22.5) % 360
+        d = (az - seam + 180) % 360 - 180
+        left = ground & (d > -1.5) & (d < 0)
+        right = ground & (d > 0) & (d < 1.5)
+        steps.append(
+            abs(
+                np.log(
+                    np.median(lum_c[left] / lum_t[left]) / np.median(lum_c[right] / lum_t[right])
+                )
+            )
+        )
+    assert np.median(steps) > 0.1, steps
+
+
+def test_camera_offset_and_misregistration_miscolour_depth_edges():
+    """A camera beside the laser paints the background next to near stems with their
+    colour (parallax); a misregistered shot also gives stem edges background colours."""
+    from cubeseg.synthetic.tlscamera import tone_map
+
+    neutral = dict(
+        seed=9,
+        angular_step_deg=0.25,
+        camera_exposure_ev=(0, 0),
+        camera_white_balance=(1, 1),
+        camera_gamma=(1, 1),
+        camera_saturation=(1, 1),
+        camera_vignetting=0.0,
+        threads=2,
+    )
+    true = scan_synthetic(camera_shots=0, **neutral)
+    rgb = np.column_stack([true["red"], true["green"], true["blue"]]) / 65535
+    expect = 255 * tone_map(rgb, 1, 1)
+    near = np.hypot(true["x"], true["y"]) < 15
+    stem = near & (true["gt_label"] == 1)
+
+    def miscoloured(offset, misregistration):
+        s = scan_synthetic(
+            camera_offset_m=offset, camera_misregistration_deg=misregistration, **neutral
+        )
+        got = np.column_stack([s["red"], s["green"], s["blue"]]) / 257.0
+        wrong = np.abs(got - expect).max(axis=1) > 40
+        return float(np.mean(wrong[near])), float(np.mean(wrong[stem]))
+
+    centred = miscoloured((0.0, 0.0, 0.0), 0.0)
+    beside = miscoloured((0.0, 0.25, 0.1), 0.0)
+    turned = miscoloured((0.0, 0.0, 0.0), 0.5)
+    assert beside[0] > 1.25 * centred[0], (centred, beside)
+    assert turned[1] > 2.5 * centred[1], (centred, turned)
+
+
+def test_camera_settings_are_checked():
+    with pytest.raises(ConfigError, match="camera_shots"):
+        scan_synthetic(seed=1, angular_step_deg=2, camera_shots=2)
+    with pytest.raises(ConfigError, match="camera_offset_m"):
+        scan_synthetic(seed=1, angular_step_deg=2, camera_offset_m=(0, 0))
+    with pytest.raises(ConfigError, match="camera_gamma"):
+        scan_synthetic(seed=1, angular_step_deg=2, camera_gamma=(1.5, 0.5))
+    with pytest.raises(ConfigError, match="unknown synthetic scan setting"):
+        scan_synthetic(seed=1, angular_step_deg=2, camera_iso=100)
+
+
+def test_wide_fov_uses_rows_of_shots():
+    s = scan_synthetic(seed=4, angular_step_deg=2.0, vertical_fov_deg=(-90, 90))
+    assert s["summary"]["camera_images"] == 16
+    assert s["x"].size > 0
+
+
+# ----------------------------------------------------------------------------- per-tree truth
+def test_tree_table_matches_the_stem_points(tmp_path):
+    """Stem points at 1.3 m above the ground lie at DBH / 2 from the tree's axis."""
+    laz, trees_csv = tmp_path / "s.laz", tmp_path / "s.trees.csv"
+    summary = write_synthetic_scan(
+        laz, seed=12, angular_step_deg=0.2, range_noise_m=0.0, trees_path=trees_csv, threads=2
+    )
+    with open(trees_csv) as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == [
+        "tree_id", "base_x", "base_y", "base_z", "x", "y", "z", "dbh_m", "height_m",
+        "lean_deg", "lean_azimuth_deg", "species", "crown_base_m", "distance_m", "in_plot",
+        "n_stem_points",
+    ]  # fmt: skip
+    assert len(rows) == summary["n_trees"]
+    las = laspy.read(laz)
+    x, y, z = (np.asarray(v) for v in (las.x, las.y, las.z))
+    stem = np.asarray(las.gt_label) == 1
+    tid = np.asarray(las.tree_id)
+    assert sum(int(r["n_stem_points"]) for r in rows) == stem.sum()
+    checked = 0
+    for r in rows:
+        if float(r["distance_m"]) > 12:
+            continue
+        assert r["species"] in SPECIES
+        base = np.array([float(r["base_x"]), float(r["base_y"]), float(r["base_z"])])
+        bh = np.array([float(r["x"]), float(r["y"]), float(r["z"])])
+        assert bh[2] - base[2] == pytest.approx(1.3, abs=1e-3)
+        lean, lean_az = np.radians(float(r["lean_deg"])), np.radians(float(r["lean_azimuth_deg"]))
+        axis = np.array(
+            [np.sin(lean) * np.cos(lean_az), np.sin(lean) * np.sin(lean_az), np.cos(lean)]
+        )
+        np.testing.assert_allclose((bh - base) / np.linalg.norm(bh - base), axis, atol=1e-3)
+        m = stem & (tid == int(r["tree_id"])) & (np.abs(z - bh[2]) < 0.05)
+        if m.sum() < 5:
+            continue
+        q = np.column_stack([x[m], y[m], z[m]]) - bh
+        dist = np.linalg.norm(q - np.outer(q @ axis, axis), axis=1)
+        # Exact up to the 1 mm LAS scale and the taper over +-5 cm of height.
+        np.testing.assert_allclose(dist, float(r["dbh_m"]) / 2, atol=0.004)
+        checked += 1
+    assert checked >= 5
+
+
+def test_photos_have_their_own_exposure(tmp_path):
+    out = tmp_path / "p"
+    write_synthetic_photos(out, seed=3000, count=3, width=64, height=48, exposure_ev=(-1, 1))
+    with open(out / "photos.csv") as fh:
+        ev = [float(r["exposure_ev"]) for r in csv.DictReader(fh)]
+    assert all(-1 <= e <= 1 for e in ev) and len(set(ev)) == 3
+    with pytest.raises(ConfigError, match="exposure_ev"):
+        write_synthetic_photos(tmp_path / "q", seed=1, count=1, exposure_ev=(1, -1))

@@ -39,10 +39,13 @@ PHOTO_CSV_COLUMNS = (
     "y",
     "z",
     "eye_height_m",
+    "exposure_ev",
     "stem_fraction",
 )
 
 _MAX_RANGE_M = 100.0
+# Photo scenes: the forest continues around the 40 m plot up to this radius.
+_PHOTO_FOREST_RADIUS_M = 70.0
 
 
 def _camera_pose(scene: Scene, rng: np.random.Generator, fov_deg: float, max_pitch_deg: float):
@@ -88,6 +91,55 @@ def _camera_pose(scene: Scene, rng: np.random.Generator, fov_deg: float, max_pit
     return np.array([xy[0], xy[1], z]), float(heading), float(pitch), float(eye)
 
 
+def render_linear(
+    scene: Scene,
+    origin: np.ndarray,
+    heading_deg: float,
+    pitch_deg: float,
+    tan_w: float,
+    tan_h: float,
+    width: int,
+    height: int,
+    *,
+    packed: dict | None = None,
+    max_range_m: float = _MAX_RANGE_M,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Render the scene through a pinhole: scene colours before any camera response.
+
+    ``tan_w, tan_h`` are the half extents of the image plane (tangents of the half
+    fields of view). Returns ``(rgb, mask)``: ``(height, width, 3)`` float32 colours on
+    the 8-bit scale (not clipped) and the ``(height, width)`` uint8 stem mask (255 stem).
+    """
+    if packed is None:
+        packed = raycast.pack_scene(scene)
+    h = math.radians(heading_deg)
+    p = math.radians(pitch_deg)
+    fwd = np.array([math.cos(p) * math.cos(h), math.cos(p) * math.sin(h), math.sin(p)])
+    right = np.array([math.sin(h), -math.cos(h), 0.0])
+    up = np.cross(right, fwd)
+    CT, CIX, CF = raycast.cull_table(packed, origin)
+    # Horizontal wedge culling: keep the objects whose azimuth interval meets the view.
+    corner_az = []
+    for uu in (-tan_w, 0.0, tan_w):
+        for vv in (-tan_h, 0.0, tan_h):
+            d = fwd + uu * right + vv * up
+            corner_az.append(math.atan2(d[1], d[0]))
+    off = (np.array(corner_az) - h + np.pi) % (2 * np.pi) - np.pi
+    half_view = float(np.max(np.abs(off))) + 0.02
+    d_az = np.abs((CF[:, 0] - h + np.pi) % (2 * np.pi) - np.pi)
+    keep = (CF[:, 1] >= np.pi) | (d_az <= CF[:, 1] + half_view)
+    CT, CIX, CF = (np.ascontiguousarray(a[keep]) for a in (CT, CIX, CF))
+    rgb = np.zeros((height, width, 3), dtype=np.float32)
+    mask = np.zeros((height, width), dtype=np.uint8)
+    raycast.render_image(
+        np.ascontiguousarray(origin, dtype=np.float64), fwd, right, up, float(tan_w),
+        float(tan_h), int(width), int(height), float(max_range_m), CT, CIX, CF, packed["FR"],
+        packed["FI"], packed["VF"], packed["VI"], packed["TW"], packed["TP"], packed["GC"],
+        packed["GR"], packed["SUN"], packed["MAT"], packed["seed"], rgb, mask,
+    )  # fmt: skip
+    return rgb, mask
+
+
 def render_photo(
     scene: Scene,
     origin: np.ndarray,
@@ -98,8 +150,9 @@ def render_photo(
     height: int,
     *,
     packed: dict | None = None,
+    exposure_ev: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Render one pinhole photo of ``scene``.
+    """Render one pinhole photo of ``scene`` through the photo camera.
 
     Parameters
     ----------
@@ -116,6 +169,10 @@ def render_photo(
     packed
         Output of :func:`cubeseg.synthetic.raycast.pack_scene` for ``scene`` (computed
         when omitted).
+    exposure_ev
+        The photo's exposure (stops): colours are scaled by ``2 ** exposure_ev``, then
+        clipped at 255 (the photo camera's linear response, unlike the scanner's camera
+        in :mod:`cubeseg.synthetic.tlscamera`).
 
     Returns
     -------
@@ -126,35 +183,13 @@ def render_photo(
     -----
     Memory: about 20 bytes per pixel.
     """
-    if packed is None:
-        packed = raycast.pack_scene(scene)
-    h = math.radians(heading_deg)
-    p = math.radians(pitch_deg)
-    fwd = np.array([math.cos(p) * math.cos(h), math.cos(p) * math.sin(h), math.sin(p)])
-    right = np.array([math.sin(h), -math.cos(h), 0.0])
-    up = np.cross(right, fwd)
     tan_w = math.tan(math.radians(fov_deg) / 2)
     tan_h = tan_w * height / width
-    CT, CIX, CF = raycast.cull_table(packed, origin)
-    # Horizontal wedge culling: keep the objects whose azimuth interval meets the view.
-    corner_az = []
-    for uu in (-tan_w, 0.0, tan_w):
-        for vv in (-tan_h, 0.0, tan_h):
-            d = fwd + uu * right + vv * up
-            corner_az.append(math.atan2(d[1], d[0]))
-    off = (np.array(corner_az) - h + np.pi) % (2 * np.pi) - np.pi
-    half_view = float(np.max(np.abs(off))) + 0.02
-    d_az = np.abs((CF[:, 0] - h + np.pi) % (2 * np.pi) - np.pi)
-    keep = (CF[:, 1] >= np.pi) | (d_az <= CF[:, 1] + half_view)
-    CT, CIX, CF = (np.ascontiguousarray(a[keep]) for a in (CT, CIX, CF))
-    rgb = np.zeros((height, width, 3), dtype=np.float32)
-    mask = np.zeros((height, width), dtype=np.uint8)
-    raycast.render_image(
-        np.ascontiguousarray(origin, dtype=np.float64), fwd, right, up, tan_w, tan_h,
-        int(width), int(height), _MAX_RANGE_M, CT, CIX, CF, packed["FR"], packed["FI"],
-        packed["VF"], packed["VI"], packed["TW"], packed["TP"], packed["GC"], packed["GR"],
-        packed["SUN"], packed["MAT"], packed["seed"], rgb, mask,
-    )  # fmt: skip
+    rgb, mask = render_linear(
+        scene, origin, heading_deg, pitch_deg, tan_w, tan_h, width, height, packed=packed
+    )
+    if exposure_ev:
+        rgb *= np.float32(2.0**exposure_ev)
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8), mask
 
 
@@ -167,6 +202,7 @@ def write_synthetic_photos(
     height: int = 480,
     fov_deg=(50, 70),
     max_pitch_deg: float = 10.0,
+    exposure_ev=(-0.4, 0.4),
     threads: int = 1,
 ) -> dict:
     """Render a synthetic photo set with stem masks.
@@ -186,6 +222,9 @@ def write_synthetic_photos(
         Range ``[low, high]`` of the horizontal field of view (deg), uniform.
     max_pitch_deg
         Largest camera pitch up or down (deg).
+    exposure_ev
+        Range ``[low, high]`` of each photo's exposure (stops, uniform): a handheld
+        camera's own metering, with a linear response clipped at 255.
     threads
         Numba threads (results do not depend on it).
 
@@ -217,6 +256,16 @@ def write_synthetic_photos(
         raise ConfigError(
             f"synthetic_photos setting fov_deg={fov_deg!r}: expected 0 < low <= high < 180"
         )
+    try:
+        ev_lo, ev_hi = (float(v) for v in exposure_ev)
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"synthetic_photos setting exposure_ev={exposure_ev!r}: expected [low, high] stops"
+        ) from None
+    if not -4 <= ev_lo <= ev_hi <= 4:
+        raise ConfigError(
+            f"synthetic_photos setting exposure_ev={exposure_ev!r}: expected -4 <= low <= high <= 4"
+        )
     if not 0 <= max_pitch_deg <= 45:
         raise ConfigError(
             f"synthetic_photos setting max_pitch_deg={max_pitch_deg!r}: expected 0..45"
@@ -231,12 +280,14 @@ def write_synthetic_photos(
             (tmp / "masks").mkdir()
             for i in range(int(count)):
                 s = int(seed) + i
-                scene = make_scene(s)
+                # The forest goes on beyond the plot up to the camera's range.
+                scene = make_scene(s, outer_radius_m=_PHOTO_FOREST_RADIUS_M)
                 rng = np.random.default_rng(np.random.SeedSequence([s, 0xCA3E4A]))
                 fov = float(rng.uniform(f_lo, f_hi))
                 origin, heading, pitch, eye = _camera_pose(scene, rng, fov, max_pitch_deg)
+                ev = float(rng.uniform(ev_lo, ev_hi))
                 rgb, mask = render_photo(
-                    scene, origin, heading, pitch, fov, int(width), int(height)
+                    scene, origin, heading, pitch, fov, int(width), int(height), exposure_ev=ev
                 )
                 stem = f"{i:0{n_digits}d}"
                 Image.fromarray(rgb).save(tmp / "images" / f"{stem}.png", compress_level=3)
@@ -244,7 +295,7 @@ def write_synthetic_photos(
                 rows.append(
                     [stem, s, round(fov, 4), round(pitch, 4), round(heading, 4)]
                     + [round(float(v), 4) for v in origin]
-                    + [round(eye, 4), round(float(np.mean(mask > 0)), 5)]
+                    + [round(eye, 4), round(ev, 4), round(float(np.mean(mask > 0)), 5)]
                 )
                 log.info("photo %s (seed %d): stem fraction %.3f", stem, s, rows[-1][-1])
             with open(tmp / "photos.csv", "w", newline="") as fh:

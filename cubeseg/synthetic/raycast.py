@@ -1096,7 +1096,7 @@ def pack_scene(scene: Scene) -> dict[str, np.ndarray]:
 
     # Ground raster: soil / litter / needle litter / moss, and the light (shadow) map.
     cell = 0.25
-    ext = scene.plot_radius_m + 12.0
+    ext = scene.outer_radius_m + 12.0
     n = int(math.ceil(2 * ext / cell))
     x0 = -ext
     sun = scene.sun_direction

@@ -55,7 +55,10 @@ class Scene:
     seed
         Scene seed.
     plot_radius_m
-        Trees, shrubs, poles and logs lie within this radius of ``(0, 0)``.
+        Radius of the plot around ``(0, 0)``; poles stand within 15 m of it.
+    outer_radius_m
+        Trees, shrubs and logs continue beyond the plot up to this radius (the same
+        forest, drawn from seeds of their own, so that the plot does not change with it).
     terrain_plane
         ``(gx, gy)``: gradient of the planar part of the terrain (slope).
     terrain_waves
@@ -88,6 +91,7 @@ class Scene:
 
     seed: int
     plot_radius_m: float
+    outer_radius_m: float
     terrain_plane: tuple[float, float]
     terrain_waves: np.ndarray
     terrain_z0: float
@@ -133,19 +137,32 @@ class Scene:
             [np.sin(lean) * np.cos(az), np.sin(lean) * np.sin(az), np.cos(lean)], axis=1
         )
 
-    def tree_breast_height_xyz(self) -> np.ndarray:
-        """``(T, 3)`` stem axis point 1.3 m above the terrain at the base (scene frame)."""
-        ground = terrain_height(self, self.tree_xy[:, 0], self.tree_xy[:, 1])
+    def tree_ground_xyz(self) -> np.ndarray:
+        """``(T, 3)`` point where each stem axis meets the terrain (scene frame)."""
         axis = self.tree_axis()
-        along = (ground + BREAST_HEIGHT_M - self.tree_base_z) / axis[:, 2]
+        base = np.column_stack([self.tree_xy, self.tree_base_z])
+        # Fixed point of s = (terrain(base + s axis) - base_z) / axis_z (leans <= 30 deg,
+        # terrain slopes <= 30 deg: a contraction; 6 steps reach well below a millimetre).
+        s = np.zeros(self.n_trees)
+        for _ in range(6):
+            p = base + axis * s[:, None]
+            s = (terrain_height(self, p[:, 0], p[:, 1]) - self.tree_base_z) / axis[:, 2]
+        return base + axis * s[:, None]
+
+    def _s_ground(self) -> np.ndarray:
+        """Distance along each axis from its buried base to the terrain."""
+        return (self.tree_ground_xyz()[:, 2] - self.tree_base_z) / self.tree_axis()[:, 2]
+
+    def tree_breast_height_xyz(self) -> np.ndarray:
+        """``(T, 3)`` stem axis point 1.3 m (vertically) above its ground point (scene frame)."""
+        axis = self.tree_axis()
+        along = self._s_ground() + BREAST_HEIGHT_M / axis[:, 2]
         return np.column_stack([self.tree_xy, self.tree_base_z]) + axis * along[:, None]
 
     def tree_r0(self) -> np.ndarray:
         """``(T,)`` stem radius at the base so that the radius at breast height is dbh / 2."""
-        h = self.tree_height_m
-        ground = terrain_height(self, self.tree_xy[:, 0], self.tree_xy[:, 1])
-        s_bh = (ground + BREAST_HEIGHT_M - self.tree_base_z) / self.tree_axis()[:, 2]
-        return 0.5 * self.tree_dbh_m / (1.0 - s_bh / h)
+        s_bh = self._s_ground() + BREAST_HEIGHT_M / self.tree_axis()[:, 2]
+        return 0.5 * self.tree_dbh_m / (1.0 - s_bh / self.tree_height_m)
 
 
 def terrain_height(scene: Scene, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
@@ -178,6 +195,7 @@ def _pair(name: str, value, *, positive: bool = True) -> tuple[float, float]:
 def validate_scene_settings(
     *,
     plot_radius_m: float,
+    outer_radius_m: float | None = None,
     tree_density_per_ha: float,
     dbh_range_cm,
     height_range_m,
@@ -190,6 +208,12 @@ def validate_scene_settings(
     """Check scene settings and return them normalised (raises :class:`ConfigError`)."""
     if not plot_radius_m > 0:
         raise ConfigError(f"synthetic setting plot_radius_m={plot_radius_m!r}: expected > 0")
+    outer = plot_radius_m if outer_radius_m is None else outer_radius_m
+    if not outer >= plot_radius_m:
+        raise ConfigError(
+            f"synthetic setting outer_radius_m={outer_radius_m!r}: expected >= plot_radius_m "
+            f"({plot_radius_m!r}); the forest around the plot reaches at least its edge"
+        )
     for name, value in (
         ("tree_density_per_ha", tree_density_per_ha),
         ("shrub_density_per_ha", shrub_density_per_ha),
@@ -204,6 +228,7 @@ def validate_scene_settings(
         raise ConfigError(f"synthetic setting slope_deg={slope_deg!r}: expected 0..30")
     return {
         "plot_radius_m": float(plot_radius_m),
+        "outer_radius_m": float(outer),
         "tree_density_per_ha": float(tree_density_per_ha),
         "dbh_range_cm": _pair("dbh_range_cm", dbh_range_cm),
         "height_range_m": _pair("height_range_m", height_range_m),
@@ -215,38 +240,127 @@ def validate_scene_settings(
     }
 
 
-def _disc_points(rng: np.random.Generator, n: int, radius: float) -> np.ndarray:
-    r = radius * np.sqrt(rng.random(n))
+def _disc_points(rng: np.random.Generator, n: int, radius: float, inner: float = 0.0) -> np.ndarray:
+    """``n`` points uniform in the disc (or the annulus ``inner <= r <= radius``)."""
+    r = np.sqrt(inner**2 + (radius**2 - inner**2) * rng.random(n))
     a = rng.random(n) * 2 * np.pi
     return np.column_stack([r * np.cos(a), r * np.sin(a)])
 
 
-def _place_trees(rng: np.random.Generator, n: int, radius: float, dbh: np.ndarray) -> np.ndarray:
-    """Poisson-ish placement with a minimum spacing that grows with the stem size."""
-    out = np.empty((0, 2))
-    sizes: list[float] = []
-    tries = 0
+def _place_trees(
+    rng: np.random.Generator,
+    n: int,
+    radius: float,
+    dbh: np.ndarray,
+    *,
+    inner: float = 0.0,
+    fixed_xy: np.ndarray | None = None,
+    fixed_dbh: np.ndarray | None = None,
+) -> np.ndarray:
+    """Poisson-ish placement with a minimum spacing that grows with the stem size.
+
+    Trees go into the disc of ``radius`` (the annulus from ``inner`` when given) and keep
+    their spacing from each other and from the already placed ``fixed_xy`` trees.
+    """
+    cap = n + (0 if fixed_xy is None else fixed_xy.shape[0])
+    out = np.empty((cap, 2))
+    sizes = np.empty(cap)
+    m = 0
+    if fixed_xy is not None and fixed_xy.shape[0]:
+        m = fixed_xy.shape[0]
+        out[:m] = fixed_xy
+        sizes[:m] = fixed_dbh
+    start = m
     for i in range(n):
         for _ in range(30):
-            tries += 1
-            p = _disc_points(rng, 1, radius)
+            p = _disc_points(rng, 1, radius, inner)
             min_d = 1.2 + 2.0 * dbh[i]
             if np.hypot(p[0, 0], p[0, 1]) < _CLEAR_M + dbh[i]:
                 continue  # keep the scanner station clear
-            if out.shape[0] == 0:
+            if m == 0:
                 break
-            d = np.hypot(out[:, 0] - p[0, 0], out[:, 1] - p[0, 1])
-            if np.all(d > min_d + 2.0 * np.asarray(sizes)):
+            d = np.hypot(out[:m, 0] - p[0, 0], out[:m, 1] - p[0, 1])
+            if np.all(d > min_d + 2.0 * sizes[:m]):
                 break
-        out = np.vstack([out, p])
-        sizes.append(float(dbh[i]))
-    return out
+        out[m] = p[0]
+        sizes[m] = dbh[i]
+        m += 1
+    return out[start:m]
+
+
+def _draw_trees(
+    rng: np.random.Generator,
+    s: dict,
+    inner: float,
+    outer: float,
+    fixed_xy: np.ndarray | None = None,
+    fixed_dbh: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """Trees of the disc (or annulus ``inner..outer``) at the density of ``s``."""
+    area_ha = math.pi * (outer**2 - inner**2) / 1e4
+    n = int(rng.poisson(s["tree_density_per_ha"] * area_ha))
+    dlo, dhi = s["dbh_range_cm"]
+    hlo, hhi = s["height_range_m"]
+    dbh = rng.uniform(dlo, dhi, n) / 100.0
+    # Height correlates with DBH (plus scatter), clipped to the range.
+    rel = (dbh * 100 - dlo) / max(dhi - dlo, 1e-9)
+    height = hlo + (hhi - hlo) * np.clip(0.75 * rel + 0.25 * rng.random(n), 0, 1)
+    height = np.maximum(height, 3.0)
+    xy = _place_trees(rng, n, outer, dbh, inner=inner, fixed_xy=fixed_xy, fixed_dbh=fixed_dbh)
+    lean = s["max_lean_deg"] * np.sqrt(rng.random(n))
+    lean_az = rng.random(n) * 360.0
+    species = rng.integers(0, len(SPECIES), n).astype(np.int8)
+    crown_base = height * rng.uniform(0.35, 0.6, n)
+    crown_radius = np.clip(
+        (0.12 + 0.06 * rng.random(n)) * (height - crown_base) + 6.0 * dbh, 1.0, 4.5
+    )
+    return {
+        "xy": xy.reshape(-1, 2),
+        "dbh": dbh,
+        "height": height,
+        "lean": lean,
+        "lean_az": lean_az,
+        "species": species,
+        "crown_base": crown_base,
+        "crown_radius": crown_radius,
+    }
+
+
+def _draw_shrubs(
+    rng: np.random.Generator, s: dict, inner: float, outer: float, txy: np.ndarray, dbh
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Shrub centres (x, y), radii and heights in the disc or annulus, clear of stems."""
+    area_ha = math.pi * (outer**2 - inner**2) / 1e4
+    n = int(rng.poisson(s["shrub_density_per_ha"] * area_ha))
+    sxy = _disc_points(rng, n, outer, inner)
+    shrub_r = rng.uniform(0.3, 1.1, n)
+    shrub_h = rng.uniform(0.4, 1.6, n)
+    keep = np.hypot(sxy[:, 0], sxy[:, 1]) - shrub_r > _CLEAR_M
+    if txy.shape[0] and n:
+        d = np.hypot(sxy[:, None, 0] - txy[None, :, 0], sxy[:, None, 1] - txy[None, :, 1])
+        keep &= np.min(d - dbh[None, :], axis=1) > 0.6
+    return sxy[keep], shrub_r[keep], shrub_h[keep]
+
+
+def _draw_logs(
+    rng: np.random.Generator, inner: float, outer: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fallen logs (centre x, y, azimuth, length, radius) in the disc or annulus."""
+    area_ha = math.pi * (outer**2 - inner**2) / 1e4
+    n = int(rng.poisson(25.0 * area_ha))
+    lxy = _disc_points(rng, n, outer, inner)
+    log_az = rng.random(n) * 360.0
+    log_len = rng.uniform(1.5, 6.0, n)
+    log_r = rng.uniform(0.05, 0.18, n)
+    keep = np.hypot(lxy[:, 0], lxy[:, 1]) > 0.5 * log_len + _CLEAR_M
+    return lxy[keep], log_az[keep], log_len[keep], log_r[keep]
 
 
 def make_scene(
     seed: int,
     *,
     plot_radius_m: float = 40.0,
+    outer_radius_m: float | None = None,
     tree_density_per_ha: float = 420.0,
     dbh_range_cm=(10, 60),
     height_range_m=(10, 30),
@@ -262,7 +376,14 @@ def make_scene(
     ----------
     seed
         Scene seed (same seed and settings -> identical scene).
-    plot_radius_m, tree_density_per_ha, dbh_range_cm, height_range_m, max_lean_deg,
+    plot_radius_m
+        Radius of the plot (trees, shrubs and logs from the plot's own seeds).
+    outer_radius_m
+        The forest continues around the plot up to this radius (``None``: it ends at the
+        plot's edge). The ring's trees, shrubs and logs come from seeds of their own, so
+        the plot's objects do not move when it changes; its trees follow the plot's
+        (ids ``T_plot + 1 ..``).
+    tree_density_per_ha, dbh_range_cm, height_range_m, max_lean_deg,
     shrub_density_per_ha, n_poles, slope_deg, terrain_noise_m
         As in the config schema ``synthetic_scan``.
 
@@ -274,12 +395,14 @@ def make_scene(
 
     Notes
     -----
-    Memory is O(number of objects) (a few hundred at the defaults).
+    Memory is O(number of objects) (about 850 trees, 1,200 shrubs and 50 logs within
+    80 m at the defaults).
     """
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ConfigError(f"synthetic setting seed={seed!r}: expected an integer >= 0")
     s = validate_scene_settings(
         plot_radius_m=plot_radius_m,
+        outer_radius_m=outer_radius_m,
         tree_density_per_ha=tree_density_per_ha,
         dbh_range_cm=dbh_range_cm,
         height_range_m=height_range_m,
@@ -293,8 +416,11 @@ def make_scene(
     r_terrain, r_trees, r_shrubs, r_poles, r_logs, r_sun = (
         np.random.default_rng(c) for c in ss.spawn(6)
     )
+    # The ring around the plot: children spawned after the plot's, so the plot keeps its
+    # objects whatever the outer radius.
+    r_ring_trees, r_ring_shrubs, r_ring_logs = (np.random.default_rng(c) for c in ss.spawn(3))
     radius = s["plot_radius_m"]
-    area_ha = math.pi * radius**2 / 1e4
+    outer = s["outer_radius_m"]
 
     # Terrain: a plane of the given slope plus a few cosine waves.
     slope_az = r_terrain.random() * 2 * np.pi
@@ -310,39 +436,30 @@ def make_scene(
     )
     z0 = float(np.sum(waves[:, 0] * np.cos(waves[:, 3])))
 
-    # Trees.
-    n_trees = int(r_trees.poisson(s["tree_density_per_ha"] * area_ha))
-    dlo, dhi = s["dbh_range_cm"]
-    hlo, hhi = s["height_range_m"]
-    dbh = r_trees.uniform(dlo, dhi, n_trees) / 100.0
-    # Height correlates with DBH (plus scatter), clipped to the range.
-    rel = (dbh * 100 - dlo) / max(dhi - dlo, 1e-9)
-    height = hlo + (hhi - hlo) * np.clip(0.75 * rel + 0.25 * r_trees.random(n_trees), 0, 1)
-    height = np.maximum(height, 3.0)
-    xy = _place_trees(r_trees, n_trees, radius, dbh)
-    lean = s["max_lean_deg"] * np.sqrt(r_trees.random(n_trees))
-    lean_az = r_trees.random(n_trees) * 360.0
-    species = r_trees.integers(0, len(SPECIES), n_trees).astype(np.int8)
-    crown_base = height * r_trees.uniform(0.35, 0.6, n_trees)
-    crown_radius = np.clip(
-        (0.12 + 0.06 * r_trees.random(n_trees)) * (height - crown_base) + 6.0 * dbh, 1.0, 4.5
-    )
+    # Trees: the plot's, then the ring's (spaced from the plot's).
+    trees = _draw_trees(r_trees, s, 0.0, radius)
+    if outer > radius:
+        ring = _draw_trees(r_ring_trees, s, radius, outer, trees["xy"], trees["dbh"])
+        trees = {key: np.concatenate([trees[key], ring[key]]) for key in trees}
+    xy, dbh = trees["xy"], trees["dbh"]
+    n_trees = xy.shape[0]
 
     scene = Scene(
         seed=int(seed),
         plot_radius_m=radius,
+        outer_radius_m=outer,
         terrain_plane=plane,
         terrain_waves=waves,
         terrain_z0=z0,
-        tree_xy=xy.reshape(-1, 2),
+        tree_xy=xy,
         tree_base_z=np.zeros(n_trees),
         tree_dbh_m=dbh,
-        tree_height_m=height,
-        tree_lean_deg=lean,
-        tree_lean_azimuth_deg=lean_az,
-        tree_species=species,
-        tree_crown_base_m=crown_base,
-        tree_crown_radius_m=crown_radius,
+        tree_height_m=trees["height"],
+        tree_lean_deg=trees["lean"],
+        tree_lean_azimuth_deg=trees["lean_az"],
+        tree_species=trees["species"],
+        tree_crown_base_m=trees["crown_base"],
+        tree_crown_radius_m=trees["crown_radius"],
         shrub_xyz=np.zeros((0, 3)),
         shrub_radius_m=np.zeros(0),
         shrub_height_m=np.zeros(0),
@@ -368,18 +485,12 @@ def make_scene(
         scene.tree_base_z = np.min(zs, axis=0) - 0.3
 
     # Shrubs: clumps, avoid stems.
-    n_shrubs = int(r_shrubs.poisson(s["shrub_density_per_ha"] * area_ha))
-    sxy = _disc_points(r_shrubs, n_shrubs, radius)
-    shrub_r = r_shrubs.uniform(0.3, 1.1, n_shrubs)
-    shrub_h = r_shrubs.uniform(0.4, 1.6, n_shrubs)
-    keep = np.hypot(sxy[:, 0], sxy[:, 1]) - shrub_r > _CLEAR_M
-    if n_trees and n_shrubs:
-        d = np.hypot(sxy[:, None, 0] - xy[None, :, 0], sxy[:, None, 1] - xy[None, :, 1])
-        keep &= np.min(d - dbh[None, :], axis=1) > 0.6
-    sxy, shrub_r, shrub_h = sxy[keep], shrub_r[keep], shrub_h[keep]
-    n_shrubs = sxy.shape[0]
-    scene.shrub_radius_m = shrub_r
-    scene.shrub_height_m = shrub_h
+    parts = [_draw_shrubs(r_shrubs, s, 0.0, radius, xy, dbh)]
+    if outer > radius:
+        parts.append(_draw_shrubs(r_ring_shrubs, s, radius, outer, xy, dbh))
+    sxy = np.concatenate([p[0] for p in parts]).reshape(-1, 2)
+    scene.shrub_radius_m = np.concatenate([p[1] for p in parts])
+    scene.shrub_height_m = np.concatenate([p[2] for p in parts])
     scene.shrub_xyz = np.column_stack([sxy, terrain_height(scene, sxy[:, 0], sxy[:, 1]) - 0.1])
 
     # Poles: thin, straight, vertical, grey or wooden-brown.
@@ -395,16 +506,13 @@ def make_scene(
     scene.pole_base_z = terrain_height(scene, pxy[:, 0], pxy[:, 1]) - 0.5
 
     # Fallen logs: bark-brown cylinders lying on the ground (litter objects).
-    n_logs = int(r_logs.poisson(25.0 * area_ha))
-    lxy = _disc_points(r_logs, n_logs, radius)
-    log_az = r_logs.random(n_logs) * 360.0
-    log_len = r_logs.uniform(1.5, 6.0, n_logs)
-    log_r = r_logs.uniform(0.05, 0.18, n_logs)
-    keep = np.hypot(lxy[:, 0], lxy[:, 1]) > 0.5 * log_len + _CLEAR_M
-    lxy = lxy[keep]
-    scene.log_azimuth_deg = log_az[keep]
-    scene.log_length_m = log_len[keep]
-    scene.log_radius_m = log_r[keep]
+    logs = [_draw_logs(r_logs, 0.0, radius)]
+    if outer > radius:
+        logs.append(_draw_logs(r_ring_logs, radius, outer))
+    lxy = np.concatenate([p[0] for p in logs]).reshape(-1, 2)
+    scene.log_azimuth_deg = np.concatenate([p[1] for p in logs])
+    scene.log_length_m = np.concatenate([p[2] for p in logs])
+    scene.log_radius_m = np.concatenate([p[3] for p in logs])
     scene.log_xyz = np.column_stack(
         [lxy, terrain_height(scene, lxy[:, 0], lxy[:, 1]) + 0.5 * scene.log_radius_m]
     )

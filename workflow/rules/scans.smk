@@ -4,6 +4,7 @@
 rule synthetic_scan:
     output:
         laz="results/scans/{scan}.laz",
+        trees="results/scans/{scan}.trees.csv",
     log:
         "results/logs/synthetic_scan/{scan}.log",
     benchmark:

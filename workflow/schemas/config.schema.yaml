@@ -17,7 +17,8 @@ $defs:
     properties:
       seed: {type: integer, minimum: 0, description: scene and scanner seed}
       angular_step_deg: {type: number, exclusiveMinimum: 0, maximum: 2, default: 0.1, description: horizontal and vertical angular step of the scanner (the paper's is 0.04)}
-      plot_radius_m: {type: number, exclusiveMinimum: 0, default: 40.0, description: radius of the generated scene around the scanner}
+      plot_radius_m: {type: number, exclusiveMinimum: 0, default: 40.0, description: radius of the plot around the scanner (poles stand within 15 m)}
+      outer_radius_m: {type: [number, "null"], exclusiveMinimum: 0, default: null, description: "trees, shrubs and logs continue beyond the plot up to this radius; null: to max_range_m"}
       tree_density_per_ha: {type: number, minimum: 0, default: 420.0, description: conifer density (about 30 trees within 15 m at the default)}
       dbh_range_cm: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 2, maxItems: 2, default: [10, 60], description: "stem diameter at breast height, uniform in this range"}
       height_range_m: {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 2, maxItems: 2, default: [10, 30], description: tree height range}
@@ -30,7 +31,16 @@ $defs:
       heading_deg: {type: [number, "null"], default: null, description: scanner heading; null draws one from the seed}
       vertical_fov_deg: {type: array, items: {type: number, minimum: -90, maximum: 90}, minItems: 2, maxItems: 2, default: [-40, 60], description: lowest and highest elevation scanned}
       range_noise_m: {type: number, minimum: 0, default: 0.005, description: standard deviation of range noise}
-      max_range_m: {type: number, exclusiveMinimum: 0, default: 80.0, description: returns beyond this range are dropped}
+      max_range_m: {type: number, exclusiveMinimum: 0, default: 100.0, description: returns beyond this range are dropped}
+      camera_shots: {type: integer, minimum: 0, default: 8, description: "shots of the scanner-mounted camera that colours the points, evenly spaced in azimuth (>= 3); 0: points take the true surface colour"}
+      camera_offset_m: {type: array, items: {type: number}, minItems: 3, maxItems: 3, default: [0.0, 0.1, 0.12], description: "camera centre relative to the laser's centre, [forward, left, up] in the scanner head frame (m)"}
+      camera_pixel_deg: {type: [number, "null"], minimum: 0.005, maximum: 2, default: null, description: "angular size of a camera pixel at the image centre; null: the angular step"}
+      camera_exposure_ev: {type: array, items: {type: number, minimum: -4, maximum: 4}, minItems: 2, maxItems: 2, default: [-0.6, 0.6], description: "exposure of each shot (stops), uniform in this range"}
+      camera_white_balance: {type: array, items: {type: number, minimum: 0.3, maximum: 3}, minItems: 2, maxItems: 2, default: [0.8, 1.2], description: "red and blue gains of each shot relative to green, each uniform in this range"}
+      camera_gamma: {type: array, items: {type: number, minimum: 0.3, maximum: 3}, minItems: 2, maxItems: 2, default: [0.7, 1.5], description: "exponent of the camera's tone curve (one per scan, uniform in this range; > 1 darker mid-tones)"}
+      camera_saturation: {type: array, items: {type: number, minimum: 0, maximum: 2}, minItems: 2, maxItems: 2, default: [0.55, 0.85], description: "colour saturation of the camera (one per scan, uniform in this range; 1 unchanged)"}
+      camera_vignetting: {type: number, minimum: 0, maximum: 0.9, default: 0.35, description: light lost at the corners of a shot (0 none)}
+      camera_misregistration_deg: {type: number, minimum: 0, maximum: 2, default: 0.2, description: "largest error of each shot's calibrated orientation (heading and pitch, uniform)"}
   synthetic_photos:
     type: object
     additionalProperties: false
@@ -43,6 +53,7 @@ $defs:
       height: {type: integer, minimum: 32, default: 480, description: image height in pixels}
       fov_deg: {type: array, items: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 180}, minItems: 2, maxItems: 2, default: [50, 70], description: horizontal field of view range}
       max_pitch_deg: {type: number, minimum: 0, maximum: 45, default: 10.0, description: largest camera pitch up or down}
+      exposure_ev: {type: array, items: {type: number, minimum: -4, maximum: 4}, minItems: 2, maxItems: 2, default: [-0.4, 0.4], description: "exposure of each photo (stops, uniform in this range; linear response clipped at 255)"}
   scan:
     type: object
     additionalProperties: false

@@ -1,7 +1,12 @@
-"""Snakemake wrapper: simulate a TLS scan of a procedural forest plot (LAZ)."""
+"""Snakemake wrapper: simulate a TLS scan of a procedural forest plot (LAZ + tree table)."""
 
 from cubeseg._io import log_to_file
 from cubeseg.synthetic import write_synthetic_scan
 
 log_to_file(snakemake.log[0])
-write_synthetic_scan(snakemake.output.laz, threads=snakemake.threads, **snakemake.params.settings)
+write_synthetic_scan(
+    snakemake.output.laz,
+    trees_path=snakemake.output.trees,
+    threads=snakemake.threads,
+    **snakemake.params.settings,
+)
