@@ -1,7 +1,8 @@
 """Timings and peak memory of the synthetic scanner and camera.
 
 Each case runs in its own child process (so its peak RSS is its own) after a warm-up
-that loads the cached numba kernels. Printed: wall time, rays (or pixels) per second,
+that loads the cached numba kernels. Printed: wall time, the part of it spent rendering
+the scanner camera's shots, rays (or pixels) per second,
 points written, child peak RSS, and the time relative to the coarse 0.5 deg scan
 measured in the same run.
 
@@ -37,16 +38,18 @@ def _child(case: str, threads: int, out_dir: str) -> None:
             Path(out_dir) / "scan.laz", seed=1, angular_step_deg=step, threads=threads
         )
         work, points = s["n_rays"], s["n_points"]
+        camera = s.get("camera_seconds", 0.0)
     else:
         count = int(case.split(":")[1])
         s = write_synthetic_photos(
             Path(out_dir) / "photos", seed=1000, count=count, threads=threads
         )
         work, points = count * 640 * 480, count
+        camera = 0.0
     seconds = time.perf_counter() - t0
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(json.dumps({"case": case, "seconds": seconds, "work": work, "points": points,
-                      "rss_mb": rss_mb}))  # fmt: skip
+                      "rss_mb": rss_mb, "camera_s": camera}))  # fmt: skip
 
 
 def main() -> None:
@@ -64,7 +67,10 @@ def main() -> None:
         cases.append("scan:0.04")
     cases.append("photos:20" if args.quick else "photos:150")
     base = None
-    print(f"{'case':<12}{'seconds':>9}{'x coarse':>10}{'Mrays/s':>9}{'points':>12}{'peak MB':>9}")
+    print(
+        f"{'case':<12}{'seconds':>9}{'camera s':>10}{'x coarse':>10}{'Mrays/s':>9}"
+        f"{'points':>12}{'peak MB':>9}"
+    )
     for case in cases:
         with tempfile.TemporaryDirectory() as tmp:
             cmd = [sys.executable, __file__, "--child", case, "--out", tmp]
@@ -73,7 +79,7 @@ def main() -> None:
         r = json.loads(res.stdout.strip().splitlines()[-1])
         base = base or r["seconds"]
         print(
-            f"{case:<12}{r['seconds']:>9.1f}{r['seconds'] / base:>10.1f}"
+            f"{case:<12}{r['seconds']:>9.1f}{r['camera_s']:>10.1f}{r['seconds'] / base:>10.1f}"
             f"{r['work'] / r['seconds'] / 1e6:>9.2f}{r['points']:>12,}{r['rss_mb']:>9.0f}",
             flush=True,
         )

@@ -154,6 +154,21 @@ def test_tiny_run_outputs_exist(tiny_run: Path) -> None:
         assert (res / path).exists(), path
 
 
+def test_tiny_run_writes_the_tree_table(tiny_run: Path) -> None:
+    """The synthetic scan's per-tree truth: every tree id of the LAZ has a row."""
+    import laspy
+
+    trees = pd.read_csv(tiny_run / "results" / "scans" / "tiny.trees.csv")
+    las = laspy.read(tiny_run / "results" / "scans" / "tiny.laz")
+    ids = np.unique(np.asarray(las.tree_id))
+    assert set(ids[ids > 0]) <= set(trees["tree_id"])
+    assert (trees["tree_id"] == np.arange(1, len(trees) + 1)).all()
+    stem = np.asarray(las.gt_label) == 1
+    counts = np.bincount(np.asarray(las.tree_id)[stem], minlength=len(trees) + 1)[1:]
+    np.testing.assert_array_equal(trees["n_stem_points"], counts)
+    assert trees["in_plot"].sum() < len(trees)  # the forest goes on beyond the plot
+
+
 def test_tiny_run_is_cached_and_reruns_only_what_a_change_touches(tiny_run: Path) -> None:
     test_cfg = REPO / "config" / "test.yaml"
     proc = snakemake(tiny_run, "-n", "results/metrics.csv", configfile=test_cfg)
