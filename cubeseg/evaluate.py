@@ -76,6 +76,9 @@ METRICS_COLUMNS: list[str] = [
     "image_iou_mean",
     "image_iou_max",
     "point_iou",
+    "paper_fp",
+    "paper_precision",
+    "paper_f1",
 ]
 
 #: Columns of ``results/image_iou.csv``, in order.
@@ -85,7 +88,17 @@ IMAGE_IOU_COLUMNS: list[str] = ["dataset", "scan", "view", "face", "iou"]
 STEM_BASE_HEIGHT_M: float = 0.5
 
 #: Raw sums carried in a per-scan row so that per-dataset rows can be aggregated.
-_COUNT_COLUMNS = ["trees", "tp", "fp", "fn", "partial", "strict_tp", "strict_fp", "strict_fn"]
+_COUNT_COLUMNS = [
+    "trees",
+    "tp",
+    "fp",
+    "fn",
+    "partial",
+    "strict_tp",
+    "strict_fp",
+    "strict_fn",
+    "paper_fp",
+]
 _RAW_COLUMNS = [
     "point_intersection",
     "point_union",
@@ -368,7 +381,13 @@ def _count_trees(
     fp_range_m: float | None,
     min_instance_height_m: float = 0.0,
 ) -> dict[str, int]:
-    """Paper counting and strict matching from the gt/pred stem points of one scan."""
+    """Paper counting and strict matching from the gt/pred stem points of one scan.
+
+    ``fp_range_m`` limits the FP candidates (``None``: ``detection_range_m``);
+    ``paper_fp`` counts every instance overlapping no in-range tree, wherever it is.
+    """
+    if fp_range_m is None:
+        fp_range_m = detection_range_m
     m = len(pts.gt)
     # ground-truth tree of every kept point: index into the tree table, -1 = none
     gt_idx = np.flatnonzero(pts.gt)
@@ -411,16 +430,17 @@ def _count_trees(
     ok = (inst >= 0) & (t >= 0)
     ok[ok] = in_range[t[ok]]
     overlapping = np.unique(inst[ok])
-    # FP candidates: every instance (the paper), or those that come within fp_range_m
+    # FP candidates: the instances that come within fp_range_m (the paper: every one)
     candidate = np.ones(n_inst, dtype=bool)
-    if fp_range_m is not None and n_inst:
+    if n_inst:
         near = np.full(n_inst, np.inf)
         kept = inst >= 0
         np.minimum.at(near, inst[kept], np.hypot(*pts.xyz[pred_idx[kept], :2].T))
         candidate = near <= fp_range_m
-    unmatched = candidate.copy()
-    unmatched[overlapping] = False
-    fp = int(unmatched.sum())
+    not_overlapping = np.ones(n_inst, dtype=bool)
+    not_overlapping[overlapping] = False
+    fp = int((candidate & not_overlapping).sum())
+    paper_fp = int(not_overlapping.sum())
 
     # strict one-to-one matching, Hungarian on overlap counts (in-range trees x instances)
     matched = np.zeros(n_inst, dtype=bool)
@@ -444,6 +464,7 @@ def _count_trees(
         "strict_tp": strict_tp,
         "strict_fp": strict_fp,
         "strict_fn": trees - strict_tp,
+        "paper_fp": paper_fp,
         "instances": n_inst,
     }
 
@@ -578,10 +599,12 @@ def summarize(counts: Mapping[str, Any], image_ious: Iterable[float]) -> dict[st
     -------
     dict
         ``precision, recall, f1, strict_f1, image_iou_min, image_iou_mean,
-        image_iou_max, point_iou``.  Ratios with a zero denominator are 0,
-        except the IoUs, which are NaN when their union is empty.
+        image_iou_max, point_iou, paper_precision, paper_f1`` (the last two from
+        ``paper_fp``).  Ratios with a zero denominator are 0, except the IoUs, which
+        are NaN when their union is empty.
     """
     tp, fp, fn = counts["tp"], counts["fp"], counts["fn"]
+    paper_fp = counts["paper_fp"]
     lo, mean, hi = _iou_stats(np.fromiter(image_ious, dtype=np.float64))
     return {
         "precision": _ratio(tp, tp + fp),
@@ -592,6 +615,8 @@ def summarize(counts: Mapping[str, Any], image_ious: Iterable[float]) -> dict[st
         "image_iou_mean": mean,
         "image_iou_max": hi,
         "point_iou": _iou(counts["point_intersection"], counts["point_union"]),
+        "paper_precision": _ratio(tp, tp + paper_fp),
+        "paper_f1": _f1(tp, paper_fp, fn),
     }
 
 
@@ -640,11 +665,11 @@ def evaluate_scan(
         Predicted instances spanning less than this vertically are dropped
         (see :func:`drop_short_instances`); 0 keeps every instance.
     fp_range_m
-        ``None`` (the paper): every instance overlapping no in-range tree is a
-        FP wherever it is.  A distance: only such instances with a point
-        within ``fp_range_m`` horizontally of the scanner are FPs, in both
-        countings (useful when the scan reaches far beyond the detection
-        range).
+        Only instances overlapping no in-range tree that have a point within this
+        horizontal distance of the scanner are FPs, in both countings; ``None``: the
+        detection range (trees beyond it are not scored, so finding them is no
+        error). The paper's literal rule (every such instance, wherever it is)
+        is always reported as ``paper_fp``, ``paper_precision``, ``paper_f1``.
     origin
         Scanner position in the file's coordinates (0, 0, 0 for scanner-centred
         scans such as the synthetic ones); ranges are measured from its x, y.
@@ -676,7 +701,10 @@ def evaluate_scan(
             f"evaluation.partial_fraction must be in [0, 1], got {partial_fraction!r}"
         )
     if fp_range_m is not None and not fp_range_m > 0:
-        raise ConfigError(f"evaluation.fp_range_m must be > 0 or null, got {fp_range_m!r}")
+        raise ConfigError(
+            f"evaluation.fp_range_m must be > 0, or null for the detection range; got "
+            f"{fp_range_m!r}"
+        )
     if not min_instance_height_m >= 0:
         raise ConfigError(
             f"evaluation.min_instance_height_m must be >= 0, got {min_instance_height_m!r}"
@@ -755,7 +783,7 @@ def all_background_row(row: Mapping[str, Any]) -> dict[str, Any]:
     gt_pts = int(row["gt_points_in_range"])
     out: dict[str, Any] = {"dataset": "all_background", "scan": row.get("scan", _ALL)}
     out.update(trees=trees, tp=0, fp=0, fn=trees, partial=0)
-    out.update(strict_tp=0, strict_fp=0, strict_fn=trees)
+    out.update(strict_tp=0, strict_fp=0, strict_fn=trees, paper_fp=0)
     image_ious = [0.0] * int(row["gt_stem_images"])
     out.update(summarize({**out, "point_intersection": 0, "point_union": gt_pts}, image_ious))
     return {k: out[k] for k in METRICS_COLUMNS}

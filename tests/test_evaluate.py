@@ -36,7 +36,8 @@ from cubeseg.evaluate import (
 
 SPEC_METRICS = (
     "dataset, scan, trees, tp, fp, fn, partial, precision, recall, f1, strict_tp, strict_fp, "
-    "strict_fn, strict_f1, image_iou_min, image_iou_mean, image_iou_max, point_iou"
+    "strict_fn, strict_f1, image_iou_min, image_iou_mean, image_iou_max, point_iou, "
+    "paper_fp, paper_precision, paper_f1"
 ).split(", ")
 SPEC_IMAGE = ["dataset", "scan", "view", "face", "iou"]
 
@@ -65,13 +66,18 @@ def test_standard_scene_counts(tmp_path, images):
     sc = standard_scene()
     row, table = _eval(tmp_path, sc, images)
     got = {k: row[k] for k in ("trees", "tp", "fp", "fn", "partial")}
-    assert got == {"trees": 3, "tp": 2, "fp": 2, "fn": 1, "partial": 1}
-    assert (row["strict_tp"], row["strict_fp"], row["strict_fn"]) == (2, 2, 1)
-    assert row["precision"] == pytest.approx(2 / 4)
+    # FPs within the detection range: the pole; the paper's rule adds the 20 m tree.
+    assert got == {"trees": 3, "tp": 2, "fp": 1, "fn": 1, "partial": 1}
+    assert (row["strict_tp"], row["strict_fp"], row["strict_fn"]) == (2, 1, 1)
+    assert row["precision"] == pytest.approx(2 / 3)
     assert row["recall"] == pytest.approx(2 / 3)
-    p, r = 2 / 4, 2 / 3
+    p, r = 2 / 3, 2 / 3
     assert row["f1"] == pytest.approx(2 * p * r / (p + r))
     assert row["strict_f1"] == pytest.approx(row["f1"])
+    assert row["paper_fp"] == 2
+    assert row["paper_precision"] == pytest.approx(2 / 4)
+    p = 2 / 4
+    assert row["paper_f1"] == pytest.approx(2 * p * r / (p + r))
     # instances: tree 1, tree 2 (lower part), tree 3, pole; isolated points dropped
     assert row["instances"] == 4
     assert row["point_iou"] == pytest.approx(_brute_point_iou(sc))
@@ -135,7 +141,8 @@ def test_without_tree_id_trees_are_clustered_gt_stems(tmp_path, images):
     sc = standard_scene()
     laz = sc.write(tmp_path / "notree.laz", with_tree_id=False)
     row, _ = evaluate_scan(laz, *images, dataset="ds", scan="s")
-    assert (row["trees"], row["tp"], row["fp"], row["fn"], row["partial"]) == (3, 2, 2, 1, 1)
+    assert (row["trees"], row["tp"], row["fp"], row["fn"], row["partial"]) == (3, 2, 1, 1, 1)
+    assert row["paper_fp"] == 2
 
 
 def test_chunked_reading_matches_single_chunk(tmp_path, images):
@@ -456,14 +463,20 @@ def test_column_constants_match_the_spec():
 
 def test_fp_range_limits_false_positives(tmp_path, images):
     sc = standard_scene()  # FPs: the tree at 20 m and the pole at 8.5 m
-    paper, _ = _eval(tmp_path, sc, images)
-    near, _ = _eval(tmp_path, sc, images, fp_range_m=19.0)
-    assert paper["fp"] == 2 and near["fp"] == 1
-    assert (paper["strict_fp"], near["strict_fp"]) == (2, 1)
-    assert near["tp"] == paper["tp"] and near["strict_tp"] == paper["strict_tp"]
+    default, _ = _eval(tmp_path, sc, images)  # FPs within the 15 m detection range
+    wide, _ = _eval(tmp_path, sc, images, fp_range_m=25.0)
+    assert default["fp"] == 1 and wide["fp"] == 2
+    assert (default["strict_fp"], wide["strict_fp"]) == (1, 2)
+    assert wide["tp"] == default["tp"] and wide["strict_tp"] == default["strict_tp"]
+    # The paper's rule: every instance overlapping no in-range tree, wherever it is.
+    assert default["paper_fp"] == wide["paper_fp"] == 2
+    tp, fn = default["tp"], default["fn"]
+    assert default["paper_precision"] == pytest.approx(tp / (tp + 2))
+    assert default["paper_f1"] == pytest.approx(2 * tp / (2 * tp + 2 + fn))
+    assert default["f1"] == pytest.approx(2 * tp / (2 * tp + 1 + fn))
     nothing = _eval(tmp_path, sc, images, fp_range_m=5.0)[0]
-    assert nothing["fp"] == nothing["strict_fp"] == 0
-    with pytest.raises(ConfigError, match="fp_range_m must be > 0 or null"):
+    assert nothing["fp"] == nothing["strict_fp"] == 0 and nothing["paper_fp"] == 2
+    with pytest.raises(ConfigError, match="fp_range_m must be > 0, or null"):
         _eval(tmp_path, sc, images, fp_range_m=-1)
 
 

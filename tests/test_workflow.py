@@ -21,6 +21,7 @@ METRIC_COLUMNS = [
     "dataset", "scan", "trees", "tp", "fp", "fn", "partial", "precision", "recall", "f1",
     "strict_tp", "strict_fp", "strict_fn", "strict_f1",
     "image_iou_min", "image_iou_mean", "image_iou_max", "point_iou",
+    "paper_fp", "paper_precision", "paper_f1",
 ]  # fmt: skip
 
 

@@ -165,5 +165,5 @@ properties:
       min_cluster_points: {type: integer, minimum: 1, default: 10, description: smaller predicted clusters are ignored}
       min_instance_height_m: {type: number, minimum: 0, default: 1.0, description: "predicted instances spanning less than this vertically (m) are not trees (0 keeps all)"}
       partial_fraction: {type: number, minimum: 0, maximum: 1, default: 0.6, description: a TP with less than this share of its stem points labelled is partial}
-      fp_range_m: {type: ["null", number], exclusiveMinimum: 0, default: null, description: "only predicted instances with a point within this horizontal range can be false positives; null counts every instance, as the paper does (trees beyond the detection range count as FP)"}
+      fp_range_m: {type: ["null", number], exclusiveMinimum: 0, default: null, description: "only predicted instances with a point within this horizontal range can be false positives; null: the detection range. The paper's rule (every instance, trees beyond the detection range included) is always in the paper_fp, paper_precision and paper_f1 columns"}
       color_baseline: {type: boolean, default: true, description: also evaluate a colour-only per-pixel classifier trained on the first dataset's photo set}
