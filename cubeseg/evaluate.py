@@ -274,6 +274,7 @@ class _ScanPoints:
     point_union: int
     gt_points_in_range: int
     pred_points_in_range: int
+    instance: np.ndarray | None = None  # (M,) int64 stem_instance (0 none) or None
 
 
 def _read_labeled(
@@ -292,6 +293,7 @@ def _read_labeled(
             "truth (has_ground_truth) and that the file was written by the reproject rule."
         )
     has_tree = "tree_id" in names
+    has_inst = "stem_instance" in names
     sel = (
         laspy.DecompressionSelection.XY_RETURNS_CHANNEL
         | laspy.DecompressionSelection.Z
@@ -299,7 +301,9 @@ def _read_labeled(
     )
     ox, oy, oz = (float(v) for v in origin)
     r2max = float(detection_range_m) ** 2
-    parts: dict[str, list[np.ndarray]] = {"x": [], "y": [], "z": [], "gt": [], "pred": [], "t": []}
+    parts: dict[str, list[np.ndarray]] = {
+        "x": [], "y": [], "z": [], "gt": [], "pred": [], "t": [], "i": []
+    }  # fmt: skip
     n = inter = union = gt_in = pred_in = 0
     try:
         with laspy.open(path, decompression_selection=sel) as reader:
@@ -324,6 +328,8 @@ def _read_labeled(
                 parts["pred"].append(pred[keep])
                 if has_tree:
                     parts["t"].append(np.asarray(chunk["tree_id"]).astype(np.int64)[keep])
+                if has_inst:
+                    parts["i"].append(np.asarray(chunk["stem_instance"]).astype(np.int64)[keep])
     except (laspy.errors.LaspyException, ValueError, OSError) as exc:
         raise ScanReadError(
             f"{path}: reading the labelled scan failed ({exc}); the file may be truncated. "
@@ -344,6 +350,7 @@ def _read_labeled(
         point_union=union,
         gt_points_in_range=gt_in,
         pred_points_in_range=pred_in,
+        instance=cat("i", np.int64) if has_inst else None,
     )
 
 
@@ -421,9 +428,15 @@ def _count_trees(
     tp = int(detected.sum())
     partial = int((detected & (n_hit < partial_fraction * n_stem)).sum())
 
-    # predicted instances
+    # predicted instances: the scan's own (stem_instance, the refinement's) or clusters
     pred_idx = np.flatnonzero(pts.pred)
-    inst = cluster_points(pts.xyz[pred_idx], cluster_distance_m, min_cluster_points)
+    if pts.instance is not None:
+        ids = pts.instance[pred_idx]
+        _, inst = np.unique(ids, return_inverse=True)
+        inst = inst.astype(np.int64) - (1 if (ids == 0).any() else 0)  # id 0 -> -1
+        inst[ids == 0] = -1
+    else:
+        inst = cluster_points(pts.xyz[pred_idx], cluster_distance_m, min_cluster_points)
     inst = drop_short_instances(inst, pts.xyz[pred_idx, 2], min_instance_height_m)
     n_inst = int(inst.max()) + 1 if len(inst) and inst.max() >= 0 else 0
     t = tree_idx[pred_idx]

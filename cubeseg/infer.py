@@ -89,6 +89,7 @@ def predict_faces(
     size: str = "native",
     batch_size: int = 4,
     threads: int = 1,
+    ground_parquet: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Run a trained U-Net on every face of a faces store and write ``prob``.
 
@@ -111,6 +112,10 @@ def predict_faces(
         Faces per forward pass.
     threads
         ``torch.set_num_threads`` while predicting (restored afterwards).
+    ground_parquet
+        ``results/ground/{scan}.parquet`` (config ``ground.mask_faces``): pixels whose
+        point is ground are set to black, the colour of a pixel without a return, before
+        the network sees the face.
 
     Returns
     -------
@@ -142,6 +147,12 @@ def predict_faces(
     batch_size = int(batch_size)
     src, rgb_arr, idx_arr = open_face_images(faces_zarr)
     n_views, n_faces, s = (int(v) for v in rgb_arr.shape[:3])
+    ground = None
+    if ground_parquet is not None:
+        from cubeseg.ground import read_ground
+
+        n_points = src.attrs.get("n_points")
+        ground, _ = read_ground(ground_parquet, int(n_points) if n_points is not None else -1)
 
     old_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, int(threads)))
@@ -166,7 +177,11 @@ def predict_faces(
                 for f0 in range(0, n_faces, batch_size):
                     f1 = min(f0 + batch_size, n_faces)
                     rgb = np.asarray(rgb_arr[v, f0:f1])
-                    empty = np.asarray(idx_arr[v, f0:f1]) < 0
+                    idx = np.asarray(idx_arr[v, f0:f1])
+                    empty = idx < 0
+                    if ground is not None:
+                        rgb = rgb.copy()
+                        rgb[~empty & ground[np.maximum(idx, 0)]] = 0
                     prob = predict_images(
                         model,
                         rgb,

@@ -40,6 +40,7 @@ NEW_DIMENSIONS: dict[str, tuple[np.dtype, str]] = {
     "stem_prob": (np.dtype(np.float32), "cubeseg stem probability"),
     "stem_label": (np.dtype(np.uint8), "cubeseg 1 stem 0 other"),
     "n_views": (np.dtype(np.uint8), "cubeseg views seeing point"),
+    "stem_instance": (np.dtype(np.uint32), "cubeseg stem instance, 0 none"),
 }
 
 _LAS_SUFFIXES = (".las", ".laz")
@@ -126,7 +127,8 @@ def write_labeled_las(
     extra
         Name -> (N,) array, one value per source point in source order; written
         as LAS extra bytes in the given order with the array's dtype
-        (``stem_prob`` must be float32, ``stem_label`` and ``n_views`` uint8).
+        (``stem_prob`` must be float32, ``stem_label`` and ``n_views`` uint8,
+        ``stem_instance`` uint32).
     engine
         ``"auto"`` (laspy), ``"laspy"`` or ``"pdal"`` (a PDAL pipeline, needs
         the ``pdal`` Python package; LAS/LAZ sources only).

@@ -404,6 +404,9 @@ def label_scan(
     neighbours: int = 8,
     engine: str = "auto",
     scan_index: int | None = None,
+    ground_parquet: str | os.PathLike[str] | None = None,
+    forbid_ground: bool = True,
+    refinement: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Label every point of a scan from its face predictions and write the labelled LAZ.
 
@@ -430,13 +433,26 @@ def label_scan(
         unused for LAS/LAZ. The LAS intensity of an E57/PTX source is scaled with the
         min/max of the Parquet's ``intensity`` column (see
         :func:`cubeseg.lasout.intensity_to_u16`).
+    ground_parquet
+        ``results/ground/{scan}.parquet``: with ``forbid_ground`` (config
+        ``ground.forbid_stem``) its ground points get ``stem_label = 0`` whatever their
+        probability (``stem_prob`` keeps the network's value); its heights above ground
+        feed the refinement's base test.
+    forbid_ground
+        See ``ground_parquet``.
+    refinement
+        Settings of :func:`cubeseg.refine.refine_stems` (config ``refinement``, without
+        ``enabled``), or ``None``: then every cluster of stem points is an instance.
+        Either way the instances are written as ``stem_instance`` (uint32, 0 = not stem).
 
     Returns
     -------
     dict
         ``out`` (path), ``mode``, ``threshold``, ``n_points``, ``n_seen`` (on a
         written face in some view), ``n_direct`` (directly labelled), ``n_hidden``,
-        ``n_filled`` (hidden points labelled from neighbours), ``n_stem``.
+        ``n_filled`` (hidden points labelled from neighbours), ``n_ground_unlabelled``
+        (stem at the threshold but ground), ``n_stem``, ``n_instances`` and the
+        refinement's counts (``refine_*``).
 
     Raises
     ------
@@ -487,7 +503,7 @@ def label_scan(
         depth_tolerance=depth_tolerance,
         neighbours=neighbours,
     )
-    del xyz, rng
+    del rng
     bad = int(np.count_nonzero(n_views[~valid]))
     if bad:
         raise FormatError(
@@ -497,10 +513,34 @@ def label_scan(
     with np.errstate(invalid="ignore"):
         stem_label = (stem_prob >= float(threshold)).astype(np.uint8)  # NaN -> 0
     stem_label[n_views == 0] = 0
+    counts["n_ground_unlabelled"] = 0
+    height = None
+    if ground_parquet is not None:
+        from cubeseg.ground import read_ground
+
+        ground, height = read_ground(ground_parquet, n)
+        if forbid_ground:
+            counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
+            stem_label[ground] = 0
+        del ground
+    from cubeseg.refine import refine_stems
+
+    if refinement is None:
+        # No shape tests: every cluster of stem points is an instance.
+        settings = {"min_points": 1, "min_height_m": 0.0, "max_tilt_deg": 90.0,
+                    "min_elongation": 1.0, "max_base_height_m": None}  # fmt: skip
+    else:
+        settings = dict(refinement)
+    stem_label, stem_instance, refine_counts = refine_stems(
+        xyz, stem_label, height_m=height, **settings
+    )
+    del xyz, height
+    counts.update({f"refine_{k}": v for k, v in refine_counts.items()})
+    counts["n_instances"] = refine_counts["kept"]
     counts["n_stem"] = int(np.count_nonzero(stem_label))
     logger.info(
         "%s: %d points, %d seen, %d directly labelled, %d hidden (%d from neighbours), "
-        "%d stem at threshold %.3g (mode %s)",
+        "%d stem at threshold %.3g (mode %s), %d more were ground",
         Path(scan_path).name,
         counts["n_points"],
         counts["n_seen"],
@@ -510,6 +550,7 @@ def label_scan(
         counts["n_stem"],
         threshold,
         mode,
+        counts["n_ground_unlabelled"],
     )
     limits = None
     if Path(scan_path).suffix.lower() in (".e57", ".ptx"):
@@ -517,7 +558,12 @@ def label_scan(
     write_labeled_las(
         scan_path,
         out_path,
-        {"stem_prob": stem_prob, "stem_label": stem_label, "n_views": n_views},
+        {
+            "stem_prob": stem_prob,
+            "stem_label": stem_label,
+            "n_views": n_views,
+            "stem_instance": stem_instance,
+        },
         engine=engine,
         scan_index=scan_index,
         intensity_limits=limits,

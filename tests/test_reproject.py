@@ -484,3 +484,37 @@ def test_depth_mode_keeps_background_behind_a_stem_unlabelled(tmp_path):
     assert labels["pixel"][is_stem].all() and labels["depth"][is_stem].all()
     assert labels["pixel"][~is_stem].sum() > 100  # the paper's bleeding onto the background
     assert labels["depth"][~is_stem].sum() == 0
+
+
+def test_ground_points_are_never_stem(tiny, tmp_path):
+    """With a ground file, ground points get stem_label 0; stem_prob keeps the network's."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from cubeseg.ground import GROUND_SCHEMA
+
+    paths, _, _ = tiny
+    ground = tmp_path / "ground.parquet"
+    flags = np.array([True, False, False, False, False, False])
+    pq.write_table(
+        pa.table({"ground": flags, "height_m": np.zeros(6, np.float32)}, schema=GROUND_SCHEMA),
+        ground,
+    )
+    kw = dict(mode="pixel", depth_tolerance=0.05, threshold=0.2, neighbours=8)
+    plain = label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
+                       paths["out"], **kw)  # fmt: skip
+    before = laspy.read(str(paths["out"]))
+    summary = label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
+                         paths["out"], ground_parquet=ground, **kw)  # fmt: skip
+    got = laspy.read(str(paths["out"]))
+    np.testing.assert_array_equal(got["stem_label"], [0, 1, 1, 0, 1, 0])
+    np.testing.assert_array_equal(np.asarray(got["stem_prob"]), np.asarray(before["stem_prob"]))
+    assert summary["n_ground_unlabelled"] == 1 and summary["n_stem"] == plain["n_stem"] - 1
+    pq.write_table(
+        pa.table({"ground": flags[:5], "height_m": np.zeros(5, np.float32)}, schema=GROUND_SCHEMA),
+        ground,
+    )
+    with pytest.raises(FormatError, match="out of step"):
+        label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
+                   tmp_path / "x.laz", ground_parquet=ground, **kw)  # fmt: skip
+    assert not (tmp_path / "x.laz").exists()

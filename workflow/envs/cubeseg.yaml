@@ -23,4 +23,5 @@ dependencies:
   - pip
   - pip:
       - pye57>=0.4
+      - cloth-simulation-filter>=1.1.5
       - -e ../..

@@ -30,4 +30,5 @@ dependencies:
   - pip
   - pip:
       - pye57>=0.4
+      - cloth-simulation-filter>=1.1.5
       - -e ../..

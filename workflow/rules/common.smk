@@ -86,3 +86,36 @@ def encoder_weights_file(wildcards):
     if weights is None or weights == "imagenet":
         return []
     return [weights]
+
+
+def ground_scan_source(wildcards):
+    """The scan file, for the ground rule's class2 method only (its LAS classes)."""
+    if config["ground"]["method"] != "class2":
+        return []
+    return scan_source(wildcards)
+
+
+def ground_for_reproject(wildcards):
+    """The ground file when ground points must not be stem or the refinement needs heights."""
+    g = config["ground"]
+    if g["method"] == "none":
+        return []
+    if not (g["forbid_stem"] or config["refinement"]["enabled"]):
+        return []
+    return f"results/ground/{wildcards.scan}.parquet"
+
+
+def refinement_settings():
+    """Settings of the 3D refinement, or None when it is off."""
+    r = config["refinement"]
+    if not r["enabled"]:
+        return None
+    return {k: v for k, v in r.items() if k != "enabled"}
+
+
+def ground_for_infer(wildcards):
+    """The ground file when ground pixels are masked before inference."""
+    g = config["ground"]
+    if g["method"] == "none" or not g["mask_faces"]:
+        return []
+    return f"results/ground/{wildcards.scan}.parquet"

@@ -50,6 +50,7 @@ rule infer:
     input:
         model="results/models/{dataset}.pt",
         faces="results/faces/{scan}.zarr",
+        ground=ground_for_infer,
     output:
         predictions=directory("results/predictions/{dataset}/{scan}.zarr"),
     log:
@@ -102,6 +103,7 @@ rule reproject:
         parquet="results/spherical/{scan}.parquet",
         faces="results/faces/{scan}.zarr",
         predictions=model_predictions,
+        ground=ground_for_reproject,
     output:
         laz="results/labeled/{model}/{scan}.laz",
     log:
@@ -116,5 +118,7 @@ rule reproject:
     params:
         settings=config["reprojection"],
         read=scan_read_settings,
+        forbid_ground=config["ground"]["forbid_stem"],
+        refinement=refinement_settings(),
     script:
         "../scripts/reproject.py"

@@ -155,6 +155,32 @@ properties:
       threshold: {type: number, minimum: 0, maximum: 1, default: 0.5, description: stem probability threshold}
       neighbours: {type: integer, minimum: 1, default: 8, description: 3D neighbours that label hidden points in depth mode}
       engine: {type: string, enum: [auto, laspy, pdal], default: auto, description: "writer of the labelled LAZ: laspy (bit-identical copy), pdal (needs the pdal Python package), auto = laspy"}
+  ground:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      method: {type: string, enum: [csf, class2, none], default: csf, description: "csf: cloth simulation filter; class2: the scan's own LAS class 2; none: no ground"}
+      cloth_resolution_m: {type: number, exclusiveMinimum: 0, default: 0.5, description: CSF cloth grid size}
+      class_threshold_m: {type: number, exclusiveMinimum: 0, default: 0.3, description: points closer than this to the settled cloth are ground (CSF)}
+      rigidness: {type: integer, enum: [1, 2, 3], default: 2, description: "CSF cloth rigidness: 1 steep slopes, 2 relief, 3 flat"}
+      slope_smooth: {type: boolean, default: true, description: CSF post-processing of steep slopes}
+      iterations: {type: integer, minimum: 1, default: 500, description: CSF simulation steps}
+      cell_m: {type: number, exclusiveMinimum: 0, default: 0.5, description: cell size of the terrain model that gives each point's height above ground}
+      forbid_stem: {type: boolean, default: true, description: ground points are never labelled stem (after reprojection)}
+      mask_faces: {type: boolean, default: false, description: ground pixels of the faces are set to black (no return) before inference}
+  refinement:
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      enabled: {type: boolean, default: true, description: "check every stem instance in 3D after reprojection (docs/refinement.md); false keeps every cluster of stem points"}
+      cluster_distance_m: {type: number, exclusiveMinimum: 0, default: 0.3, description: linking distance of stem points into instances}
+      min_points: {type: integer, minimum: 1, default: 10, description: smaller clusters lose their stem label}
+      min_height_m: {type: number, minimum: 0, default: 1.0, description: an instance must span at least this vertically}
+      max_tilt_deg: {type: number, exclusiveMinimum: 0, maximum: 90, default: 30.0, description: largest angle of an instance's principal axis from vertical}
+      min_elongation: {type: number, minimum: 1, default: 3.0, description: "smallest sqrt(l1 / l2) of the instance's two largest covariance eigenvalues"}
+      max_base_height_m: {type: ["null", number], minimum: 0, default: 2.5, description: "an instance's lowest point must be at most this far above the ground (null: no test; skipped without a ground rule)"}
   evaluation:
     type: object
     additionalProperties: false

@@ -10,4 +10,5 @@ predict_faces(
     snakemake.output.predictions,
     **dict(snakemake.params.settings),
     threads=snakemake.threads,
+    ground_parquet=snakemake.input.get("ground") or None,
 )

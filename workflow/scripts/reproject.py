@@ -1,10 +1,12 @@
 """Snakemake wrapper of cubeseg.reproject.label_scan (rule reproject).
 
 input:  scan (source scan), parquet (results/spherical/{scan}.parquet),
-        faces (results/faces/{scan}.zarr), predictions (results/predictions/{model}/{scan}.zarr)
+        faces (results/faces/{scan}.zarr), predictions (results/predictions/{model}/{scan}.zarr),
+        ground (results/ground/{scan}.parquet, when ground.forbid_stem)
 output: laz (results/labeled/{model}/{scan}.laz)
 params: settings (config reprojection: mode, depth_tolerance, threshold, neighbours),
-        read (the scan's reader settings; only scan_index is used here)
+        read (the scan's reader settings; only scan_index is used here),
+        forbid_ground (config ground.forbid_stem), refinement (config refinement or None)
 """
 
 from cubeseg._io import log_to_file
@@ -18,5 +20,8 @@ label_scan(
     snakemake.input.scan,
     snakemake.output.laz,
     scan_index=dict(snakemake.params.read).get("scan_index"),
+    ground_parquet=snakemake.input.get("ground") or None,
+    forbid_ground=snakemake.params.forbid_ground,
+    refinement=snakemake.params.refinement,
     **snakemake.params.settings,
 )

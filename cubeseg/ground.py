@@ -1,0 +1,338 @@
+"""Ground points and height above ground, per scan (rule ``ground``).
+
+Three methods (config ``ground.method``):
+
+``csf``
+    Cloth simulation filtering (Zhang et al. 2016, the ``cloth-simulation-filter``
+    package): a cloth dropped onto the inverted scan settles on the terrain; points
+    within ``class_threshold_m`` of it are ground.
+``class2``
+    Trust the scan's own classification: LAS/LAZ class 2 is ground (for scans that were
+    classified by the scanner's software or another tool).
+``none``
+    No point is ground; heights are NaN. Later steps then apply no ground rule.
+
+The height above ground of every valid point is its z minus the terrain under it: a
+grid of ``cell_m`` cells holding the mean z of the ground points in each cell, empty
+cells filled from the nearest filled cell, interpolated bilinearly.
+
+Output ``results/ground/{scan}.parquet``: one row per point of the spherical Parquet, in
+the same (scan) order, columns ``ground`` (bool) and ``height_m`` (float32), see
+``docs/ground.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from scipy import ndimage
+
+from cubeseg._io import atomic_output
+from cubeseg.errors import ConfigError, FormatError
+
+__all__ = [
+    "GROUND_METHODS",
+    "GROUND_SCHEMA",
+    "classify_ground",
+    "height_above_ground",
+    "read_ground",
+    "write_ground",
+]
+
+log = logging.getLogger(__name__)
+
+#: Valid values of ``ground.method``.
+GROUND_METHODS: tuple[str, ...] = ("csf", "class2", "none")
+
+#: Columns of ``results/ground/{scan}.parquet``.
+GROUND_SCHEMA = pa.schema([("ground", pa.bool_()), ("height_m", pa.float32())])
+
+_FORMAT = "cubeseg-ground-1"
+
+
+def _csf(xyz: np.ndarray, *, cloth_resolution_m: float, class_threshold_m: float,
+         rigidness: int, slope_smooth: bool, iterations: int) -> np.ndarray:  # fmt: skip
+    try:
+        import CSF  # the cloth-simulation-filter package
+    except ImportError:  # pragma: no cover - a dependency of cubeseg
+        raise ConfigError(
+            "ground.method is csf but the cloth-simulation-filter package is not installed; "
+            "install it with: pip install cloth-simulation-filter"
+        ) from None
+    csf = CSF.CSF()
+    csf.params.bSloopSmooth = bool(slope_smooth)
+    csf.params.cloth_resolution = float(cloth_resolution_m)
+    csf.params.class_threshold = float(class_threshold_m)
+    csf.params.rigidness = int(rigidness)
+    csf.params.interations = int(iterations)
+    csf.setPointCloud(np.ascontiguousarray(xyz, dtype=np.float64))
+    ground_idx, other_idx = CSF.VecInt(), CSF.VecInt()
+    # CSF prints its progress on the C stdout: keep it out of the job's output, into the log.
+    with tempfile.TemporaryFile(mode="w+b") as sink:
+        saved = os.dup(1)
+        try:
+            os.dup2(sink.fileno(), 1)
+            csf.do_filtering(ground_idx, other_idx, exportCloth=False)
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
+        sink.seek(0)
+        for line in sink.read().decode(errors="replace").splitlines():
+            log.debug("CSF: %s", line.strip())
+    out = np.zeros(xyz.shape[0], dtype=bool)
+    out[np.asarray(ground_idx, dtype=np.int64)] = True
+    return out
+
+
+def classify_ground(
+    xyz: np.ndarray,
+    valid: np.ndarray,
+    *,
+    method: str = "csf",
+    classification: np.ndarray | None = None,
+    cloth_resolution_m: float = 0.5,
+    class_threshold_m: float = 0.3,
+    rigidness: int = 2,
+    slope_smooth: bool = True,
+    iterations: int = 500,
+) -> np.ndarray:
+    """Ground flag of every point (invalid points are never ground).
+
+    Parameters
+    ----------
+    xyz
+        ``(N, 3)`` float64 coordinates, z up (metres).
+    valid
+        ``(N,)`` bool: points with a return.
+    method
+        One of :data:`GROUND_METHODS`.
+    classification
+        ``(N,)`` LAS classification (``class2`` only).
+    cloth_resolution_m, class_threshold_m, rigidness, slope_smooth, iterations
+        CSF parameters (``csf`` only): cloth grid size, distance to the cloth below which
+        a point is ground, cloth rigidness (1 steep, 2 relief, 3 flat), post-processing
+        of steep slopes, simulation steps.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(N,)`` bool.
+    """
+    if method not in GROUND_METHODS:
+        raise ConfigError(
+            f"ground.method is {method!r}; expected one of {', '.join(GROUND_METHODS)} "
+            "(csf: cloth simulation filter; class2: the scan's own class 2; none)"
+        )
+    n = xyz.shape[0]
+    valid = np.asarray(valid, dtype=bool) & np.all(np.isfinite(xyz), axis=1)
+    out = np.zeros(n, dtype=bool)
+    if method == "none" or not valid.any():
+        return out
+    if method == "class2":
+        if classification is None:
+            raise ConfigError(
+                "ground.method is class2 but the scan has no LAS classification (E57/PTX "
+                "scans have none); use ground.method: csf"
+            )
+        out = (np.asarray(classification) == 2) & valid
+        return out
+    if not cloth_resolution_m > 0 or not class_threshold_m > 0:
+        raise ConfigError(
+            f"ground.cloth_resolution_m={cloth_resolution_m!r} and "
+            f"ground.class_threshold_m={class_threshold_m!r}: expected numbers > 0"
+        )
+    if rigidness not in (1, 2, 3):
+        raise ConfigError(f"ground.rigidness={rigidness!r}: expected 1, 2 or 3")
+    idx = np.flatnonzero(valid)
+    flags = _csf(
+        xyz[idx],
+        cloth_resolution_m=cloth_resolution_m,
+        class_threshold_m=class_threshold_m,
+        rigidness=rigidness,
+        slope_smooth=slope_smooth,
+        iterations=iterations,
+    )
+    out[idx] = flags
+    return out
+
+
+def height_above_ground(
+    xyz: np.ndarray, valid: np.ndarray, ground: np.ndarray, *, cell_m: float = 0.5
+) -> np.ndarray:
+    """Height of every point above the terrain model of the ``ground`` points.
+
+    The terrain is a grid of ``cell_m`` cells holding the mean z of the ground points in
+    each, empty cells taking the nearest filled cell's value, interpolated bilinearly
+    between cell centres. Returns ``(N,)`` float32, NaN for invalid points and when no
+    point is ground.
+    """
+    if not cell_m > 0:
+        raise ConfigError(f"ground.cell_m={cell_m!r}: expected > 0")
+    n = xyz.shape[0]
+    out = np.full(n, np.nan, dtype=np.float32)
+    valid = np.asarray(valid, dtype=bool) & np.all(np.isfinite(xyz), axis=1)
+    g = np.flatnonzero(np.asarray(ground, dtype=bool) & valid)
+    if g.size == 0:
+        return out
+    lo = xyz[g, :2].min(axis=0)
+    hi = xyz[g, :2].max(axis=0)
+    shape = (np.floor((hi - lo) / cell_m).astype(np.int64) + 1)[::-1]  # (ny, nx)
+    ix = np.floor((xyz[g, 0] - lo[0]) / cell_m).astype(np.int64)
+    iy = np.floor((xyz[g, 1] - lo[1]) / cell_m).astype(np.int64)
+    flat = iy * shape[1] + ix
+    size = int(shape[0] * shape[1])
+    zsum = np.bincount(flat, weights=xyz[g, 2], minlength=size)
+    cnt = np.bincount(flat, minlength=size)
+    dem = np.full(size, np.nan)
+    filled = cnt > 0
+    dem[filled] = zsum[filled] / cnt[filled]
+    dem = dem.reshape(shape)
+    empty = ~filled.reshape(shape)
+    if empty.any():
+        _, (ny, nx) = ndimage.distance_transform_edt(empty, return_indices=True)
+        dem = dem[ny, nx]
+    v = np.flatnonzero(valid)
+    fx = np.clip((xyz[v, 0] - lo[0]) / cell_m - 0.5, 0.0, shape[1] - 1.0)
+    fy = np.clip((xyz[v, 1] - lo[1]) / cell_m - 0.5, 0.0, shape[0] - 1.0)
+    x0 = np.minimum(np.floor(fx).astype(np.int64), max(shape[1] - 2, 0))
+    y0 = np.minimum(np.floor(fy).astype(np.int64), max(shape[0] - 2, 0))
+    x1 = np.minimum(x0 + 1, shape[1] - 1)
+    y1 = np.minimum(y0 + 1, shape[0] - 1)
+    ax, ay = fx - x0, fy - y0
+    top = dem[y0, x0] * (1 - ax) + dem[y0, x1] * ax
+    bot = dem[y1, x0] * (1 - ax) + dem[y1, x1] * ax
+    out[v] = (xyz[v, 2] - (top * (1 - ay) + bot * ay)).astype(np.float32)
+    return out
+
+
+def _read_classification(scan_path: str | os.PathLike[str], n: int) -> np.ndarray:
+    import laspy
+
+    path = Path(scan_path)
+    if path.suffix.lower() not in (".las", ".laz"):
+        raise ConfigError(
+            f"ground.method is class2 but {path} is not a LAS/LAZ file (E57 and PTX carry no "
+            "classification); use ground.method: csf"
+        )
+    out = np.empty(n, dtype=np.uint8)
+    with laspy.open(path) as fh:
+        if fh.header.point_count != n:
+            raise FormatError(
+                f"{path} holds {fh.header.point_count} points but its spherical Parquet {n}; "
+                "re-run the spherical rule"
+            )
+        k = 0
+        for chunk in fh.chunk_iterator(2_000_000):
+            c = np.asarray(chunk.classification)
+            out[k : k + c.size] = c
+            k += c.size
+    return out
+
+
+def write_ground(
+    spherical_parquet: str | os.PathLike[str],
+    out_path: str | os.PathLike[str],
+    *,
+    scan_path: str | os.PathLike[str] | None = None,
+    method: str = "csf",
+    cell_m: float = 0.5,
+    **params: Any,
+) -> dict[str, Any]:
+    """Classify the ground of a scan and write ``results/ground/{scan}.parquet``.
+
+    Parameters
+    ----------
+    spherical_parquet
+        ``results/spherical/{scan}.parquet`` (columns ``x, y, z, valid`` are read).
+    out_path
+        Output Parquet (written atomically), one row per input row.
+    scan_path
+        The source scan, read for its classification (``class2`` only).
+    method, cell_m, **params
+        See :func:`classify_ground` and :func:`height_above_ground` (config ``ground``).
+
+    Returns
+    -------
+    dict
+        ``out, method, n_points, n_valid, n_ground, seconds``.
+
+    Notes
+    -----
+    Memory: about 60 bytes per point (coordinates, flags, heights), plus CSF's copy of
+    the valid points (about 24 bytes each) and its cloth.
+    """
+    t0 = time.perf_counter()
+    try:
+        table = pq.read_table(spherical_parquet, columns=["x", "y", "z", "valid"])
+    except (OSError, pa.ArrowInvalid, KeyError) as exc:
+        raise FormatError(
+            f"cannot read x, y, z, valid from {spherical_parquet}: {exc}; re-run the spherical rule"
+        ) from exc
+    n = table.num_rows
+    xyz = np.column_stack([table.column(c).to_numpy() for c in ("x", "y", "z")]).astype(
+        np.float64, copy=False
+    )
+    valid = table.column("valid").to_numpy(zero_copy_only=False).astype(bool)
+    del table
+    classification = None
+    if method == "class2":
+        if scan_path is None:
+            raise ConfigError("ground.method is class2: the scan file is needed for its classes")
+        classification = _read_classification(scan_path, n)
+    ground = classify_ground(xyz, valid, method=method, classification=classification, **params)
+    height = height_above_ground(xyz, valid, ground, cell_m=cell_m)
+    meta = {
+        "cubeseg.format": _FORMAT,
+        "cubeseg.ground_method": method,
+        "cubeseg.ground_params": json.dumps({"cell_m": cell_m, **params}, sort_keys=True),
+        "cubeseg.n_points": str(n),
+        "cubeseg.n_ground": str(int(ground.sum())),
+    }
+    out = pa.table(
+        {"ground": pa.array(ground), "height_m": pa.array(height)}, schema=GROUND_SCHEMA
+    ).replace_schema_metadata(meta)
+    with atomic_output(out_path) as tmp:
+        pq.write_table(out, tmp, compression="zstd")
+    summary = {
+        "out": str(out_path),
+        "method": method,
+        "n_points": int(n),
+        "n_valid": int(valid.sum()),
+        "n_ground": int(ground.sum()),
+        "seconds": time.perf_counter() - t0,
+    }
+    log.info(
+        "ground %s (%s): %d of %d valid points ground, %.1f s",
+        out_path,
+        method,
+        summary["n_ground"],
+        summary["n_valid"],
+        summary["seconds"],
+    )
+    return summary
+
+
+def read_ground(path: str | os.PathLike[str], n_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(ground, height_m)`` of a ground Parquet, checked to hold ``n_points`` rows."""
+    try:
+        table = pq.read_table(path, columns=["ground", "height_m"])
+    except (OSError, pa.ArrowInvalid, KeyError) as exc:
+        raise FormatError(f"cannot read ground, height_m from {path}: {exc}; re-run the ground "
+                          "rule") from exc  # fmt: skip
+    if table.num_rows != n_points:
+        raise FormatError(
+            f"ground file {path} has {table.num_rows} rows but the scan {n_points} points; the "
+            "two are out of step. Re-run the ground rule."
+        )
+    ground = table.column("ground").to_numpy(zero_copy_only=False).astype(bool)
+    height = table.column("height_m").to_numpy(zero_copy_only=False).astype(np.float32)
+    return ground, height

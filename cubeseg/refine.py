@@ -1,0 +1,186 @@
+"""3D refinement of the reprojected stem labels: stem instances that look like stems.
+
+The network labels face pixels; after reprojection the stem-labelled points are grouped
+into instances (voxel linking, :func:`cubeseg.evaluate.cluster_points`) and each instance
+is checked in 3D. An instance is kept as a stem when
+
+* it spans at least ``min_height_m`` vertically (a stem is seen over some height; flat
+  patches on the ground or a log are not stems);
+* its principal axis (largest eigenvector of the points' covariance) is within
+  ``max_tilt_deg`` of vertical (stems stand; crowns' lower edges, ground and logs lie);
+* it is elongated along that axis: the square root of the ratio of the two largest
+  eigenvalues is at least ``min_elongation`` (a stem seen over 3 m with a 0.3 m
+  diameter gives about 10; a crown blob or a shrub about 1-2);
+* its lowest point is at most ``max_base_height_m`` above the ground, when the ground
+  rule gives heights (stems reach down to the ground, although shrubs may hide the
+  lowest metre or two; a crown does not).
+
+Points of rejected instances lose their stem label; kept instances are numbered
+``1..K`` in ``stem_instance`` (uint32, 0 = not stem). ``stem_prob`` is never changed.
+The tests and their thresholds are described, with the measurements that chose them, in
+``docs/refinement.md``.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import numpy as np
+
+from cubeseg.errors import ConfigError
+from cubeseg.evaluate import cluster_points
+
+__all__ = ["REFINE_DEFAULTS", "instance_features", "refine_stems"]
+
+log = logging.getLogger(__name__)
+
+#: Settings of the refinement (config ``refinement``) and their defaults.
+REFINE_DEFAULTS: dict[str, Any] = {
+    "cluster_distance_m": 0.3,
+    "min_points": 10,
+    "min_height_m": 1.0,
+    "max_tilt_deg": 30.0,
+    "min_elongation": 3.0,
+    "max_base_height_m": 2.5,
+}
+
+
+def instance_features(
+    xyz: np.ndarray, inst: np.ndarray, height_m: np.ndarray | None = None
+) -> dict[str, np.ndarray]:
+    """Per-instance shape figures of points ``xyz`` grouped by ``inst`` (0..K-1, -1 none).
+
+    Returns ``n``, ``z_extent``, ``tilt_deg`` (principal axis from vertical),
+    ``elongation`` (sqrt of the two largest eigenvalues' ratio), ``base_height_m``
+    (lowest height above ground, NaN without heights), ``range_m`` (horizontal distance
+    of the centroid to the origin), each ``(K,)``.
+    """
+    keep = inst >= 0
+    k = int(inst[keep].max()) + 1 if keep.any() else 0
+    idx = inst[keep]
+    p = np.asarray(xyz, dtype=np.float64)[keep]
+    n = np.bincount(idx, minlength=k).astype(np.float64)
+    safe = np.maximum(n, 1)
+    mean = np.stack([np.bincount(idx, weights=p[:, j], minlength=k) / safe for j in range(3)], 1)
+    q = p - mean[idx]
+    cov = np.empty((k, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            c = np.bincount(idx, weights=q[:, a] * q[:, b], minlength=k) / safe
+            cov[:, a, b] = cov[:, b, a] = c
+    w, v = np.linalg.eigh(cov)  # ascending eigenvalues
+    axis = v[:, :, 2]
+    tilt = np.degrees(np.arccos(np.clip(np.abs(axis[:, 2]), 0.0, 1.0)))
+    elong = np.sqrt(np.maximum(w[:, 2], 0) / np.maximum(w[:, 1], 1e-12))
+    zmin = np.full(k, np.inf)
+    zmax = np.full(k, -np.inf)
+    np.minimum.at(zmin, idx, p[:, 2])
+    np.maximum.at(zmax, idx, p[:, 2])
+    base = np.full(k, np.nan)
+    if height_m is not None:
+        h = np.asarray(height_m, dtype=np.float64)[keep]
+        hb = np.full(k, np.inf)
+        ok = np.isfinite(h)
+        np.minimum.at(hb, idx[ok], h[ok])
+        base = np.where(np.isfinite(hb), hb, np.nan)
+    return {
+        "n": n.astype(np.int64),
+        "z_extent": zmax - zmin,
+        "tilt_deg": tilt,
+        "elongation": elong,
+        "base_height_m": base,
+        "range_m": np.hypot(mean[:, 0], mean[:, 1]),
+    }
+
+
+def refine_stems(
+    xyz: np.ndarray,
+    stem_label: np.ndarray,
+    *,
+    height_m: np.ndarray | None = None,
+    cluster_distance_m: float = REFINE_DEFAULTS["cluster_distance_m"],
+    min_points: int = REFINE_DEFAULTS["min_points"],
+    min_height_m: float = REFINE_DEFAULTS["min_height_m"],
+    max_tilt_deg: float = REFINE_DEFAULTS["max_tilt_deg"],
+    min_elongation: float = REFINE_DEFAULTS["min_elongation"],
+    max_base_height_m: float | None = REFINE_DEFAULTS["max_base_height_m"],
+) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """Refined labels and stem instances of a labelled scan.
+
+    Parameters
+    ----------
+    xyz
+        ``(N, 3)`` coordinates (m, z up); NaN rows (invalid points) are never stem.
+    stem_label
+        ``(N,)`` 0/1 labels after reprojection (and the ground rule).
+    height_m
+        ``(N,)`` height above ground (``results/ground``), or ``None``: then the base
+        test is skipped.
+    cluster_distance_m, min_points, min_height_m, max_tilt_deg, min_elongation,
+    max_base_height_m
+        See the module docstring (config ``refinement``); ``max_base_height_m: None``
+        skips the base test.
+
+    Returns
+    -------
+    (stem_label, stem_instance, counts)
+        ``(N,)`` uint8 refined labels, ``(N,)`` uint32 instance ids (0 = not stem), and
+        ``instances``, ``kept``, ``rejected_*`` counts per failed test, ``points_removed``.
+    """
+    if not cluster_distance_m > 0:
+        raise ConfigError(f"refinement.cluster_distance_m={cluster_distance_m!r}: expected > 0")
+    if int(min_points) < 1:
+        raise ConfigError(f"refinement.min_points={min_points!r}: expected >= 1")
+    if not 0 < max_tilt_deg <= 90:
+        raise ConfigError(f"refinement.max_tilt_deg={max_tilt_deg!r}: expected 0 < tilt <= 90")
+    if not min_elongation >= 1:
+        raise ConfigError(f"refinement.min_elongation={min_elongation!r}: expected >= 1")
+    if not min_height_m >= 0:
+        raise ConfigError(f"refinement.min_height_m={min_height_m!r}: expected >= 0")
+    n = stem_label.shape[0]
+    label = np.asarray(stem_label, dtype=np.uint8).copy()
+    label[~np.all(np.isfinite(xyz), axis=1)] = 0
+    sel = np.flatnonzero(label)
+    instance = np.zeros(n, dtype=np.uint32)
+    counts = {"instances": 0, "kept": 0, "rejected_small": 0, "rejected_height": 0,
+              "rejected_tilt": 0, "rejected_elongation": 0, "rejected_base": 0,
+              "points_removed": 0}  # fmt: skip
+    if sel.size == 0:
+        return label, instance, counts
+    inst = cluster_points(xyz[sel], cluster_distance_m, int(min_points))
+    feats = instance_features(xyz[sel], inst, None if height_m is None else height_m[sel])
+    k = feats["n"].size
+    # A bound at its loosest value (0 m, 90 deg, 1) switches its test off.
+    too_low = feats["z_extent"] < min_height_m
+    tilted = feats["tilt_deg"] > max_tilt_deg if max_tilt_deg < 90 else np.zeros(k, bool)
+    flat = feats["elongation"] < min_elongation if min_elongation > 1 else np.zeros(k, bool)
+    high = np.zeros(k, dtype=bool)
+    if max_base_height_m is not None and height_m is not None:
+        with np.errstate(invalid="ignore"):
+            high = feats["base_height_m"] > max_base_height_m  # NaN (unknown) passes
+    ok = ~(too_low | tilted | flat | high)
+    new_id = np.zeros(k, dtype=np.uint32)
+    new_id[ok] = np.arange(1, int(ok.sum()) + 1, dtype=np.uint32)
+    ids = np.where(inst >= 0, new_id[np.maximum(inst, 0)], 0).astype(np.uint32)
+    instance[sel] = ids
+    removed = sel[ids == 0]
+    label[removed] = 0
+    counts.update(
+        instances=int(k),
+        kept=int(ok.sum()),
+        rejected_small=int(np.count_nonzero(inst < 0)),
+        rejected_height=int(too_low.sum()),
+        rejected_tilt=int((tilted & ~too_low).sum()),
+        rejected_elongation=int((flat & ~too_low & ~tilted).sum()),
+        rejected_base=int((high & ~too_low & ~tilted & ~flat).sum()),
+        points_removed=int(removed.size),
+    )
+    log.info(
+        "refinement: %d instances, %d kept as stems; rejected %d low, %d tilted, %d not "
+        "elongated, %d off the ground; %d points unlabelled (%d in clusters under %d points)",
+        k, counts["kept"], counts["rejected_height"], counts["rejected_tilt"],
+        counts["rejected_elongation"], counts["rejected_base"], counts["points_removed"],
+        counts["rejected_small"], int(min_points),
+    )  # fmt: skip
+    return label, instance, counts

@@ -1,0 +1,113 @@
+"""Tests of the ground rule's library: CSF ground, height above ground, the Parquet."""
+
+from __future__ import annotations
+
+import laspy
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from cubeseg.errors import ConfigError, FormatError
+from cubeseg.ground import (
+    GROUND_SCHEMA,
+    classify_ground,
+    height_above_ground,
+    read_ground,
+    write_ground,
+)
+from cubeseg.spherical import write_spherical
+from cubeseg.synthetic import scan_synthetic, write_synthetic_scan
+
+
+@pytest.fixture(scope="module")
+def scan():
+    """A 0.5 deg synthetic scan (about 140 k points) with the true classes."""
+    return scan_synthetic(seed=21, angular_step_deg=0.5, threads=2)
+
+
+def test_csf_finds_the_ground_and_spares_the_stems(scan):
+    xyz = np.column_stack([scan["x"], scan["y"], scan["z"]])
+    valid = np.ones(len(xyz), bool)
+    ground = classify_ground(xyz, valid)
+    true = scan["classification"] == 2
+    near = np.hypot(scan["x"], scan["y"]) < 15
+    recall = (ground & true & near).sum() / (true & near).sum()
+    precision = (ground & true).sum() / ground.sum()
+    assert recall > 0.95 and precision > 0.8, (recall, precision)
+    stem = (scan["gt_label"] == 1) & near
+    assert (ground & stem).sum() / stem.sum() < 0.1
+    # Invalid points are never ground.
+    valid[:1000] = False
+    assert not classify_ground(xyz, valid)[:1000].any()
+
+
+def test_height_above_ground_on_a_known_terrain():
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(-20, 20, (2, 20000))
+    terrain = 0.1 * x - 0.05 * y  # a plane: exact under bilinear interpolation
+    z_ground = terrain + rng.normal(0, 0.002, x.size)
+    above = rng.uniform(0.2, 10, 2000)
+    xyz = np.vstack(
+        [
+            np.column_stack([x, y, z_ground]),
+            np.column_stack([x[:2000], y[:2000], terrain[:2000] + above]),
+        ]
+    )
+    ground = np.r_[np.ones(20000, bool), np.zeros(2000, bool)]
+    valid = np.ones(len(xyz), bool)
+    valid[-1] = False
+    h = height_above_ground(xyz, valid, ground, cell_m=0.5)
+    assert h.dtype == np.float32
+    # Cell means stand for the cell centres: errors of at most slope x half a cell.
+    np.testing.assert_allclose(h[20000:-1], above[:-1], atol=0.05)
+    assert np.median(np.abs(h[20000:-1] - above[:-1])) < 0.01
+    assert np.isnan(h[-1])
+    assert np.all(np.isnan(height_above_ground(xyz, valid, np.zeros(len(xyz), bool))))
+
+
+def test_methods_and_errors():
+    xyz = np.zeros((5, 3))
+    valid = np.ones(5, bool)
+    assert not classify_ground(xyz, valid, method="none").any()
+    cls = np.array([2, 1, 2, 5, 2], np.uint8)
+    valid[4] = False
+    np.testing.assert_array_equal(
+        classify_ground(xyz, valid, method="class2", classification=cls), [1, 0, 1, 0, 0]
+    )
+    with pytest.raises(ConfigError, match="no LAS classification"):
+        classify_ground(xyz, valid, method="class2")
+    with pytest.raises(ConfigError, match="expected one of csf, class2, none"):
+        classify_ground(xyz, valid, method="pmf")
+    with pytest.raises(ConfigError, match="rigidness"):
+        classify_ground(np.ones((5, 3)), valid, rigidness=5)
+
+
+def test_write_ground_parquet_in_scan_order(tmp_path):
+    laz = tmp_path / "s.laz"
+    write_synthetic_scan(laz, seed=22, angular_step_deg=1.0)
+    sph = tmp_path / "s.parquet"
+    write_spherical(laz, sph, scan_name="s")
+    out = tmp_path / "ground" / "s.parquet"
+    summary = write_ground(sph, out)
+    table = pq.read_table(out)
+    assert table.schema.remove_metadata() == GROUND_SCHEMA
+    las = laspy.read(laz)
+    assert table.num_rows == len(las.points) == summary["n_points"]
+    ground, height = read_ground(out, len(las.points))
+    true = np.asarray(las.classification) == 2
+    assert (ground & true).sum() > 0.9 * true.sum()
+    assert np.nanmedian(np.abs(height[true])) < 0.1
+    stem = np.asarray(las.gt_label) == 1
+    assert np.nanmedian(height[stem]) > 1.0
+    meta = table.schema.metadata
+    assert meta[b"cubeseg.ground_method"] == b"csf"
+    assert int(meta[b"cubeseg.n_ground"]) == ground.sum()
+    # class2 reads the scan's own classes, in the same order.
+    out2 = tmp_path / "ground" / "s2.parquet"
+    write_ground(sph, out2, scan_path=laz, method="class2")
+    np.testing.assert_array_equal(read_ground(out2, len(las.points))[0], true)
+    with pytest.raises(FormatError, match="out of step"):
+        read_ground(out, len(las.points) + 1)
+    with pytest.raises(FormatError, match="cannot read"):
+        write_ground(tmp_path / "missing.parquet", tmp_path / "g.parquet")
+    assert not (tmp_path / "g.parquet").exists()

@@ -1,0 +1,79 @@
+"""Tests of the 3D refinement: which stem instances look like stems."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cubeseg.errors import ConfigError
+from cubeseg.refine import instance_features, refine_stems
+
+
+def _cylinder(rng, x, y, z0, z1, r=0.15, n=600, tilt_deg=0.0):
+    t = rng.uniform(0, np.pi, n)  # the half a scanner sees
+    h = rng.uniform(0, z1 - z0, n)
+    a = np.radians(tilt_deg)
+    return np.column_stack(
+        [x + r * np.cos(t) + h * np.sin(a), y + r * np.sin(t), z0 + h * np.cos(a)]
+    )
+
+
+@pytest.fixture
+def scene():
+    rng = np.random.default_rng(3)
+    parts = {
+        "stem": _cylinder(rng, 5, 0, 0.0, 6.0),
+        "ground_patch": np.column_stack(
+            [rng.uniform(8, 10, 400), rng.uniform(0, 2, 400), rng.normal(0, 0.02, 400)]
+        ),
+        "leaning_log": _cylinder(rng, 0, 6, 0.0, 3.0, tilt_deg=70),
+        "crown_blob": rng.normal([0, -7, 8], 0.8, (600, 3)),
+        "floating": _cylinder(rng, -6, 0, 5.0, 9.0),
+        "speck": rng.normal([3, 3, 1], 0.02, (4, 3)),
+    }
+    xyz = np.vstack(list(parts.values()))
+    which = np.concatenate([[k] * len(v) for k, v in parts.items()])
+    height = xyz[:, 2].astype(np.float32)  # flat ground at z = 0
+    return xyz, which, height
+
+
+def test_only_the_stem_survives(scene):
+    xyz, which, height = scene
+    label = np.ones(len(xyz), np.uint8)
+    out, inst, counts = refine_stems(xyz, label, height_m=height)
+    assert out[which == "stem"].all()
+    assert not out[which != "stem"].any()
+    assert set(np.unique(inst[which == "stem"])) == {1}
+    assert (inst[which != "stem"] == 0).all() and inst.dtype == np.uint32
+    assert counts["kept"] == 1 and counts["instances"] == 5
+    assert counts["rejected_height"] == 1  # the ground patch
+    # the log is tilted; the round crown blob has no direction (tilted or not elongated)
+    assert counts["rejected_tilt"] + counts["rejected_elongation"] == 2
+    assert counts["rejected_base"] == 1  # the floating piece
+    assert counts["rejected_small"] >= 4  # the speck and stray points of the blob
+    assert counts["points_removed"] == int((which != "stem").sum())
+
+
+def test_without_heights_the_base_test_is_skipped(scene):
+    xyz, which, _ = scene
+    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8))
+    assert out[which == "floating"].all() and counts["kept"] == 2
+    assert set(np.unique(inst[out == 1])) == {1, 2}
+
+
+def test_features_and_unlabelled_and_invalid_points(scene):
+    xyz, which, height = scene
+    label = (which == "stem").astype(np.uint8)
+    xyz = xyz.copy()
+    xyz[0] = np.nan  # an invalid point is never stem
+    out, inst, _ = refine_stems(xyz, label, height_m=height)
+    assert out[0] == 0 and inst[0] == 0
+    assert out.sum() == label.sum() - 1
+    f = instance_features(xyz[1:600], np.zeros(599, np.int64), height[1:600])
+    assert f["z_extent"][0] == pytest.approx(6.0, abs=0.1)
+    assert f["tilt_deg"][0] < 2 and f["elongation"][0] > 10
+    assert f["base_height_m"][0] == pytest.approx(0.0, abs=0.05)
+    with pytest.raises(ConfigError, match="max_tilt_deg"):
+        refine_stems(xyz, label, max_tilt_deg=0)
+    empty, einst, counts = refine_stems(xyz, np.zeros(len(xyz), np.uint8))
+    assert not empty.any() and not einst.any() and counts["instances"] == 0

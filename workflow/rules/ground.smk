@@ -1,0 +1,26 @@
+# Ground points and height above ground per scan (docs/ground.md).
+
+
+rule ground:
+    input:
+        parquet="results/spherical/{scan}.parquet",
+        scan=ground_scan_source,
+    output:
+        ground="results/ground/{scan}.parquet",
+    log:
+        "results/logs/ground/{scan}.log",
+    benchmark:
+        "results/benchmarks/ground/{scan}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
+    resources:
+        mem_mb=4000,
+    params:
+        settings={
+            k: v
+            for k, v in config["ground"].items()
+            if k not in ("forbid_stem", "mask_faces")
+        },
+    script:
+        "../scripts/ground.py"
