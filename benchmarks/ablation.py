@@ -8,7 +8,9 @@ re-labels and re-scores every (model, scan) pair under each variant, in a scratc
   ground;
 * ``depth``: depth-tested reprojection (ours), no ground;
 * ``depth+ground``: and ground points (CSF) are never stem (``ground.forbid_stem``);
-* ``depth+ground+mask``: and ground pixels are black before inference
+* ``depth+ground+refine``: and stem instances are checked in 3D (``refinement``, the
+  default configuration);
+* ``depth+ground+refine+mask``: and ground pixels are black before inference
   (``ground.mask_faces``; networks only, the colour baseline is skipped).
 
 Printed: one Markdown table, a row per (variant, model) over all the run's scans, with
@@ -33,9 +35,10 @@ import pandas as pd
 from cubeseg.evaluate import evaluate_scan, write_tables
 from cubeseg.ground import write_ground
 from cubeseg.infer import predict_faces
+from cubeseg.refine import REFINE_DEFAULTS
 from cubeseg.reproject import label_scan
 
-VARIANTS = ("paper", "depth", "depth+ground", "depth+ground+mask")
+VARIANTS = ("paper", "depth", "depth+ground", "depth+ground+refine", "depth+ground+refine+mask")
 
 
 def run(run_dir: Path, scans: list[str], models: list[str], scratch: Path) -> pd.DataFrame:
@@ -66,6 +69,7 @@ def run(run_dir: Path, scans: list[str], models: list[str], scratch: Path) -> pd
                     parquet, faces, pred_v, laz, out,
                     mode="pixel" if variant == "paper" else "depth",
                     ground_parquet=ground if "ground" in variant else None,
+                    refinement=REFINE_DEFAULTS if "refine" in variant else None,
                 )  # fmt: skip
                 row, images = evaluate_scan(out, faces, pred_v, dataset=model, scan=scan)
                 rows.append((variant, row, images))

@@ -15,6 +15,12 @@ is checked in 3D. An instance is kept as a stem when
   rule gives heights (stems reach down to the ground, although shrubs may hide the
   lowest metre or two; a crown does not).
 
+Pieces of one stem that occlusion (a crown, a shrub, a nearer stem) cut apart are
+joined: two instances that pass the shape tests are one stem when each one's centroid
+lies within ``join_distance_m`` (horizontally) of the other's axis, extended to its
+height. A joined stem is kept when any of its pieces reaches down to the ground, so an
+upper piece seen through a gap in the crowns stays with its stem.
+
 Points of rejected instances lose their stem label; kept instances are numbered
 ``1..K`` in ``stem_instance`` (uint32, 0 = not stem). ``stem_prob`` is never changed.
 The tests and their thresholds are described, with the measurements that chose them, in
@@ -43,6 +49,7 @@ REFINE_DEFAULTS: dict[str, Any] = {
     "max_tilt_deg": 30.0,
     "min_elongation": 3.0,
     "max_base_height_m": 2.5,
+    "join_distance_m": 0.3,
 }
 
 
@@ -51,7 +58,8 @@ def instance_features(
 ) -> dict[str, np.ndarray]:
     """Per-instance shape figures of points ``xyz`` grouped by ``inst`` (0..K-1, -1 none).
 
-    Returns ``n``, ``z_extent``, ``tilt_deg`` (principal axis from vertical),
+    Returns ``centroid`` ``(K, 3)``, ``axis`` ``(K, 3)`` (unit principal axis, pointing
+    up), and ``n``, ``z_extent``, ``tilt_deg`` (principal axis from vertical),
     ``elongation`` (sqrt of the two largest eigenvalues' ratio), ``base_height_m``
     (lowest height above ground, NaN without heights), ``range_m`` (horizontal distance
     of the centroid to the origin), each ``(K,)``.
@@ -84,7 +92,10 @@ def instance_features(
         ok = np.isfinite(h)
         np.minimum.at(hb, idx[ok], h[ok])
         base = np.where(np.isfinite(hb), hb, np.nan)
+    axis = axis * np.where(axis[:, 2:3] < 0, -1.0, 1.0)  # pointing up
     return {
+        "centroid": mean,
+        "axis": axis,
         "n": n.astype(np.int64),
         "z_extent": zmax - zmin,
         "tilt_deg": tilt,
@@ -92,6 +103,37 @@ def instance_features(
         "base_height_m": base,
         "range_m": np.hypot(mean[:, 0], mean[:, 1]),
     }
+
+
+def _join_pieces(
+    feats: dict[str, np.ndarray], shaped: np.ndarray, join_m: float
+) -> tuple[np.ndarray, int]:
+    """Group label of every instance: stem-shaped pieces on one axis share a group."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    k = shaped.size
+    idx = np.flatnonzero(shaped)
+    c = feats["centroid"][idx]
+    a = feats["axis"][idx]
+    # Horizontal offset of centroid j from axis i, extended to j's height: (m, m).
+    dz = c[None, :, 2] - c[:, None, 2]
+    along = dz / np.maximum(a[:, None, 2], 1e-6)
+    px = c[:, None, 0] + a[:, None, 0] * along
+    py = c[:, None, 1] + a[:, None, 1] * along
+    off = np.hypot(c[None, :, 0] - px, c[None, :, 1] - py)
+    link = (off <= join_m) & (off.T <= join_m)
+    np.fill_diagonal(link, False)
+    ii, jj = np.nonzero(link)
+    n_comp, comp = connected_components(
+        coo_matrix((np.ones(ii.size), (ii, jj)), shape=(idx.size, idx.size)), directed=False
+    )
+    group = np.arange(k)
+    # Each component takes the index of its first member as its group label.
+    first = np.full(n_comp, k)
+    np.minimum.at(first, comp, idx)
+    group[idx] = first[comp]
+    return group, int(idx.size - n_comp)
 
 
 def refine_stems(
@@ -105,6 +147,7 @@ def refine_stems(
     max_tilt_deg: float = REFINE_DEFAULTS["max_tilt_deg"],
     min_elongation: float = REFINE_DEFAULTS["min_elongation"],
     max_base_height_m: float | None = REFINE_DEFAULTS["max_base_height_m"],
+    join_distance_m: float | None = REFINE_DEFAULTS["join_distance_m"],
 ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
     """Refined labels and stem instances of a labelled scan.
 
@@ -118,9 +161,9 @@ def refine_stems(
         ``(N,)`` height above ground (``results/ground``), or ``None``: then the base
         test is skipped.
     cluster_distance_m, min_points, min_height_m, max_tilt_deg, min_elongation,
-    max_base_height_m
+    max_base_height_m, join_distance_m
         See the module docstring (config ``refinement``); ``max_base_height_m: None``
-        skips the base test.
+        skips the base test, ``join_distance_m: None`` the joining.
 
     Returns
     -------
@@ -143,7 +186,7 @@ def refine_stems(
     label[~np.all(np.isfinite(xyz), axis=1)] = 0
     sel = np.flatnonzero(label)
     instance = np.zeros(n, dtype=np.uint32)
-    counts = {"instances": 0, "kept": 0, "rejected_small": 0, "rejected_height": 0,
+    counts = {"instances": 0, "kept": 0, "joined": 0, "rejected_small": 0, "rejected_height": 0,
               "rejected_tilt": 0, "rejected_elongation": 0, "rejected_base": 0,
               "points_removed": 0}  # fmt: skip
     if sel.size == 0:
@@ -159,21 +202,33 @@ def refine_stems(
     if max_base_height_m is not None and height_m is not None:
         with np.errstate(invalid="ignore"):
             high = feats["base_height_m"] > max_base_height_m  # NaN (unknown) passes
-    ok = ~(too_low | tilted | flat | high)
+    shaped = ~(too_low | tilted | flat)
+    group = np.arange(k)
+    n_joined = 0
+    if join_distance_m is not None and shaped.sum() > 1:
+        group, n_joined = _join_pieces(feats, shaped, float(join_distance_m))
+    # A group of pieces is a stem when one of its pieces reaches the ground.
+    grounded = np.zeros(k, dtype=bool)
+    np.logical_or.at(grounded, group[shaped & ~high], True)
+    ok = shaped & grounded[group]
     new_id = np.zeros(k, dtype=np.uint32)
-    new_id[ok] = np.arange(1, int(ok.sum()) + 1, dtype=np.uint32)
+    kept_groups = np.unique(group[ok])
+    gid = np.zeros(k, dtype=np.uint32)
+    gid[kept_groups] = np.arange(1, kept_groups.size + 1, dtype=np.uint32)
+    new_id[ok] = gid[group[ok]]
     ids = np.where(inst >= 0, new_id[np.maximum(inst, 0)], 0).astype(np.uint32)
     instance[sel] = ids
     removed = sel[ids == 0]
     label[removed] = 0
     counts.update(
         instances=int(k),
-        kept=int(ok.sum()),
+        kept=int(kept_groups.size),
+        joined=int(n_joined),
         rejected_small=int(np.count_nonzero(inst < 0)),
         rejected_height=int(too_low.sum()),
         rejected_tilt=int((tilted & ~too_low).sum()),
         rejected_elongation=int((flat & ~too_low & ~tilted).sum()),
-        rejected_base=int((high & ~too_low & ~tilted & ~flat).sum()),
+        rejected_base=int((shaped & ~ok).sum()),
         points_removed=int(removed.size),
     )
     log.info(

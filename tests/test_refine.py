@@ -77,3 +77,23 @@ def test_features_and_unlabelled_and_invalid_points(scene):
         refine_stems(xyz, label, max_tilt_deg=0)
     empty, einst, counts = refine_stems(xyz, np.zeros(len(xyz), np.uint8))
     assert not empty.any() and not einst.any() and counts["instances"] == 0
+
+
+def test_pieces_of_one_stem_are_joined(scene):
+    """An upper piece of a stem, cut off by a crown, joins its stem; a lone one does not."""
+    xyz, which, height = scene
+    rng = np.random.default_rng(4)
+    upper = _cylinder(rng, 5, 0, 7.5, 10.0, n=300)
+    xyz = np.vstack([xyz, upper])
+    which = np.r_[which, ["upper"] * len(upper)]
+    height = np.r_[height, upper[:, 2]].astype(np.float32)
+    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8), height_m=height)
+    assert out[which == "upper"].all() and out[which == "stem"].all()
+    assert set(np.unique(inst[(which == "upper") | (which == "stem")])) == {1}
+    assert not out[which == "floating"].any()
+    assert counts["kept"] == 1 and counts["joined"] == 1
+    # Without joining, the upper piece is floating and dropped.
+    out, _, counts = refine_stems(
+        xyz, np.ones(len(xyz), np.uint8), height_m=height, join_distance_m=None
+    )
+    assert not out[which == "upper"].any() and counts["joined"] == 0
