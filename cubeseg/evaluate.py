@@ -435,6 +435,12 @@ def _count_trees(
         _, inst = np.unique(ids, return_inverse=True)
         inst = inst.astype(np.int64) - (1 if (ids == 0).any() else 0)  # id 0 -> -1
         inst[ids == 0] = -1
+        if inst.size and inst.max() >= 0:  # the same smallest instance as for clusters
+            size = np.bincount(inst[inst >= 0])
+            small = (inst >= 0) & (size[np.maximum(inst, 0)] < min_cluster_points)
+            inst[small] = -1
+            _, inst2 = np.unique(inst, return_inverse=True)
+            inst = inst2.astype(np.int64) - (1 if (inst < 0).any() else 0)
     else:
         inst = cluster_points(pts.xyz[pred_idx], cluster_distance_m, min_cluster_points)
     inst = drop_short_instances(inst, pts.xyz[pred_idx, 2], min_instance_height_m)

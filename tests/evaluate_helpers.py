@@ -20,6 +20,7 @@ def write_labeled_laz(
     gt_label: np.ndarray | None = None,
     tree_id: np.ndarray | None = None,
     classification: np.ndarray | None = None,
+    stem_instance: np.ndarray | None = None,
 ) -> Path:
     """Write a labelled scan as the reproject rule would: LAS 1.4 point format 7, LAZ."""
     n = len(xyz)
@@ -36,6 +37,8 @@ def write_labeled_laz(
         laspy.ExtraBytesParams("stem_label", np.uint8),
         laspy.ExtraBytesParams("n_views", np.uint8),
     ]
+    if stem_instance is not None:
+        extra.append(laspy.ExtraBytesParams("stem_instance", np.uint32))
     header.add_extra_dims(extra)
     las = laspy.LasData(header)
     las.x, las.y, las.z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
@@ -49,6 +52,8 @@ def write_labeled_laz(
     las.stem_label = stem_label.astype(np.uint8)
     las.stem_prob = np.where(stem_label == 1, 0.9, 0.1).astype(np.float32)
     las.n_views = np.ones(n, dtype=np.uint8)
+    if stem_instance is not None:
+        las.stem_instance = stem_instance.astype(np.uint32)
     las.write(str(path))
     return path
 

@@ -520,3 +520,22 @@ def test_flat_false_detections_are_not_counted_as_trees(tmp_path) -> None:
     assert _count_trees(pts, **kw, min_instance_height_m=0.0)["fp"] == 1
     counts = _count_trees(pts, **kw, min_instance_height_m=1.0)
     assert counts["fp"] == 0 and counts["tp"] == 1
+
+
+def test_stem_instance_gives_the_predicted_instances(tmp_path, images):
+    """A labelled scan's own stem_instance ids are the instances (not re-clustered)."""
+    from evaluate_helpers import write_labeled_laz
+
+    z = np.linspace(0.0, 4.0, 200)
+    stem = np.c_[np.full(200, 5.0), np.zeros(200), z]
+    xyz = np.r_[stem, stem + [0.0, 0.0, 6.0]]  # one tree seen in two pieces 2 m apart
+    gt = np.ones(400, np.uint8)
+    tid = np.ones(400, np.int32)
+    label = np.ones(400, np.uint8)
+    one = write_labeled_laz(tmp_path / "one.laz", xyz, label, gt_label=gt, tree_id=tid,
+                            stem_instance=np.ones(400, np.uint32))  # fmt: skip
+    two = write_labeled_laz(tmp_path / "two.laz", xyz, label, gt_label=gt, tree_id=tid)
+    row1, _ = evaluate_scan(one, *images, dataset="d", scan="s")
+    row2, _ = evaluate_scan(two, *images, dataset="d", scan="s")
+    assert row1["instances"] == 1 and (row1["strict_tp"], row1["strict_fp"]) == (1, 0)
+    assert row2["instances"] == 2 and (row2["strict_tp"], row2["strict_fp"]) == (1, 1)
