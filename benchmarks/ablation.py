@@ -21,12 +21,20 @@ detection range; ``paper_f1`` is the paper's rule). The CSV of every row is writ
 Usage::
 
     python benchmarks/ablation.py RUN_DIR --scans val101 val102 [--out ablation.csv]
+    python benchmarks/ablation.py RUN_DIR --scans val101 val102 \
+        --markdown docs/ablation.md --section validation
+
+``--markdown`` replaces the section between ``<!-- ablation:NAME -->`` and
+``<!-- /ablation:NAME -->`` of that file with the table (and appends the section when the
+file has none), so ``docs/ablation.md`` is made by this command.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import logging
+import re
 import tempfile
 from pathlib import Path
 
@@ -90,22 +98,47 @@ def main() -> None:
     ap.add_argument("--scans", nargs="+", required=True)
     ap.add_argument("--models", nargs="+", default=["dataset1", "dataset2", "color_baseline"])
     ap.add_argument("--out", type=Path, default=None, help="CSV of every row")
+    ap.add_argument("--markdown", type=Path, default=None, help="Markdown file to update")
+    ap.add_argument("--section", default="results", help="section name in --markdown")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     with tempfile.TemporaryDirectory() as tmp:
         table = run(args.run_dir, args.scans, args.models, Path(tmp))
     if args.out:
         table.to_csv(args.out, index=False)
+    text = markdown_table(table, args.scans, args.run_dir)
+    print(text)
+    if args.markdown:
+        update_section(args.markdown, args.section, text)
+
+
+def markdown_table(table: pd.DataFrame, scans: list[str], run_dir: Path) -> str:
+    """The ``all`` rows of every (variant, model) as a Markdown table."""
     allrows = table[table["scan"] == "all"].copy()
     allrows["partial_share"] = allrows["partial"] / allrows["tp"].where(allrows["tp"] > 0)
     cols = ["variant", "dataset", "recall", "f1", "strict_f1", "point_iou", "partial_share",
             "paper_f1"]  # fmt: skip
-    print(f"scans: {', '.join(args.scans)} ({args.run_dir})\n")
-    print("| " + " | ".join(cols) + " |")
-    print("|" + "---|" * len(cols))
+    lines = [
+        f"Scans {', '.join(scans)} of `{run_dir}`, {datetime.date.today().isoformat()}, "
+        f"`python benchmarks/ablation.py {run_dir} --scans {' '.join(scans)}`:",
+        "",
+        "| " + " | ".join(cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
     for _, r in allrows[cols].iterrows():
         vals = [str(r[c]) if c in ("variant", "dataset") else f"{r[c]:.2f}" for c in cols]
-        print("| " + " | ".join(vals) + " |")
+        lines.append("| " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def update_section(path: Path, name: str, text: str) -> None:
+    """Replace (or append) the ``<!-- ablation:name -->`` section of a Markdown file."""
+    start, end = f"<!-- ablation:{name} -->", f"<!-- /ablation:{name} -->"
+    block = f"{start}\n{text}{end}"
+    old = path.read_text() if path.exists() else ""
+    pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
+    new = pattern.sub(lambda _: block, old) if pattern.search(old) else old + "\n" + block + "\n"
+    path.write_text(new)
 
 
 if __name__ == "__main__":
