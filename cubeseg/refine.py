@@ -1,8 +1,10 @@
 """3D refinement of the reprojected stem labels: stem instances that look like stems.
 
-The network labels face pixels; after reprojection the stem-labelled points are grouped
-into instances (voxel linking, :func:`cubeseg.evaluate.cluster_points`) and each instance
-is checked in 3D. An instance is kept as a stem when
+The network labels face pixels; after reprojection the stem-labelled points are cut into
+horizontal bands of ``band_m`` of height above ground, grouped into pieces within each
+band (voxel linking, :func:`cubeseg.evaluate.cluster_points`), and each piece is checked
+in 3D (cutting first means that a stem the network merged with a crown still gives
+stem-shaped pieces below the crown). A piece passes as part of a stem when
 
 * it spans at least ``min_height_m`` vertically (a stem is seen over some height; flat
   patches on the ground or a log are not stems);
@@ -10,16 +12,17 @@ is checked in 3D. An instance is kept as a stem when
   ``max_tilt_deg`` of vertical (stems stand; crowns' lower edges, ground and logs lie);
 * it is elongated along that axis: the square root of the ratio of the two largest
   eigenvalues is at least ``min_elongation`` (a stem seen over 3 m with a 0.3 m
-  diameter gives about 10; a crown blob or a shrub about 1-2);
+  diameter gives about 10, with a 0.6 m diameter about 4; a crown blob or a shrub
+  about 1-2);
 * its lowest point is at most ``max_base_height_m`` above the ground, when the ground
   rule gives heights (stems reach down to the ground, although shrubs may hide the
   lowest metre or two; a crown does not).
 
-Pieces of one stem that occlusion (a crown, a shrub, a nearer stem) cut apart are
-joined: two instances that pass the shape tests are one stem when each one's centroid
-lies within ``join_distance_m`` (horizontally) of the other's axis, extended to its
-height. A joined stem is kept when any of its pieces reaches down to the ground, so an
-upper piece seen through a gap in the crowns stays with its stem.
+The pieces of one stem (cut by the bands, or by occlusion: a crown, a shrub, a nearer
+stem) are joined: two pieces that pass the shape tests are one stem when each one's
+centroid lies within ``join_distance_m`` (horizontally) of the other's axis, extended
+to its height. A joined stem is kept when any of its pieces reaches down to the ground,
+so an upper piece seen through a gap in the crowns stays with its stem.
 
 Points of rejected instances lose their stem label; kept instances are numbered
 ``1..K`` in ``stem_instance`` (uint32, 0 = not stem). ``stem_prob`` is never changed.
@@ -47,9 +50,10 @@ REFINE_DEFAULTS: dict[str, Any] = {
     "min_points": 10,
     "min_height_m": 1.0,
     "max_tilt_deg": 30.0,
-    "min_elongation": 3.0,
-    "max_base_height_m": 2.5,
-    "join_distance_m": 0.3,
+    "min_elongation": 2.0,
+    "max_base_height_m": 4.0,
+    "join_distance_m": 0.5,
+    "band_m": 3.0,
 }
 
 
@@ -148,6 +152,7 @@ def refine_stems(
     min_elongation: float = REFINE_DEFAULTS["min_elongation"],
     max_base_height_m: float | None = REFINE_DEFAULTS["max_base_height_m"],
     join_distance_m: float | None = REFINE_DEFAULTS["join_distance_m"],
+    band_m: float | None = REFINE_DEFAULTS["band_m"],
 ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
     """Refined labels and stem instances of a labelled scan.
 
@@ -191,7 +196,21 @@ def refine_stems(
               "points_removed": 0}  # fmt: skip
     if sel.size == 0:
         return label, instance, counts
-    inst = cluster_points(xyz[sel], cluster_distance_m, int(min_points))
+    pts = xyz[sel]
+    if band_m is not None:
+        # Cut the stem points into horizontal bands (of height above ground where known):
+        # a stem merged with a crown then gives stem-shaped pieces below and blobs above,
+        # tested one by one and joined again along their axis.
+        if not band_m > 0:
+            raise ConfigError(f"refinement.band_m={band_m!r}: expected > 0, or null")
+        base = pts[:, 2] - np.nanmin(pts[:, 2])
+        if height_m is not None:
+            hs = height_m[sel].astype(np.float64)
+            base = np.where(np.isfinite(hs), hs, base)
+        band = np.floor(np.maximum(base, 0.0) / band_m)
+        pts = pts.copy()
+        pts[:, 2] += band * (10.0 * band_m + 10.0 * cluster_distance_m)  # bands never touch
+    inst = cluster_points(pts, cluster_distance_m, int(min_points))
     feats = instance_features(xyz[sel], inst, None if height_m is None else height_m[sel])
     k = feats["n"].size
     # A bound at its loosest value (0 m, 90 deg, 1) switches its test off.

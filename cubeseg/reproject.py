@@ -529,7 +529,7 @@ def label_scan(
         # No shape tests: every cluster of stem points is an instance.
         settings = {"min_points": 1, "min_height_m": 0.0, "max_tilt_deg": 90.0,
                     "min_elongation": 1.0, "max_base_height_m": None,
-                    "join_distance_m": None}  # fmt: skip
+                    "join_distance_m": None, "band_m": None}  # fmt: skip
     else:
         settings = dict(refinement)
     stem_label, stem_instance, refine_counts = refine_stems(

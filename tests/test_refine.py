@@ -40,7 +40,7 @@ def scene():
 def test_only_the_stem_survives(scene):
     xyz, which, height = scene
     label = np.ones(len(xyz), np.uint8)
-    out, inst, counts = refine_stems(xyz, label, height_m=height)
+    out, inst, counts = refine_stems(xyz, label, height_m=height, band_m=None)
     assert out[which == "stem"].all()
     assert not out[which != "stem"].any()
     assert set(np.unique(inst[which == "stem"])) == {1}
@@ -56,7 +56,7 @@ def test_only_the_stem_survives(scene):
 
 def test_without_heights_the_base_test_is_skipped(scene):
     xyz, which, _ = scene
-    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8))
+    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8), band_m=None)
     assert out[which == "floating"].all() and counts["kept"] == 2
     assert set(np.unique(inst[out == 1])) == {1, 2}
 
@@ -87,13 +87,32 @@ def test_pieces_of_one_stem_are_joined(scene):
     xyz = np.vstack([xyz, upper])
     which = np.r_[which, ["upper"] * len(upper)]
     height = np.r_[height, upper[:, 2]].astype(np.float32)
-    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8), height_m=height)
+    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8), height_m=height, band_m=None)
     assert out[which == "upper"].all() and out[which == "stem"].all()
     assert set(np.unique(inst[(which == "upper") | (which == "stem")])) == {1}
     assert not out[which == "floating"].any()
     assert counts["kept"] == 1 and counts["joined"] == 1
     # Without joining, the upper piece is floating and dropped.
     out, _, counts = refine_stems(
-        xyz, np.ones(len(xyz), np.uint8), height_m=height, join_distance_m=None
+        xyz, np.ones(len(xyz), np.uint8), height_m=height, join_distance_m=None, band_m=None
     )
     assert not out[which == "upper"].any() and counts["joined"] == 0
+
+
+def test_bands_save_a_stem_merged_with_its_crown():
+    """A stem whose labels run into a crown blob: whole, the instance is no stem; cut into
+    height bands, the stem's pieces pass and are joined, the blob's pieces fail."""
+    rng = np.random.default_rng(5)
+    stem = _cylinder(rng, 4, 0, 0.0, 9.0, n=900)
+    crown = rng.normal([4, 0, 10.0], [2.5, 2.5, 0.8], (6000, 3))  # wide and flat
+    xyz = np.vstack([stem, crown])
+    height = xyz[:, 2].astype(np.float32)
+    label = np.ones(len(xyz), np.uint8)
+    whole, _, _ = refine_stems(xyz, label, height_m=height, band_m=None)
+    assert not whole[:900].any()
+    out, inst, counts = refine_stems(xyz, label, height_m=height, band_m=3.0)
+    assert out[:900][stem[:, 2] < 6.0].all()  # the stem below the crown's band
+    assert set(np.unique(inst[:900][stem[:, 2] < 6.0])) == {1}
+    assert out[900:].mean() < 0.2 and counts["kept"] == 1, (out[900:].mean(), counts)
+    with pytest.raises(ConfigError, match="band_m"):
+        refine_stems(xyz, label, band_m=0)

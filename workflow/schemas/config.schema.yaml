@@ -179,9 +179,10 @@ properties:
       min_points: {type: integer, minimum: 1, default: 10, description: smaller clusters lose their stem label}
       min_height_m: {type: number, minimum: 0, default: 1.0, description: an instance must span at least this vertically}
       max_tilt_deg: {type: number, exclusiveMinimum: 0, maximum: 90, default: 30.0, description: largest angle of an instance's principal axis from vertical}
-      min_elongation: {type: number, minimum: 1, default: 3.0, description: "smallest sqrt(l1 / l2) of the instance's two largest covariance eigenvalues"}
-      max_base_height_m: {type: ["null", number], minimum: 0, default: 2.5, description: "an instance's lowest point must be at most this far above the ground (null: no test; skipped without a ground rule)"}
-      join_distance_m: {type: ["null", number], exclusiveMinimum: 0, default: 0.3, description: "pieces of one stem are joined when each one's centroid lies within this horizontal distance of the other's axis (null: no joining)"}
+      min_elongation: {type: number, minimum: 1, default: 2.0, description: "smallest sqrt(l1 / l2) of the instance's two largest covariance eigenvalues"}
+      max_base_height_m: {type: ["null", number], minimum: 0, default: 4.0, description: "an instance's lowest point must be at most this far above the ground (null: no test; skipped without a ground rule)"}
+      join_distance_m: {type: ["null", number], exclusiveMinimum: 0, default: 0.5, description: "pieces of one stem are joined when each one's centroid lies within this horizontal distance of the other's axis (null: no joining)"}
+      band_m: {type: ["null", number], exclusiveMinimum: 0, default: 3.0, description: "stem points are cut into bands of this height above ground before the pieces are tested (null: whole clusters)"}
   evaluation:
     type: object
     additionalProperties: false
