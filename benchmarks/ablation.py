@@ -100,27 +100,28 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None, help="CSV of every row")
     ap.add_argument("--markdown", type=Path, default=None, help="Markdown file to update")
     ap.add_argument("--section", default="results", help="section name in --markdown")
+    ap.add_argument("--run-label", default=None, help="how the table names RUN_DIR")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     with tempfile.TemporaryDirectory() as tmp:
         table = run(args.run_dir, args.scans, args.models, Path(tmp))
     if args.out:
         table.to_csv(args.out, index=False)
-    text = markdown_table(table, args.scans, args.run_dir)
+    text = markdown_table(table, args.scans, args.run_label or str(args.run_dir))
     print(text)
     if args.markdown:
         update_section(args.markdown, args.section, text)
 
 
-def markdown_table(table: pd.DataFrame, scans: list[str], run_dir: Path) -> str:
+def markdown_table(table: pd.DataFrame, scans: list[str], run_dir: str) -> str:
     """The ``all`` rows of every (variant, model) as a Markdown table."""
     allrows = table[table["scan"] == "all"].copy()
     allrows["partial_share"] = allrows["partial"] / allrows["tp"].where(allrows["tp"] > 0)
     cols = ["variant", "dataset", "recall", "f1", "strict_f1", "point_iou", "partial_share",
             "paper_f1"]  # fmt: skip
     lines = [
-        f"Scans {', '.join(scans)} of `{run_dir}`, {datetime.date.today().isoformat()}, "
-        f"`python benchmarks/ablation.py {run_dir} --scans {' '.join(scans)}`:",
+        f"Scans {', '.join(scans)} of {run_dir}, {datetime.date.today().isoformat()}, "
+        f"`python benchmarks/ablation.py RUN_DIR --scans {' '.join(scans)}`:",
         "",
         "| " + " | ".join(cols) + " |",
         "|" + "---|" * len(cols),
