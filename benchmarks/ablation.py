@@ -8,9 +8,11 @@ re-labels and re-scores every (model, scan) pair under each variant, in a scratc
   ground;
 * ``depth``: depth-tested reprojection (ours), no ground;
 * ``depth+ground``: and ground points (CSF) are never stem (``ground.forbid_stem``);
-* ``depth+ground+refine``: and stem instances are checked in 3D (``refinement``, the
+* ``depth+ground+refine``: and stem instances are checked in 3D (``refinement``,
+  without ``complete``);
+* ``depth+ground+refine+complete``: and the kept stems' missed points are labelled (the
   default configuration);
-* ``depth+ground+refine+mask``: and ground pixels are black before inference
+* ``depth+ground+refine+complete+mask``: and ground pixels are black before inference
   (``ground.mask_faces``; networks only, the colour baseline is skipped).
 
 Printed: one Markdown table, a row per (variant, model) over all the run's scans, with
@@ -46,7 +48,14 @@ from cubeseg.infer import predict_faces
 from cubeseg.refine import REFINE_DEFAULTS
 from cubeseg.reproject import label_scan
 
-VARIANTS = ("paper", "depth", "depth+ground", "depth+ground+refine", "depth+ground+refine+mask")
+VARIANTS = (
+    "paper",
+    "depth",
+    "depth+ground",
+    "depth+ground+refine",
+    "depth+ground+refine+complete",
+    "depth+ground+refine+complete+mask",
+)
 
 
 def run(run_dir: Path, scans: list[str], models: list[str], scratch: Path) -> pd.DataFrame:
@@ -77,7 +86,11 @@ def run(run_dir: Path, scans: list[str], models: list[str], scratch: Path) -> pd
                     parquet, faces, pred_v, laz, out,
                     mode="pixel" if variant == "paper" else "depth",
                     ground_parquet=ground if "ground" in variant else None,
-                    refinement=REFINE_DEFAULTS if "refine" in variant else None,
+                    refinement=(
+                        {**REFINE_DEFAULTS, "complete": "complete" in variant}
+                        if "refine" in variant
+                        else None
+                    ),
                 )  # fmt: skip
                 row, images = evaluate_scan(out, faces, pred_v, dataset=model, scan=scan)
                 rows.append((variant, row, images))

@@ -40,7 +40,8 @@ import numpy as np
 from cubeseg.errors import ConfigError
 from cubeseg.evaluate import cluster_points
 
-__all__ = ["REFINE_DEFAULTS", "instance_features", "refine_stems"]
+__all__ = ["COMPLETE_DEFAULTS", "REFINE_DEFAULTS", "complete_stems", "instance_features",
+           "refine_stems"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +56,10 @@ REFINE_DEFAULTS: dict[str, Any] = {
     "join_distance_m": 0.5,
     "band_m": 3.0,
 }
+
+#: Settings of the stem completion (config ``refinement``: ``complete``,
+#: ``radius_tolerance_m``, ``extend_m``).
+COMPLETE_DEFAULTS: dict[str, Any] = {"radius_tolerance_m": 0.15, "extend_m": 2.0}
 
 
 def instance_features(
@@ -258,3 +263,83 @@ def refine_stems(
         counts["rejected_small"], int(min_points),
     )  # fmt: skip
     return label, instance, counts
+
+
+def complete_stems(
+    xyz: np.ndarray,
+    stem_label: np.ndarray,
+    stem_instance: np.ndarray,
+    *,
+    ground: np.ndarray | None = None,
+    height_m: np.ndarray | None = None,
+    band_m: float | None = REFINE_DEFAULTS["band_m"],
+    radius_tolerance_m: float = COMPLETE_DEFAULTS["radius_tolerance_m"],
+    extend_m: float = COMPLETE_DEFAULTS["extend_m"],
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Label the points of each kept stem that the network missed.
+
+    Every piece of a kept stem (its points in one band of ``band_m`` of height above
+    ground) gives a cylinder: its principal axis through its centroid, a radius equal to
+    the median distance of its points from that axis plus ``radius_tolerance_m``, from
+    ``extend_m`` below its lowest to ``extend_m`` above its highest point. Valid points
+    that are neither ground nor stem and fall inside become stem points of that stem.
+    Returns the new labels, the new instance ids and the number of points added.
+    """
+    from scipy.spatial import cKDTree
+
+    if not radius_tolerance_m >= 0 or not extend_m >= 0:
+        raise ConfigError(
+            f"refinement.radius_tolerance_m={radius_tolerance_m!r} and "
+            f"refinement.extend_m={extend_m!r}: expected numbers >= 0"
+        )
+    label = np.asarray(stem_label, dtype=np.uint8).copy()
+    inst = np.asarray(stem_instance, dtype=np.uint32).copy()
+    sel = np.flatnonzero(inst > 0)
+    if sel.size == 0:
+        return label, inst, 0
+    valid = np.all(np.isfinite(xyz), axis=1)
+    free = valid & (label == 0)
+    if ground is not None:
+        free &= ~np.asarray(ground, dtype=bool)
+    cand = np.flatnonzero(free)
+    if cand.size == 0:
+        return label, inst, 0
+    key = inst[sel].astype(np.int64)
+    if band_m is not None:
+        base = xyz[sel, 2] - np.nanmin(xyz[sel, 2])
+        if height_m is not None:
+            hs = np.asarray(height_m, dtype=np.float64)[sel]
+            base = np.where(np.isfinite(hs), hs, base)
+        key = key * 100_000 + np.floor(np.maximum(base, 0.0) / band_m).astype(np.int64)
+    _, piece = np.unique(key, return_inverse=True)
+    feats = instance_features(xyz[sel], piece.astype(np.int64))
+    order = np.argsort(piece, kind="stable")
+    bounds = np.searchsorted(piece[order], np.arange(feats["n"].size + 1))
+    tree = cKDTree(xyz[cand, :2])
+    added = 0
+    for p in range(feats["n"].size):
+        members = sel[order[bounds[p] : bounds[p + 1]]]
+        pts = xyz[members]
+        c, a = feats["centroid"][p], feats["axis"][p]
+        q = pts - c
+        radius = float(np.median(np.linalg.norm(q - np.outer(q @ a, a), axis=1)))
+        zlo, zhi = pts[:, 2].min() - extend_m, pts[:, 2].max() + extend_m
+        # A leaning axis moves across the height range: widen the search accordingly.
+        reach = (
+            radius
+            + radius_tolerance_m
+            + np.hypot(a[0], a[1]) / max(a[2], 1e-6) * max(c[2] - zlo, zhi - c[2])
+        )
+        near = tree.query_ball_point(c[:2], reach)
+        if not near:
+            continue
+        idx = cand[np.asarray(near, dtype=np.int64)]
+        idx = idx[(xyz[idx, 2] >= zlo) & (xyz[idx, 2] <= zhi) & (label[idx] == 0)]
+        q = xyz[idx] - c
+        d = np.linalg.norm(q - np.outer(q @ a, a), axis=1)
+        hit = idx[d <= radius + radius_tolerance_m]
+        label[hit] = 1
+        inst[hit] = inst[members[0]]
+        added += int(hit.size)
+    log.info("stem completion: %d points added to %d stems", added, int(np.unique(inst[sel]).size))
+    return label, inst, added

@@ -441,9 +441,11 @@ def label_scan(
     forbid_ground
         See ``ground_parquet``.
     refinement
-        Settings of :func:`cubeseg.refine.refine_stems` (config ``refinement``, without
-        ``enabled``), or ``None``: then every cluster of stem points is an instance.
-        Either way the instances are written as ``stem_instance`` (uint32, 0 = not stem).
+        Settings of :func:`cubeseg.refine.refine_stems` and, with ``complete`` (default
+        true), of :func:`cubeseg.refine.complete_stems` (config ``refinement``, without
+        ``enabled``), or ``None``: then every cluster of stem points is an instance and
+        nothing is completed. Either way the instances are written as ``stem_instance``
+        (uint32, 0 = not stem).
 
     Returns
     -------
@@ -515,6 +517,7 @@ def label_scan(
     stem_label[n_views == 0] = 0
     counts["n_ground_unlabelled"] = 0
     height = None
+    ground = None
     if ground_parquet is not None:
         from cubeseg.ground import read_ground
 
@@ -522,8 +525,7 @@ def label_scan(
         if forbid_ground:
             counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
             stem_label[ground] = 0
-        del ground
-    from cubeseg.refine import refine_stems
+    from cubeseg.refine import COMPLETE_DEFAULTS, REFINE_DEFAULTS, complete_stems, refine_stems
 
     if refinement is None:
         # No shape tests: every cluster of stem points is an instance.
@@ -532,9 +534,22 @@ def label_scan(
                     "join_distance_m": None, "band_m": None}  # fmt: skip
     else:
         settings = dict(refinement)
+    complete = bool(settings.pop("complete", refinement is not None))
+    completion = {k: settings.pop(k, v) for k, v in COMPLETE_DEFAULTS.items()}
     stem_label, stem_instance, refine_counts = refine_stems(
         xyz, stem_label, height_m=height, **settings
     )
+    refine_counts["completed"] = 0
+    if complete:
+        stem_label, stem_instance, refine_counts["completed"] = complete_stems(
+            xyz,
+            stem_label,
+            stem_instance,
+            ground=ground if (ground_parquet is not None and forbid_ground) else None,
+            height_m=height,
+            band_m=settings.get("band_m", REFINE_DEFAULTS["band_m"]),
+            **completion,
+        )
     del xyz, height
     counts.update({f"refine_{k}": v for k, v in refine_counts.items()})
     counts["n_instances"] = refine_counts["kept"]

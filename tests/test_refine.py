@@ -116,3 +116,31 @@ def test_bands_save_a_stem_merged_with_its_crown():
     assert out[900:].mean() < 0.2 and counts["kept"] == 1, (out[900:].mean(), counts)
     with pytest.raises(ConfigError, match="band_m"):
         refine_stems(xyz, label, band_m=0)
+
+
+def test_completion_labels_the_stem_points_the_network_missed():
+    """Points on a kept stem's cylinder become stem; ground, crown and far points do not."""
+    from cubeseg.refine import complete_stems
+
+    rng = np.random.default_rng(6)
+    stem = _cylinder(rng, 4, 0, 0.0, 9.0, n=1800)
+    other = _cylinder(rng, 8, 0, 0.0, 6.0, n=300)  # another tree, 4 m away
+    ground = np.column_stack([rng.uniform(2, 6, 500), rng.uniform(-2, 2, 500), np.zeros(500)])
+    crown = rng.normal([4, 0, 15.0], [2.0, 2.0, 0.6], (800, 3))  # above the stem's reach
+    xyz = np.vstack([stem, other, ground, crown])
+    height = xyz[:, 2].astype(np.float32)
+    is_ground = np.r_[np.zeros(2100, bool), np.ones(500, bool), np.zeros(800, bool)]
+    label = np.zeros(len(xyz), np.uint8)
+    seen = (stem[:, 2] < 2.0) | ((stem[:, 2] > 4.0) & (stem[:, 2] < 5.5))
+    label[:1800][seen] = 1  # the network found two parts of the stem
+    refined, inst, counts = refine_stems(xyz, label, height_m=height)
+    assert counts["kept"] == 1
+    done, inst2, added = complete_stems(xyz, refined, inst, ground=is_ground, height_m=height)
+    got = done[:1800] == 1
+    # The gap between the two parts and 2 m above the upper one are filled.
+    assert got[stem[:, 2] < 7.4].all()
+    assert added == int(got.sum() - refined[:1800].sum())
+    assert set(np.unique(inst2[:1800][got])) == {1}
+    assert not done[1800:].any()  # the other tree, the ground and the crown
+    with pytest.raises(ConfigError, match="radius_tolerance_m"):
+        complete_stems(xyz, refined, inst, radius_tolerance_m=-1)

@@ -183,6 +183,9 @@ properties:
       max_base_height_m: {type: ["null", number], minimum: 0, default: 4.0, description: "an instance's lowest point must be at most this far above the ground (null: no test; skipped without a ground rule)"}
       join_distance_m: {type: ["null", number], exclusiveMinimum: 0, default: 0.5, description: "pieces of one stem are joined when each one's centroid lies within this horizontal distance of the other's axis (null: no joining)"}
       band_m: {type: ["null", number], exclusiveMinimum: 0, default: 3.0, description: "stem points are cut into bands of this height above ground before the pieces are tested (null: whole clusters)"}
+      complete: {type: boolean, default: true, description: "label the points inside each kept stem's cylinders that the network missed"}
+      radius_tolerance_m: {type: number, minimum: 0, default: 0.15, description: "completion: a point joins a stem piece within its radius plus this"}
+      extend_m: {type: number, minimum: 0, default: 2.0, description: "completion: each stem piece's cylinder reaches this far below and above its points"}
   evaluation:
     type: object
     additionalProperties: false
