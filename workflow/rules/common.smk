@@ -96,21 +96,28 @@ def ground_scan_source(wildcards):
 
 
 def ground_for_reproject(wildcards):
-    """The ground file when ground points must not be stem or the refinement needs heights."""
+    """The ground file when ground points must not be stem or the refinement needs heights.
+
+    The colour baseline stays colour-only: no ground, no refinement."""
     g = config["ground"]
-    if g["method"] == "none":
+    if g["method"] == "none" or wildcards.model == BASELINE:
         return []
     if not (g["forbid_stem"] or config["refinement"]["enabled"]):
         return []
     return f"results/ground/{wildcards.scan}.parquet"
 
 
-def refinement_settings():
-    """Settings of the 3D refinement, or None when it is off."""
+def refinement_settings(wildcards):
+    """Settings of the 3D refinement, or None when it is off (and for the colour baseline)."""
     r = config["refinement"]
-    if not r["enabled"]:
+    if not r["enabled"] or wildcards.model == BASELINE:
         return None
     return {k: v for k, v in r.items() if k != "enabled"}
+
+
+def forbid_ground(wildcards):
+    """Whether ground points lose their stem label (never for the colour baseline)."""
+    return bool(config["ground"]["forbid_stem"]) and wildcards.model != BASELINE
 
 
 def ground_for_infer(wildcards):

@@ -118,7 +118,7 @@ rule reproject:
     params:
         settings=config["reprojection"],
         read=scan_read_settings,
-        forbid_ground=config["ground"]["forbid_stem"],
-        refinement=refinement_settings(),
+        forbid_ground=forbid_ground,
+        refinement=refinement_settings,
     script:
         "../scripts/reproject.py"
