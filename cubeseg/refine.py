@@ -171,9 +171,15 @@ def refine_stems(
         ``(N,)`` height above ground (``results/ground``), or ``None``: then the base
         test is skipped.
     cluster_distance_m, min_points, min_height_m, max_tilt_deg, min_elongation,
-    max_base_height_m, join_distance_m
+    max_base_height_m, join_distance_m, band_m
         See the module docstring (config ``refinement``); ``max_base_height_m: None``
-        skips the base test, ``join_distance_m: None`` the joining.
+        skips the base test, ``join_distance_m: None`` the joining, ``band_m: None`` the
+        cutting into bands (whole clusters are tested).
+
+    Notes
+    -----
+    Memory: about 60 bytes per stem point for the clustering and 100 for the figures,
+    plus ``K^2`` floats for the joining of ``K`` stem-shaped pieces.
 
     Returns
     -------
