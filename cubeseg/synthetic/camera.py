@@ -91,6 +91,15 @@ def _camera_pose(scene: Scene, rng: np.random.Generator, fov_deg: float, max_pit
     return np.array([xy[0], xy[1], z]), float(heading), float(pitch), float(eye)
 
 
+def pinhole_axes(heading_deg: float, pitch_deg: float) -> tuple[np.ndarray, ...]:
+    """Unit ``(forward, right, up)`` axes of a z-up pinhole camera without roll."""
+    h = math.radians(heading_deg)
+    p = math.radians(pitch_deg)
+    fwd = np.array([math.cos(p) * math.cos(h), math.cos(p) * math.sin(h), math.sin(p)])
+    right = np.array([math.sin(h), -math.cos(h), 0.0])
+    return fwd, right, np.cross(right, fwd)
+
+
 def render_linear(
     scene: Scene,
     origin: np.ndarray,
@@ -113,10 +122,7 @@ def render_linear(
     if packed is None:
         packed = raycast.pack_scene(scene)
     h = math.radians(heading_deg)
-    p = math.radians(pitch_deg)
-    fwd = np.array([math.cos(p) * math.cos(h), math.cos(p) * math.sin(h), math.sin(p)])
-    right = np.array([math.sin(h), -math.cos(h), 0.0])
-    up = np.cross(right, fwd)
+    fwd, right, up = pinhole_axes(heading_deg, pitch_deg)
     CT, CIX, CF = raycast.cull_table(packed, origin)
     # Horizontal wedge culling: keep the objects whose azimuth interval meets the view.
     corner_az = []

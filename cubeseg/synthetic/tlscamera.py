@@ -29,6 +29,7 @@ import numpy as np
 from numba import njit, prange
 
 from cubeseg.errors import ConfigError
+from cubeseg.synthetic.camera import pinhole_axes, render_linear
 from cubeseg.synthetic.scene import Scene
 
 __all__ = [
@@ -181,15 +182,6 @@ class CameraShot:
     gain: np.ndarray
 
 
-def _axes(heading_deg: float, pitch_deg: float):
-    h = math.radians(heading_deg)
-    p = math.radians(pitch_deg)
-    fwd = np.array([math.cos(p) * math.cos(h), math.cos(p) * math.sin(h), math.sin(p)])
-    right = np.array([math.sin(h), -math.cos(h), 0.0])
-    up = np.cross(right, fwd)
-    return fwd, right, up
-
-
 def camera_rows(vertical_fov_deg) -> list[tuple[float, float]]:
     """Elevation bands ``(low, high)`` (deg) covered by the rows of shots."""
     lo, hi = (float(v) for v in vertical_fov_deg)
@@ -225,7 +217,7 @@ def plan_shots(
     for row, (b_lo, b_hi) in enumerate(camera_rows(vertical_fov_deg)):
         tilt = 0.5 * (b_lo + b_hi)
         # Extent of the image plane: the corners and edges of the area the shot covers.
-        fwd0, right0, up0 = _axes(0.0, tilt)
+        fwd0, right0, up0 = pinhole_axes(0.0, tilt)
         azs = np.radians(np.linspace(-half_az - margin, half_az + margin, 33))
         els = np.radians(np.linspace(max(b_lo - margin, -89.9), min(b_hi + margin, 89.9), 65))
         A, E = np.meshgrid(azs, els)
@@ -246,7 +238,7 @@ def plan_shots(
                     u,
                 ]
             )
-            fwd, right, up = _axes(heading_deg + az, tilt)
+            fwd, right, up = pinhole_axes(heading_deg + az, tilt)
             err_h, err_p = rng.uniform(-1, 1, 2) * cam.misregistration_deg
             ev = rng.uniform(*cam.exposure_ev)
             wb = rng.uniform(*cam.white_balance, 2)
@@ -312,8 +304,6 @@ def render_shots(
     Returns ``(pixels, offsets)``: all 8-bit images flattened into one uint8 array
     (row-major, 3 channels) and each shot's start offset in it.
     """
-    from cubeseg.synthetic.camera import render_linear
-
     sizes = [s.width * s.height * 3 for s in shots]
     offsets = np.zeros(len(shots) + 1, dtype=np.int64)
     offsets[1:] = np.cumsum(sizes)
