@@ -594,6 +594,15 @@ def _image_table(
     )
 
 
+def _empty_image_table() -> pd.DataFrame:
+    """The image table of a scan without face predictions: no rows."""
+    columns = [*IMAGE_IOU_COLUMNS, "intersection", "union", "gt_pixels"]
+    return pd.DataFrame({c: pd.Series(dtype="object") for c in columns}).astype(
+        {"view": "int64", "iou": "float64", "intersection": "int64", "union": "int64",
+         "gt_pixels": "int64"}
+    )  # fmt: skip
+
+
 def _iou_stats(ious: pd.Series | np.ndarray) -> tuple[float, float, float]:
     vals = np.asarray(ious, dtype=np.float64)
     vals = vals[np.isfinite(vals)]
@@ -641,8 +650,8 @@ def summarize(counts: Mapping[str, Any], image_ious: Iterable[float]) -> dict[st
 
 def evaluate_scan(
     labeled_laz: str | os.PathLike[str],
-    faces_zarr: str | os.PathLike[str],
-    predictions_zarr: str | os.PathLike[str],
+    faces_zarr: str | os.PathLike[str] | None,
+    predictions_zarr: str | os.PathLike[str] | None,
     *,
     dataset: str,
     scan: str,
@@ -665,9 +674,12 @@ def evaluate_scan(
         ``tree_id`` for synthetic scans); only x, y, z and the extra
         dimensions are decompressed, in chunks of ``chunk_points``.
     faces_zarr
-        Faces store of the scan (``gt_mask``, ``point_index``, attribute ``faces``).
+        Faces store of the scan (``gt_mask``, ``point_index``, attribute ``faces``);
+        not read (may be None) when ``predictions_zarr`` is None.
     predictions_zarr
-        Predictions store (``prob``) of the dataset's model for that scan.
+        Predictions store (``prob``) of the dataset's model for that scan, or None for
+        a labelled scan without face predictions (a peer such as 3DFin): then there is
+        no image table and the image IoU columns are NaN.
     dataset, scan
         Names written into the row and the image table.
     threshold
@@ -745,9 +757,17 @@ def evaluate_scan(
         fp_range_m=fp_range_m,
         min_instance_height_m=float(min_instance_height_m),
     )
-    images = _image_table(
-        faces_zarr, predictions_zarr, dataset=dataset, scan=scan, threshold=threshold
-    )
+    if predictions_zarr is None:
+        images = _empty_image_table()
+    else:
+        if faces_zarr is None:
+            raise ConfigError(
+                f"evaluate: {dataset}/{scan} has a predictions store ({predictions_zarr}) but "
+                "no faces store; the image IoU needs both (pass the scan's faces Zarr)."
+            )
+        images = _image_table(
+            faces_zarr, predictions_zarr, dataset=dataset, scan=scan, threshold=threshold
+        )
     row: dict[str, Any] = {"dataset": dataset, "scan": scan}
     row.update(counts)
     row.update(
@@ -818,10 +838,9 @@ def _tables(
                 f"scan name '{_ALL}' (dataset {row['dataset']}) is reserved for the per-dataset "
                 "rows of metrics.csv; rename the scan in the config."
             )
+    frames = [df for _, df in results if len(df)]
     images = (
-        pd.concat([df for _, df in results], ignore_index=True)
-        if results
-        else pd.DataFrame(columns=IMAGE_IOU_COLUMNS)
+        pd.concat(frames, ignore_index=True) if frames else pd.DataFrame(columns=IMAGE_IOU_COLUMNS)
     )
     rows: list[dict[str, Any]] = []
     datasets = list(dict.fromkeys(str(row["dataset"]) for row, _ in results))
@@ -886,12 +905,30 @@ def make_entries(
     faces: Sequence[str | os.PathLike[str]],
     predictions: Sequence[str | os.PathLike[str]],
     origins: Sequence[Sequence[float]] | None = None,
+    with_images: Sequence[bool] | None = None,
 ) -> list[dict[str, Any]]:
     """Zip parallel lists (as a Snakemake rule has them) into entries for :func:`evaluate_all`.
 
     ``origins`` (optional) gives each scan's scanner position in its file's
     coordinates (the config's ``origin`` of path scans; 0, 0, 0 otherwise).
+    ``with_images`` (optional, one flag per item of ``datasets``) marks the items that
+    have face predictions; ``faces`` and ``predictions`` then list those items only, in
+    order, and the others get ``faces = predictions = None`` (no image IoU: a peer such
+    as 3DFin). Without it every item has both.
     """
+    if with_images is not None:
+        flags = [bool(f) for f in with_images]
+        n_img = sum(flags)
+        if len(flags) != len(datasets) or len(faces) != n_img or len(predictions) != n_img:
+            raise ConfigError(
+                f"evaluate: with_images has {len(flags)} flags ({n_img} true) for "
+                f"{len(datasets)} items, but faces and predictions have {len(faces)} and "
+                f"{len(predictions)} items; expected one flag per item and one faces and "
+                "predictions store per true flag. Fix the evaluate rule's lists."
+            )
+        it_f, it_p = iter(faces), iter(predictions)
+        faces = [next(it_f) if f else None for f in flags]
+        predictions = [next(it_p) if f else None for f in flags]
     lists = [datasets, scans, labeled, faces, predictions]
     if origins is not None:
         lists.append(origins)
@@ -928,7 +965,9 @@ def evaluate_all(
     entries
         Dicts with ``dataset``, ``scan``, ``labeled`` (labelled LAZ),
         ``faces`` (faces Zarr), ``predictions`` (predictions Zarr) and
-        optionally ``origin`` (scanner position, default 0, 0, 0).
+        optionally ``origin`` (scanner position, default 0, 0, 0). ``faces`` and
+        ``predictions`` may be None (a labelled scan without face predictions, such as
+        a peer's: its image IoU columns are NaN).
     metrics_csv, image_iou_csv
         Outputs, see :func:`write_tables`.
     **settings
@@ -983,8 +1022,8 @@ def evaluate_all(
         results.append(
             evaluate_scan(
                 Path(entry["labeled"]),
-                Path(entry["faces"]),
-                Path(entry["predictions"]),
+                None if entry["faces"] is None else Path(entry["faces"]),
+                None if entry["predictions"] is None else Path(entry["predictions"]),
                 dataset=str(entry["dataset"]),
                 scan=str(entry["scan"]),
                 origin=entry.get("origin", (0.0, 0.0, 0.0)),
