@@ -1,17 +1,31 @@
 # cubeseg: the two commands of the README.
 #   make run    creates .venv if missing, then runs the workflow on the embedded default
 #               (results/metrics.csv and the report's figures) and writes results/report.html
-#   make test   creates .venv if missing, then runs the linters and the test suite
+#   make test   creates .venv (and .venv-3dfin) if missing, then runs the linters and the tests
+#   make env-3dfin   the 3DFin peer's own environment (docs/threedfin.md); make test needs it
 #   (the install step compiles the C kernels, cubeseg/_ckernels.c, and runs again when they change)
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 CORES ?= 2
 STAMP := $(VENV)/.cubeseg-installed
+# 3DFin (dendromatics, GPL-3) pins laspy/scipy/scikit-learn below ours: it gets its own venv
+# and runs as a separate process (peers.threedfin in the config).
+VENV_3DFIN ?= .venv-3dfin
+REQ_3DFIN := dendromatics[dendroptimized]==0.7.0
+STAMP_3DFIN := $(VENV_3DFIN)/.cubeseg-installed
 
-.PHONY: run test lint env clean-results
+.PHONY: run test lint env env-3dfin clean-results
 
 env: $(STAMP)
+
+env-3dfin: $(STAMP_3DFIN)
+
+$(STAMP_3DFIN):
+	test -x $(VENV_3DFIN)/bin/python || $(PYTHON) -m venv $(VENV_3DFIN)
+	$(VENV_3DFIN)/bin/python -m pip install --quiet --upgrade pip
+	$(VENV_3DFIN)/bin/python -m pip install --quiet '$(REQ_3DFIN)'
+	touch $(STAMP_3DFIN)
 
 $(STAMP): pyproject.toml setup.py cubeseg/_ckernels.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,7 +43,7 @@ lint: $(STAMP)
 	$(BIN)/snakefmt --check Snakefile workflow/rules
 	$(BIN)/snakemake --lint --cores 1
 
-test: lint
+test: lint $(STAMP_3DFIN)
 	$(BIN)/python -m pytest
 
 clean-results:

@@ -20,6 +20,7 @@ include: "workflow/rules/projection.smk"
 include: "workflow/rules/ground.smk"
 include: "workflow/rules/segmentation.smk"
 include: "workflow/rules/evaluation.smk"
+include: "workflow/rules/peers.smk"
 
 
 rule all:

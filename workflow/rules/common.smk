@@ -3,6 +3,7 @@ import re
 from pathlib import Path
 
 from cubeseg.config import resolve_config
+from cubeseg.errors import ConfigError
 
 RESOLVED = resolve_config(config)
 SCANS = RESOLVED.scans
@@ -13,8 +14,21 @@ BASELINE = "color_baseline"
 MODELS = list(DATASETS) + ([BASELINE] if config["evaluation"]["color_baseline"] else [])
 
 
-# Every (model, scan) pair the evaluation covers, in one fixed order.
-EVAL_PAIRS = [(m, s) for m in MODELS for s in SCANS]
+# Peers: other methods that label the scans' points (no faces, no predictions store); they
+# are evaluated with the models but get no overlays (docs/threedfin.md).
+THREEDFIN = "3dfin"
+PEERS = [THREEDFIN] if config["peers"]["threedfin"]["enabled"] else []
+if set(PEERS) & set(DATASETS):
+    raise ConfigError(
+        f"config: dataset name(s) {sorted(set(PEERS) & set(DATASETS))} are taken by an enabled "
+        "peer (peers.threedfin writes results/labeled/3dfin/); rename the dataset."
+    )
+
+
+# Every (model, scan) pair the evaluation covers, in one fixed order; IMAGE_PAIRS are those
+# with a predictions store (the image IoU), i.e. the models but not the peers.
+EVAL_PAIRS = [(m, s) for m in MODELS + PEERS for s in SCANS]
+IMAGE_PAIRS = [(m, s) for m, s in EVAL_PAIRS if m in MODELS]
 
 
 def scan_origin(scan):
@@ -126,3 +140,15 @@ def ground_for_infer(wildcards):
     if g["method"] == "none" or not g["mask_faces"]:
         return []
     return f"results/ground/{wildcards.scan}.parquet"
+
+
+def threedfin_python():
+    """The 3DFin peer's interpreter (peers.threedfin.python, relative to the Snakefile's folder).
+
+    Checked when the peer is enabled, so that a missing environment stops the run at once
+    with the install command."""
+    from cubeseg.peers.threedfin import resolve_peer_python
+
+    return str(
+        resolve_peer_python(config["peers"]["threedfin"]["python"], workflow.basedir)
+    )

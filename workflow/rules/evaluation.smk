@@ -4,8 +4,8 @@
 rule evaluate:
     input:
         labeled=[f"results/labeled/{m}/{s}.laz" for m, s in EVAL_PAIRS],
-        faces=[f"results/faces/{s}.zarr" for m, s in EVAL_PAIRS],
-        predictions=[f"results/predictions/{m}/{s}.zarr" for m, s in EVAL_PAIRS],
+        faces=[f"results/faces/{s}.zarr" for m, s in IMAGE_PAIRS],
+        predictions=[f"results/predictions/{m}/{s}.zarr" for m, s in IMAGE_PAIRS],
     output:
         metrics=report(
             "results/metrics.csv", caption="../report/metrics.rst", category="Tables"
@@ -28,6 +28,7 @@ rule evaluate:
         datasets=[m for m, s in EVAL_PAIRS],
         scans=[s for m, s in EVAL_PAIRS],
         origins=[scan_origin(s) for m, s in EVAL_PAIRS],
+        with_images=[m in MODELS for m, s in EVAL_PAIRS],
         settings={
             **{k: v for k, v in config["evaluation"].items() if k != "color_baseline"},
             "threshold": config["reprojection"]["threshold"],

@@ -198,3 +198,17 @@ properties:
       partial_fraction: {type: number, minimum: 0, maximum: 1, default: 0.6, description: a TP with less than this share of its stem points labelled is partial}
       fp_range_m: {type: ["null", number], exclusiveMinimum: 0, default: null, description: "only predicted instances with a point within this horizontal range can be false positives; null: the detection range. The paper's rule (every instance, trees beyond the detection range included) is always in the paper_fp, paper_precision and paper_f1 columns"}
       color_baseline: {type: boolean, default: true, description: also evaluate a colour-only per-pixel classifier trained on the first dataset's photo set}
+  peers:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: other stem-segmentation methods run on the same scans and scored in the same tables (docs/threedfin.md)
+    properties:
+      threedfin:
+        type: object
+        additionalProperties: false
+        default: {}
+        description: "3DFin (dendromatics 0.7.0, 3DFin 0.6.0's default parameters), run in its own environment; rows 3dfin in results/metrics.csv"
+        properties:
+          enabled: {type: boolean, default: false, description: "run 3DFin on every scan (results/labeled/3dfin/{scan}.laz, results/inventory/3dfin/{scan}.csv) and evaluate it"}
+          python: {type: string, minLength: 1, default: .venv-3dfin/bin/python, description: "interpreter of the environment holding dendromatics (make env-3dfin); a relative path is relative to the folder of the Snakefile"}

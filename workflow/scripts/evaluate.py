@@ -1,8 +1,11 @@
 """Snakemake wrapper of cubeseg.evaluate.evaluate_all (rule evaluate).
 
-input:  labeled, faces, predictions: parallel lists, one item per (dataset, scan)
-params: datasets, scans: parallel lists naming those items; origins (optional): the
+input:  labeled: one item per (dataset, scan); faces, predictions: one item per (dataset,
+        scan) with face predictions (all of them without with_images)
+params: datasets, scans: parallel lists naming the labeled items; origins (optional): the
         scanner position [x, y, z] of each item's scan (config origin of path scans);
+        with_images (optional): per labeled item, whether it has faces and predictions
+        (false for a peer such as 3DFin: image IoU NaN);
         settings: config["evaluation"] plus threshold (reprojection.threshold)
 output: metrics (results/metrics.csv), image_iou (results/image_iou.csv)
 """
@@ -18,6 +21,7 @@ entries = make_entries(
     list(snakemake.input.faces),
     list(snakemake.input.predictions),
     snakemake.params.get("origins"),
+    snakemake.params.get("with_images"),
 )
 evaluate_all(
     entries, snakemake.output.metrics, snakemake.output.image_iou, **snakemake.params.settings

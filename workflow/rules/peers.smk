@@ -1,0 +1,29 @@
+# Peers: other stem-segmentation methods on the same scans, scored in the same tables.
+# 3DFin runs in its own environment (make env-3dfin); see docs/threedfin.md.
+
+if PEERS:
+    threedfin_python()  # a missing peer environment stops the run before anything starts
+
+
+rule threedfin:
+    input:
+        scan=scan_source,
+        parquet="results/spherical/{scan}.parquet",
+    output:
+        laz="results/labeled/3dfin/{scan}.laz",
+        inventory="results/inventory/3dfin/{scan}.csv",
+    log:
+        "results/logs/threedfin/{scan}.log",
+    benchmark:
+        "results/benchmarks/threedfin/{scan}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 2
+    resources:
+        mem_mb=6000,
+    params:
+        python=lambda wildcards: threedfin_python(),
+        read=scan_read_settings,
+        engine=config["reprojection"]["engine"],
+    script:
+        "../scripts/threedfin.py"

@@ -1,0 +1,22 @@
+"""Snakemake wrapper of cubeseg.peers.threedfin.label_scan_threedfin (rule threedfin).
+
+input:  scan (source scan), parquet (results/spherical/{scan}.parquet)
+output: laz (results/labeled/3dfin/{scan}.laz), inventory (results/inventory/3dfin/{scan}.csv)
+params: python (the peer interpreter, peers.threedfin.python resolved), read (the scan's
+        reader settings; only scan_index is used), engine (reprojection.engine)
+"""
+
+from cubeseg._io import log_to_file
+from cubeseg.peers.threedfin import label_scan_threedfin
+
+log_to_file(snakemake.log[0])
+label_scan_threedfin(
+    snakemake.input.parquet,
+    snakemake.input.scan,
+    snakemake.output.laz,
+    snakemake.output.inventory,
+    python=snakemake.params.python,
+    scan_index=dict(snakemake.params.read).get("scan_index"),
+    engine=snakemake.params.engine,
+    threads=snakemake.threads,
+)
