@@ -15,7 +15,7 @@ from cubeseg._io import atomic_output
 from cubeseg.cubemap import open_face_images
 from cubeseg.errors import FormatError
 
-__all__ = ["overlay_image", "write_overlays", "collect_runtimes"]
+__all__ = ["overlay_image", "write_overlays", "collect_runtimes", "write_inventory_figures"]
 
 log = logging.getLogger(__name__)
 
@@ -135,3 +135,158 @@ def collect_runtimes(
             fig.savefig(tmp, format="png", dpi=110)
         plt.close(fig)
     return frame
+
+
+def _inventory_axes_limits(
+    inv: pd.DataFrame, truth: pd.DataFrame | None, scanner: np.ndarray, range_m: float
+) -> tuple[float, float, float, float]:
+    r = range_m + 2.0
+    return scanner[0] - r, scanner[0] + r, scanner[1] - r, scanner[1] + r
+
+
+def write_inventory_figures(
+    model: str,
+    scans: Sequence[str],
+    inventories: Sequence[str | Path],
+    truths: Sequence[str | Path | None],
+    scanners: Sequence[Sequence[float]],
+    out_map: str | Path,
+    out_dbh: str | Path,
+    *,
+    detection_range_m: float = 15.0,
+    match_distance_m: float = 0.5,
+    circle_scale: float = 5.0,
+) -> dict[str, float]:
+    """The inventory's plot map and DBH scatter of one model over its scans (two PNGs).
+
+    The map has one panel per scan, the detection range around the scanner: each tree as a
+    circle at its breast-height position, drawn ``circle_scale`` times its diameter (truth
+    green, the inventory orange; inventory stems without a DBH as grey crosses). The
+    scatter plots the predicted against the true DBH of every matched tree
+    (:func:`cubeseg.inventory.score_inventory`) with the 1:1 line and the pooled figures;
+    without any truth table it is a histogram of the predicted DBHs.
+
+    Returns the pooled ``dbh_rmse_cm``, ``dbh_bias_cm`` and ``dbh_share`` (NaN without truth).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Circle
+
+    from cubeseg.inventory import read_inventory, score_inventory
+
+    n = len(scans)
+    if not (len(inventories) == len(truths) == len(scanners) == n):
+        raise ValueError("scans, inventories, truths and scanners must be parallel lists")
+    cols = min(n, 3)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 5.2 * rows), squeeze=False)
+    all_pairs = []
+    trees = with_dbh = 0
+    for k, (scan, inv_path, truth_path, sc) in enumerate(
+        zip(scans, inventories, truths, scanners, strict=True)
+    ):
+        ax = axes[k // cols, k % cols]
+        inv = read_inventory(inv_path)
+        sxy = np.asarray(sc, dtype=np.float64)[:2]
+        truth = pd.read_csv(truth_path) if truth_path else None
+        lims = _inventory_axes_limits(inv, truth, sxy, detection_range_m)
+        title = f"{model} / {scan}"
+        if truth is not None:
+            t = truth[truth["n_stem_points"] > 0] if "n_stem_points" in truth else truth
+            ax.add_collection(
+                PatchCollection(
+                    [Circle((x, y), d / 2 * circle_scale) for x, y, d in
+                     zip(t["x"], t["y"], t["dbh_m"], strict=True)],
+                    facecolor="none", edgecolor="#2ca02c", linewidth=1.4, zorder=3,
+                )
+            )  # fmt: skip
+            figs, pairs = score_inventory(
+                inv,
+                truth,
+                scanner_xy=sxy,
+                detection_range_m=detection_range_m,
+                match_distance_m=match_distance_m,
+            )
+            all_pairs.append(pairs.assign(scan=scan))
+            trees += figs["trees"]
+            with_dbh += figs["with_dbh"]
+            title += (
+                f"\n{figs['with_dbh']}/{figs['trees']} trees with a DBH, "
+                f"RMSE {figs['dbh_rmse_cm']:.2f} cm"
+            )
+        has = np.isfinite(inv["dbh_m"].to_numpy(np.float64))
+        d = inv[has]
+        ax.add_collection(
+            PatchCollection(
+                [Circle((x, y), dd / 2 * circle_scale) for x, y, dd in
+                 zip(d["x"], d["y"], d["dbh_m"], strict=True)],
+                facecolor="#ff7f0e", alpha=0.45, edgecolor="#d62728", linewidth=0.8,
+            )
+        )  # fmt: skip
+        ax.plot(inv["x"][~has], inv["y"][~has], "x", color="0.45", markersize=5)
+        ax.plot(*sxy, marker="*", color="k", markersize=12)
+        ax.add_patch(Circle(tuple(sxy), detection_range_m, fill=False, linestyle="--", color="0.5"))
+        ax.set_xlim(lims[0], lims[1])
+        ax.set_ylim(lims[2], lims[3])
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(title, fontsize=10)
+    for k in range(n, rows * cols):
+        axes[k // cols, k % cols].axis("off")
+    fig.suptitle(
+        f"Plot map, {model}: truth (green rings) and inventory (orange; grey x: no DBH), "
+        f"circles {circle_scale:g}x the DBH; dashed: {detection_range_m:g} m",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    with atomic_output(out_map) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    out = {"dbh_rmse_cm": np.nan, "dbh_bias_cm": np.nan, "dbh_share": np.nan}
+    pairs = pd.concat(all_pairs, ignore_index=True) if all_pairs else pd.DataFrame()
+    if len(pairs):
+        ok = np.isfinite(pairs["dbh_m"].to_numpy(np.float64))
+        p = pairs[ok]
+        err = 100 * (p["dbh_m"] - p["true_dbh_m"])
+        out = {
+            "dbh_rmse_cm": float(np.sqrt(np.mean(err**2))) if len(p) else np.nan,
+            "dbh_bias_cm": float(np.mean(err)) if len(p) else np.nan,
+            "dbh_share": with_dbh / trees if trees else 0.0,
+        }
+        for scan, g in p.groupby("scan", sort=False):
+            ax.plot(100 * g["true_dbh_m"], 100 * g["dbh_m"], "o", alpha=0.75, label=scan)
+        hi = 100 * float(np.nanmax(pairs[["true_dbh_m", "dbh_m"]].to_numpy())) * 1.05
+        ax.plot([0, hi], [0, hi], "k-", linewidth=0.8)
+        ax.set_xlim(0, hi)
+        ax.set_ylim(0, hi)
+        ax.set_aspect("equal")
+        ax.set_xlabel("true DBH (cm)")
+        ax.set_ylabel("inventory DBH (cm)")
+        ax.legend(loc="upper left")
+        ax.set_title(
+            f"{model}: DBH of matched trees within {detection_range_m:g} m\n"
+            f"{with_dbh}/{trees} with a DBH, RMSE {out['dbh_rmse_cm']:.2f} cm, "
+            f"bias {out['dbh_bias_cm']:+.2f} cm",
+            fontsize=10,
+        )
+    else:
+        dbh = []
+        for inv_path in inventories:
+            v = read_inventory(inv_path)["dbh_m"].to_numpy(np.float64)
+            dbh.append(100 * v[np.isfinite(v)])
+        values = np.concatenate(dbh) if dbh else np.empty(0)
+        ax.hist(values, bins=30, color="#ff7f0e")
+        ax.set_xlabel("inventory DBH (cm)")
+        ax.set_ylabel("trees")
+        ax.set_title(f"{model}: DBH of {len(values)} stems (no truth)", fontsize=10)
+    fig.tight_layout()
+    with atomic_output(out_dbh) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return out

@@ -1,0 +1,85 @@
+# Tree inventory per (model, scan): stem positions and DBH (docs/inventory.md), scored
+# against the synthetic scans' tree tables.
+
+
+rule inventory:
+    input:
+        labeled="results/labeled/{model}/{scan}.laz",
+        ground="results/ground/{scan}.parquet",
+        spherical="results/spherical/{scan}.parquet",
+    output:
+        csv="results/inventory/{model}/{scan}.csv",
+        gpkg="results/inventory/{model}/{scan}.gpkg",
+    log:
+        "results/logs/inventory/{model}/{scan}.log",
+    benchmark:
+        "results/benchmarks/inventory/{model}/{scan}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
+    resources:
+        mem_mb=4000,
+    params:
+        settings=inventory_settings(),
+    script:
+        "../scripts/inventory.py"
+
+
+rule inventory_metrics:
+    input:
+        inventories=[f"results/inventory/{m}/{s}.csv" for m, s in INVENTORY_PAIRS],
+        truth=[scan_truth(s) for s in SCANS if scan_truth(s)],
+    output:
+        metrics=report(
+            "results/inventory_metrics.csv",
+            caption="../report/inventory_metrics.rst",
+            category="Tables",
+        ),
+    log:
+        "results/logs/inventory_metrics.log",
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
+    resources:
+        mem_mb=1000,
+    params:
+        models=[m for m, s in INVENTORY_PAIRS],
+        scans=[s for m, s in INVENTORY_PAIRS],
+        truths=[scan_truth(s) for m, s in INVENTORY_PAIRS],
+        scanners=[scan_origin(s) for m, s in INVENTORY_PAIRS],
+        settings=inventory_scoring(),
+    script:
+        "../scripts/inventory_metrics.py"
+
+
+rule inventory_figures:
+    input:
+        inventories=expand("results/inventory/{{model}}/{scan}.csv", scan=SCANS),
+        truth=[scan_truth(s) for s in SCANS if scan_truth(s)],
+    output:
+        plot_map=report(
+            "results/inventory/{model}/plot_map.png",
+            caption="../report/inventory_map.rst",
+            category="Inventory",
+            subcategory="{model}",
+        ),
+        dbh=report(
+            "results/inventory/{model}/dbh_scatter.png",
+            caption="../report/inventory_dbh.rst",
+            category="Inventory",
+            subcategory="{model}",
+        ),
+    log:
+        "results/logs/inventory_figures/{model}.log",
+    wildcard_constraints:
+        model=_alternatives(MODELS + INVENTORY_PEERS),
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
+    params:
+        scans=list(SCANS),
+        truths=[scan_truth(s) for s in SCANS],
+        scanners=[scan_origin(s) for s in SCANS],
+        settings=inventory_scoring(),
+    script:
+        "../scripts/inventory_figures.py"

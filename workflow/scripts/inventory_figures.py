@@ -1,0 +1,22 @@
+"""Snakemake wrapper of cubeseg.report.write_inventory_figures (rule inventory_figures).
+
+input:  inventories (results/inventory/{model}/{scan}.csv, one per scan, in params.scans order)
+params: scans, truths (tree table per scan, None without), scanners, settings
+        (detection_range_m, match_distance_m)
+output: plot_map, dbh (PNG figures)
+"""
+
+from cubeseg._io import log_to_file
+from cubeseg.report import write_inventory_figures
+
+log_to_file(snakemake.log[0])
+write_inventory_figures(
+    snakemake.wildcards.model,
+    list(snakemake.params.scans),
+    list(snakemake.input.inventories),
+    list(snakemake.params.truths),
+    list(snakemake.params.scanners),
+    snakemake.output.plot_map,
+    snakemake.output.dbh,
+    **dict(snakemake.params.settings),
+)

@@ -1,0 +1,24 @@
+"""Snakemake wrapper of cubeseg.inventory.write_inventory_metrics (rule inventory_metrics).
+
+input:  inventories (one CSV per (model, scan), peers' included), truth (the tree tables)
+params: models, scans, truths (tree table per item, None without), scanners (the scanner
+        position of each item's scan), settings (detection_range_m, match_distance_m)
+output: metrics (results/inventory_metrics.csv)
+"""
+
+from cubeseg._io import log_to_file
+from cubeseg.inventory import write_inventory_metrics
+
+log_to_file(snakemake.log[0])
+entries = [
+    {"model": m, "scan": s, "inventory": inv, "truth": t, "scanner": o}
+    for m, s, inv, t, o in zip(
+        snakemake.params.models,
+        snakemake.params.scans,
+        snakemake.input.inventories,
+        snakemake.params.truths,
+        snakemake.params.scanners,
+        strict=True,
+    )
+]
+write_inventory_metrics(entries, snakemake.output.metrics, **dict(snakemake.params.settings))
