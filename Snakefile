@@ -21,6 +21,7 @@ include: "workflow/rules/ground.smk"
 include: "workflow/rules/segmentation.smk"
 include: "workflow/rules/evaluation.smk"
 include: "workflow/rules/peers.smk"
+include: "workflow/rules/inventory.smk"
 
 
 rule all:
@@ -28,3 +29,10 @@ rule all:
         "results/metrics.csv",
         "results/runtimes.csv",
         expand("results/overlays/{model}/{scan}", model=MODELS, scan=SCANS),
+        "results/inventory_metrics.csv",
+        expand("results/inventory/{model}/{scan}.gpkg", model=MODELS, scan=SCANS),
+        expand(
+            "results/inventory/{model}/{figure}.png",
+            model=MODELS + INVENTORY_PEERS,
+            figure=["plot_map", "dbh_scatter"],
+        ),

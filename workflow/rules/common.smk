@@ -152,3 +152,33 @@ def threedfin_python():
     return str(
         resolve_peer_python(config["peers"]["threedfin"]["python"], workflow.basedir)
     )
+
+
+# Tree inventory (docs/inventory.md): every model, plus the peers that write an inventory
+# (read defensively: the peers section may be absent from older configs).
+INVENTORY_PEERS = (
+    ["3dfin"]
+    if config.get("peers", {}).get("threedfin", {}).get("enabled", False)
+    else []
+)
+INVENTORY_PAIRS = [(m, s) for m in MODELS + INVENTORY_PEERS for s in SCANS]
+
+
+def scan_truth(scan):
+    """The per-tree truth table of a scan (synthetic scans only), or None."""
+    if SCANS[scan].kind == "synthetic":
+        return f"results/scans/{scan}.trees.csv"
+    return None
+
+
+def inventory_settings():
+    """Settings of the DBH measurement: config inventory without the scoring keys."""
+    return {k: v for k, v in config["inventory"].items() if k != "match_distance_m"}
+
+
+def inventory_scoring():
+    """How inventories are scored against the truth (inventory_metrics, figures)."""
+    return {
+        "detection_range_m": config["evaluation"]["detection_range_m"],
+        "match_distance_m": config["inventory"]["match_distance_m"],
+    }

@@ -212,3 +212,27 @@ properties:
         properties:
           enabled: {type: boolean, default: false, description: "run 3DFin on every scan (results/labeled/3dfin/{scan}.laz, results/inventory/3dfin/{scan}.csv) and evaluate it"}
           python: {type: string, minLength: 1, default: .venv-3dfin/bin/python, description: "interpreter of the environment holding dendromatics (make env-3dfin); a relative path is relative to the folder of the Snakefile"}
+  inventory:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: "tree inventory per (model, scan): stem positions and DBH (docs/inventory.md)"
+    properties:
+      method: {type: string, enum: [cylinder, circle], default: cylinder, description: "cylinder: a tapered, leaning cylinder fitted to the stem within cylinder_half_height_m of breast height; circle: the breast-height slice's circle alone"}
+      breast_height_m: {type: number, exclusiveMinimum: 0, default: 1.3, description: height above the ground of the DBH}
+      slice_half_width_m: {type: number, exclusiveMinimum: 0, default: 0.1, description: "half the height of each slice fitted by a circle (breast height and check_heights_m)"}
+      max_slice_half_width_m: {type: number, exclusiveMinimum: 0, default: 0.25, description: a slice with fewer than min_points is widened up to this half height}
+      check_heights_m: {type: array, items: {type: number, exclusiveMinimum: 0}, default: [1.0, 1.6], description: "slices above and below breast height whose circles must not contradict the DBH"}
+      cylinder_half_height_m: {type: number, exclusiveMinimum: 0, default: 0.6, description: "cylinder method: the stem's points within this height of breast height are fitted together"}
+      min_points: {type: integer, minimum: 6, default: 15, description: fewest points (inliers) a fit may use}
+      inlier_threshold_m: {type: number, exclusiveMinimum: 0, default: 0.015, description: "points within this distance of the circle or cylinder are inliers (about 3x the range noise); the rest (branches, foliage, other objects) are ignored"}
+      min_inlier_fraction: {type: number, minimum: 0, maximum: 1, default: 0.5, description: fewest inliers as a share of the fitted points}
+      max_residual_m: {type: number, exclusiveMinimum: 0, default: 0.01, description: largest RMS residual of the inliers}
+      min_arc_deg: {type: number, minimum: 0, maximum: 360, default: 60.0, description: "least arc of the circumference the inliers cover (one station sees at most about 180 deg)"}
+      max_dbh_se_m: {type: number, exclusiveMinimum: 0, default: 0.01, description: largest standard error of the DBH from the fit's covariance}
+      dbh_range_m: {type: array, items: {type: number, minimum: 0}, minItems: 2, maxItems: 2, default: [0.05, 1.5], description: plausible DBH range}
+      max_taper: {type: number, minimum: 0, default: 0.1, description: "cylinder method: largest change of the radius per metre of height"}
+      max_slice_difference: {type: number, minimum: 0, default: 0.1, description: "a passing check slice contradicts the DBH when their diameters differ by more than this share of the larger"}
+      local_ground: {type: boolean, default: true, description: "each stem's ground from a plane through the ground points around its foot (else the ground rule's terrain model)"}
+      ransac_iterations: {type: integer, minimum: 1, default: 300, description: three-point circle draws per slice}
+      match_distance_m: {type: number, exclusiveMinimum: 0, default: 0.5, description: "scoring: an inventory tree matches a true tree when their bases are at most this far apart horizontally"}
