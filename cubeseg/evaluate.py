@@ -449,13 +449,22 @@ def _count_trees(
     ok = (inst >= 0) & (t >= 0)
     ok[ok] = in_range[t[ok]]
     overlapping = np.unique(inst[ok])
-    # FP candidates: the instances that come within fp_range_m (the paper: every one)
+    # FP candidates: the instances whose base lies within fp_range_m (the paper: every
+    # one). An instance's base is found like a tree's: the mean x, y of its points in
+    # the lowest STEM_BASE_HEIGHT_M of the instance.
     candidate = np.ones(n_inst, dtype=bool)
     if n_inst:
-        near = np.full(n_inst, np.inf)
         kept = inst >= 0
-        np.minimum.at(near, inst[kept], np.hypot(*pts.xyz[pred_idx[kept], :2].T))
-        candidate = near <= fp_range_m
+        k_inst = inst[kept]
+        kz = pts.xyz[pred_idx[kept], 2]
+        izmin = np.full(n_inst, np.inf)
+        np.minimum.at(izmin, k_inst, kz)
+        low = kz <= izmin[k_inst] + STEM_BASE_HEIGHT_M
+        n_low_i = np.maximum(np.bincount(k_inst[low], minlength=n_inst), 1)
+        kxy = pts.xyz[pred_idx[kept], :2]
+        ix = np.bincount(k_inst[low], weights=kxy[low, 0], minlength=n_inst) / n_low_i
+        iy = np.bincount(k_inst[low], weights=kxy[low, 1], minlength=n_inst) / n_low_i
+        candidate = np.hypot(ix, iy) <= fp_range_m
     not_overlapping = np.ones(n_inst, dtype=bool)
     not_overlapping[overlapping] = False
     fp = int((candidate & not_overlapping).sum())

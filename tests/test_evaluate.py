@@ -480,6 +480,26 @@ def test_fp_range_limits_false_positives(tmp_path, images):
         _eval(tmp_path, sc, images, fp_range_m=-1)
 
 
+def test_fp_range_is_judged_at_the_instance_base() -> None:
+    """A tree just beyond the range leaning into it is no FP; a pole inside the range is."""
+    from cubeseg.evaluate import _count_trees, _ScanPoints
+
+    z = np.linspace(0.0, 6.0, 300)
+    lean = np.c_[15.4 - 0.15 * z, np.zeros(300), z]  # base at 15.4 m, top at 14.5 m
+    pole = np.c_[np.full(300, 14.5), np.full(300, 3.0), z / 2]  # at hypot(14.5, 3) = 14.8 m
+    xyz = np.r_[lean, pole]
+    gt = np.r_[np.ones(300, bool), np.zeros(300, bool)]
+    tree_id = np.r_[np.full(300, 7, np.int64), np.zeros(300, np.int64)]
+    pts = _ScanPoints(xyz=xyz, gt=gt, pred=np.ones(600, bool), tree_id=tree_id, n_points=600,
+                      point_intersection=0, point_union=0, gt_points_in_range=0,
+                      pred_points_in_range=0)  # fmt: skip
+    counts = _count_trees(pts, detection_range_m=15.0, cluster_distance_m=0.3,
+                          min_cluster_points=10, partial_fraction=0.6, fp_range_m=None)  # fmt: skip
+    assert counts["trees"] == 0  # the tree's base is beyond 15 m: not scored
+    assert counts["fp"] == counts["strict_fp"] == 1  # the pole only
+    assert counts["paper_fp"] == 2
+
+
 def test_split_tree_gives_one_strict_fp(tmp_path, images):
     sc = Scene()
     sc.cylinder((5.0, 0.0), tree=1)
