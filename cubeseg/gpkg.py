@@ -1,9 +1,10 @@
 """A minimal OGC GeoPackage writer: one layer of 3D points with attributes (sqlite3 only).
 
-GeoPackage (OGC 12-128r18, version 1.4) is an SQLite database with a few required
-tables: ``gpkg_spatial_ref_sys`` (the coordinate systems), ``gpkg_contents`` (the layers)
-and ``gpkg_geometry_columns``, plus one table per feature layer whose geometry column
-holds GeoPackage binary geometries (a small header, then ISO WKB). This module writes
+A GeoPackage (the OGC GeoPackage Encoding Standard; this module writes version 1.3) is an
+SQLite database with a few required tables: ``gpkg_spatial_ref_sys`` (the coordinate
+systems), ``gpkg_contents`` (the layers) and ``gpkg_geometry_columns``, plus one table per
+feature layer whose geometry column holds GeoPackage binary geometries (a small header,
+then ISO WKB). This module writes
 exactly that, without GDAL: :func:`write_points_gpkg` for the tree inventory
 (``docs/inventory.md``), and :func:`crs_from_las_header`, which finds a LAS file's
 coordinate system (its WKT VLR, or the EPSG code of its GeoTIFF keys).
@@ -29,9 +30,10 @@ from cubeseg._io import atomic_output
 
 __all__ = ["LasCrs", "crs_from_las_header", "write_points_gpkg"]
 
-#: ``PRAGMA application_id`` of a GeoPackage ("GPKG") and ``user_version`` of version 1.4.
+#: ``PRAGMA application_id`` of a GeoPackage ("GPKG") and ``user_version`` of version 1.3
+#: (what we write needs nothing of 1.4, and GDAL before 3.7 warns on 1.4 files).
 APPLICATION_ID = 0x47504B47
-USER_VERSION = 10400
+USER_VERSION = 10300
 
 #: srs_id of a layer in an undefined Cartesian system (required row of every GeoPackage).
 UNDEFINED_CARTESIAN = -1

@@ -53,6 +53,7 @@ __all__ = [
     "read_inventory",
     "scanner_position",
     "surface_centre",
+    "VISIBLE_DEG",
     "score_inventory",
     "tree_inventory",
     "write_inventory",
@@ -109,6 +110,12 @@ INVENTORY_DEFAULTS: dict[str, Any] = {
 METHODS: tuple[str, ...] = ("cylinder", "circle")
 
 _COS_MAX_TILT = math.cos(math.radians(30.0))
+
+#: How far around a stem from the direction to the scanner its points can lie (degrees): a
+#: station sees less than half of a circle (90 degrees either side, less the tangents'
+#: angle), plus 10 degrees for the range noise at the silhouettes.
+VISIBLE_DEG = 100.0
+_COS_VISIBLE = math.cos(math.radians(VISIBLE_DEG))
 _TAN_MAX_TILT = math.tan(math.radians(30.0))
 
 #: Why a row has no DBH (``dbh_reason``; several are joined with ``;``).
@@ -298,10 +305,24 @@ def _isolated(angles: np.ndarray) -> np.ndarray:
     return out
 
 
-def _connected(p: np.ndarray, circle: tuple[float, float, float], thr: float) -> np.ndarray:
-    """Points within ``thr`` of the circle, without the strays of :func:`_isolated`."""
+def _facing(dx: np.ndarray, dy: np.ndarray, view: np.ndarray | None) -> np.ndarray | bool:
+    """Whether directions (dx, dy) from a centre lie on the side that ``view`` (the
+    direction from the centre to the scanner) can see: within :data:`VISIBLE_DEG`."""
+    if view is None:
+        return True
+    vx, vy = view
+    norm = np.maximum(np.hypot(dx, dy), 1e-12) * np.maximum(np.hypot(vx, vy), 1e-12)
+    return (dx * vx + dy * vy) / norm > _COS_VISIBLE
+
+
+def _connected(
+    p: np.ndarray, circle: tuple[float, float, float], thr: float, viewpoint: np.ndarray | None
+) -> np.ndarray:
+    """Points within ``thr`` of the circle on its visible side, without the strays of
+    :func:`_isolated`."""
     dx, dy = p[:, 0] - circle[0], p[:, 1] - circle[1]
-    inl = np.abs(np.hypot(dx, dy) - circle[2]) < thr
+    view = None if viewpoint is None else viewpoint - np.asarray(circle[:2])
+    inl = (np.abs(np.hypot(dx, dy) - circle[2]) < thr) & _facing(dx, dy, view)
     idx = np.flatnonzero(inl)
     inl[idx[_isolated(np.arctan2(dy[idx], dx[idx]))]] = False
     return inl
@@ -313,6 +334,7 @@ def fit_circle(
     inlier_threshold: float = 0.015,
     iterations: int = 300,
     max_radius: float = float("inf"),
+    viewpoint: Sequence[float] | None = None,
     seed: int = 0,
 ) -> CircleFit | None:
     """Fit a circle to 2D points robustly (RANSAC, then geometric least squares).
@@ -329,6 +351,12 @@ def fit_circle(
         candidate).
     max_radius
         Candidate circles larger than this are ignored.
+    viewpoint
+        The scanner's (x, y), or None. A single station sees only the side of a stem that
+        faces it: with a viewpoint, points more than :data:`VISIBLE_DEG` around the circle
+        from the direction to the scanner cannot be the stem's and are never inliers (the
+        points of another object behind or beside the stem that happen to lie on the
+        circle's far side).
     seed
         Seed of the draws (the result is deterministic for given points and seed).
 
@@ -362,6 +390,7 @@ def fit_circle(
     thr = float(inlier_threshold)
     mean = xy.mean(axis=0)
     p = xy - mean  # centred: better conditioned sums
+    vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)[:2] - mean
     rng = np.random.default_rng(seed)
     score_idx = rng.choice(n, size=_RANSAC_SCORE_POINTS, replace=False) if n > 1500 else None
     ps = p if score_idx is None else p[score_idx]
@@ -375,8 +404,11 @@ def fit_circle(
     if not ok.any():
         return None
     ux, uy, r = ux[ok], uy[ok], r[ok]
-    dist = np.abs(np.hypot(ps[None, :, 0] - ux[:, None], ps[None, :, 1] - uy[:, None]) - r[:, None])
+    dx, dy = ps[None, :, 0] - ux[:, None], ps[None, :, 1] - uy[:, None]
+    dist = np.abs(np.hypot(dx, dy) - r[:, None])
     inl = dist < thr
+    if vp is not None:
+        inl &= _facing(dx, dy, ((vp[0] - ux)[:, None], (vp[1] - uy)[:, None]))
     count = inl.sum(axis=1)
     # most inliers; among equals the smallest summed inlier residual
     cost = np.where(inl, dist, 0.0).sum(axis=1)
@@ -384,12 +416,12 @@ def fit_circle(
     if count[best] < _MIN_RANSAC_POINTS:
         return None
     circle = (float(ux[best]), float(uy[best]), float(r[best]))
-    inliers = _connected(p, circle, thr)
+    inliers = _connected(p, circle, thr, vp)
     for _ in range(10):
         if inliers.sum() < _MIN_RANSAC_POINTS:
             break
         circle = _geometric(p[inliers], circle)
-        new = _connected(p, circle, thr)
+        new = _connected(p, circle, thr, vp)
         if np.array_equal(new, inliers):
             break
         inliers = new
@@ -488,6 +520,7 @@ def fit_cylinder(
     *,
     inlier_threshold: float = 0.015,
     taper: bool = True,
+    viewpoint: Sequence[float] | None = None,
 ) -> CylinderFit | None:
     """Fit a tapered, leaning cylinder to points by geometric least squares on its inliers.
 
@@ -501,6 +534,9 @@ def fit_cylinder(
         Points within this radial distance of the cylinder are inliers.
     taper
         Fit the taper (else a straight cylinder, ``taper = 0``).
+    viewpoint
+        The scanner's (x, y), or None: as in :func:`fit_circle`, only points on the side of
+        the axis that faces it can be inliers.
 
     Returns
     -------
@@ -522,7 +558,17 @@ def fit_cylinder(
     cx, cy, r, lx, ly = (float(v) for v in start)
     p = np.array([cx - mean[0], cy - mean[1], r] + ([0.0] if taper else []) + [lx, ly])
     thr = float(inlier_threshold)
-    inliers = np.abs(_cyl_residuals(p, q, taper)[0]) < 2 * thr
+    vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)[:2] - mean
+
+    def select(p: np.ndarray, width: float) -> np.ndarray:
+        res, u, v, _ = _cyl_residuals(p, q, taper)
+        if vp is None:
+            return np.abs(res) < width
+        # direction from the axis (at each point's height) to the scanner
+        view = (vp[0] - p[0] - p[-2] * q[:, 2], vp[1] - p[1] - p[-1] * q[:, 2])
+        return (np.abs(res) < width) & _facing(u, v, view)
+
+    inliers = select(p, 2 * thr)
     for _ in range(10):
         if inliers.sum() < 6:
             return None
@@ -534,7 +580,7 @@ def fit_cylinder(
             method="lm",
         )
         p = sol.x
-        new = np.abs(_cyl_residuals(p, q, taper)[0]) < thr
+        new = select(p, thr)
         if np.array_equal(new, inliers):
             break
         inliers = new
@@ -626,6 +672,7 @@ def _slice_fit(
     h: np.ndarray,
     height: float,
     lean: np.ndarray,
+    sxy: np.ndarray,
     s: Mapping[str, Any],
     seed: int,
 ) -> dict[str, Any]:
@@ -649,6 +696,7 @@ def _slice_fit(
         inlier_threshold=float(s["inlier_threshold_m"]),
         iterations=int(s["ransac_iterations"]),
         max_radius=max(4.0 * float(s["dbh_range_m"][1]), 1.0),
+        viewpoint=sxy,
         seed=seed,
     )
     if out["fit"] is not None:
@@ -702,7 +750,7 @@ def _measure(
     def slices(lean: np.ndarray) -> list[dict[str, Any]]:
         out = []
         for i, hh in enumerate(heights):
-            f = _slice_fit(xyz, h, hh, lean, s, seed + 7919 * i)
+            f = _slice_fit(xyz, h, hh, lean, sxy, s, seed + 7919 * i)
             f["problems"] = (
                 ["too_few_points" if f["n"] < int(s["min_points"]) else "no_circle"]
                 if f["fit"] is None
@@ -753,6 +801,7 @@ def _measure(
         (c0[0], c0[1], start["fit"].r, lean[0], lean[1]),
         inlier_threshold=float(s["inlier_threshold_m"]),
         taper=bool(span_ok),
+        viewpoint=sxy,
     )
     if fit is None:
         result.update(fit=None, problems=["no_circle"], centre=None)

@@ -22,7 +22,9 @@ from cubeseg.gpkg import crs_from_las_header, write_points_gpkg
 from cubeseg.ground import read_ground, write_ground
 from cubeseg.inventory import (
     INVENTORY_COLUMNS,
+    INVENTORY_DEFAULTS,
     METRICS_COLUMNS,
+    VISIBLE_DEG,
     arc_coverage_deg,
     fit_circle,
     fit_cylinder,
@@ -126,6 +128,23 @@ def test_fit_circle_is_unbiased_on_many_noisy_half_circles():
         err.append(2 * (fit.r - r))
     assert abs(np.mean(err)) < 0.001
     assert np.sqrt(np.mean(np.square(err))) < 0.004
+
+
+def test_fit_circle_takes_only_the_side_the_scanner_sees():
+    """Points on the far side of the circle cannot be the stem's: a station sees < 180 deg."""
+    rng = np.random.default_rng(9)
+    centre, r = np.array([3.0, 0.0]), 0.08
+    near = visible_arc(rng, centre=tuple(centre), r=r, arc_deg=150, n=120)
+    # another object's points that happen to lie on the circle, behind the stem
+    t = np.radians(rng.uniform(-40, 40, 60))  # around +x: away from the scanner
+    far = centre + r * np.column_stack([np.cos(t), np.sin(t)]) + rng.normal(0, 0.003, (60, 2))
+    xy = np.vstack([near, far])
+    blind = fit_circle(xy, seed=2)
+    assert blind.arc_deg > 250 and blind.inliers[120:].sum() > 50
+    fit = fit_circle(xy, viewpoint=(0.0, 0.0), seed=2)
+    assert abs(fit.r - r) < 0.003
+    assert fit.arc_deg <= 2 * VISIBLE_DEG
+    assert fit.inliers[120:].sum() == 0 and fit.inliers[:120].sum() >= 110
 
 
 def test_fit_circle_gives_none_without_a_circle():
@@ -524,3 +543,13 @@ def test_inventory_of_the_real_e57_scan(data_dir, tmp_path):
     assert (inv.loc[has, "dbh_m"].between(0.05, 1.5)).all()
     assert (inv.loc[~has, "dbh_reason"] != "").all()
     assert summary["crs"] is None
+
+
+def test_config_schema_defaults_are_the_library_defaults(repo_root):
+    import yaml
+
+    schema = yaml.safe_load((repo_root / "workflow/schemas/config.schema.yaml").read_text())
+    props = schema["properties"]["inventory"]["properties"]
+    assert set(props) == set(INVENTORY_DEFAULTS) | {"match_distance_m"}
+    for key, value in INVENTORY_DEFAULTS.items():
+        assert props[key]["default"] == value, key
