@@ -260,8 +260,9 @@ def run_threedfin(
     Notes
     -----
     The points go to the peer as a ``.npy`` (24 bytes per point); the peer holds
-    3DFin's working arrays (about 200 bytes per point at their peak, e.g. 0.7 GB for
-    3.5 M points) besides this process's own copy of ``xyz``.
+    3DFin's working arrays besides this process's own copy of ``xyz``: the rule's peak
+    RSS, both processes together, was 1.15 GB for 3.5 M points (about 300 bytes per
+    point). Time: about 20 s per million points on 2 cores (``docs/threedfin.md``).
     """
     versions = check_peer_python(python)
     xyz = np.ascontiguousarray(xyz, dtype=np.float64)
