@@ -110,6 +110,10 @@ INVENTORY_DEFAULTS: dict[str, Any] = {
 METHODS: tuple[str, ...] = ("cylinder", "circle")
 
 _COS_MAX_TILT = math.cos(math.radians(30.0))
+#: Ground points around a stem must spread this far (m, standard deviation) to give a slope;
+#: a local ground more than _MAX_GROUND_SHIFT_M from the terrain model is not trusted.
+_MIN_GROUND_SPREAD_M = 0.2
+_MAX_GROUND_SHIFT_M = 0.5
 
 #: How far around a stem from the direction to the scanner its points can lie (degrees): a
 #: station sees less than half of a circle (90 degrees either side, less the tangents'
@@ -747,19 +751,15 @@ def _measure(
     lean = _lean(xyz, h)
     heights = [bh] + [float(v) for v in s["check_heights_m"]]
 
-    def slices(lean: np.ndarray) -> list[dict[str, Any]]:
-        out = []
-        for i, hh in enumerate(heights):
-            f = _slice_fit(xyz, h, hh, lean, sxy, s, seed + 7919 * i)
-            f["problems"] = (
-                ["too_few_points" if f["n"] < int(s["min_points"]) else "no_circle"]
-                if f["fit"] is None
-                else _problems(f["fit"], f["xy"][f["fit"].inliers], f["n"], sxy, s)
-            )
-            out.append(f)
-        return out
-
-    fits = slices(lean)
+    fits = []
+    for i, hh in enumerate(heights):
+        f = _slice_fit(xyz, h, hh, lean, sxy, s, seed + 7919 * i)
+        f["problems"] = (
+            ["too_few_points" if f["n"] < int(s["min_points"]) else "no_circle"]
+            if f["fit"] is None
+            else _problems(f["fit"], f["xy"][f["fit"].inliers], f["n"], sxy, s)
+        )
+        fits.append(f)
     main = fits[0]
     passing = [f for f in fits if not f["problems"]]
     result: dict[str, Any] = {"lean": lean, "fits": fits, "main": main, "dbh": None}
@@ -815,7 +815,7 @@ def _measure(
     if near < int(s["min_points"]) and (below < third or above < third):
         problems.insert(0, "too_few_points")
     if not problems:
-        others = [f for f in passing]
+        others = passing
         d_at = [2 * (fit.r + fit.taper * (f["height"] - bh)) for f in others]
         if others and not any(
             _agree(d, 2 * f["fit"].r, tol) for d, f in zip(d_at, others, strict=True)
@@ -873,8 +873,10 @@ def _local_ground(
 
     The ground points between ``inner_m`` and ``inner_m + 1`` m (``+ 2`` m when fewer than
     15) horizontally from ``base_xy``; a least-squares plane, points more than
-    ``max(3 MAD, 3 cm)`` off it dropped, fitted again; its height at ``base_xy``. None
-    with fewer than 15 points.
+    ``max(3 MAD, 3 cm)`` off it dropped, fitted again; its height at ``base_xy``. Points
+    that do not spread over at least 0.2 m (standard deviation) in every horizontal
+    direction cannot hold a slope: then a level plane (their median). None with fewer
+    than 15 points.
     """
     for width in (1.0, 2.0):
         idx = ground_tree.query_ball_point(base_xy, inner_m + width)
@@ -890,6 +892,8 @@ def _local_ground(
     if len(g) < 15:
         return None
     a = np.column_stack([np.ones(len(g)), g[:, 0] - base_xy[0], g[:, 1] - base_xy[1]])
+    if np.linalg.eigvalsh(np.cov(a[:, 1:].T))[0] < _MIN_GROUND_SPREAD_M**2:
+        a = a[:, :1]  # a patch, not a ring: no slope to be had from it
     keep = np.ones(len(g), dtype=bool)
     for _ in range(3):
         coef, *_ = np.linalg.lstsq(a[keep], g[keep, 2], rcond=None)
@@ -990,7 +994,7 @@ def measure_stem(
         base_xy = surface_centre(pts, sxy) - lean0 * bh
         inner = min(_half_width(pts, sxy), 1.0) + 0.15
         local = _local_ground(ground_xyz, ground_tree, base_xy, inner)
-        if local is not None:
+        if local is not None and abs(local - base_z) <= _MAX_GROUND_SHIFT_M:
             base_z = local
             h = xyz[:, 2] - base_z
     result = _measure(xyz, h, sxy, s, seed)

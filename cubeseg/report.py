@@ -137,13 +137,6 @@ def collect_runtimes(
     return frame
 
 
-def _inventory_axes_limits(
-    inv: pd.DataFrame, truth: pd.DataFrame | None, scanner: np.ndarray, range_m: float
-) -> tuple[float, float, float, float]:
-    r = range_m + 2.0
-    return scanner[0] - r, scanner[0] + r, scanner[1] - r, scanner[1] + r
-
-
 def write_inventory_figures(
     model: str,
     scans: Sequence[str],
@@ -192,7 +185,7 @@ def write_inventory_figures(
         inv = read_inventory(inv_path)
         sxy = np.asarray(sc, dtype=np.float64)[:2]
         truth = pd.read_csv(truth_path) if truth_path else None
-        lims = _inventory_axes_limits(inv, truth, sxy, detection_range_m)
+        half = detection_range_m + 2.0  # the detection range and a margin
         title = f"{model} / {scan}"
         if truth is not None:
             t = truth[truth["n_stem_points"] > 0] if "n_stem_points" in truth else truth
@@ -229,8 +222,8 @@ def write_inventory_figures(
         ax.plot(inv["x"][~has], inv["y"][~has], "x", color="0.45", markersize=5)
         ax.plot(*sxy, marker="*", color="k", markersize=12)
         ax.add_patch(Circle(tuple(sxy), detection_range_m, fill=False, linestyle="--", color="0.5"))
-        ax.set_xlim(lims[0], lims[1])
-        ax.set_ylim(lims[2], lims[3])
+        ax.set_xlim(sxy[0] - half, sxy[0] + half)
+        ax.set_ylim(sxy[1] - half, sxy[1] + half)
         ax.set_aspect("equal")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")

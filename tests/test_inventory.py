@@ -248,6 +248,34 @@ def test_measure_stem_says_why_there_is_no_dbh():
     assert row["dbh_reason"] == "no_height" and math.isnan(row["dbh_m"])
 
 
+def test_measure_stem_local_ground_from_the_ground_around_it():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(10)
+    xyz, h = stem_points(rng, base=(5.0, 2.0, 0.3))
+    # the terrain model 10 cm too high at the stem (h too small), the ground around it right
+    t = rng.uniform(0, 2 * np.pi, 400)
+    d = rng.uniform(0.4, 1.4, 400)
+    ground = np.column_stack([5 + d * np.cos(t), 2 + d * np.sin(t), 0.3 + 0.02 * d * np.cos(t)])
+    ground[:, 2] += rng.normal(0, 0.005, 400)
+    row = measure_stem(
+        xyz, h - 0.1, scanner_xy=(0, 0), ground_xyz=ground, ground_tree=cKDTree(ground[:, :2])
+    )
+    assert row["base_z"] == pytest.approx(0.3, abs=0.01)
+    assert row["z"] == pytest.approx(1.6, abs=0.01)
+    # a patch of ground points cannot give a slope: a level plane, not a wild extrapolation
+    patch = np.column_stack(
+        [5.3 + rng.uniform(0, 0.1, 100), 1.7 + rng.uniform(0, 0.1, 100), rng.normal(0.3, 0.01, 100)]
+    )
+    upper = h >= 2.5  # seen from 2.5 m up only
+    row = measure_stem(
+        xyz[upper], h[upper], scanner_xy=(0, 0), ground_xyz=patch,
+        ground_tree=cKDTree(patch[:, :2]),
+    )  # fmt: skip
+    assert row["base_z"] == pytest.approx(0.3, abs=0.01)
+    assert row["dbh_reason"] == "too_few_points" and math.isnan(row["dbh_m"])
+
+
 def test_measure_stem_checks_its_settings():
     xyz, h = stem_points(np.random.default_rng(8))
     with pytest.raises(ConfigError, match="unknown inventory setting"):
