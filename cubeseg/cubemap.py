@@ -58,7 +58,9 @@ __all__ = [
     "FACE_NAMES",
     "FACE_BASES",
     "DEFAULT_FACES",
+    "PANORAMA_TILES",
     "project_to_faces",
+    "project_to_panorama",
     "rasterize_nearest",
     "FaceRaster",
     "write_faces",
@@ -85,6 +87,11 @@ FACE_BASES: dict[str, tuple[tuple[int, int, int], tuple[int, int, int], tuple[in
 
 #: The paper's four horizontal faces (the config default).
 DEFAULT_FACES: tuple[str, ...] = ("px", "py", "nx", "ny")
+
+#: Equirectangular panorama tiles (``write_faces(projection="panorama")``), named by the
+#: azimuth of their centre; each covers 90 degrees of azimuth and elevations -45..45,
+#: the same angles as the cube face of that direction (``px``, ``py``, ``nx``, ``ny``).
+PANORAMA_TILES: tuple[str, ...] = ("az0", "az90", "az180", "az270")
 
 _REQUIRED_COLUMNS = ("x", "y", "z", "range", "valid", "red", "green", "blue")
 _POINT_CHUNK = 1_000_000
@@ -200,6 +207,45 @@ def project_to_faces(
     out_pixel = np.empty(n, dtype=np.int32)
     _kernels.assign(x, y, z, valid, cos_a, sin_a, _face_map(faces), size, out_face, out_pixel)
     return out_face, out_pixel
+
+
+def project_to_panorama(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    valid: np.ndarray,
+    *,
+    face_size: int = 512,
+    yaw_deg: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Assign points to equirectangular panorama tiles (:data:`PANORAMA_TILES`).
+
+    The panorama's pixels are equal steps of azimuth and elevation (no perspective:
+    vertical lines stay vertical, other lines bend), cut into four square tiles of
+    ``face_size`` pixels, each 90 degrees of azimuth by elevations -45..45 around the
+    direction of the cube face it replaces; column 0 is on the left looking outwards
+    (azimuth falling to the right, as on the cube faces), row 0 at +45 degrees. Points
+    steeper than 45 degrees are on no tile. Same outputs as :func:`project_to_faces`
+    (tile index into :data:`PANORAMA_TILES`, ``row * S + col``), so that the faces
+    store, inference and reprojection work unchanged: this is the paper's "panorama"
+    alternative, for the ablation.
+    """
+    size = _check_size(face_size)
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    ok = np.asarray(valid, dtype=bool) & np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+    ok &= (x != 0) | (y != 0) | (z != 0)
+    az = np.degrees(np.arctan2(y, x)) - float(yaw_deg)
+    el = np.degrees(np.arctan2(z, np.hypot(x, y)))
+    tile = np.floor((az + 45.0) / 90.0) % 4  # tile 0 centred on azimuth 0, 1 on 90...
+    rel = (az + 45.0) % 90.0  # 0..90 from the tile's left azimuth edge (-45 of its centre)
+    col = np.clip(np.floor((90.0 - rel) / 90.0 * size), 0, size - 1)
+    row = np.floor((45.0 - el) / 90.0 * size)
+    ok &= (row >= 0) & (row < size)
+    face = np.where(ok, tile, -1).astype(np.int8)
+    pixel = np.where(ok, row * size + col, -1).astype(np.int32)
+    return face, pixel
 
 
 class FaceRaster:
@@ -645,6 +691,7 @@ def write_faces(
     faces: Sequence[str] = DEFAULT_FACES,
     yaw_offsets_deg: Sequence[float] = (0,),
     chunk_size: int = _POINT_CHUNK,
+    projection: str = "cube",
 ) -> dict[str, Any]:
     """Project a spherical Parquet scan onto cube faces and write the Faces Zarr v3 store.
 
@@ -666,6 +713,11 @@ def write_faces(
         One cube per yaw offset (views); points are rotated by ``-offset`` about z.
     chunk_size
         Points read per Parquet batch and the Zarr chunk length of the per-point arrays.
+    projection
+        ``"cube"`` (the method) or ``"panorama"``: equirectangular tiles instead of cube
+        faces (:func:`project_to_panorama`; ``faces`` is then ignored and the store's
+        faces are :data:`PANORAMA_TILES`, attribute ``projection``), for the ablation of
+        the paper's argument against panoramas.
 
     Returns
     -------
@@ -698,7 +750,9 @@ def write_faces(
 
     from cubeseg import __version__
 
-    faces = _check_faces(faces)
+    if projection not in ("cube", "panorama"):
+        raise ConfigError(f"projection {projection!r}: expected 'cube' or 'panorama'")
+    faces = PANORAMA_TILES if projection == "panorama" else _check_faces(faces)
     size = _check_size(face_size)
     yaws = [float(a) for a in np.atleast_1d(np.asarray(yaw_offsets_deg, dtype=np.float64))]
     if not yaws or not all(math.isfinite(a) for a in yaws):
@@ -784,9 +838,15 @@ def write_faces(
             rng = np.asarray(cols["range"], dtype=np.float32)
             for v, yaw in enumerate(yaws):
                 t = time.perf_counter()
-                fc, px = project_to_faces(
-                    cols["x"], cols["y"], cols["z"], valid, faces=faces, face_size=S, yaw_deg=yaw
-                )
+                if projection == "panorama":
+                    fc, px = project_to_panorama(
+                        cols["x"], cols["y"], cols["z"], valid, face_size=S, yaw_deg=yaw
+                    )
+                else:
+                    fc, px = project_to_faces(
+                        cols["x"], cols["y"], cols["z"], valid, faces=faces, face_size=S,
+                        yaw_deg=yaw,
+                    )  # fmt: skip
                 t1 = time.perf_counter()
                 rasters[v].add(fc, px, rng, start=start, attributes=attr)
                 on_faces[v] += int(np.count_nonzero(fc >= 0))
@@ -887,9 +947,11 @@ def write_faces(
                 "cubeseg_version": __version__,
                 "n_points": n,
                 "n_valid": n_valid,
-                "face_bases": {k: [list(b) for b in FACE_BASES[k]] for k in faces},
+                "projection": projection,
             }
         )
+        if projection == "cube":
+            root.attrs["face_bases"] = {k: [list(b) for b in FACE_BASES[k]] for k in faces}
 
     summary = {
         "scan": scan,

@@ -41,7 +41,7 @@ from cubeseg.errors import ConfigError
 from cubeseg.evaluate import cluster_points
 
 __all__ = ["COMPLETE_DEFAULTS", "REFINE_DEFAULTS", "complete_stems", "instance_features",
-           "refine_stems"]  # fmt: skip
+           "line_of_sight", "occluded_below", "open_above", "refine_stems"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -55,11 +55,18 @@ REFINE_DEFAULTS: dict[str, Any] = {
     "max_base_height_m": 4.0,
     "join_distance_m": 0.5,
     "band_m": 3.0,
+    "occluded_base": True,
+    "occluded_share": 0.7,
+    "open_top_share": 0.5,
 }
 
 #: Settings of the stem completion (config ``refinement``: ``complete``,
 #: ``radius_tolerance_m``, ``extend_m``).
-COMPLETE_DEFAULTS: dict[str, Any] = {"radius_tolerance_m": 0.15, "extend_m": 2.0}
+COMPLETE_DEFAULTS: dict[str, Any] = {
+    "radius_tolerance_m": 0.15,
+    "extend_m": 2.0,
+    "foot_min_height_m": 0.0,
+}
 
 
 def instance_features(
@@ -69,7 +76,8 @@ def instance_features(
 
     Returns ``centroid`` ``(K, 3)``, ``axis`` ``(K, 3)`` (unit principal axis, pointing
     up), and ``n``, ``z_extent``, ``tilt_deg`` (principal axis from vertical),
-    ``elongation`` (sqrt of the two largest eigenvalues' ratio), ``base_height_m``
+    ``elongation`` (sqrt of the two largest eigenvalues' ratio), ``z_min``, ``z_max``,
+    ``base_height_m``
     (lowest height above ground, NaN without heights), ``range_m`` (horizontal distance
     of the centroid to the origin), each ``(K,)``.
     """
@@ -107,11 +115,156 @@ def instance_features(
         "axis": axis,
         "n": n.astype(np.int64),
         "z_extent": zmax - zmin,
+        "z_min": zmin,
+        "z_max": zmax,
         "tilt_deg": tilt,
         "elongation": elong,
         "base_height_m": base,
         "range_m": np.hypot(mean[:, 0], mean[:, 1]),
     }
+
+
+def _axis_samples(
+    centroid: np.ndarray, axis: np.ndarray, z_from: np.ndarray, z_to: np.ndarray, step_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points every ``step_m`` of height along each piece's axis, from ``z_from`` to ``z_to``.
+
+    Returns ``(S, 3)`` sample points and ``(S,)`` the index of the piece of each."""
+    samples: list[np.ndarray] = []
+    owner: list[np.ndarray] = []
+    for i in range(centroid.shape[0]):
+        lo, hi = z_from[i], z_to[i]
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            continue
+        n = int(np.floor(abs(hi - lo) / step_m + 1e-9)) + 1
+        z = lo + np.sign(hi - lo) * step_m * np.arange(n)
+        a = axis[i] / max(axis[i][2], 1e-6)
+        samples.append(centroid[i] + np.outer(z - centroid[i][2], a))
+        owner.append(np.full(n, i))
+    if not samples:
+        return np.empty((0, 3)), np.empty(0, dtype=np.int64)
+    return np.concatenate(samples), np.concatenate(owner)
+
+
+def line_of_sight(
+    xyz: np.ndarray,
+    samples: np.ndarray,
+    *,
+    origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    half_width_m: float = 0.1,
+    margin_m: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """What the scanner saw along its line of sight to each sample point.
+
+    Scan points within ``half_width_m`` of the line (at the sample's range) are looked
+    at. Returns two ``(S,)`` bool arrays: ``hidden`` (a point lies at least ``margin_m``
+    nearer than the sample: something in front hides it) and ``surface`` (a point lies
+    within ``margin_m`` of the sample's range: there is a surface there). A sample that
+    is neither was seen through: the ray passed it (or returned nothing).
+
+    Memory: only the points within the samples' azimuth windows are indexed (a KD-tree
+    of their directions), so a few samples cost little even on a 20 M point scan.
+    """
+    from scipy.spatial import cKDTree
+
+    o = np.asarray(origin, dtype=np.float64)
+    s = samples - o
+    hidden = np.zeros(s.shape[0], dtype=bool)
+    surface = np.zeros(s.shape[0], dtype=bool)
+    if s.shape[0] == 0:
+        return hidden, surface
+    rng = np.linalg.norm(s, axis=1)
+    theta = half_width_m / np.maximum(rng, 1e-6)
+    az_s = np.arctan2(s[:, 1], s[:, 0])
+    valid = np.all(np.isfinite(xyz), axis=1)
+    rel = xyz[valid] - o
+    az = np.arctan2(rel[:, 1], rel[:, 0])
+    # Points within the samples' azimuth windows only (sorted azimuths, one search each).
+    order = np.argsort(az, kind="stable")
+    az_sorted = az[order]
+    # Sorted positions covered by some window: +1 at each window's start, -1 after its end.
+    edges = np.zeros(az.size + 1, dtype=np.int32)
+    for a0, t in zip(az_s, theta, strict=True):
+        for shift in (0.0, 2 * np.pi, -2 * np.pi):
+            i0, i1 = np.searchsorted(az_sorted, [a0 - 2 * t + shift, a0 + 2 * t + shift])
+            if i1 > i0:
+                edges[i0] += 1
+                edges[i1] -= 1
+    covered = np.cumsum(edges[:-1]) > 0
+    if not covered.any():
+        return hidden, surface
+    rel = rel[np.sort(order[covered])]
+    prange = np.linalg.norm(rel, axis=1)
+    tree = cKDTree(rel / np.maximum(prange, 1e-9)[:, None])
+    unit = s / np.maximum(rng, 1e-9)[:, None]
+    for j, hits in enumerate(tree.query_ball_point(unit, 2 * np.sin(theta / 2))):
+        if hits:
+            r = prange[np.asarray(hits)]
+            hidden[j] = bool(np.any(r < rng[j] - margin_m))
+            surface[j] = bool(np.any(np.abs(r - rng[j]) <= margin_m))
+    return hidden, surface
+
+
+def occluded_below(
+    xyz: np.ndarray,
+    centroid: np.ndarray,
+    axis: np.ndarray,
+    z_min: np.ndarray,
+    base_height_m: np.ndarray,
+    *,
+    origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    step_m: float = 0.5,
+    min_height_m: float = 0.5,
+) -> np.ndarray:
+    """Share of each stem piece's unseen lower part that something nearer hides.
+
+    A stem seen only from some height up is a stem when the scanner could not see its
+    lower part: every ``step_m`` along the piece's axis, from ``step_m`` below its lowest
+    point down to ``min_height_m`` above the ground (which lies ``base_height_m`` below
+    ``z_min``), the line of sight from ``origin`` is tested (:func:`line_of_sight`).
+    Returns ``(K,)`` shares in [0, 1]; NaN for a piece with no sample (its base is
+    already near the ground, or its height above ground is unknown).
+    """
+    k = centroid.shape[0]
+    share = np.full(k, np.nan)
+    top = z_min - step_m
+    bottom = z_min - base_height_m + min_height_m
+    ok = np.isfinite(top) & np.isfinite(bottom) & (top >= bottom)
+    if not ok.any():
+        return share
+    idx = np.flatnonzero(ok)
+    samples, who = _axis_samples(centroid[idx], axis[idx], top[idx], bottom[idx], step_m)
+    hidden, _ = line_of_sight(xyz, samples, origin=origin)
+    n_s = np.bincount(who, minlength=idx.size)
+    n_h = np.bincount(who, weights=hidden, minlength=idx.size)
+    share[idx] = n_h / np.maximum(n_s, 1)
+    return share
+
+
+def open_above(
+    xyz: np.ndarray,
+    centroid: np.ndarray,
+    axis: np.ndarray,
+    z_max: np.ndarray,
+    *,
+    origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    step_m: float = 0.5,
+    reach_m: float = 2.0,
+) -> np.ndarray:
+    """Share of each piece's axis above its top that the scanner saw through.
+
+    A tree's stem goes on above what the network labelled (its upper stem, its crown);
+    a pole, a post or a stump ends in free space. Every ``step_m`` along the axis, from
+    ``step_m`` to ``reach_m`` above ``z_max``, the line of sight is tested
+    (:func:`line_of_sight`); a sample neither hidden nor on a surface was seen through.
+    Returns ``(K,)`` shares in [0, 1].
+    """
+    samples, who = _axis_samples(centroid, axis, z_max + step_m, z_max + reach_m, step_m)
+    hidden, surface = line_of_sight(xyz, samples, origin=origin)
+    k = centroid.shape[0]
+    n_s = np.bincount(who, minlength=k)
+    n_t = np.bincount(who, weights=~hidden & ~surface, minlength=k)
+    return n_t / np.maximum(n_s, 1)
 
 
 def _join_pieces(
@@ -158,6 +311,10 @@ def refine_stems(
     max_base_height_m: float | None = REFINE_DEFAULTS["max_base_height_m"],
     join_distance_m: float | None = REFINE_DEFAULTS["join_distance_m"],
     band_m: float | None = REFINE_DEFAULTS["band_m"],
+    occluded_base: bool = REFINE_DEFAULTS["occluded_base"],
+    occluded_share: float = REFINE_DEFAULTS["occluded_share"],
+    open_top_share: float | None = REFINE_DEFAULTS["open_top_share"],
+    origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
     """Refined labels and stem instances of a labelled scan.
 
@@ -175,6 +332,18 @@ def refine_stems(
         See the module docstring (config ``refinement``); ``max_base_height_m: None``
         skips the base test, ``join_distance_m: None`` the joining, ``band_m: None`` the
         cutting into bands (whole clusters are tested).
+    occluded_base, occluded_share
+        With ``occluded_base``, a stem whose lowest piece is higher than
+        ``max_base_height_m`` is kept when at least ``occluded_share`` of the line of
+        sight to its axis below that piece is hidden by nearer points
+        (:func:`occluded_below`): its foot was behind something, not missing.
+    open_top_share
+        A stem is rejected when at least this share of its axis in the 2 m above its
+        highest piece was seen through (:func:`open_above`): it ends in free space, as a
+        pole or a post does, while a tree's stem goes on into its upper stem and crown.
+        ``None`` skips the test.
+    origin
+        Scanner position in the coordinates of ``xyz`` (for the occlusion test).
 
     Notes
     -----
@@ -197,6 +366,12 @@ def refine_stems(
         raise ConfigError(f"refinement.min_elongation={min_elongation!r}: expected >= 1")
     if not min_height_m >= 0:
         raise ConfigError(f"refinement.min_height_m={min_height_m!r}: expected >= 0")
+    if not 0 <= occluded_share <= 1:
+        raise ConfigError(f"refinement.occluded_share={occluded_share!r}: expected 0..1")
+    if open_top_share is not None and not 0 < open_top_share <= 1:
+        raise ConfigError(
+            f"refinement.open_top_share={open_top_share!r}: expected 0 < share <= 1, or null"
+        )
     n = stem_label.shape[0]
     label = np.asarray(stem_label, dtype=np.uint8).copy()
     label[~np.all(np.isfinite(xyz), axis=1)] = 0
@@ -204,7 +379,7 @@ def refine_stems(
     instance = np.zeros(n, dtype=np.uint32)
     counts = {"instances": 0, "kept": 0, "joined": 0, "rejected_small": 0, "rejected_height": 0,
               "rejected_tilt": 0, "rejected_elongation": 0, "rejected_base": 0,
-              "points_removed": 0}  # fmt: skip
+              "kept_occluded": 0, "rejected_open_top": 0, "points_removed": 0}  # fmt: skip
     if sel.size == 0:
         return label, instance, counts
     pts = xyz[sel]
@@ -240,7 +415,46 @@ def refine_stems(
     # A group of pieces is a stem when one of its pieces reaches the ground.
     grounded = np.zeros(k, dtype=bool)
     np.logical_or.at(grounded, group[shaped & ~high], True)
+    n_occluded = 0
+    if occluded_base and high.any() and height_m is not None:
+        # Ungrounded stems: is the line of sight to their foot hidden by nearer points?
+        lost = np.flatnonzero(shaped & ~grounded[group])
+        lowest: dict[int, int] = {}
+        for i in lost:
+            g = int(group[i])
+            if g not in lowest or feats["z_min"][i] < feats["z_min"][lowest[g]]:
+                lowest[g] = int(i)
+        if lowest:
+            piece = np.fromiter(lowest.values(), dtype=np.int64)
+            share = occluded_below(
+                xyz,
+                feats["centroid"][piece],
+                feats["axis"][piece],
+                feats["z_min"][piece],
+                feats["base_height_m"][piece],
+                origin=origin,
+            )
+            hidden = piece[np.nan_to_num(share, nan=0.0) >= occluded_share]
+            grounded[group[hidden]] = True
+            n_occluded = int(hidden.size)
     ok = shaped & grounded[group]
+    n_open = 0
+    if open_top_share is not None and ok.any():
+        # Kept stems that end in free space (poles, posts): the top of each stem's
+        # highest piece, seen through from the scanner, rejects the whole stem.
+        highest: dict[int, int] = {}
+        for i in np.flatnonzero(ok):
+            g = int(group[i])
+            if g not in highest or feats["z_max"][i] > feats["z_max"][highest[g]]:
+                highest[g] = int(i)
+        piece = np.fromiter(highest.values(), dtype=np.int64)
+        share = open_above(
+            xyz, feats["centroid"][piece], feats["axis"][piece], feats["z_max"][piece],
+            origin=origin,
+        )  # fmt: skip
+        ended = group[piece[share >= open_top_share]]
+        n_open = int(ended.size)
+        ok &= ~np.isin(group, ended)
     new_id = np.zeros(k, dtype=np.uint32)
     kept_groups = np.unique(group[ok])
     gid = np.zeros(k, dtype=np.uint32)
@@ -259,6 +473,8 @@ def refine_stems(
         rejected_tilt=int((tilted & ~too_low).sum()),
         rejected_elongation=int((flat & ~too_low & ~tilted).sum()),
         rejected_base=int((shaped & ~ok).sum()),
+        kept_occluded=n_occluded,
+        rejected_open_top=n_open,
         points_removed=int(removed.size),
     )
     log.info(
@@ -281,6 +497,7 @@ def complete_stems(
     band_m: float | None = REFINE_DEFAULTS["band_m"],
     radius_tolerance_m: float = COMPLETE_DEFAULTS["radius_tolerance_m"],
     extend_m: float = COMPLETE_DEFAULTS["extend_m"],
+    foot_min_height_m: float | None = COMPLETE_DEFAULTS["foot_min_height_m"],
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Label the points of each kept stem that the network missed.
 
@@ -288,7 +505,9 @@ def complete_stems(
     ground) gives a cylinder: its principal axis through its centroid, a radius equal to
     the median distance of its points from that axis plus ``radius_tolerance_m``, from
     ``extend_m`` below its lowest to ``extend_m`` above its highest point. Valid points
-    that are neither ground nor stem and fall inside become stem points of that stem.
+    that are not stem and fall inside become stem points of that stem, unless they are
+    ground points lower than ``foot_min_height_m`` above the ground (``None``: no ground
+    point joins; without heights no ground point joins either).
     Returns the new labels, the new instance ids and the number of points added.
     """
     from scipy.spatial import cKDTree
@@ -306,7 +525,15 @@ def complete_stems(
     valid = np.all(np.isfinite(xyz), axis=1)
     free = valid & (label == 0)
     if ground is not None:
-        free &= ~np.asarray(ground, dtype=bool)
+        is_ground = np.asarray(ground, dtype=bool)
+        if foot_min_height_m is None or height_m is None:
+            free &= ~is_ground
+        else:
+            # The ground filter's threshold (0.3 m for CSF) takes the foot of every stem:
+            # inside a kept stem's cylinder, ground points above the cloth join the stem.
+            hag = np.asarray(height_m, dtype=np.float64)
+            with np.errstate(invalid="ignore"):
+                free &= ~is_ground | (hag >= float(foot_min_height_m))
     cand = np.flatnonzero(free)
     if cand.size == 0:
         return label, inst, 0

@@ -531,7 +531,8 @@ def label_scan(
         # No shape tests: every cluster of stem points is an instance.
         settings = {"min_points": 1, "min_height_m": 0.0, "max_tilt_deg": 90.0,
                     "min_elongation": 1.0, "max_base_height_m": None,
-                    "join_distance_m": None, "band_m": None}  # fmt: skip
+                    "join_distance_m": None, "band_m": None, "occluded_base": False,
+                    "open_top_share": None}  # fmt: skip
     else:
         settings = dict(refinement)
     complete = bool(settings.pop("complete", refinement is not None))

@@ -25,6 +25,7 @@ import math
 import os
 import random
 import time
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,7 @@ from PIL import Image
 
 import cubeseg
 from cubeseg._io import atomic_output
+from cubeseg.augment import check_scan_augment, scan_like_batch
 from cubeseg.errors import ConfigError, FormatError, PhotoSetError
 from cubeseg.model import IMAGENET_MEAN, IMAGENET_STD, create_model, normalize
 
@@ -219,6 +221,7 @@ def train_model(
     threads: int = 1,
     log_csv: str | os.PathLike[str] | None = None,
     curve_png: str | os.PathLike[str] | None = None,
+    scan_augment: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train a U-Net on a training set and write its checkpoint.
 
@@ -243,6 +246,11 @@ def train_model(
     log_csv, curve_png
         Optional per-epoch log (columns ``epoch, train_loss, val_loss, val_iou, seconds``)
         and training-curve PNG, both written atomically.
+    scan_augment
+        Scan-like augmentations drawn anew for every training image of every epoch
+        (:mod:`cubeseg.augment`, config ``model.scan_augment``), or ``None``. With a
+        ``zoom`` the training set is held at twice ``train_size``, so that zoomed crops
+        keep their detail; validation always sees the plain images at ``train_size``.
 
     Returns
     -------
@@ -287,6 +295,10 @@ def train_model(
                 "learning_rate > 0, 0 <= val_fraction < 1."
             )
     train_size, epochs, batch_size, seed = int(train_size), int(epochs), int(batch_size), int(seed)
+    augment = check_scan_augment(scan_augment)
+    load_size = (
+        2 * train_size if augment is not None and augment["zoom"] is not None else train_size
+    )
 
     old_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, int(threads)))
@@ -300,7 +312,14 @@ def train_model(
 
         model = create_model(encoder, encoder_weights, decoder_channels)
         t_load = time.perf_counter()
-        images, masks, rows = load_training_set(dataset_dir, train_size)
+        images, masks, rows = load_training_set(dataset_dir, load_size)
+        val_images, val_masks = images, masks
+        if load_size != train_size:
+            val_images = F.interpolate(images.float(), size=(train_size, train_size),
+                                       mode="area").round().to(torch.uint8)  # fmt: skip
+            val_masks = (F.interpolate(masks.float(), size=(train_size, train_size),
+                                       mode="area") >= 0.5).to(torch.uint8)  # fmt: skip
+        aug_rng = np.random.default_rng([seed, 7])
         train_idx, val_idx, val_sources = _split(rows, float(val_fraction), seed)
         log.info(
             "training set %s: %d images (%d train, %d val from %d held-out photos), "
@@ -333,15 +352,19 @@ def train_model(
                 batches.pop()  # a batch of one breaks BatchNorm at small sizes
             running, seen = 0.0, 0
             for b in batches:
-                x = normalize(images[b].to(device).float() / 255.0)
-                y = masks[b].to(device).float()
+                if augment is not None:
+                    xa, ya = scan_like_batch(images[b], masks[b], aug_rng, augment, train_size)
+                    x, y = normalize(xa.to(device)), ya.to(device)
+                else:
+                    x = normalize(images[b].to(device).float() / 255.0)
+                    y = masks[b].to(device).float()
                 loss = dice_bce_loss(model(x), y)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
                 running += loss.item() * len(b)
                 seen += len(b)
-            val_loss, val_iou = _evaluate(model, images, masks, val_idx, batch_size, device)
+            val_loss, val_iou = _evaluate(model, val_images, val_masks, val_idx, batch_size, device)
             rec = {
                 "epoch": epoch,
                 "train_loss": running / max(seen, 1),
@@ -386,6 +409,7 @@ def train_model(
         "learning_rate": float(learning_rate),
         "val_fraction": float(val_fraction),
         "seed": seed,
+        "scan_augment": augment,
         "dataset": dataset_name,
         "n_train": len(train_idx),
         "n_val": len(val_idx),

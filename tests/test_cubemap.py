@@ -19,8 +19,10 @@ from PIL import Image
 from cubeseg.cubemap import (
     FACE_BASES,
     FACE_NAMES,
+    PANORAMA_TILES,
     FaceRaster,
     project_to_faces,
+    project_to_panorama,
     rasterize_nearest,
     write_faces,
 )
@@ -445,6 +447,44 @@ def test_write_faces_chunking_invariant_and_no_gt(tmp_path):
     assert ga.attrs["scan"] == "plot7"
     for name in ("rgb", "depth", "point_index", "count", "face", "pixel"):
         np.testing.assert_array_equal(ga[name][:], gb[name][:])
+
+
+def test_panorama_tiles_are_equal_angle_steps():
+    """Equirectangular tiles: azimuth and elevation map linearly to columns and rows."""
+    S = 90  # one pixel per degree
+    az = np.radians([0.0, 10.0, -10.0, 90.0, 180.0, 270.0, 44.5, 0.0, 0.0, 0.0])
+    el = np.radians([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 30.0, -44.5, 50.0])
+    x, y, z = np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)
+    face, pixel = project_to_panorama(x, y, z, np.ones(10, bool), face_size=S)
+    row, col = np.divmod(pixel, S)
+    assert face[:9].tolist() == [0, 0, 0, 1, 2, 3, 0, 0, 0] and face[9] == -1 and pixel[9] == -1
+    assert row[0] == 45 and col[0] == 45  # the tile's centre
+    assert col[1] == 35 and col[2] == 55  # azimuth falls to the right, as on the cube faces
+    assert col[6] == 0 and row[7] == 15 and row[8] == 89
+    np.testing.assert_array_equal(row[3:6], 45)
+    # The yaw turns the tiles; an invalid point and the origin are on none.
+    f2, _ = project_to_panorama(x[:1], y[:1], z[:1], np.ones(1, bool), face_size=S, yaw_deg=90)
+    assert f2[0] == 3
+    f3, _ = project_to_panorama(np.zeros(2), np.zeros(2), np.zeros(2), np.array([True, False]))
+    assert (f3 == -1).all()
+
+
+def test_write_faces_panorama_store(tmp_path):
+    src = tmp_path / "s.parquet"
+    table = _write_parquet(src, n_side=60, seed=5)
+    out = tmp_path / "pan.zarr"
+    summary = write_faces(src, out, face_size=16, faces=("px",), projection="panorama")
+    g = zarr.open_group(str(out), mode="r")
+    assert g.attrs["faces"] == list(PANORAMA_TILES) and g.attrs["projection"] == "panorama"
+    assert g["rgb"].shape == (1, 4, 16, 16, 3) and "face_bases" not in g.attrs
+    x, y, z = (table[c].to_numpy() for c in "xyz")
+    valid = table["valid"].to_numpy(zero_copy_only=False)
+    f_ref, p_ref = project_to_panorama(x, y, z, valid, face_size=16)
+    np.testing.assert_array_equal(g["face"][0], f_ref)
+    np.testing.assert_array_equal(g["pixel"][0], p_ref)
+    assert summary["points_on_faces"] == [int((f_ref >= 0).sum())]
+    with pytest.raises(ConfigError, match="projection 'fisheye'"):
+        write_faces(src, tmp_path / "x.zarr", projection="fisheye")
 
 
 def test_write_faces_errors_leave_no_output(tmp_path):

@@ -8,6 +8,10 @@ import pytest
 from cubeseg.errors import ConfigError
 from cubeseg.refine import instance_features, refine_stems
 
+# The shape tests alone: these scenes' stems have no crowns, so the open-top test
+# (tested below with one) would take them for poles.
+SHAPE_ONLY = {"open_top_share": None}
+
 
 def _cylinder(rng, x, y, z0, z1, r=0.15, n=600, tilt_deg=0.0):
     t = rng.uniform(0, np.pi, n)  # the half a scanner sees
@@ -40,7 +44,7 @@ def scene():
 def test_only_the_stem_survives(scene):
     xyz, which, height = scene
     label = np.ones(len(xyz), np.uint8)
-    out, inst, counts = refine_stems(xyz, label, height_m=height, band_m=None)
+    out, inst, counts = refine_stems(xyz, label, height_m=height, band_m=None, **SHAPE_ONLY)
     assert out[which == "stem"].all()
     assert not out[which != "stem"].any()
     assert set(np.unique(inst[which == "stem"])) == {1}
@@ -56,7 +60,7 @@ def test_only_the_stem_survives(scene):
 
 def test_without_heights_the_base_test_is_skipped(scene):
     xyz, which, _ = scene
-    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8), band_m=None)
+    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8), band_m=None, **SHAPE_ONLY)
     assert out[which == "floating"].all() and counts["kept"] == 2
     assert set(np.unique(inst[out == 1])) == {1, 2}
 
@@ -66,7 +70,7 @@ def test_features_and_unlabelled_and_invalid_points(scene):
     label = (which == "stem").astype(np.uint8)
     xyz = xyz.copy()
     xyz[0] = np.nan  # an invalid point is never stem
-    out, inst, _ = refine_stems(xyz, label, height_m=height)
+    out, inst, _ = refine_stems(xyz, label, height_m=height, **SHAPE_ONLY)
     assert out[0] == 0 and inst[0] == 0
     assert out.sum() == label.sum() - 1
     f = instance_features(xyz[1:600], np.zeros(599, np.int64), height[1:600])
@@ -87,15 +91,18 @@ def test_pieces_of_one_stem_are_joined(scene):
     xyz = np.vstack([xyz, upper])
     which = np.r_[which, ["upper"] * len(upper)]
     height = np.r_[height, upper[:, 2]].astype(np.float32)
-    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8), height_m=height, band_m=None)
+    out, inst, counts = refine_stems(
+        xyz, np.ones(len(xyz), np.uint8), height_m=height, band_m=None, **SHAPE_ONLY
+    )
     assert out[which == "upper"].all() and out[which == "stem"].all()
     assert set(np.unique(inst[(which == "upper") | (which == "stem")])) == {1}
     assert not out[which == "floating"].any()
     assert counts["kept"] == 1 and counts["joined"] == 1
     # Without joining, the upper piece is floating and dropped.
     out, _, counts = refine_stems(
-        xyz, np.ones(len(xyz), np.uint8), height_m=height, join_distance_m=None, band_m=None
-    )
+        xyz, np.ones(len(xyz), np.uint8), height_m=height, join_distance_m=None, band_m=None,
+        **SHAPE_ONLY,
+    )  # fmt: skip
     assert not out[which == "upper"].any() and counts["joined"] == 0
 
 
@@ -144,3 +151,77 @@ def test_completion_labels_the_stem_points_the_network_missed():
     assert not done[1800:].any()  # the other tree, the ground and the crown
     with pytest.raises(ConfigError, match="radius_tolerance_m"):
         complete_stems(xyz, refined, inst, radius_tolerance_m=-1)
+
+
+def _wall(rng, x0, x1, y0, y1, z0, z1, n):
+    return np.column_stack([rng.uniform(x0, x1, n), rng.uniform(y0, y1, n), rng.uniform(z0, z1, n)])
+
+
+def test_a_pole_ends_in_free_space_and_a_stem_goes_on_into_its_crown():
+    """The open-top test: seen through above its top, a pole is no stem; a stem whose
+    crown (not labelled stem) lies above it is kept."""
+    rng = np.random.default_rng(7)
+    stem = _cylinder(rng, 5, 0, 0.0, 8.0, n=1500)
+    crown = rng.normal([5, 0, 10.0], [1.0, 1.0, 1.0], (20000, 3))
+    pole = _cylinder(rng, 0, 6, 0.0, 3.0, r=0.08, n=800)
+    behind = _wall(rng, -3, 3, 25, 26, 0, 8, 20000)  # what the rays past the pole hit
+    xyz = np.vstack([stem, crown, pole, behind])
+    label = np.r_[np.ones(1500), np.zeros(20000), np.ones(800), np.zeros(20000)].astype(np.uint8)
+    height = xyz[:, 2].astype(np.float32)
+    out, inst, counts = refine_stems(xyz, label, height_m=height)
+    assert out[:1500].all() and not out[21500:22300].any(), counts
+    assert counts["kept"] == 1 and counts["rejected_open_top"] == 1
+    kept, _, counts = refine_stems(xyz, label, height_m=height, open_top_share=None)
+    assert kept[21500:22300].all() and counts["kept"] == 2
+    with pytest.raises(ConfigError, match="open_top_share"):
+        refine_stems(xyz, label, open_top_share=0)
+
+
+def test_a_stem_seen_only_above_something_nearer_is_kept():
+    """The base test's exception: a stem piece from 4.5 m up whose lower part a nearer
+    object hides (a shrub, a stem in front) is a stem; seen through below, it is not."""
+    rng = np.random.default_rng(8)
+    upper = _cylinder(rng, 6, 0, 4.5, 9.0, n=1000)
+    crown = rng.normal([6, 0, 11.0], [1.0, 1.0, 1.0], (20000, 3))
+    shrub = _wall(rng, 2.8, 3.2, -0.6, 0.6, 0.0, 2.6, 8000)  # hides z < 5.2 at x = 6
+    below = _wall(rng, 9, 10, -1, 1, -1.0, 0.0, 3000)  # the ground seen past the stem
+    base = [upper, crown, below]
+    labels = [np.ones(1000), np.zeros(20000), np.zeros(3000)]
+    xyz = np.vstack(base + [shrub])
+    label = np.concatenate(labels + [np.zeros(8000)]).astype(np.uint8)
+    height = np.maximum(xyz[:, 2], 0).astype(np.float32)
+    out, _, counts = refine_stems(xyz, label, height_m=height)
+    assert out[:1000].all() and counts["kept_occluded"] == 1, counts
+    # Without the shrub the lower stem would have been seen: a floating piece.
+    xyz2, label2 = np.vstack(base), np.concatenate(labels).astype(np.uint8)
+    out2, _, counts2 = refine_stems(xyz2, label2, height_m=np.maximum(xyz2[:, 2], 0))
+    assert not out2[:1000].any() and counts2["kept_occluded"] == 0
+    out3, _, _ = refine_stems(xyz, label, height_m=height, occluded_base=False)
+    assert not out3[:1000].any()
+
+
+def test_completion_takes_the_foot_that_the_ground_filter_took():
+    """Ground points of a kept stem's foot (above the cloth) become stem; terrain not."""
+    from cubeseg.refine import complete_stems
+
+    rng = np.random.default_rng(9)
+    stem = _cylinder(rng, 4, 0, 0.0, 9.0, n=1800)
+    terrain = np.column_stack(
+        [rng.uniform(3, 5, 2000), rng.uniform(-1, 1, 2000), rng.normal(0, 0.005, 2000)]
+    )
+    crown = rng.normal([4, 0, 12.0], [1.5, 1.5, 1.0], (2000, 3))
+    xyz = np.vstack([stem, terrain, crown])
+    height = xyz[:, 2].astype(np.float32)
+    foot = np.r_[stem[:, 2] < 0.3, np.ones(2000, bool), np.zeros(2000, bool)]  # CSF: < 0.3 m
+    label = np.zeros(len(xyz), np.uint8)
+    label[:1800][stem[:, 2] >= 0.3] = 1
+    label[foot] = 0
+    refined, inst, _ = refine_stems(xyz, label, height_m=height)
+    done, _, _ = complete_stems(xyz, refined, inst, ground=foot, height_m=height)
+    feet = np.flatnonzero(foot[:1800] & (stem[:, 2] >= 0.03))
+    assert feet.size > 20 and done[feet].all()
+    assert done[1800:3800].mean() < 0.01  # the terrain stays ground
+    none, _, _ = complete_stems(
+        xyz, refined, inst, ground=foot, height_m=height, foot_min_height_m=None
+    )
+    assert not none[foot].any()

@@ -205,3 +205,22 @@ def test_load_model_refuses_other_files(tmp_path: Path) -> None:
         FormatError, match=r"found \['weights'\]; expected a dict with 'state_dict'"
     ):
         load_model(tmp_path / "other.pt")
+
+
+def test_scan_like_training_is_seeded_and_recorded(tiny_dataset: Path, tmp_path: Path) -> None:
+    """Scan-like augmentations: two runs with one seed give one checkpoint; the settings
+    are in it; a bad key is refused before any training."""
+    kw = dict(**TINY, epochs=1, batch_size=4, learning_rate=0.01, val_fraction=0.25, seed=3)
+    aug = {"zoom": [0.5, 1.0], "sky": 1.0, "holes": 0.5}
+    a = train_model(tiny_dataset, tmp_path / "a.pt", **kw, scan_augment=aug)
+    b = train_model(tiny_dataset, tmp_path / "b.pt", **kw, scan_augment=aug)
+    assert a["history"][0]["train_loss"] == b["history"][0]["train_loss"]
+    ck = torch.load(tmp_path / "a.pt", weights_only=True)
+    assert ck["settings"]["scan_augment"]["zoom"] == [0.5, 1.0]
+    assert ck["settings"]["scan_augment"]["sky"] == 1.0
+    plain = train_model(tiny_dataset, tmp_path / "c.pt", **kw)
+    assert plain["history"][0]["train_loss"] != a["history"][0]["train_loss"]
+    assert torch.load(tmp_path / "c.pt", weights_only=True)["settings"]["scan_augment"] is None
+    with pytest.raises(ConfigError, match="scan_augment"):
+        train_model(tiny_dataset, tmp_path / "d.pt", **kw, scan_augment={"rain": 1})
+    assert not (tmp_path / "d.pt").exists()

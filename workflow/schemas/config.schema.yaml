@@ -138,6 +138,18 @@ properties:
       learning_rate: {type: number, exclusiveMinimum: 0, default: 0.001, description: Adam learning rate}
       val_fraction: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0.1, description: share of photos held out for validation}
       seed: {type: integer, minimum: 0, default: 0, description: training seed}
+      scan_augment:
+        type: ["null", object]
+        default: null
+        additionalProperties: false
+        description: "scan-like training augmentations (cubeseg/augment.py, docs/segmentation.md); null: none. Missing keys take the defaults given in each description (set by cubeseg.augment)"
+        properties:
+          zoom: {type: ["null", array], items: {type: number, exclusiveMinimum: 0, maximum: 1}, minItems: 2, maxItems: 2, description: "default [0.35, 1.0]: crop a random square of [lo, hi] of the image side and resize it to train_size (stems as wide as on faces); null: off"}
+          sky: {type: ["null", number], minimum: 0, maximum: 1, description: "default 0.5: probability that the photo's sky becomes the no-return colour (black)"}
+          holes: {type: ["null", number], minimum: 0, maximum: 1, description: "default 0.3: probability of random black no-return holes (mask 0 there)"}
+          sparse: {type: ["null", number], minimum: 0, maximum: 1, description: "default 0.3: probability of a band of randomly dropped pixels (the sparse far field)"}
+          tone: {type: ["null", number], minimum: 0, maximum: 1, description: "default 0.5: probability of a darker, less saturated image with exposure seams (the scanner's camera)"}
+          blur: {type: ["null", number], minimum: 0, maximum: 1, description: "default 0.3: probability of a Gaussian blur of 0.5-1.2 px"}
   inference:
     type: object
     additionalProperties: false
@@ -183,9 +195,13 @@ properties:
       max_base_height_m: {type: ["null", number], minimum: 0, default: 4.0, description: "an instance's lowest point must be at most this far above the ground (null: no test; skipped without a ground rule)"}
       join_distance_m: {type: ["null", number], exclusiveMinimum: 0, default: 0.5, description: "pieces of one stem are joined when each one's centroid lies within this horizontal distance of the other's axis (null: no joining)"}
       band_m: {type: ["null", number], exclusiveMinimum: 0, default: 3.0, description: "stem points are cut into bands of this height above ground before the pieces are tested (null: whole clusters)"}
+      occluded_base: {type: boolean, default: true, description: "a stem seen only from above max_base_height_m is kept when at least occluded_share of the line of sight to its axis below is hidden by nearer points"}
+      occluded_share: {type: number, minimum: 0, maximum: 1, default: 0.7, description: "share of the samples below such a stem that must be hidden"}
+      open_top_share: {type: ["null", number], exclusiveMinimum: 0, maximum: 1, default: 0.5, description: "a stem is rejected when at least this share of its axis in the 2 m above its top was seen through (a pole or post ends in free space; null: no test)"}
       complete: {type: boolean, default: true, description: "label the points inside each kept stem's cylinders that the network missed"}
       radius_tolerance_m: {type: number, minimum: 0, default: 0.15, description: "completion: a point joins a stem piece within its radius plus this"}
       extend_m: {type: number, minimum: 0, default: 2.0, description: "completion: each stem piece's cylinder reaches this far below and above its points"}
+      foot_min_height_m: {type: ["null", number], default: 0.0, description: "completion: ground points at least this high above the ground join a kept stem's cylinder (the ground filter's threshold takes every stem's foot); null: ground points never join"}
   evaluation:
     type: object
     additionalProperties: false
@@ -196,7 +212,7 @@ properties:
       min_cluster_points: {type: integer, minimum: 1, default: 10, description: smaller predicted clusters are ignored}
       min_instance_height_m: {type: number, minimum: 0, default: 1.0, description: "predicted instances spanning less than this vertically (m) are not trees (0 keeps all)"}
       partial_fraction: {type: number, minimum: 0, maximum: 1, default: 0.6, description: a TP with less than this share of its stem points labelled is partial}
-      fp_range_m: {type: ["null", number], exclusiveMinimum: 0, default: null, description: "only predicted instances with a point within this horizontal range can be false positives; null: the detection range. The paper's rule (every instance, trees beyond the detection range included) is always in the paper_fp, paper_precision and paper_f1 columns"}
+      fp_range_m: {type: ["null", number], exclusiveMinimum: 0, default: null, description: "only predicted instances whose base (mean x, y of their lowest 0.5 m) lies within this horizontal range can be false positives; null: the detection range. The paper's rule (every instance, trees beyond the detection range included) is always in the paper_fp, paper_precision and paper_f1 columns"}
       color_baseline: {type: boolean, default: true, description: also evaluate a colour-only per-pixel classifier trained on the first dataset's photo set}
   peers:
     type: object
