@@ -8,17 +8,32 @@ re-labels and re-scores every (model, scan) pair under each variant, in a scratc
   ground;
 * ``depth``: depth-tested reprojection (ours), no ground;
 * ``depth+ground``: and ground points (CSF) are never stem (``ground.forbid_stem``);
-* ``depth+ground+refine``: and stem instances are checked in 3D (``refinement``,
-  without ``complete``);
-* ``depth+ground+refine+complete``: and the kept stems' missed points are labelled (the
-  default configuration);
-* ``depth+ground+refine+complete+mask``: and ground pixels are black before inference
-  (``ground.mask_faces``; networks only, the colour baseline is skipped).
+* ``+shape``: and stem instances must look like stems (``refinement``: bands, shape
+  tests, reaching the ground, joining; no line-of-sight tests, no completion);
+* ``+sight``: and the two line-of-sight tests (a stem whose foot is hidden by something
+  nearer is kept, ``occluded_base``; a stem that ends in free space is a pole,
+  ``open_top_share``);
+* ``+complete``: and the kept stems' missed points are labelled, ground points excepted;
+* ``+foot``: and the stems' feet, which the ground filter took, join them
+  (``foot_min_height_m``): the default configuration;
+* ``panorama``: the default configuration on equirectangular panorama tiles instead of
+  cube faces (the same networks; ``cubemap.project_to_panorama``), the paper's argument
+  against panoramas (networks only);
+* ``flip``: the default with flip test-time augmentation (``inference.flip``);
+* ``yaw45``: the default with a second cube turned by 45 degrees
+  (``projection.yaw_offsets_deg: [0, 45]``), its probabilities fused in reprojection;
+* ``3dfin``: the 3DFin peer's labelled scans (``results/labeled/3dfin``) when the run
+  has them;
+* the colour baseline (a per-pixel colour classifier of the cube faces) only as the
+  workflow runs it (``depth``: colour only) and with the default 3D steps (``+foot``);
+* ``mask`` (only with ``--variants``): the default with ground pixels black before
+  inference (``ground.mask_faces``; networks only).
 
 Printed: one Markdown table, a row per (variant, model) over all the run's scans, with
-recall, F1, strict F1, point IoU and the partial share of TPs (FPs counted within the
-detection range; ``paper_f1`` is the paper's rule). The CSV of every row is written to
-``--out``.
+recall, F1, strict F1, point IoU, the partial share of TPs (FPs counted within the
+detection range; ``paper_f1`` is the paper's rule) and ``above45_recall``, the share of
+the in-range ground-truth stem points above 45 degrees of elevation (where no horizontal
+face looks) that are labelled stem. The CSV of every row is written to ``--out``.
 
 Usage::
 
@@ -39,26 +54,55 @@ import logging
 import re
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
+from cubeseg.cubemap import write_faces
 from cubeseg.evaluate import evaluate_scan, write_tables
 from cubeseg.ground import write_ground
 from cubeseg.infer import predict_faces
-from cubeseg.refine import REFINE_DEFAULTS
+from cubeseg.refine import COMPLETE_DEFAULTS, REFINE_DEFAULTS
 from cubeseg.reproject import label_scan
 
-VARIANTS = (
-    "paper",
-    "depth",
-    "depth+ground",
-    "depth+ground+refine",
-    "depth+ground+refine+complete",
-    "depth+ground+refine+complete+mask",
-)
+_SHAPE = {**REFINE_DEFAULTS, "occluded_base": False, "open_top_share": None}
+_SIGHT = dict(REFINE_DEFAULTS)
+_DEFAULT = {**REFINE_DEFAULTS, **COMPLETE_DEFAULTS, "complete": True}
+
+#: variant -> (reprojection mode, ground, refinement settings or None, faces, mask);
+#: faces: "cube", "panorama", "flip" (cube, flip TTA), "yaw45" (cubes at 0 and 45 deg)
+VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, str, bool]] = {
+    "paper": ("pixel", False, None, "cube", False),
+    "depth": ("depth", False, None, "cube", False),
+    "depth+ground": ("depth", True, None, "cube", False),
+    "+shape": ("depth", True, {**_SHAPE, "complete": False}, "cube", False),
+    "+sight": ("depth", True, {**_SIGHT, "complete": False}, "cube", False),
+    "+complete": ("depth", True, {**_DEFAULT, "foot_min_height_m": None}, "cube", False),
+    "+foot": ("depth", True, _DEFAULT, "cube", False),
+    "panorama": ("depth", True, _DEFAULT, "panorama", False),
+    "flip": ("depth", True, _DEFAULT, "flip", False),
+    "yaw45": ("depth", True, _DEFAULT, "yaw45", False),
+    "mask": ("depth", True, _DEFAULT, "cube", True),
+}
+DEFAULT_VARIANTS = [v for v in VARIANTS if v != "mask"] + ["3dfin"]
+BASELINE = "color_baseline"
 
 
-def run(run_dir: Path, scans: list[str], models: list[str], scratch: Path) -> pd.DataFrame:
+def above45_counts(labeled_laz: Path, detection_range_m: float = 15.0) -> tuple[int, int]:
+    """(labelled, all) in-range ground-truth stem points above 45 degrees of elevation."""
+    import laspy
+    import numpy as np
+
+    las = laspy.read(labeled_laz)
+    x, y, z = (np.asarray(las[c], dtype=np.float64) for c in ("x", "y", "z"))
+    r = np.hypot(x, y)
+    high = (np.asarray(las["gt_label"]) == 1) & (r <= detection_range_m) & (z > r)
+    return int(np.count_nonzero(high & (np.asarray(las["stem_label"]) == 1))), int(high.sum())
+
+
+def run(
+    run_dir: Path, scans: list[str], models: list[str], variants: list[str], scratch: Path
+) -> pd.DataFrame:
     res = run_dir / "results"
     rows = []
     for scan in scans:
@@ -67,40 +111,62 @@ def run(run_dir: Path, scans: list[str], models: list[str], scratch: Path) -> pd
         laz = res / "scans" / f"{scan}.laz"
         ground = scratch / "ground" / f"{scan}.parquet"
         write_ground(parquet, ground)
-        for model in models:
-            pred = res / "predictions" / model / f"{scan}.zarr"
-            for variant in VARIANTS:
-                if variant.endswith("mask"):
-                    if model == "color_baseline":
-                        continue
+        pan = scratch / "panorama" / f"{scan}.zarr"
+        if "panorama" in variants:
+            write_faces(parquet, pan, projection="panorama")
+        yaw = scratch / "yaw45" / f"{scan}.zarr"
+        if "yaw45" in variants:
+            write_faces(parquet, yaw, yaw_offsets_deg=(0, 45))
+        for variant in variants:
+            if variant == "3dfin":
+                out = res / "labeled" / "3dfin" / f"{scan}.laz"
+                if not out.exists():
+                    logging.warning("no %s: the 3dfin rows are left out", out)
+                    continue
+                row, images = evaluate_scan(out, faces, None, dataset="3dfin", scan=scan)
+                row["above45"] = above45_counts(out)
+                rows.append((variant, row, images))
+                continue
+            mode, use_ground, refinement, projection, mask = VARIANTS[variant]
+            for model in models:
+                if model == BASELINE and variant not in ("depth", "+foot"):
+                    continue  # the colour baseline: as it runs (colour only), and with 3D steps
+                faces_v = {"panorama": pan, "yaw45": yaw}.get(projection, faces)
+                pred_v = res / "predictions" / model / f"{scan}.zarr"
+                if projection != "cube" or mask:
                     pred_v = scratch / variant / model / f"{scan}.zarr"
                     predict_faces(
-                        res / "models" / f"{model}.pt", faces, pred_v, threads=2,
-                        ground_parquet=ground,
+                        res / "models" / f"{model}.pt", faces_v, pred_v, threads=2,
+                        ground_parquet=ground if mask else None, flip=projection == "flip",
                     )  # fmt: skip
-                else:
-                    pred_v = pred
                 out = scratch / variant / model / f"{scan}.laz"
                 out.parent.mkdir(parents=True, exist_ok=True)
                 label_scan(
-                    parquet, faces, pred_v, laz, out,
-                    mode="pixel" if variant == "paper" else "depth",
-                    ground_parquet=ground if "ground" in variant else None,
-                    refinement=(
-                        {**REFINE_DEFAULTS, "complete": "complete" in variant}
-                        if "refine" in variant
-                        else None
-                    ),
+                    parquet, faces_v, pred_v, laz, out, mode=mode,
+                    ground_parquet=ground if use_ground else None, refinement=refinement,
                 )  # fmt: skip
-                row, images = evaluate_scan(out, faces, pred_v, dataset=model, scan=scan)
+                row, images = evaluate_scan(out, faces_v, pred_v, dataset=model, scan=scan)
+                row["above45"] = above45_counts(out)
                 rows.append((variant, row, images))
+                out.unlink()
     tables = []
-    for variant in VARIANTS:
+    for variant in variants:
         sel = [(r, i) for v, r, i in rows if v == variant]
         if not sel:
             continue
         m = write_tables(sel, scratch / f"{variant}.csv", scratch / f"{variant}.images.csv")
         m.insert(0, "variant", variant)
+        hits = {}
+        for r, _ in sel:
+            h = hits.setdefault(r["dataset"], [0, 0])
+            h[0] += r["above45"][0]
+            h[1] += r["above45"][1]
+        m["above45_recall"] = [
+            (hits[d][0] / hits[d][1] if hits.get(d, [0, 0])[1] else float("nan"))
+            if s == "all"
+            else float("nan")
+            for d, s in zip(m["dataset"], m["scan"], strict=True)
+        ]
         tables.append(m)
     return pd.concat(tables, ignore_index=True)
 
@@ -110,6 +176,7 @@ def main() -> None:
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--scans", nargs="+", required=True)
     ap.add_argument("--models", nargs="+", default=["dataset1", "dataset2", "color_baseline"])
+    ap.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=[*VARIANTS, "3dfin"])
     ap.add_argument("--out", type=Path, default=None, help="CSV of every row")
     ap.add_argument("--markdown", type=Path, default=None, help="Markdown file to update")
     ap.add_argument("--section", default="results", help="section name in --markdown")
@@ -117,7 +184,7 @@ def main() -> None:
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
     with tempfile.TemporaryDirectory() as tmp:
-        table = run(args.run_dir, args.scans, args.models, Path(tmp))
+        table = run(args.run_dir, args.scans, args.models, args.variants, Path(tmp))
     if args.out:
         table.to_csv(args.out, index=False)
     text = markdown_table(table, args.scans, args.run_label or str(args.run_dir))
@@ -131,7 +198,7 @@ def markdown_table(table: pd.DataFrame, scans: list[str], run_dir: str) -> str:
     allrows = table[table["scan"] == "all"].copy()
     allrows["partial_share"] = allrows["partial"] / allrows["tp"].where(allrows["tp"] > 0)
     cols = ["variant", "dataset", "recall", "f1", "strict_f1", "point_iou", "partial_share",
-            "paper_f1"]  # fmt: skip
+            "paper_f1", "above45_recall"]  # fmt: skip
     lines = [
         f"Scans {', '.join(scans)} of {run_dir}, {datetime.date.today().isoformat()}, "
         f"`python benchmarks/ablation.py RUN_DIR --scans {' '.join(scans)}`:",

@@ -90,6 +90,7 @@ def predict_faces(
     batch_size: int = 4,
     threads: int = 1,
     ground_parquet: str | os.PathLike[str] | None = None,
+    flip: bool = False,
 ) -> dict[str, Any]:
     """Run a trained U-Net on every face of a faces store and write ``prob``.
 
@@ -116,6 +117,9 @@ def predict_faces(
         ``results/ground/{scan}.parquet`` (config ``ground.mask_faces``): pixels whose
         point is ground are set to black, the colour of a pixel without a return, before
         the network sees the face.
+    flip
+        Test-time augmentation (config ``inference.flip``): each face is also predicted
+        mirrored left-right, and ``prob`` is the mean of the two (twice the time).
 
     Returns
     -------
@@ -190,6 +194,16 @@ def predict_faces(
                         multiple=multiple,
                         device=device,
                     )
+                    if flip:  # test-time augmentation: mean with the mirrored faces
+                        mirrored = predict_images(
+                            model,
+                            np.ascontiguousarray(rgb[:, :, ::-1]),
+                            size=size,
+                            train_size=int(settings["train_size"]),
+                            multiple=multiple,
+                            device=device,
+                        )
+                        prob = 0.5 * (prob + mirrored[:, :, ::-1])
                     prob[empty] = np.nan
                     prob_arr[v, f0:f1] = prob
     finally:

@@ -157,6 +157,7 @@ properties:
     properties:
       size: {type: string, enum: [native, train], default: native, description: run on faces at their native size or resized to model.train_size}
       batch_size: {type: integer, minimum: 1, default: 4, description: faces per inference batch}
+      flip: {type: boolean, default: false, description: "test-time augmentation: each face is also predicted mirrored left-right and the two probabilities are averaged (twice the time)"}
   reprojection:
     type: object
     additionalProperties: false
