@@ -1,8 +1,8 @@
 # cubeseg: the two commands of the README.
-#   make run    creates .venv if missing, then runs the workflow on the embedded default
+#   make run    creates .venv (and .venv-3dfin) if missing, then runs the workflow on the embedded default
 #               (results/metrics.csv and the report's figures) and writes results/report.html
 #   make test   creates .venv (and .venv-3dfin) if missing, then runs the linters and the tests
-#   make env-3dfin   the 3DFin peer's own environment (docs/threedfin.md); make test needs it
+#   make env-3dfin   the 3DFin peer's own environment (docs/threedfin.md); make run and make test need it
 #   (the install step compiles the C kernels, cubeseg/_ckernels.c, and runs again when they change)
 PYTHON ?= python3
 VENV ?= .venv
@@ -33,7 +33,7 @@ $(STAMP): pyproject.toml setup.py cubeseg/_ckernels.c
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
-run: $(STAMP)
+run: $(STAMP) $(STAMP_3DFIN)
 	$(BIN)/snakemake -c$(CORES)
 	$(BIN)/snakemake --report results/report.html
 

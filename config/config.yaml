@@ -50,3 +50,8 @@ evaluation:
   cluster_distance_m: 0.3
   min_cluster_points: 10
   partial_fraction: 0.6
+
+peers:
+  # 3DFin beside the networks, with its default parameters (docs/threedfin.md): its own
+  # environment, made by `make env-3dfin` (`make run` makes it).
+  threedfin: {enabled: true}

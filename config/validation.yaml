@@ -1,6 +1,7 @@
-# Validation config: the default config with two synthetic plots of other seeds (101, 102),
-# which the default plots (seeds 1, 2) are not. Settings are chosen on these, and the
-# default plots are reported apart. Run with
+# Validation config: the default config with synthetic plots of other seeds (101-104),
+# which the default plots (seeds 1, 2) are not. Settings are chosen on these (and on
+# seeds 105 and 106 for the line-of-sight tests, docs/refinement.md), and the default
+# plots are reported apart. Run with
 #   snakemake -c2 --configfile=config/validation.yaml --replace-workflow-config results/metrics.csv
 
 scans:
@@ -8,6 +9,10 @@ scans:
     synthetic: {seed: 101, angular_step_deg: 0.1}
   val102:
     synthetic: {seed: 102, angular_step_deg: 0.1}
+  val103:
+    synthetic: {seed: 103, angular_step_deg: 0.1}
+  val104:
+    synthetic: {seed: 104, angular_step_deg: 0.1}
 
 photos:
   conifers:
@@ -51,3 +56,6 @@ evaluation:
   cluster_distance_m: 0.3
   min_cluster_points: 10
   partial_fraction: 0.6
+
+peers:
+  threedfin: {enabled: true}
