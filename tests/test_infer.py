@@ -93,3 +93,26 @@ def test_faces_store_without_rgb_is_refused(model_path: Path, tmp_path: Path) ->
     with pytest.raises(FormatError, match=r"bad\.zarr.*'rgb' and 'point_index'"):
         predict_faces(model_path, tmp_path / "bad.zarr", tmp_path / "p.zarr")
     assert not (tmp_path / "p.zarr").exists()
+
+
+def test_flip_is_the_mean_with_the_mirrored_face(model_path: Path, tmp_path: Path) -> None:
+    """inference.flip: prob is the mean of the face's and its mirror image's prediction."""
+    faces = write_faces_store(tmp_path / "s.zarr", n_views=1, n_faces=2, size=32)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "plain.zarr")
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "flip.zarr", flip=True)
+    mirrored = tmp_path / "m.zarr"
+    src = zarr.open_group(str(tmp_path / "s.zarr"), mode="r")
+    g = zarr.open_group(str(mirrored), mode="w", zarr_format=3)
+    for name in src.array_keys():
+        a = src[name][...]
+        if name in ("rgb", "point_index"):
+            a = np.ascontiguousarray(a[:, :, :, ::-1])
+        g.create_array(name, data=a)
+    g.attrs.update(dict(src.attrs))
+    predict_faces(model_path, mirrored, tmp_path / "mp.zarr")
+    plain = zarr.open_group(str(tmp_path / "plain.zarr"), mode="r")["prob"][:]
+    flip = zarr.open_group(str(tmp_path / "flip.zarr"), mode="r")["prob"][:]
+    back = zarr.open_group(str(tmp_path / "mp.zarr"), mode="r")["prob"][:][:, :, :, ::-1]
+    ok = faces["point_index"] >= 0
+    np.testing.assert_allclose(flip[ok], 0.5 * (plain[ok] + back[ok]), atol=1e-5)
+    assert not np.allclose(flip[ok], plain[ok])
