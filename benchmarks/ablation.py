@@ -19,6 +19,8 @@ re-labels and re-scores every (model, scan) pair under each variant, in a scratc
 * ``panorama``: the default configuration on equirectangular panorama tiles instead of
   cube faces (the same networks; ``cubemap.project_to_panorama``), the paper's argument
   against panoramas (networks only);
+* ``pz``: the default with the top face too (``projection.faces: [px, py, nx, ny, pz]``),
+  for the stem points above 45 degrees;
 * ``flip``: the default with flip test-time augmentation (``inference.flip``);
 * ``yaw45``: the default with a second cube turned by 45 degrees
   (``projection.yaw_offsets_deg: [0, 45]``), its probabilities fused in reprojection;
@@ -70,7 +72,8 @@ _SIGHT = dict(REFINE_DEFAULTS)
 _DEFAULT = {**REFINE_DEFAULTS, **COMPLETE_DEFAULTS, "complete": True}
 
 #: variant -> (reprojection mode, ground, refinement settings or None, faces, mask);
-#: faces: "cube", "panorama", "flip" (cube, flip TTA), "yaw45" (cubes at 0 and 45 deg)
+#: faces: "cube", "panorama", "pz" (with the top face), "flip" (cube, flip TTA), "yaw45"
+#: (cubes at 0 and 45 deg)
 VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, str, bool]] = {
     "paper": ("pixel", False, None, "cube", False),
     "depth": ("depth", False, None, "cube", False),
@@ -80,6 +83,7 @@ VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, str, bool]] = {
     "+complete": ("depth", True, {**_DEFAULT, "foot_min_height_m": None}, "cube", False),
     "+foot": ("depth", True, _DEFAULT, "cube", False),
     "panorama": ("depth", True, _DEFAULT, "panorama", False),
+    "pz": ("depth", True, _DEFAULT, "pz", False),
     "flip": ("depth", True, _DEFAULT, "flip", False),
     "yaw45": ("depth", True, _DEFAULT, "yaw45", False),
     "mask": ("depth", True, _DEFAULT, "cube", True),
@@ -117,6 +121,9 @@ def run(
         yaw = scratch / "yaw45" / f"{scan}.zarr"
         if "yaw45" in variants:
             write_faces(parquet, yaw, yaw_offsets_deg=(0, 45))
+        top = scratch / "pz" / f"{scan}.zarr"
+        if "pz" in variants:
+            write_faces(parquet, top, faces=("px", "py", "nx", "ny", "pz"))
         for variant in variants:
             if variant == "3dfin":
                 out = res / "labeled" / "3dfin" / f"{scan}.laz"
@@ -131,7 +138,7 @@ def run(
             for model in models:
                 if model == BASELINE and variant not in ("depth", "+foot"):
                     continue  # the colour baseline: as it runs (colour only), and with 3D steps
-                faces_v = {"panorama": pan, "yaw45": yaw}.get(projection, faces)
+                faces_v = {"panorama": pan, "yaw45": yaw, "pz": top}.get(projection, faces)
                 pred_v = res / "predictions" / model / f"{scan}.zarr"
                 if projection != "cube" or mask:
                     pred_v = scratch / variant / model / f"{scan}.zarr"
