@@ -64,7 +64,7 @@ REFINE_DEFAULTS: dict[str, Any] = {
 #: ``radius_tolerance_m``, ``extend_m``).
 COMPLETE_DEFAULTS: dict[str, Any] = {
     "radius_tolerance_m": 0.15,
-    "extend_m": 2.0,
+    "extend_m": 6.0,
     "foot_min_height_m": 0.0,
 }
 

@@ -142,10 +142,12 @@ def test_completion_labels_the_stem_points_the_network_missed():
     label[:1800][seen] = 1  # the network found two parts of the stem
     refined, inst, counts = refine_stems(xyz, label, height_m=height)
     assert counts["kept"] == 1
-    done, inst2, added = complete_stems(xyz, refined, inst, ground=is_ground, height_m=height)
+    done, inst2, added = complete_stems(
+        xyz, refined, inst, ground=is_ground, height_m=height, foot_min_height_m=None
+    )
     got = done[:1800] == 1
-    # The gap between the two parts and 2 m above the upper one are filled.
-    assert got[stem[:, 2] < 7.4].all()
+    # The gap between the two parts and the stem above the upper one are filled.
+    assert got.all()
     assert added == int(got.sum() - refined[:1800].sum())
     assert set(np.unique(inst2[:1800][got])) == {1}
     assert not done[1800:].any()  # the other tree, the ground and the crown
@@ -220,7 +222,10 @@ def test_completion_takes_the_foot_that_the_ground_filter_took():
     done, _, _ = complete_stems(xyz, refined, inst, ground=foot, height_m=height)
     feet = np.flatnonzero(foot[:1800] & (stem[:, 2] >= 0.03))
     assert feet.size > 20 and done[feet].all()
-    assert done[1800:3800].mean() < 0.01  # the terrain stays ground
+    # The terrain outside the stem's cylinder (about its radius + 0.15 m around the axis
+    # through the visible half's centroid) stays ground.
+    far = np.hypot(terrain[:, 0] - 4.0, terrain[:, 1]) > 0.5
+    assert not done[1800:3800][far].any() and done[1800:3800].mean() < 0.05
     none, _, _ = complete_stems(
         xyz, refined, inst, ground=foot, height_m=height, foot_min_height_m=None
     )

@@ -201,7 +201,7 @@ properties:
       open_top_share: {type: ["null", number], exclusiveMinimum: 0, maximum: 1, default: 0.5, description: "a stem is rejected when at least this share of its axis in the 2 m above its top was seen through (a pole or post ends in free space; null: no test)"}
       complete: {type: boolean, default: true, description: "label the points inside each kept stem's cylinders that the network missed"}
       radius_tolerance_m: {type: number, minimum: 0, default: 0.15, description: "completion: a point joins a stem piece within its radius plus this"}
-      extend_m: {type: number, minimum: 0, default: 2.0, description: "completion: each stem piece's cylinder reaches this far below and above its points"}
+      extend_m: {type: number, minimum: 0, default: 6.0, description: "completion: each stem piece's cylinder reaches this far below and above its points"}
       foot_min_height_m: {type: ["null", number], default: 0.0, description: "completion: ground points at least this high above the ground join a kept stem's cylinder (the ground filter's threshold takes every stem's foot); null: ground points never join"}
   evaluation:
     type: object
