@@ -176,6 +176,10 @@ def line_of_sight(
     rng = np.linalg.norm(s, axis=1)
     theta = half_width_m / np.maximum(rng, 1e-6)
     az_s = np.arctan2(s[:, 1], s[:, 0])
+    # A cone of half-angle theta spans theta / cos(elevation) of azimuth (all of it near
+    # the zenith): the window of candidate points must be as wide.
+    cos_el = np.hypot(s[:, 0], s[:, 1]) / np.maximum(rng, 1e-9)
+    window = np.minimum(2.0 * theta / np.maximum(cos_el, 1e-3), np.pi)
     valid = np.all(np.isfinite(xyz), axis=1)
     rel = xyz[valid] - o
     az = np.arctan2(rel[:, 1], rel[:, 0])
@@ -184,9 +188,9 @@ def line_of_sight(
     az_sorted = az[order]
     # Sorted positions covered by some window: +1 at each window's start, -1 after its end.
     edges = np.zeros(az.size + 1, dtype=np.int32)
-    for a0, t in zip(az_s, theta, strict=True):
+    for a0, w in zip(az_s, window, strict=True):
         for shift in (0.0, 2 * np.pi, -2 * np.pi):
-            i0, i1 = np.searchsorted(az_sorted, [a0 - 2 * t + shift, a0 + 2 * t + shift])
+            i0, i1 = np.searchsorted(az_sorted, [a0 - w + shift, a0 + w + shift])
             if i1 > i0:
                 edges[i0] += 1
                 edges[i1] -= 1
@@ -257,14 +261,26 @@ def open_above(
     a pole, a post or a stump ends in free space. Every ``step_m`` along the axis, from
     ``step_m`` to ``reach_m`` above ``z_max``, the line of sight is tested
     (:func:`line_of_sight`); a sample neither hidden nor on a surface was seen through.
-    Returns ``(K,)`` shares in [0, 1].
+    Samples above the scan's highest return (beyond the scanner's field of view, less
+    1 degree) are not counted. Returns ``(K,)`` shares in [0, 1], NaN where no sample
+    is within the field of view (such a stem is kept).
     """
     samples, who = _axis_samples(centroid, axis, z_max + step_m, z_max + reach_m, step_m)
     hidden, surface = line_of_sight(xyz, samples, origin=origin)
+    # Above the scan's highest return no ray was sent (the scanner's field of view ends):
+    # there nothing was seen through, nothing is known.
+    valid = np.all(np.isfinite(xyz), axis=1)
+    rel = xyz[valid] - np.asarray(origin, dtype=np.float64)
+    top = float(np.max(np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1])))) if rel.size else 0.0
+    s = samples - np.asarray(origin, dtype=np.float64)
+    known = np.arctan2(s[:, 2], np.hypot(s[:, 0], s[:, 1])) < top - np.radians(1.0)
     k = centroid.shape[0]
-    n_s = np.bincount(who, minlength=k)
-    n_t = np.bincount(who, weights=~hidden & ~surface, minlength=k)
-    return n_t / np.maximum(n_s, 1)
+    n_s = np.bincount(who, weights=known, minlength=k)
+    n_t = np.bincount(who, weights=known & ~hidden & ~surface, minlength=k)
+    share = np.full(k, np.nan)
+    has = n_s > 0
+    share[has] = n_t[has] / n_s[has]
+    return share
 
 
 def _join_pieces(

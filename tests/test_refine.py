@@ -230,3 +230,38 @@ def test_completion_takes_the_foot_that_the_ground_filter_took():
         xyz, refined, inst, ground=foot, height_m=height, foot_min_height_m=None
     )
     assert not none[foot].any()
+
+
+def test_line_of_sight_near_the_zenith():
+    """A stem beside the scanner goes on above 45 degrees: the steep rays to its axis meet
+    it (the azimuth window of the candidate points widens with the elevation)."""
+    from cubeseg.refine import line_of_sight
+
+    rng = np.random.default_rng(10)
+    stem = _cylinder(rng, 1.2, 0, -1.5, 12.0, r=0.1, n=20000)
+    samples = np.array([[1.2, 0.0, z] for z in (2.0, 4.0, 8.0)])  # 59 to 81 degrees up
+    hidden, surface = line_of_sight(stem, samples)
+    assert (hidden | surface).all()  # not seen through: the stem goes on
+    empty = np.array([[1.2, 0.0, 20.0]])  # above its top the ray passes
+    h2, s2 = line_of_sight(stem, empty)
+    assert not h2.any() and not s2.any()
+
+
+def test_a_stem_beyond_the_field_of_view_is_not_open_at_the_top():
+    """Above the scan's highest return no ray was sent: a stem beside the scanner seen up
+    to the edge of the field of view is kept (nothing there was seen through)."""
+    rng = np.random.default_rng(11)
+    stem = _cylinder(rng, 1.5, 0, -1.5, 1.4, r=0.12, n=3000)  # up to 43 degrees
+    ground = _wall(rng, -10, 10, -10, 10, -1.55, -1.45, 20000)
+    xyz = np.vstack([stem, ground])
+    label = np.r_[np.ones(3000), np.zeros(20000)].astype(np.uint8)
+    height = (xyz[:, 2] + 1.5).astype(np.float32)
+    out, _, counts = refine_stems(xyz, label, height_m=height)
+    assert out[:3000].all() and counts["rejected_open_top"] == 0
+    # The same stem far off, where the rays above it were sent and passed: a pole.
+    far = stem + [8.0, 0.0, 0.0]
+    sky = rng.normal([30, 0, 20], 3.0, (20000, 3))  # returns far above: the FOV is open
+    xyz2 = np.vstack([far, ground, sky])
+    label2 = np.r_[np.ones(3000), np.zeros(40000)].astype(np.uint8)
+    out2, _, counts2 = refine_stems(xyz2, label2, height_m=(xyz2[:, 2] + 1.5).astype(np.float32))
+    assert not out2[:3000].any() and counts2["rejected_open_top"] == 1
