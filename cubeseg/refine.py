@@ -262,8 +262,9 @@ def open_above(
     ``step_m`` to ``reach_m`` above ``z_max``, the line of sight is tested
     (:func:`line_of_sight`); a sample neither hidden nor on a surface was seen through.
     Samples above the scan's highest return (beyond the scanner's field of view, less
-    1 degree) are not counted. Returns ``(K,)`` shares in [0, 1], NaN where no sample
-    is within the field of view (such a stem is kept).
+    1 degree) are not counted. Returns ``(K,)`` shares in [0, 1], NaN where fewer than
+    two samples, or fewer than half of them, are within the field of view (such a stem
+    is kept: too little of it can be judged).
     """
     samples, who = _axis_samples(centroid, axis, z_max + step_m, z_max + reach_m, step_m)
     hidden, surface = line_of_sight(xyz, samples, origin=origin)
@@ -278,7 +279,9 @@ def open_above(
     n_s = np.bincount(who, weights=known, minlength=k)
     n_t = np.bincount(who, weights=known & ~hidden & ~surface, minlength=k)
     share = np.full(k, np.nan)
-    has = n_s > 0
+    # Judge only where at least half of the samples, and two, lie within the field of view.
+    n_all = np.bincount(who, minlength=k)
+    has = (n_s >= 2) & (2 * n_s >= n_all)
     share[has] = n_t[has] / n_s[has]
     return share
 
