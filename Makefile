@@ -37,7 +37,7 @@ run: $(STAMP) $(STAMP_3DFIN)
 	$(BIN)/snakemake -c$(CORES)
 	$(BIN)/snakemake --report results/report.html
 
-lint: $(STAMP)
+lint: $(STAMP) $(STAMP_3DFIN)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check cubeseg tests workflow/scripts benchmarks
 	$(BIN)/snakefmt --check Snakefile workflow/rules
