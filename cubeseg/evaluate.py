@@ -378,6 +378,22 @@ def drop_short_instances(inst: np.ndarray, z: np.ndarray, min_height_m: float) -
     return out
 
 
+def _base_distance(xyz: np.ndarray, group: np.ndarray, n: int) -> np.ndarray:
+    """Horizontal distance from the scanner of each group's base (trees or instances).
+
+    A base is the mean x, y of the group's points within ``STEM_BASE_HEIGHT_M`` of its
+    lowest point; ``group`` holds ids ``0..n-1``, one per row of ``xyz``.
+    """
+    z = xyz[:, 2]
+    zmin = np.full(n, np.inf)
+    np.minimum.at(zmin, group, z)
+    low = z <= zmin[group] + STEM_BASE_HEIGHT_M
+    n_low = np.maximum(np.bincount(group[low], minlength=n), 1)
+    bx = np.bincount(group[low], weights=xyz[low, 0], minlength=n) / n_low
+    by = np.bincount(group[low], weights=xyz[low, 1], minlength=n) / n_low
+    return np.hypot(bx, by)
+
+
 def _count_trees(
     pts: _ScanPoints,
     *,
@@ -410,14 +426,7 @@ def _count_trees(
     tree_idx[gt_idx] = tree_of
 
     if n_trees:
-        z = pts.xyz[gt_idx, 2]
-        zmin = np.full(n_trees, np.inf)
-        np.minimum.at(zmin, tree_of, z)
-        low = z <= zmin[tree_of] + STEM_BASE_HEIGHT_M
-        n_low = np.bincount(tree_of[low], minlength=n_trees)
-        bx = np.bincount(tree_of[low], weights=pts.xyz[gt_idx[low], 0], minlength=n_trees) / n_low
-        by = np.bincount(tree_of[low], weights=pts.xyz[gt_idx[low], 1], minlength=n_trees) / n_low
-        in_range = np.hypot(bx, by) <= detection_range_m
+        in_range = _base_distance(pts.xyz[gt_idx], tree_of, n_trees) <= detection_range_m
         n_stem = np.bincount(tree_of, minlength=n_trees)
         n_hit = np.bincount(tree_of, weights=pts.pred[gt_idx], minlength=n_trees)
     else:
@@ -455,16 +464,7 @@ def _count_trees(
     candidate = np.ones(n_inst, dtype=bool)
     if n_inst:
         kept = inst >= 0
-        k_inst = inst[kept]
-        kz = pts.xyz[pred_idx[kept], 2]
-        izmin = np.full(n_inst, np.inf)
-        np.minimum.at(izmin, k_inst, kz)
-        low = kz <= izmin[k_inst] + STEM_BASE_HEIGHT_M
-        n_low_i = np.maximum(np.bincount(k_inst[low], minlength=n_inst), 1)
-        kxy = pts.xyz[pred_idx[kept], :2]
-        ix = np.bincount(k_inst[low], weights=kxy[low, 0], minlength=n_inst) / n_low_i
-        iy = np.bincount(k_inst[low], weights=kxy[low, 1], minlength=n_inst) / n_low_i
-        candidate = np.hypot(ix, iy) <= fp_range_m
+        candidate = _base_distance(pts.xyz[pred_idx[kept]], inst[kept], n_inst) <= fp_range_m
     not_overlapping = np.ones(n_inst, dtype=bool)
     not_overlapping[overlapping] = False
     fp = int((candidate & not_overlapping).sum())

@@ -33,6 +33,7 @@ The tests and their thresholds are described, with the measurements that chose t
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -146,8 +147,33 @@ def _axis_samples(
     return np.concatenate(samples), np.concatenate(owner)
 
 
+@dataclass(frozen=True)
+class _SightIndex:
+    """A scan's valid points relative to the scanner, sorted by azimuth (built once per
+    scan for the line-of-sight tests), and the elevation of its highest return."""
+
+    origin: np.ndarray
+    rel: np.ndarray  # (M, 3) valid points minus origin
+    order: np.ndarray  # (M,) argsort of their azimuths
+    az_sorted: np.ndarray  # (M,) their azimuths, sorted
+    top_elevation: float  # radians; 0 for an empty scan
+
+    @classmethod
+    def build(cls, xyz: np.ndarray, origin: Any) -> _SightIndex:
+        o = np.asarray(origin, dtype=np.float64)
+        rel = xyz[np.all(np.isfinite(xyz), axis=1)] - o
+        az = np.arctan2(rel[:, 1], rel[:, 0])
+        order = np.argsort(az, kind="stable")
+        top = (
+            float(np.max(np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))))
+            if len(rel)
+            else 0.0
+        )
+        return cls(o, rel, order, az[order], top)
+
+
 def line_of_sight(
-    xyz: np.ndarray,
+    xyz: np.ndarray | _SightIndex,
     samples: np.ndarray,
     *,
     origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
@@ -163,12 +189,14 @@ def line_of_sight(
     is neither was seen through: the ray passed it (or returned nothing).
 
     Memory: only the points within the samples' azimuth windows are indexed (a KD-tree
-    of their directions), so a few samples cost little even on a 20 M point scan.
+    of their directions), so a few samples cost little even on a 20 M point scan; the
+    azimuth sort of the whole scan is done once when ``xyz`` is a prebuilt index (then
+    ``origin`` is the index's).
     """
     from scipy.spatial import cKDTree
 
-    o = np.asarray(origin, dtype=np.float64)
-    s = samples - o
+    index = xyz if isinstance(xyz, _SightIndex) else _SightIndex.build(xyz, origin)
+    s = samples - index.origin
     hidden = np.zeros(s.shape[0], dtype=bool)
     surface = np.zeros(s.shape[0], dtype=bool)
     if s.shape[0] == 0:
@@ -180,14 +208,10 @@ def line_of_sight(
     # the zenith): the window of candidate points must be as wide.
     cos_el = np.hypot(s[:, 0], s[:, 1]) / np.maximum(rng, 1e-9)
     window = np.minimum(2.0 * theta / np.maximum(cos_el, 1e-3), np.pi)
-    valid = np.all(np.isfinite(xyz), axis=1)
-    rel = xyz[valid] - o
-    az = np.arctan2(rel[:, 1], rel[:, 0])
     # Points within the samples' azimuth windows only (sorted azimuths, one search each).
-    order = np.argsort(az, kind="stable")
-    az_sorted = az[order]
+    order, az_sorted = index.order, index.az_sorted
     # Sorted positions covered by some window: +1 at each window's start, -1 after its end.
-    edges = np.zeros(az.size + 1, dtype=np.int32)
+    edges = np.zeros(az_sorted.size + 1, dtype=np.int32)
     for a0, w in zip(az_s, window, strict=True):
         for shift in (0.0, 2 * np.pi, -2 * np.pi):
             i0, i1 = np.searchsorted(az_sorted, [a0 - w + shift, a0 + w + shift])
@@ -197,7 +221,7 @@ def line_of_sight(
     covered = np.cumsum(edges[:-1]) > 0
     if not covered.any():
         return hidden, surface
-    rel = rel[np.sort(order[covered])]
+    rel = index.rel[np.sort(order[covered])]
     prange = np.linalg.norm(rel, axis=1)
     tree = cKDTree(rel / np.maximum(prange, 1e-9)[:, None])
     unit = s / np.maximum(rng, 1e-9)[:, None]
@@ -210,7 +234,7 @@ def line_of_sight(
 
 
 def occluded_below(
-    xyz: np.ndarray,
+    xyz: np.ndarray | _SightIndex,
     centroid: np.ndarray,
     axis: np.ndarray,
     z_min: np.ndarray,
@@ -246,7 +270,7 @@ def occluded_below(
 
 
 def open_above(
-    xyz: np.ndarray,
+    xyz: np.ndarray | _SightIndex,
     centroid: np.ndarray,
     axis: np.ndarray,
     z_max: np.ndarray,
@@ -266,15 +290,13 @@ def open_above(
     two samples, or fewer than half of them, are within the field of view (such a stem
     is kept: too little of it can be judged).
     """
+    index = xyz if isinstance(xyz, _SightIndex) else _SightIndex.build(xyz, origin)
     samples, who = _axis_samples(centroid, axis, z_max + step_m, z_max + reach_m, step_m)
-    hidden, surface = line_of_sight(xyz, samples, origin=origin)
+    hidden, surface = line_of_sight(index, samples)
     # Above the scan's highest return no ray was sent (the scanner's field of view ends):
     # there nothing was seen through, nothing is known.
-    valid = np.all(np.isfinite(xyz), axis=1)
-    rel = xyz[valid] - np.asarray(origin, dtype=np.float64)
-    top = float(np.max(np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1])))) if rel.size else 0.0
-    s = samples - np.asarray(origin, dtype=np.float64)
-    known = np.arctan2(s[:, 2], np.hypot(s[:, 0], s[:, 1])) < top - np.radians(1.0)
+    s = samples - index.origin
+    known = np.arctan2(s[:, 2], np.hypot(s[:, 0], s[:, 1])) < index.top_elevation - np.radians(1.0)
     k = centroid.shape[0]
     n_s = np.bincount(who, weights=known, minlength=k)
     n_t = np.bincount(who, weights=known & ~hidden & ~surface, minlength=k)
@@ -434,6 +456,7 @@ def refine_stems(
     # A group of pieces is a stem when one of its pieces reaches the ground.
     grounded = np.zeros(k, dtype=bool)
     np.logical_or.at(grounded, group[shaped & ~high], True)
+    sight: _SightIndex | None = None  # built once, for both line-of-sight tests
     n_occluded = 0
     if occluded_base and high.any() and height_m is not None:
         # Ungrounded stems: is the line of sight to their foot hidden by nearer points?
@@ -445,8 +468,9 @@ def refine_stems(
                 lowest[g] = int(i)
         if lowest:
             piece = np.fromiter(lowest.values(), dtype=np.int64)
+            sight = _SightIndex.build(xyz, origin)
             share = occluded_below(
-                xyz,
+                sight,
                 feats["centroid"][piece],
                 feats["axis"][piece],
                 feats["z_min"][piece],
@@ -467,10 +491,11 @@ def refine_stems(
             if g not in highest or feats["z_max"][i] > feats["z_max"][highest[g]]:
                 highest[g] = int(i)
         piece = np.fromiter(highest.values(), dtype=np.int64)
+        if sight is None:
+            sight = _SightIndex.build(xyz, origin)
         share = open_above(
-            xyz, feats["centroid"][piece], feats["axis"][piece], feats["z_max"][piece],
-            origin=origin,
-        )  # fmt: skip
+            sight, feats["centroid"][piece], feats["axis"][piece], feats["z_max"][piece]
+        )
         ended = group[piece[share >= open_top_share]]
         n_open = int(ended.size)
         ok &= ~np.isin(group, ended)
