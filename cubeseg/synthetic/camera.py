@@ -14,17 +14,26 @@ import logging
 import math
 import os
 import time
+from dataclasses import dataclass
 
 import numba
 import numpy as np
 from PIL import Image
 
-from cubeseg._io import atomic_output
 from cubeseg.errors import ConfigError
+from cubeseg.io.files import atomic_output
 from cubeseg.synthetic import raycast
+from cubeseg.synthetic.packing import CullTable, PackedScene, cull_table, pack_scene
 from cubeseg.synthetic.scene import Scene, make_scene, terrain_height
 
-__all__ = ["render_photo", "write_synthetic_photos", "PHOTO_CSV_COLUMNS"]
+__all__ = [
+    "PHOTO_CSV_COLUMNS",
+    "Pinhole",
+    "pinhole_axes",
+    "render_linear",
+    "render_photo",
+    "write_synthetic_photos",
+]
 
 log = logging.getLogger(__name__)
 
@@ -100,50 +109,71 @@ def pinhole_axes(heading_deg: float, pitch_deg: float) -> tuple[np.ndarray, ...]
     return fwd, right, np.cross(right, fwd)
 
 
+@dataclass(frozen=True, eq=False)
+class Pinhole:
+    """A z-up pinhole camera without roll (scene frame, metres and degrees).
+
+    ``origin``: camera centre; ``heading_deg``: azimuth of the optical axis (from +x,
+    counter-clockwise); ``pitch_deg``: its elevation; ``tan_w, tan_h``: half extents of
+    the image plane (tangents of the half fields of view); ``width, height``: pixels.
+    """
+
+    origin: np.ndarray
+    heading_deg: float
+    pitch_deg: float
+    tan_w: float
+    tan_h: float
+    width: int
+    height: int
+
+    def rays(self, max_range_m: float) -> raycast.ImageRays:
+        """The image's rays for the kernel, up to ``max_range_m``."""
+        fwd, right, up = pinhole_axes(self.heading_deg, self.pitch_deg)
+        return raycast.ImageRays(
+            origin=np.ascontiguousarray(self.origin, dtype=np.float64),
+            fwd=fwd,
+            right=right,
+            up=up,
+            tan_w=float(self.tan_w),
+            tan_h=float(self.tan_h),
+            width=int(self.width),
+            height=int(self.height),
+            t_max=float(max_range_m),
+        )
+
+
+def _wedge(cull: CullTable, view: raycast.ImageRays, heading_deg: float) -> CullTable:
+    """Horizontal wedge culling: the objects whose azimuth interval meets the view."""
+    h = math.radians(heading_deg)
+    corner_az = []
+    for uu in (-view.tan_w, 0.0, view.tan_w):
+        for vv in (-view.tan_h, 0.0, view.tan_h):
+            d = view.fwd + uu * view.right + vv * view.up
+            corner_az.append(math.atan2(d[1], d[0]))
+    off = (np.array(corner_az) - h + np.pi) % (2 * np.pi) - np.pi
+    half_view = float(np.max(np.abs(off))) + 0.02
+    CF = cull.CF
+    d_az = np.abs((CF[:, 0] - h + np.pi) % (2 * np.pi) - np.pi)
+    return cull.select((CF[:, 1] >= np.pi) | (d_az <= CF[:, 1] + half_view))
+
+
 def render_linear(
     scene: Scene,
-    origin: np.ndarray,
-    heading_deg: float,
-    pitch_deg: float,
-    tan_w: float,
-    tan_h: float,
-    width: int,
-    height: int,
+    pinhole: Pinhole,
     *,
-    packed: dict | None = None,
+    packed: PackedScene | None = None,
     max_range_m: float = _MAX_RANGE_M,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render the scene through a pinhole: scene colours before any camera response.
 
-    ``tan_w, tan_h`` are the half extents of the image plane (tangents of the half
-    fields of view). Returns ``(rgb, mask)``: ``(height, width, 3)`` float32 colours on
-    the 8-bit scale (not clipped) and the ``(height, width)`` uint8 stem mask (255 stem).
+    Returns ``(rgb, mask)``: ``(height, width, 3)`` float32 colours on the 8-bit scale
+    (not clipped) and the ``(height, width)`` uint8 stem mask (255 stem).
     """
     if packed is None:
-        packed = raycast.pack_scene(scene)
-    h = math.radians(heading_deg)
-    fwd, right, up = pinhole_axes(heading_deg, pitch_deg)
-    CT, CIX, CF = raycast.cull_table(packed, origin)
-    # Horizontal wedge culling: keep the objects whose azimuth interval meets the view.
-    corner_az = []
-    for uu in (-tan_w, 0.0, tan_w):
-        for vv in (-tan_h, 0.0, tan_h):
-            d = fwd + uu * right + vv * up
-            corner_az.append(math.atan2(d[1], d[0]))
-    off = (np.array(corner_az) - h + np.pi) % (2 * np.pi) - np.pi
-    half_view = float(np.max(np.abs(off))) + 0.02
-    d_az = np.abs((CF[:, 0] - h + np.pi) % (2 * np.pi) - np.pi)
-    keep = (CF[:, 1] >= np.pi) | (d_az <= CF[:, 1] + half_view)
-    CT, CIX, CF = (np.ascontiguousarray(a[keep]) for a in (CT, CIX, CF))
-    rgb = np.zeros((height, width, 3), dtype=np.float32)
-    mask = np.zeros((height, width), dtype=np.uint8)
-    raycast.render_image(
-        np.ascontiguousarray(origin, dtype=np.float64), fwd, right, up, float(tan_w),
-        float(tan_h), int(width), int(height), float(max_range_m), CT, CIX, CF, packed["FR"],
-        packed["FI"], packed["VF"], packed["VI"], packed["TW"], packed["TP"], packed["GC"],
-        packed["GR"], packed["SUN"], packed["MAT"], packed["seed"], rgb, mask,
-    )  # fmt: skip
-    return rgb, mask
+        packed = pack_scene(scene)
+    view = pinhole.rays(max_range_m)
+    cull = _wedge(cull_table(packed, pinhole.origin), view, pinhole.heading_deg)
+    return raycast.render_image(view, packed, cull)
 
 
 def render_photo(
@@ -155,7 +185,7 @@ def render_photo(
     width: int,
     height: int,
     *,
-    packed: dict | None = None,
+    packed: PackedScene | None = None,
     exposure_ev: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render one pinhole photo of ``scene`` through the photo camera.
@@ -173,7 +203,7 @@ def render_photo(
     width, height
         Image size in pixels.
     packed
-        Output of :func:`cubeseg.synthetic.raycast.pack_scene` for ``scene`` (computed
+        Output of :func:`cubeseg.synthetic.packing.pack_scene` for ``scene`` (computed
         when omitted).
     exposure_ev
         The photo's exposure (stops): colours are scaled by ``2 ** exposure_ev``, then
@@ -191,9 +221,8 @@ def render_photo(
     """
     tan_w = math.tan(math.radians(fov_deg) / 2)
     tan_h = tan_w * height / width
-    rgb, mask = render_linear(
-        scene, origin, heading_deg, pitch_deg, tan_w, tan_h, width, height, packed=packed
-    )
+    pinhole = Pinhole(origin, heading_deg, pitch_deg, tan_w, tan_h, width, height)
+    rgb, mask = render_linear(scene, pinhole, packed=packed)
     if exposure_ev:
         rgb *= np.float32(2.0**exposure_ev)
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8), mask

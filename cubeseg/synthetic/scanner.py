@@ -20,9 +20,10 @@ import laspy
 import numba
 import numpy as np
 
-from cubeseg._io import atomic_output
 from cubeseg.errors import ConfigError
+from cubeseg.io.files import atomic_output
 from cubeseg.synthetic import raycast
+from cubeseg.synthetic.packing import cull_table, pack_scene
 from cubeseg.synthetic.scene import Scene, make_scene, terrain_height
 from cubeseg.synthetic.tlscamera import (
     CAMERA_DEFAULTS,
@@ -174,8 +175,8 @@ def _iter_scan(seed: int, s: dict, *, threads: int, chunk_rays: int) -> Iterator
     az_deg, el_deg = scan_geometry(s["angular_step_deg"], s["vertical_fov_deg"])
     scene = _scene(seed, s)
     origin, heading = _scanner_pose(scene, seed, s["scanner_height_m"], s["heading_deg"])
-    packed = raycast.pack_scene(scene)
-    CT, CIX, CF = raycast.cull_table(packed, origin)
+    packed = pack_scene(scene)
+    cull = cull_table(packed, origin)
     n_cols, n_rows = az_deg.size, el_deg.size
     el = np.radians(el_deg)
     ce, se = np.cos(el), np.sin(el)
@@ -207,23 +208,14 @@ def _iter_scan(seed: int, s: dict, *, threads: int, chunk_rays: int) -> Iterator
             )
         for c0 in range(0, n_cols, cols_per_chunk):
             c1 = min(n_cols, c0 + cols_per_chunk)
-            nc = c1 - c0
             col_index = np.arange(c0, c1, dtype=np.int64)
             az_s = np.radians(az_deg[c0:c1])
             col_az = np.ascontiguousarray(np.radians(az_deg[c0:c1] + heading))
-            out_t = np.empty((nc, n_rows))
-            out_rgb = np.zeros((nc, n_rows, 3), dtype=np.float32)
-            out_refl = np.zeros((nc, n_rows), dtype=np.float32)
-            out_cls = np.zeros((nc, n_rows), dtype=np.uint8)
-            out_gt = np.zeros((nc, n_rows), dtype=np.uint8)
-            out_tid = np.zeros((nc, n_rows), dtype=np.int32)
-            raycast.scan_columns(
-                col_az, col_index, el, origin, float(s["max_range_m"]),
-                float(s["range_noise_m"]), CT, CIX, CF, packed["FR"], packed["FI"],
-                packed["VF"], packed["VI"], packed["TW"], packed["TP"], packed["GC"],
-                packed["GR"], packed["SUN"], packed["MAT"], packed["seed"],
-                out_t, out_rgb, out_refl, out_cls, out_gt, out_tid,
-            )  # fmt: skip
+            rays = raycast.ColumnRays(
+                col_az, col_index, el, origin, float(s["max_range_m"]), float(s["range_noise_m"])
+            )
+            hits = raycast.scan_columns(rays, packed, cull)
+            out_t, out_rgb, out_refl, out_cls, out_gt, out_tid = hits.arrays()
             hit = out_t > 0
             jj, ii = np.nonzero(hit)  # row-major: column by column, bottom to top
             t = out_t[jj, ii]

@@ -29,8 +29,10 @@ import numpy as np
 from numba import njit, prange
 
 from cubeseg.errors import ConfigError
-from cubeseg.synthetic.camera import pinhole_axes, render_linear
+from cubeseg.synthetic.camera import Pinhole, pinhole_axes, render_linear
+from cubeseg.synthetic.packing import PackedScene
 from cubeseg.synthetic.scene import Scene
+from cubeseg.synthetic.shading import clamped_cell
 
 __all__ = [
     "CAMERA_DEFAULTS",
@@ -181,6 +183,14 @@ class CameraShot:
     height: int
     gain: np.ndarray
 
+    @property
+    def pinhole(self) -> Pinhole:
+        """The camera the image was really taken with (true orientation)."""
+        return Pinhole(
+            self.centre, self.true_heading_deg, self.true_pitch_deg, self.tan_w, self.tan_h,
+            self.width, self.height,
+        )  # fmt: skip
+
 
 def camera_rows(vertical_fov_deg) -> list[tuple[float, float]]:
     """Elevation bands ``(low, high)`` (deg) covered by the rows of shots."""
@@ -294,7 +304,7 @@ def _tone(rgb: np.ndarray, shot: CameraShot, response: dict, vignetting: float) 
 
 def render_shots(
     scene: Scene,
-    packed: dict,
+    packed: PackedScene,
     shots: list[CameraShot],
     response: dict,
     cam: ScannerCamera,
@@ -309,18 +319,7 @@ def render_shots(
     offsets[1:] = np.cumsum(sizes)
     pixels = np.empty(int(offsets[-1]), dtype=np.uint8)
     for i, shot in enumerate(shots):
-        rgb, _ = render_linear(
-            scene,
-            shot.centre,
-            shot.true_heading_deg,
-            shot.true_pitch_deg,
-            shot.tan_w,
-            shot.tan_h,
-            shot.width,
-            shot.height,
-            packed=packed,
-            max_range_m=_MAX_RANGE_M,
-        )
+        rgb, _ = render_linear(scene, shot.pinhole, packed=packed, max_range_m=_MAX_RANGE_M)
         pixels[offsets[i] : offsets[i + 1]] = _tone(rgb, shot, response, cam.vignetting).ravel()
     return pixels, offsets[:-1]
 
@@ -365,14 +364,7 @@ def _sample(px, py, pz, shot, C, F, R, U, T, WH, pixels, offsets, out):
         v = (dx * U[k, 0] + dy * U[k, 1] + dz * U[k, 2]) / df / T[k, 1]
         w = WH[k, 0]
         h = WH[k, 1]
-        fx = (u + 1.0) * 0.5 * w - 0.5
-        fy = (1.0 - v) * 0.5 * h - 0.5
-        fx = min(max(fx, 0.0), w - 1.001)
-        fy = min(max(fy, 0.0), h - 1.001)
-        ix = int(fx)
-        iy = int(fy)
-        ax = fx - ix
-        ay = fy - iy
+        ix, iy, ax, ay = clamped_cell((u + 1.0) * 0.5 * w - 0.5, (1.0 - v) * 0.5 * h - 0.5, w, h)
         base = offsets[k]
         for c in range(3):
             p00 = pixels[base + (iy * w + ix) * 3 + c]
