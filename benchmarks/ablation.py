@@ -60,12 +60,12 @@ from typing import Any
 
 import pandas as pd
 
-from cubeseg.cubemap import write_faces
-from cubeseg.evaluate import evaluate_scan, write_tables
-from cubeseg.ground import write_ground
-from cubeseg.infer import predict_faces
-from cubeseg.refine import COMPLETE_DEFAULTS, REFINE_DEFAULTS
-from cubeseg.reproject import label_scan
+from cubeseg.evaluation.evaluate import evaluate_scan, write_tables
+from cubeseg.pointcloud.ground import write_ground
+from cubeseg.pointcloud.refine import COMPLETE_DEFAULTS, REFINE_DEFAULTS
+from cubeseg.projection.cubemap import write_faces
+from cubeseg.projection.reproject import label_scan
+from cubeseg.segmentation.infer import predict_faces
 
 _SHAPE = {**REFINE_DEFAULTS, "occluded_base": False, "open_top_share": None}
 _SIGHT = dict(REFINE_DEFAULTS)

@@ -1,4 +1,4 @@
-"""Benchmark of the cube-map projection stage (cubeseg.cubemap).
+"""Benchmark of the cube-map projection stage (cubeseg.projection.cubemap).
 
 Measures, in one run, on a synthetic TLS-like scan built in memory (a 360 x 100 degree
 range-image grid in scan order, ranges 2-60 m, colour):
@@ -6,8 +6,8 @@ range-image grid in scan order, ranges 2-60 m, colour):
 (a) ``project_to_faces`` + ``rasterize_nearest`` (compiled kernels) against the common numpy method
     (vectorised face/pixel, argsort by range descending, ``img[pix] = idx`` last write wins),
     default 4 faces of 512 x 512; goal >= 10x.
-(b) LAZ -> spherical Parquet -> Faces Zarr (``cubeseg.spherical.write_spherical`` then
-    ``cubeseg.cubemap.write_faces``) against ``laspy.read`` of the same LAZ alone; goal <= 1.5x.
+(b) LAZ -> spherical Parquet -> Faces Zarr (``cubeseg.projection.spherical.write_spherical`` then
+    ``cubeseg.projection.cubemap.write_faces``) against ``laspy.read`` of the same LAZ alone; goal <= 1.5x.
 (c) peak RSS of (b) in a fresh subprocess (``ru_maxrss``); goal <= 3 GB.
 
 Usage::
@@ -83,7 +83,7 @@ def make_scan(n_points: int, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def ours(scan: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    from cubeseg.cubemap import project_to_faces, rasterize_nearest
+    from cubeseg.projection.cubemap import project_to_faces, rasterize_nearest
 
     face, pixel = project_to_faces(
         scan["x"], scan["y"], scan["z"], scan["valid"], faces=FACES, face_size=SIZE
@@ -185,8 +185,8 @@ if mode == "laspy":
     las = laspy.read(laz)
     out["n"] = len(las.points)
 elif mode == "spherical":
-    from cubeseg._io import keep_freed_memory
-    from cubeseg.spherical import write_spherical
+    from cubeseg.io.files import keep_freed_memory
+    from cubeseg.projection.spherical import write_spherical
     keep_freed_memory()  # as workflow/scripts/spherical.py does
     t, c = time.perf_counter(), os.times()
     out["n"] = write_spherical(laz, work + "/s.parquet", scan_name="bench")["n_points"]
@@ -194,8 +194,8 @@ else:
     # exactly the imports of workflow/scripts/cubemap.py: what write_faces imports itself
     # (pyarrow.parquet, zarr, PIL) is inside the clock, as it is in the rule's job
     from cubeseg import _kernels  # noqa: F401
-    from cubeseg._io import keep_freed_memory
-    from cubeseg.cubemap import write_faces
+    from cubeseg.io.files import keep_freed_memory
+    from cubeseg.projection.cubemap import write_faces
     keep_freed_memory()  # as workflow/scripts/cubemap.py does
     prev = sys.argv[4] if len(sys.argv) > 4 else work + "/prev"
     t, c = time.perf_counter(), os.times()
@@ -423,8 +423,8 @@ def main() -> None:
 
     extra = []
     if not args.skip_laz:
-        if importlib.util.find_spec("cubeseg.spherical") is None:
-            print("(b)/(c) skipped: cubeseg.spherical is not available yet")
+        if importlib.util.find_spec("cubeseg.projection.spherical") is None:
+            print("(b)/(c) skipped: cubeseg.projection.spherical is not available yet")
         else:
             with tempfile.TemporaryDirectory(prefix="bench_projection_") as tmp:
                 work = Path(tmp)

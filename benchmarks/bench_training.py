@@ -1,6 +1,6 @@
 """Training and inference cost of the stem U-Net on this machine.
 
-Measures, through the library (cubeseg.train.train_model, cubeseg.infer.predict_images):
+Measures, through the library (cubeseg.segmentation.train.train_model, cubeseg.segmentation.infer.predict_images):
 
 * seconds per training image per epoch (forward + backward + Adam step) at a
   given train size, for several encoder/decoder settings, the first one being
@@ -32,10 +32,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from PIL import Image  # noqa: E402
 
-from cubeseg.dataset import build_dataset  # noqa: E402
-from cubeseg.infer import predict_images  # noqa: E402
-from cubeseg.model import create_model  # noqa: E402
-from cubeseg.train import train_model  # noqa: E402
+from cubeseg.segmentation.dataset import build_dataset  # noqa: E402
+from cubeseg.segmentation.infer import predict_images  # noqa: E402
+from cubeseg.segmentation.model import create_model  # noqa: E402
+from cubeseg.segmentation.train import train_model  # noqa: E402
 
 WIDE = [256, 128, 64, 32, 16]
 SLIM = [128, 64, 32, 16, 8]
@@ -135,7 +135,7 @@ def main() -> None:
             root = Path(tmp) / name
             build_dataset(_photos(root / "photos", n, cfg["train_size"]), root / "ds")
             clock = _EpochClock()
-            train_log = logging.getLogger("cubeseg.train")
+            train_log = logging.getLogger("cubeseg.segmentation.train")
             train_log.setLevel(logging.INFO)
             train_log.propagate = False
             train_log.addHandler(clock)

@@ -1,4 +1,4 @@
-"""Tests of the scan-like training augmentations (cubeseg.augment)."""
+"""Tests of the scan-like training augmentations (cubeseg.segmentation.augment)."""
 
 from __future__ import annotations
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from cubeseg.augment import SCAN_AUGMENT_DEFAULTS, check_scan_augment, scan_like_batch
 from cubeseg.errors import ConfigError
+from cubeseg.segmentation.augment import SCAN_AUGMENT_DEFAULTS, check_scan_augment, scan_like_batch
 
 OFF = {"zoom": None, "sky": 0, "holes": 0, "sparse": 0, "tone": 0, "blur": 0}
 

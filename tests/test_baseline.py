@@ -13,7 +13,9 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from PIL import Image
 
-from cubeseg.baseline import (
+from cubeseg.errors import ConfigError, FormatError, PhotoSetError
+from cubeseg.evaluation.evaluate import evaluate_scan, image_iou
+from cubeseg.segmentation.baseline import (
     BASELINE_DATASET,
     BASELINE_ENCODER,
     color_bin_index,
@@ -21,8 +23,6 @@ from cubeseg.baseline import (
     predict_color_baseline,
     train_color_baseline,
 )
-from cubeseg.errors import ConfigError, FormatError, PhotoSetError
-from cubeseg.evaluate import evaluate_scan, image_iou
 
 
 def _toy_image(rng, h, w):

@@ -1,4 +1,4 @@
-"""Tests of the cube-map projection stage (cubeseg.cubemap)."""
+"""Tests of the cube-map projection stage (cubeseg.projection.cubemap)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from cubeseg.cubemap import (
+from cubeseg.errors import ConfigError, EmptyScanError, FormatError
+from cubeseg.projection.cubemap import (
     FACE_BASES,
     FACE_NAMES,
     PANORAMA_TILES,
@@ -26,7 +27,6 @@ from cubeseg.cubemap import (
     rasterize_nearest,
     write_faces,
 )
-from cubeseg.errors import ConfigError, EmptyScanError, FormatError
 
 REPO = Path(__file__).resolve().parents[1]
 E57 = REPO / "tests" / "data" / "e57-pump" / "pumpAVisualReferenceImage.e57"
@@ -511,11 +511,11 @@ def test_write_faces_errors_leave_no_output(tmp_path):
 
 
 @pytest.mark.skipif(
-    not E57.exists() or importlib.util.find_spec("cubeseg.spherical") is None,
-    reason="needs tests/data/e57-pump/ and cubeseg.spherical",
+    not E57.exists() or importlib.util.find_spec("cubeseg.projection.spherical") is None,
+    reason="needs tests/data/e57-pump/ and cubeseg.projection.spherical",
 )
 def test_real_e57_scan(tmp_path):
-    from cubeseg.spherical import write_spherical
+    from cubeseg.projection.spherical import write_spherical
 
     sph = tmp_path / "pump.parquet"
     write_spherical(E57, sph, scan_name="pump")

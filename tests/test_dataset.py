@@ -1,4 +1,4 @@
-"""Tests of cubeseg.dataset: photo-set validation and the sixfold augmentation."""
+"""Tests of cubeseg.segmentation.dataset: photo-set validation and the sixfold augmentation."""
 
 from __future__ import annotations
 
@@ -14,14 +14,14 @@ from matplotlib.colors import hsv_to_rgb, rgb_to_hsv
 from PIL import Image
 from segmentation_helpers import write_photo_set
 
-from cubeseg.dataset import (
+from cubeseg.errors import PhotoSetError
+from cubeseg.segmentation.dataset import (
     GAMMA_RANGE,
     MANIFEST_COLUMNS,
     adjust_brightness,
     adjust_saturation,
     build_dataset,
 )
-from cubeseg.errors import PhotoSetError
 
 
 def _read(path: Path) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Tests of cubeseg.evaluate on constructed scans with known answers."""
+"""Tests of cubeseg.evaluation.evaluate on constructed scans with known answers."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
-from cubeseg.evaluate import (
+from cubeseg.evaluation.evaluate import (
     IMAGE_IOU_COLUMNS,
     METRICS_COLUMNS,
     all_background_row,
@@ -402,7 +402,7 @@ def test_evaluate_all_end_to_end_skips_scans_without_truth(tmp_path, images, cap
         [pred] * 3,
     )
     mcsv, icsv = tmp_path / "metrics.csv", tmp_path / "image_iou.csv"
-    with caplog.at_level(logging.INFO, logger="cubeseg.evaluate"):
+    with caplog.at_level(logging.INFO, logger="cubeseg.evaluation.evaluate"):
         frame = evaluate_all(entries, mcsv, icsv, threshold=0.5, detection_range_m=15.0)
     assert any("ds/user: skipped" in r.getMessage() for r in caplog.records)
     m = pd.read_csv(mcsv)
@@ -482,7 +482,7 @@ def test_fp_range_limits_false_positives(tmp_path, images):
 
 def test_fp_range_is_judged_at_the_instance_base() -> None:
     """A tree just beyond the range leaning into it is no FP; a pole inside the range is."""
-    from cubeseg.evaluate import _count_trees, _ScanPoints
+    from cubeseg.evaluation.evaluate import _count_trees, _ScanPoints
 
     z = np.linspace(0.0, 6.0, 300)
     lean = np.c_[15.4 - 0.15 * z, np.zeros(300), z]  # base at 15.4 m, top at 14.5 m
@@ -512,7 +512,7 @@ def test_split_tree_gives_one_strict_fp(tmp_path, images):
 
 
 def test_drop_short_instances_keeps_vertical_stems_only() -> None:
-    from cubeseg.evaluate import drop_short_instances
+    from cubeseg.evaluation.evaluate import drop_short_instances
 
     inst = np.array([0, 0, 0, 1, 1, 2, 2, -1])
     z = np.array([0.0, 1.0, 2.5, 0.0, 0.4, 3.0, 4.1, 9.0])
@@ -524,7 +524,7 @@ def test_drop_short_instances_keeps_vertical_stems_only() -> None:
 
 def test_flat_false_detections_are_not_counted_as_trees(tmp_path) -> None:
     """A flat patch of stem labels on the ground is a FP at height 0 and nothing at 1 m."""
-    from cubeseg.evaluate import _count_trees, _ScanPoints
+    from cubeseg.evaluation.evaluate import _count_trees, _ScanPoints
 
     rng = np.random.default_rng(0)
     stem = np.c_[np.full(200, 5.0), np.zeros(200), np.linspace(0, 4, 200)]

@@ -8,14 +8,14 @@ import pyarrow.parquet as pq
 import pytest
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.ground import (
+from cubeseg.pointcloud.ground import (
     GROUND_SCHEMA,
     classify_ground,
     height_above_ground,
     read_ground,
     write_ground,
 )
-from cubeseg.spherical import write_spherical
+from cubeseg.projection.spherical import write_spherical
 from cubeseg.synthetic import scan_synthetic, write_synthetic_scan
 
 

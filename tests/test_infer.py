@@ -1,4 +1,4 @@
-"""Tests of cubeseg.infer: prob stores from real faces Zarr stores and a real tiny U-Net."""
+"""Tests of cubeseg.segmentation.infer: prob stores from real faces Zarr stores and a real tiny U-Net."""
 
 from __future__ import annotations
 
@@ -10,10 +10,10 @@ import torch
 import zarr
 from segmentation_helpers import write_faces_store, write_photo_set
 
-from cubeseg.dataset import build_dataset
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.infer import predict_faces, predict_images
-from cubeseg.train import load_model, train_model
+from cubeseg.segmentation.dataset import build_dataset
+from cubeseg.segmentation.infer import predict_faces, predict_images
+from cubeseg.segmentation.train import load_model, train_model
 
 
 @pytest.fixture(scope="module")

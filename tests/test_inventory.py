@@ -17,10 +17,9 @@ import pytest
 from laspy.vlrs.known import WktCoordinateSystemVlr
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.evaluate import cluster_points
-from cubeseg.gpkg import crs_from_las_header, write_points_gpkg
-from cubeseg.ground import read_ground, write_ground
-from cubeseg.inventory import (
+from cubeseg.evaluation.evaluate import cluster_points
+from cubeseg.inventory.gpkg import crs_from_las_header, write_points_gpkg
+from cubeseg.inventory.inventory import (
     INVENTORY_COLUMNS,
     INVENTORY_DEFAULTS,
     METRICS_COLUMNS,
@@ -36,8 +35,9 @@ from cubeseg.inventory import (
     write_inventory,
     write_inventory_metrics,
 )
-from cubeseg.lasout import write_labeled_las
-from cubeseg.spherical import write_spherical
+from cubeseg.io.lasout import write_labeled_las
+from cubeseg.pointcloud.ground import read_ground, write_ground
+from cubeseg.projection.spherical import write_spherical
 from cubeseg.synthetic import write_synthetic_scan
 
 UTM54N_WKT = (

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 
 from cubeseg import _kernels
-from cubeseg.cubemap import FaceRaster, project_to_faces, write_faces
 from cubeseg.errors import ConfigError
-from cubeseg.readers import _unpack_las
-from cubeseg.spherical import cartesian_to_spherical, write_spherical
+from cubeseg.io.readers import _unpack_las
+from cubeseg.projection.cubemap import FaceRaster, project_to_faces, write_faces
+from cubeseg.projection.spherical import cartesian_to_spherical, write_spherical
 
 
 def write_las(path, *, x, y, z, point_format, rgb=None, intensity=None, extra=None):
@@ -326,7 +326,10 @@ def test_environment_variable_rejects_unknown_value():
 
     env = {**os.environ, "CUBESEG_KERNELS": "fortran"}
     out = subprocess.run(
-        [sys.executable, "-c", "import cubeseg.cubemap"], env=env, capture_output=True, text=True
+        [sys.executable, "-c", "import cubeseg.projection.cubemap"],
+        env=env,
+        capture_output=True,
+        text=True,
     )
     assert out.returncode != 0
     assert "CUBESEG_KERNELS is 'fortran'; expected one of auto, c, numba" in out.stderr
@@ -339,7 +342,7 @@ def test_numba_fallback_gets_the_thread_count_set_before_its_first_use():
     code = (
         "import numpy as np, sys\n"
         "from cubeseg import _kernels\n"
-        "from cubeseg.cubemap import project_to_faces\n"
+        "from cubeseg.projection.cubemap import project_to_faces\n"
         "_kernels.set_num_threads(1)\n"
         "assert 'numba' not in sys.modules\n"
         "project_to_faces(np.ones(4), np.ones(4), np.ones(4), np.ones(4, bool))\n"

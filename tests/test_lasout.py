@@ -1,4 +1,4 @@
-"""Tests of cubeseg.lasout: the labelled LAS/LAZ keeps every source point and field bit for bit."""
+"""Tests of cubeseg.io.lasout: the labelled LAS/LAZ keeps every source point and field bit for bit."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from laspy.vlrs.known import ExtraBytesVlr, WktCoordinateSystemVlr
 from laspy.vlrs.vlrlist import VLRList
 
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
-from cubeseg.lasout import NEW_DIMENSIONS, write_labeled_las
+from cubeseg.io.lasout import NEW_DIMENSIONS, write_labeled_las
 
 HAS_PDAL = importlib.util.find_spec("pdal") is not None
 
@@ -292,7 +292,7 @@ def _write_ptx(path: Path) -> None:
 
 
 def _reader_points(path: Path, color: str) -> dict[str, np.ndarray]:
-    from cubeseg.readers import open_scan
+    from cubeseg.io.readers import open_scan
 
     chunks = list(open_scan(path, color=color).chunks())
     return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
@@ -352,7 +352,7 @@ def test_grid_source_point_count_mismatch(tmp_path):
 
 
 def test_intensity_to_u16_rules():
-    from cubeseg.lasout import intensity_to_u16
+    from cubeseg.io.lasout import intensity_to_u16
 
     v = np.array([0.0, 0.5, 1.0, np.nan], dtype=np.float32)
     np.testing.assert_array_equal(intensity_to_u16(v, (0.0, 1.0)), [0, 32768, 65535, 0])

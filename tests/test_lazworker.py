@@ -1,4 +1,4 @@
-"""LAZ decompression in a worker process (cubeseg._lazworker) and the one-pass record unpacking.
+"""LAZ decompression in a worker process (cubeseg.io.lazworker) and the one-pass record unpacking.
 
 Every test compares the worker's path with laspy's own reading of the same real LAZ file.
 """
@@ -14,10 +14,10 @@ import pyarrow.parquet as pq
 import pytest
 from spherical_fixtures import sphere_points, write_las
 
-from cubeseg import _lazworker
 from cubeseg.errors import ScanReadError
-from cubeseg.readers import open_scan
-from cubeseg.spherical import write_spherical
+from cubeseg.io import lazworker as _lazworker
+from cubeseg.io.readers import open_scan
+from cubeseg.projection.spherical import write_spherical
 
 pytestmark = pytest.mark.skipif(not _lazworker.available(), reason="the worker needs POSIX")
 
@@ -56,7 +56,7 @@ def _own_processes() -> set[int]:
 
 def _write(monkeypatch, path, out, worker: bool, **kw):
     """write_spherical with the LAZ worker forced on or off."""
-    import cubeseg.spherical as sph
+    import cubeseg.projection.spherical as sph
 
     orig = sph.open_scan
     monkeypatch.setattr(sph, "open_scan", lambda *a, **k: orig(*a, laz_worker=worker, **k))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cubeseg.errors import ConfigError
-from cubeseg.refine import instance_features, refine_stems
+from cubeseg.pointcloud.refine import instance_features, refine_stems
 
 # The shape tests alone: these scenes' stems have no crowns, so the open-top test
 # (tested below with one) would take them for poles.
@@ -127,7 +127,7 @@ def test_bands_save_a_stem_merged_with_its_crown():
 
 def test_completion_labels_the_stem_points_the_network_missed():
     """Points on a kept stem's cylinder become stem; ground, crown and far points do not."""
-    from cubeseg.refine import complete_stems
+    from cubeseg.pointcloud.refine import complete_stems
 
     rng = np.random.default_rng(6)
     stem = _cylinder(rng, 4, 0, 0.0, 9.0, n=1800)
@@ -204,7 +204,7 @@ def test_a_stem_seen_only_above_something_nearer_is_kept():
 
 def test_completion_takes_the_foot_that_the_ground_filter_took():
     """Ground points of a kept stem's foot (above the cloth) become stem; terrain not."""
-    from cubeseg.refine import complete_stems
+    from cubeseg.pointcloud.refine import complete_stems
 
     rng = np.random.default_rng(9)
     stem = _cylinder(rng, 4, 0, 0.0, 9.0, n=1800)
@@ -235,7 +235,7 @@ def test_completion_takes_the_foot_that_the_ground_filter_took():
 def test_line_of_sight_near_the_zenith():
     """A stem beside the scanner goes on above 45 degrees: the steep rays to its axis meet
     it (the azimuth window of the candidate points widens with the elevation)."""
-    from cubeseg.refine import line_of_sight
+    from cubeseg.pointcloud.refine import line_of_sight
 
     rng = np.random.default_rng(10)
     stem = _cylinder(rng, 1.2, 0, -1.5, 12.0, r=0.1, n=20000)

@@ -11,7 +11,7 @@ import zarr
 from PIL import Image
 
 from cubeseg.errors import FormatError
-from cubeseg.report import collect_runtimes, write_overlays
+from cubeseg.evaluation.report import collect_runtimes, write_overlays
 
 
 def _stores(tmp_path: Path, with_gt: bool = True, pred_shape=None) -> tuple[Path, Path]:

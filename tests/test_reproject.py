@@ -1,4 +1,4 @@
-"""Tests of cubeseg.reproject: face probabilities back onto points, and label_scan end to end."""
+"""Tests of cubeseg.projection.reproject: face probabilities back onto points, and label_scan end to end."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.reproject import label_scan, reproject_probabilities
+from cubeseg.projection.reproject import label_scan, reproject_probabilities
 
 # --------------------------------------------------------------------------- array level
 
@@ -429,12 +429,12 @@ def test_label_scan_unknown_mode(tiny):
 
 
 def test_depth_mode_keeps_background_behind_a_stem_unlabelled(tmp_path):
-    """A thin 'stem' at 5 m in front of a wall at 8 m, projected by cubeseg.cubemap.
+    """A thin 'stem' at 5 m in front of a wall at 8 m, projected by cubeseg.projection.cubemap.
 
     The stem's pixels predict 0.9, the wall's 0.1. The paper's rule (pixel mode) labels wall
     points behind and beside the stem as stem (section 3.4); depth mode must not.
     """
-    cubemap = pytest.importorskip("cubeseg.cubemap")
+    cubemap = pytest.importorskip("cubeseg.projection.cubemap")
     r = np.random.default_rng(5)
     n_stem, n_wall = 3000, 20000
     stem = np.column_stack(
@@ -491,7 +491,7 @@ def test_ground_points_are_never_stem(tiny, tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from cubeseg.ground import GROUND_SCHEMA
+    from cubeseg.pointcloud.ground import GROUND_SCHEMA
 
     paths, _, _ = tiny
     ground = tmp_path / "ground.parquet"

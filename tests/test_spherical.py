@@ -22,10 +22,10 @@ from spherical_fixtures import (
 )
 
 import cubeseg
-from cubeseg import spherical
-from cubeseg._io import sha256_file
 from cubeseg.errors import ConfigError, EmptyScanError, MissingColorError, ScanReadError
-from cubeseg.spherical import (
+from cubeseg.io.files import sha256_file
+from cubeseg.projection import spherical
+from cubeseg.projection.spherical import (
     cartesian_to_spherical,
     spherical_to_cartesian,
     to_scanner_frame,

@@ -17,8 +17,9 @@ import pytest
 from evaluate_helpers import blank_images
 
 from cubeseg.errors import ConfigError
-from cubeseg.evaluate import evaluate_all, make_entries
-from cubeseg.inventory import INVENTORY_COLUMNS
+from cubeseg.evaluation.evaluate import evaluate_all, make_entries
+from cubeseg.inventory.inventory import INVENTORY_COLUMNS
+from cubeseg.io.readers import quaternion_to_matrix
 from cubeseg.peers import threedfin_runner
 from cubeseg.peers.threedfin import (
     check_peer_python,
@@ -26,8 +27,7 @@ from cubeseg.peers.threedfin import (
     resolve_peer_python,
     scanner_to_file_frame,
 )
-from cubeseg.readers import quaternion_to_matrix
-from cubeseg.spherical import to_scanner_frame, write_spherical
+from cubeseg.projection.spherical import to_scanner_frame, write_spherical
 
 REPO = Path(__file__).resolve().parents[1]
 PEER_PYTHON = REPO / ".venv-3dfin" / "bin" / "python"

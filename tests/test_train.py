@@ -1,4 +1,4 @@
-"""Tests of cubeseg.model and cubeseg.train: offline weights, tiny real trainings, checkpoints."""
+"""Tests of cubeseg.segmentation.model and cubeseg.segmentation.train: offline weights, tiny real trainings, checkpoints."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ import torch
 from PIL import Image
 from segmentation_helpers import write_photo_set
 
-from cubeseg.dataset import build_dataset
 from cubeseg.errors import ConfigError, FormatError, WeightsUnavailableError
-from cubeseg.model import create_model, imagenet_weights_cache_path
-from cubeseg.train import LOG_COLUMNS, load_model, train_model
+from cubeseg.segmentation.dataset import build_dataset
+from cubeseg.segmentation.model import create_model, imagenet_weights_cache_path
+from cubeseg.segmentation.train import LOG_COLUMNS, load_model, train_model
 
 TINY = {"encoder": "resnet18", "decoder_channels": (16, 8, 8, 4, 4), "train_size": 64}
 

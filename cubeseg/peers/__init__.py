@@ -1,7 +1,7 @@
 """Peers: other stem-segmentation methods run on the same scans and scored in the same table.
 
 Each peer writes a labelled LAZ (``results/labeled/{peer}/{scan}.laz``) with the dimensions
-the evaluation reads, so ``cubeseg.evaluate`` scores it like a network. The only peer is
+the evaluation reads, so ``cubeseg.evaluation.evaluate`` scores it like a network. The only peer is
 3DFin (:mod:`cubeseg.peers.threedfin`), which runs in its own environment as a separate
 process (``docs/threedfin.md``).
 """

@@ -15,7 +15,7 @@ module turns them into the outputs the evaluation and the inventory read:
   ``stem_prob`` (the label as 0/1: 3DFin gives no probability) and ``threedfin_z0``
   (3DFin's height above its own terrain model);
 * ``results/inventory/3dfin/{scan}.csv``: one row per tree, the columns of
-  :data:`cubeseg.inventory.INVENTORY_COLUMNS`.
+  :data:`cubeseg.inventory.inventory.INVENTORY_COLUMNS`.
 
 See ``docs/threedfin.md``.
 """
@@ -40,12 +40,12 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 
-from cubeseg._io import atomic_output
 from cubeseg.errors import ConfigError, CubesegError, FormatError
-from cubeseg.inventory import INVENTORY_COLUMNS
-from cubeseg.lasout import write_labeled_las
+from cubeseg.inventory.inventory import INVENTORY_COLUMNS
+from cubeseg.io.files import atomic_output
+from cubeseg.io.lasout import write_labeled_las
+from cubeseg.io.readers import quaternion_to_matrix
 from cubeseg.peers import threedfin_runner as runner
-from cubeseg.readers import quaternion_to_matrix
 
 __all__ = [
     "CONFIG_KEY",
@@ -447,7 +447,7 @@ def threedfin_tree_table(
     yaw_deg: float = 0.0,
     pose: Mapping[str, Sequence[float]] | None = None,
 ) -> pd.DataFrame:
-    """One row per 3DFin tree, in the columns of :data:`cubeseg.inventory.INVENTORY_COLUMNS`.
+    """One row per 3DFin tree, in the columns of :data:`cubeseg.inventory.inventory.INVENTORY_COLUMNS`.
 
     Parameters
     ----------
@@ -583,7 +583,7 @@ def label_scan_threedfin(
     python
         The peer interpreter (``peers.threedfin.python``).
     scan_index, engine
-        See :func:`cubeseg.lasout.write_labeled_las`.
+        See :func:`cubeseg.io.lasout.write_labeled_las`.
     threads
         Thread limit of the peer process (the rule's ``threads``).
 

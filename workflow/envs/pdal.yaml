@@ -1,5 +1,5 @@
 # Conda environment of the reproject rule (snakemake --sdm conda), for users who want the
-# optional PDAL engine of cubeseg.lasout (reprojection engine "pdal"). The default engine
+# optional PDAL engine of cubeseg.io.lasout (reprojection engine "pdal"). The default engine
 # ("auto" = laspy + lazrs) needs none of the PDAL packages; everything else matches
 # workflow/envs/cubeseg.yaml, so that `pip install -e ../..` finds cubeseg's dependencies
 # here instead of fetching them from PyPI.

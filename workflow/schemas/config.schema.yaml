@@ -142,7 +142,7 @@ properties:
         type: ["null", object]
         default: null
         additionalProperties: false
-        description: "scan-like training augmentations (cubeseg/augment.py, docs/segmentation.md); null: none. Missing keys take the defaults given in each description (set by cubeseg.augment)"
+        description: "scan-like training augmentations (cubeseg/segmentation/augment.py, docs/segmentation.md); null: none. Missing keys take the defaults given in each description (set by cubeseg.segmentation.augment)"
         properties:
           zoom: {type: ["null", array], items: {type: number, exclusiveMinimum: 0, maximum: 1}, minItems: 2, maxItems: 2, description: "default [0.35, 1.0]: crop a random square of [lo, hi] of the image side and resize it to train_size (stems as wide as on faces); null: off"}
           sky: {type: ["null", number], minimum: 0, maximum: 1, description: "default 0.5: probability that the photo's sky becomes the no-return colour (black)"}

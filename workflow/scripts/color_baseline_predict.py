@@ -1,11 +1,11 @@
-"""Snakemake wrapper of cubeseg.baseline.predict_color_baseline (rule color_baseline_predict).
+"""Snakemake wrapper of cubeseg.segmentation.baseline.predict_color_baseline (rule color_baseline_predict).
 
 input:  model (results/models/color_baseline.npz), faces (results/faces/{scan}.zarr)
 output: predictions (results/predictions/color_baseline/{scan}.zarr)
 """
 
-from cubeseg._io import log_to_file
-from cubeseg.baseline import predict_color_baseline
+from cubeseg.io.files import log_to_file
+from cubeseg.segmentation.baseline import predict_color_baseline
 
 log_to_file(snakemake.log[0])
 predict_color_baseline(snakemake.input.model, snakemake.input.faces, snakemake.output.predictions)

@@ -1,12 +1,12 @@
-"""Snakemake wrapper of cubeseg.baseline.train_color_baseline (rule color_baseline_train).
+"""Snakemake wrapper of cubeseg.segmentation.baseline.train_color_baseline (rule color_baseline_train).
 
 input:  photos (a photo-set folder with images/ and masks/)
 params: settings: {"bins": 32} (optional)
 output: model (results/models/color_baseline.npz)
 """
 
-from cubeseg._io import log_to_file
-from cubeseg.baseline import train_color_baseline
+from cubeseg.io.files import log_to_file
+from cubeseg.segmentation.baseline import train_color_baseline
 
 log_to_file(snakemake.log[0])
 train_color_baseline(

@@ -2,12 +2,12 @@
 
 Expects ``input.parquet``, ``output.zarr`` and ``output.previews`` (PNG folder), ``log[0]``,
 ``threads`` and ``params.face_size``, ``params.faces``, ``params.yaw_offsets_deg`` (the
-``projection`` section of the config); calls :func:`cubeseg.cubemap.write_faces`.
+``projection`` section of the config); calls :func:`cubeseg.projection.cubemap.write_faces`.
 """
 
 from cubeseg import _kernels
-from cubeseg._io import keep_freed_memory, log_to_file
-from cubeseg.cubemap import write_faces
+from cubeseg.io.files import keep_freed_memory, log_to_file
+from cubeseg.projection.cubemap import write_faces
 
 log_to_file(snakemake.log[0])
 keep_freed_memory()  # a job process of its own: fewer fresh pages per batch (see _io)

@@ -1,7 +1,7 @@
-"""Snakemake wrapper of rule `dataset`: photo set -> training set (cubeseg.dataset.build_dataset)."""
+"""Snakemake wrapper of rule `dataset`: photo set -> training set (cubeseg.segmentation.dataset.build_dataset)."""
 
-from cubeseg._io import log_to_file
-from cubeseg.dataset import build_dataset
+from cubeseg.io.files import log_to_file
+from cubeseg.segmentation.dataset import build_dataset
 
 log_to_file(snakemake.log[0])
 build_dataset(

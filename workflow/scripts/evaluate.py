@@ -1,4 +1,4 @@
-"""Snakemake wrapper of cubeseg.evaluate.evaluate_all (rule evaluate).
+"""Snakemake wrapper of cubeseg.evaluation.evaluate.evaluate_all (rule evaluate).
 
 input:  labeled: one item per (dataset, scan); faces, predictions: one item per (dataset,
         scan) with face predictions (all of them without with_images)
@@ -10,8 +10,8 @@ params: datasets, scans: parallel lists naming the labeled items; origins (optio
 output: metrics (results/metrics.csv), image_iou (results/image_iou.csv)
 """
 
-from cubeseg._io import log_to_file
-from cubeseg.evaluate import evaluate_all, make_entries
+from cubeseg.evaluation.evaluate import evaluate_all, make_entries
+from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])
 entries = make_entries(

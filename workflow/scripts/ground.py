@@ -1,12 +1,12 @@
-"""Snakemake wrapper of cubeseg.ground.write_ground (rule ground).
+"""Snakemake wrapper of cubeseg.pointcloud.ground.write_ground (rule ground).
 
 input:  parquet (results/spherical/{scan}.parquet), scan (the scan file; class2 only)
 output: ground (results/ground/{scan}.parquet)
 params: settings (config ground, without forbid_stem and mask_faces)
 """
 
-from cubeseg._io import log_to_file
-from cubeseg.ground import write_ground
+from cubeseg.io.files import log_to_file
+from cubeseg.pointcloud.ground import write_ground
 
 log_to_file(snakemake.log[0])
 write_ground(

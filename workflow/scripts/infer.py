@@ -1,7 +1,7 @@
-"""Snakemake wrapper of rule `infer`: faces store -> predictions store (cubeseg.infer.predict_faces)."""
+"""Snakemake wrapper of rule `infer`: faces store -> predictions store (cubeseg.segmentation.infer.predict_faces)."""
 
-from cubeseg._io import log_to_file
-from cubeseg.infer import predict_faces
+from cubeseg.io.files import log_to_file
+from cubeseg.segmentation.infer import predict_faces
 
 log_to_file(snakemake.log[0])
 predict_faces(

@@ -1,4 +1,4 @@
-"""Snakemake wrapper of cubeseg.inventory.write_inventory (rule inventory).
+"""Snakemake wrapper of cubeseg.inventory.inventory.write_inventory (rule inventory).
 
 input:  labeled (results/labeled/{model}/{scan}.laz), ground (results/ground/{scan}.parquet),
         spherical (results/spherical/{scan}.parquet; its metadata: the scanner's position)
@@ -6,8 +6,8 @@ output: csv (results/inventory/{model}/{scan}.csv), gpkg (results/inventory/{mod
 params: settings (config inventory, without the scoring keys)
 """
 
-from cubeseg._io import log_to_file
-from cubeseg.inventory import write_inventory
+from cubeseg.inventory.inventory import write_inventory
+from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])
 write_inventory(

@@ -1,4 +1,4 @@
-"""Snakemake wrapper of cubeseg.report.write_inventory_figures (rule inventory_figures).
+"""Snakemake wrapper of cubeseg.evaluation.report.write_inventory_figures (rule inventory_figures).
 
 input:  inventories (results/inventory/{model}/{scan}.csv, one per scan, in params.scans order)
 params: scans, truths (tree table per scan, None without), scanners, settings
@@ -6,8 +6,8 @@ params: scans, truths (tree table per scan, None without), scanners, settings
 output: plot_map, dbh (PNG figures)
 """
 
-from cubeseg._io import log_to_file
-from cubeseg.report import write_inventory_figures
+from cubeseg.evaluation.report import write_inventory_figures
+from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])
 write_inventory_figures(

@@ -1,7 +1,7 @@
 """Rule overlays: face images with the predicted and the ground-truth stems tinted."""
 
-from cubeseg._io import log_to_file
-from cubeseg.report import write_overlays
+from cubeseg.evaluation.report import write_overlays
+from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])
 

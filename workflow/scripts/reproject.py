@@ -1,4 +1,4 @@
-"""Snakemake wrapper of cubeseg.reproject.label_scan (rule reproject).
+"""Snakemake wrapper of cubeseg.projection.reproject.label_scan (rule reproject).
 
 input:  scan (source scan), parquet (results/spherical/{scan}.parquet),
         faces (results/faces/{scan}.zarr), predictions (results/predictions/{model}/{scan}.zarr),
@@ -9,8 +9,8 @@ params: settings (config reprojection: mode, depth_tolerance, threshold, neighbo
         forbid_ground (config ground.forbid_stem), refinement (config refinement or None)
 """
 
-from cubeseg._io import log_to_file
-from cubeseg.reproject import label_scan
+from cubeseg.io.files import log_to_file
+from cubeseg.projection.reproject import label_scan
 
 log_to_file(snakemake.log[0])
 label_scan(

@@ -2,8 +2,8 @@
 
 from pathlib import Path
 
-from cubeseg._io import log_to_file
-from cubeseg.report import collect_runtimes
+from cubeseg.evaluation.report import collect_runtimes
+from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])
 

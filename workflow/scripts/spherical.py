@@ -1,14 +1,14 @@
 """Rule ``spherical``: one scan file -> ``results/spherical/{scan}.parquet`` (paper Eq. 1-3).
 
 Expects ``input.scan`` (LAS/LAZ/E57/PTX), ``output.parquet``, ``log[0]`` and
-``params.settings``: a dict of :func:`cubeseg.spherical.write_spherical` keyword
+``params.settings``: a dict of :func:`cubeseg.projection.spherical.write_spherical` keyword
 arguments (``origin``, ``yaw_deg``, ``color``, ``scan_index`` from the scan's
 config entry, ``min_range`` from ``projection``) and ``threads`` (LAZ decompression
 threads); the scan name is the ``scan`` wildcard.
 """
 
-from cubeseg._io import keep_freed_memory, log_to_file
-from cubeseg.spherical import write_spherical
+from cubeseg.io.files import keep_freed_memory, log_to_file
+from cubeseg.projection.spherical import write_spherical
 
 log_to_file(snakemake.log[0])
 keep_freed_memory()  # a job process of its own: fewer fresh pages per chunk (see _io)

@@ -1,6 +1,6 @@
 """Snakemake wrapper: render a synthetic photo set with stem masks."""
 
-from cubeseg._io import log_to_file
+from cubeseg.io.files import log_to_file
 from cubeseg.synthetic import write_synthetic_photos
 
 log_to_file(snakemake.log[0])

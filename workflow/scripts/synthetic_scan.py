@@ -1,6 +1,6 @@
 """Snakemake wrapper: simulate a TLS scan of a procedural forest plot (LAZ + tree table)."""
 
-from cubeseg._io import log_to_file
+from cubeseg.io.files import log_to_file
 from cubeseg.synthetic import write_synthetic_scan
 
 log_to_file(snakemake.log[0])

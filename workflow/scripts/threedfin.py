@@ -6,7 +6,7 @@ params: python (the peer interpreter, peers.threedfin.python resolved), read (th
         reader settings; only scan_index is used), engine (reprojection.engine)
 """
 
-from cubeseg._io import log_to_file
+from cubeseg.io.files import log_to_file
 from cubeseg.peers.threedfin import label_scan_threedfin
 
 log_to_file(snakemake.log[0])

@@ -1,7 +1,7 @@
-"""Snakemake wrapper of rule `train`: training set -> U-Net checkpoint (cubeseg.train.train_model)."""
+"""Snakemake wrapper of rule `train`: training set -> U-Net checkpoint (cubeseg.segmentation.train.train_model)."""
 
-from cubeseg._io import log_to_file
-from cubeseg.train import train_model
+from cubeseg.io.files import log_to_file
+from cubeseg.segmentation.train import train_model
 
 log_to_file(snakemake.log[0])
 train_model(

@@ -7,7 +7,7 @@ alternates between decompressing (both cores) and converting and writing the Par
 one core), and the two never overlap. With the decompression in a worker process they do.
 
 :class:`LazWorker` is the caller's side; running this file (``python -P
-.../cubeseg/_lazworker.py``) is the worker's side. The worker imports only lazrs (the caller
+.../cubeseg/io/lazworker.py``) is the worker's side. The worker imports only lazrs (the caller
 reads the header and passes what the worker needs on its command line), so it is ready in a
 few milliseconds.
 

@@ -1,4 +1,4 @@
-"""cubeseg._io: complete outputs or none, no litter from killed runs, malloc set-up."""
+"""cubeseg.io.files: complete outputs or none, no litter from killed runs, malloc set-up."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from cubeseg._io import atomic_output, keep_freed_memory
+from cubeseg.io.files import atomic_output, keep_freed_memory
 
 
 def test_output_appears_only_when_complete(tmp_path):

@@ -27,9 +27,9 @@ import numpy as np
 from PIL import Image
 
 from cubeseg import __version__
-from cubeseg._io import atomic_output
-from cubeseg.cubemap import create_prob_store, open_face_images
 from cubeseg.errors import ConfigError, FormatError, PhotoSetError
+from cubeseg.io.files import atomic_output
+from cubeseg.projection.cubemap import create_prob_store, open_face_images
 
 __all__ = [
     "BASELINE_DATASET",

@@ -31,9 +31,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from cubeseg import _kernels
-from cubeseg._io import atomic_output, sha256_file
 from cubeseg.errors import ConfigError, EmptyScanError
-from cubeseg.readers import COLOR_MODES, ScanSource, _ColorRuleChanged, open_scan
+from cubeseg.io.files import atomic_output, sha256_file
+from cubeseg.io.readers import COLOR_MODES, ScanSource, _ColorRuleChanged, open_scan
 
 __all__ = [
     "ROW_GROUP_SIZE",
@@ -374,7 +374,7 @@ def write_spherical(
     yaw_deg
         Scanner heading in the scan's coordinates (degrees).
     color
-        ``"rgb"`` or ``"intensity"`` (see :func:`cubeseg.readers.open_scan`).
+        ``"rgb"`` or ``"intensity"`` (see :func:`cubeseg.io.readers.open_scan`).
     scan_index
         Scan of a multi-scan E57/PTX file.
     min_range
@@ -413,7 +413,7 @@ def write_spherical(
     points). The file is read once (LAS/LAZ colour whose bit depth is only
     revealed late in the file causes one restart, see docs/spherical.md).
     Processes and threads: a compressed LAZ of more than two chunks is
-    decompressed by a worker process (:mod:`cubeseg._lazworker`; lazrs holds
+    decompressed by a worker process (:mod:`cubeseg.io.lazworker`; lazrs holds
     the GIL, so in this process nothing could run beside it) into shared
     memory, two chunks ahead; the caller's thread unpacks the records (E57
     and PTX: decompresses/parses them); a writer thread computes Eq. 1-3

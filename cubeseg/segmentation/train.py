@@ -1,4 +1,4 @@
-"""Training the stem U-Net on a training set written by :mod:`cubeseg.dataset`.
+"""Training the stem U-Net on a training set written by :mod:`cubeseg.segmentation.dataset`.
 
 Recipe (paper section 2.2, with CPU-sized defaults): images and masks resized
 to ``train_size`` x ``train_size`` (bilinear; masks thresholded at 0.5), RGB
@@ -35,10 +35,10 @@ import torch.nn.functional as F
 from PIL import Image
 
 import cubeseg
-from cubeseg._io import atomic_output
-from cubeseg.augment import check_scan_augment, scan_like_batch
 from cubeseg.errors import ConfigError, FormatError, PhotoSetError
-from cubeseg.model import IMAGENET_MEAN, IMAGENET_STD, create_model, normalize
+from cubeseg.io.files import atomic_output
+from cubeseg.segmentation.augment import check_scan_augment, scan_like_batch
+from cubeseg.segmentation.model import IMAGENET_MEAN, IMAGENET_STD, create_model, normalize
 
 __all__ = ["LOG_COLUMNS", "dice_bce_loss", "load_model", "load_training_set", "train_model"]
 
@@ -66,7 +66,7 @@ def _resize_pair(image: Path, mask: Path, size: int) -> tuple[np.ndarray, np.nda
     except OSError as exc:
         raise PhotoSetError(
             f"training set: cannot read {str(image)!r} or {str(mask)!r} ({exc}); rebuild the "
-            "training set with cubeseg.dataset.build_dataset."
+            "training set with cubeseg.segmentation.dataset.build_dataset."
         ) from exc
     m_img = Image.fromarray(m.astype(np.uint8) * 255).resize((size, size), Image.BILINEAR)
     return rgb.transpose(2, 0, 1).copy(), (np.asarray(m_img) >= 128)[None].astype(np.uint8)
@@ -106,7 +106,7 @@ def load_training_set(
         if not (root / "images").is_dir():
             raise PhotoSetError(
                 f"training set {str(root)!r}: no manifest.csv and no images/ folder; build it "
-                "with cubeseg.dataset.build_dataset."
+                "with cubeseg.segmentation.dataset.build_dataset."
             )
         rows = [
             {"stem": p.stem, "source_image": p.name, "flip": "0"}
@@ -232,7 +232,7 @@ def train_model(
     out_path
         Checkpoint file (``.pt``), written atomically; see docs/segmentation.md.
     encoder, encoder_weights, decoder_channels
-        Passed to :func:`cubeseg.model.create_model`.
+        Passed to :func:`cubeseg.segmentation.model.create_model`.
     train_size
         Side of the square training images; a multiple of ``2 ** len(decoder_channels)``.
     epochs, batch_size, learning_rate
@@ -248,7 +248,7 @@ def train_model(
         and training-curve PNG, both written atomically.
     scan_augment
         Scan-like augmentations drawn anew for every training image of every epoch
-        (:mod:`cubeseg.augment`, config ``model.scan_augment``), or ``None``. With a
+        (:mod:`cubeseg.segmentation.augment`, config ``model.scan_augment``), or ``None``. With a
         ``zoom`` the training set is held at twice ``train_size``, so that zoomed crops
         keep their detail; validation always sees the plain images at ``train_size``.
 
@@ -477,20 +477,20 @@ def load_model(
     except Exception as exc:  # noqa: BLE001
         raise FormatError(
             f"model checkpoint {str(path)!r} cannot be read with torch.load(weights_only=True) "
-            f"({exc}); retrain it with cubeseg.train.train_model."
+            f"({exc}); retrain it with cubeseg.segmentation.train.train_model."
         ) from exc
     if not isinstance(ckpt, dict) or not {"state_dict", "settings"} <= set(ckpt):
         found = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
         raise FormatError(
             f"model checkpoint {str(path)!r}: found {found}; expected a dict with 'state_dict', "
-            "'settings' and 'cubeseg_version' (written by cubeseg.train.train_model)."
+            "'settings' and 'cubeseg_version' (written by cubeseg.segmentation.train.train_model)."
         )
     settings = dict(ckpt["settings"])
     missing = {"arch", "encoder", "decoder_channels", "train_size"} - set(settings)
     if missing or settings.get("arch") != "Unet":
         raise FormatError(
             f"model checkpoint {str(path)!r}: settings lack {sorted(missing)} or arch is not "
-            f"'Unet' (found {settings.get('arch')!r}); retrain with cubeseg.train.train_model."
+            f"'Unet' (found {settings.get('arch')!r}); retrain with cubeseg.segmentation.train.train_model."
         )
     model = create_model(
         settings["encoder"],

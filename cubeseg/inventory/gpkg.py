@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from cubeseg._io import atomic_output
+from cubeseg.io.files import atomic_output
 
 __all__ = ["LasCrs", "crs_from_las_header", "write_points_gpkg"]
 

@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from cubeseg._io import atomic_output
 from cubeseg.errors import PhotoSetError
+from cubeseg.io.files import atomic_output
 
 __all__ = [
     "GAMMA_RANGE",

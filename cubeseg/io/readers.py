@@ -42,8 +42,9 @@ from typing import Any
 import laspy
 import numpy as np
 
-from cubeseg import _kernels, _lazworker
+from cubeseg import _kernels
 from cubeseg.errors import ConfigError, EmptyScanError, MissingColorError, ScanReadError
+from cubeseg.io import lazworker
 
 __all__ = [
     "SUPPORTED_EXTENSIONS",
@@ -439,7 +440,7 @@ class _LasBackend:
         """Point records in file order, ``src.chunk_size`` at a time, each valid until the next.
 
         Compressed files of more than two chunks are decompressed by a worker process
-        (:mod:`cubeseg._lazworker`; lazrs holds the GIL, so in this process the caller's
+        (:mod:`cubeseg.io.lazworker`; lazrs holds the GIL, so in this process the caller's
         work could not overlap with it), unless ``src.laz_worker`` says otherwise.
         """
         sel = self._selection(use_rgb)
@@ -447,9 +448,9 @@ class _LasBackend:
         if use_worker is None:
             use_worker = self.n_points > 2 * src.chunk_size
         worker = None
-        if self.is_compressed and use_worker and _lazworker.available():
+        if self.is_compressed and use_worker and lazworker.available():
             try:
-                worker = _lazworker.LazWorker(
+                worker = lazworker.LazWorker(
                     self.path, chunk_size=src.chunk_size, selection=int(sel),
                     threads=src.threads, header=self.header,
                 )  # fmt: skip
@@ -464,7 +465,7 @@ class _LasBackend:
             try:
                 self._warm_up(use_rgb)  # numba fallback: loads its kernel while the worker starts
                 yield from worker
-            except _lazworker.WorkerExited as exc:
+            except lazworker.WorkerExited as exc:
                 raise ScanReadError(
                     f"{self.path}: {exc}. This is not a problem of the file: the process was "
                     "stopped from outside (out of memory? killed?). Run the step again; "
@@ -1100,7 +1101,7 @@ def open_scan(
     chunk_size
         Points per chunk yielded by :meth:`ScanSource.chunks`.
     laz_worker
-        Decompress LAZ in a worker process (:mod:`cubeseg._lazworker`) so that the
+        Decompress LAZ in a worker process (:mod:`cubeseg.io.lazworker`) so that the
         caller's work on one chunk overlaps with the decompression of the next. None
         (default): for compressed files of more than two chunks, on POSIX systems.
     threads

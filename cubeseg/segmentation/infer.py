@@ -17,11 +17,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cubeseg._io import atomic_output
-from cubeseg.cubemap import create_prob_store, open_face_images
 from cubeseg.errors import ConfigError
-from cubeseg.model import normalize
-from cubeseg.train import load_model
+from cubeseg.io.files import atomic_output
+from cubeseg.projection.cubemap import create_prob_store, open_face_images
+from cubeseg.segmentation.model import normalize
+from cubeseg.segmentation.train import load_model
 
 __all__ = ["INFERENCE_SIZES", "predict_faces", "predict_images"]
 
@@ -97,7 +97,7 @@ def predict_faces(
     Parameters
     ----------
     model_path
-        Checkpoint written by :func:`cubeseg.train.train_model`.
+        Checkpoint written by :func:`cubeseg.segmentation.train.train_model`.
     faces_zarr
         Faces Zarr v3 store with ``rgb`` (V, F, S, S, 3) uint8 and ``point_index``
         (V, F, S, S) int64 (-1 = empty pixel).
@@ -153,7 +153,7 @@ def predict_faces(
     n_views, n_faces, s = (int(v) for v in rgb_arr.shape[:3])
     ground = None
     if ground_parquet is not None:
-        from cubeseg.ground import read_ground
+        from cubeseg.pointcloud.ground import read_ground
 
         n_points = src.attrs.get("n_points")
         ground, _ = read_ground(ground_parquet, int(n_points) if n_points is not None else -1)

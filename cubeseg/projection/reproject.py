@@ -5,7 +5,7 @@ The U-Net predicts a stem probability for every pixel of every written cube face
 probabilities back to the points that fell into the pixels
 (``results/faces/{scan}.zarr`` tells, per view, which face and pixel each point
 fell in), averages them over the views, thresholds them and writes the labelled
-scan through :mod:`cubeseg.lasout`.
+scan through :mod:`cubeseg.io.lasout`.
 
 Two modes (config ``reprojection.mode``):
 
@@ -36,7 +36,7 @@ import zarr
 from scipy.spatial import cKDTree
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.lasout import write_labeled_las
+from cubeseg.io.lasout import write_labeled_las
 
 __all__ = ["MODES", "reproject_probabilities", "label_scan"]
 
@@ -427,12 +427,12 @@ def label_scan(
     threshold
         ``stem_label = stem_prob >= threshold`` (NaN -> 0).
     engine
-        ``"auto"``, ``"laspy"`` or ``"pdal"``, see :func:`cubeseg.lasout.write_labeled_las`.
+        ``"auto"``, ``"laspy"`` or ``"pdal"``, see :func:`cubeseg.io.lasout.write_labeled_las`.
     scan_index
         Which scan of a multi-scan E57/PTX source (config ``scans.NAME.scan_index``);
         unused for LAS/LAZ. The LAS intensity of an E57/PTX source is scaled with the
         min/max of the Parquet's ``intensity`` column (see
-        :func:`cubeseg.lasout.intensity_to_u16`).
+        :func:`cubeseg.io.lasout.intensity_to_u16`).
     ground_parquet
         ``results/ground/{scan}.parquet``: with ``forbid_ground`` (config
         ``ground.forbid_stem``) its ground points get ``stem_label = 0`` whatever their
@@ -441,8 +441,8 @@ def label_scan(
     forbid_ground
         See ``ground_parquet``.
     refinement
-        Settings of :func:`cubeseg.refine.refine_stems` and, with ``complete`` (default
-        true), of :func:`cubeseg.refine.complete_stems` (config ``refinement``, without
+        Settings of :func:`cubeseg.pointcloud.refine.refine_stems` and, with ``complete`` (default
+        true), of :func:`cubeseg.pointcloud.refine.complete_stems` (config ``refinement``, without
         ``enabled``), or ``None``: then every cluster of stem points is an instance and
         nothing is completed. Either way the instances are written as ``stem_instance``
         (uint32, 0 = not stem).
@@ -519,13 +519,18 @@ def label_scan(
     height = None
     ground = None
     if ground_parquet is not None:
-        from cubeseg.ground import read_ground
+        from cubeseg.pointcloud.ground import read_ground
 
         ground, height = read_ground(ground_parquet, n)
         if forbid_ground:
             counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
             stem_label[ground] = 0
-    from cubeseg.refine import COMPLETE_DEFAULTS, REFINE_DEFAULTS, complete_stems, refine_stems
+    from cubeseg.pointcloud.refine import (
+        COMPLETE_DEFAULTS,
+        REFINE_DEFAULTS,
+        complete_stems,
+        refine_stems,
+    )
 
     if refinement is None:
         # No shape tests: every cluster of stem points is an instance.

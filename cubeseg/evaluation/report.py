@@ -11,9 +11,9 @@ import pandas as pd
 import zarr
 from PIL import Image
 
-from cubeseg._io import atomic_output
-from cubeseg.cubemap import open_face_images
 from cubeseg.errors import FormatError
+from cubeseg.io.files import atomic_output
+from cubeseg.projection.cubemap import open_face_images
 
 __all__ = ["overlay_image", "write_overlays", "collect_runtimes", "write_inventory_figures"]
 
@@ -156,7 +156,7 @@ def write_inventory_figures(
     circle at its breast-height position, drawn ``circle_scale`` times its diameter (truth
     green, the inventory orange; inventory stems without a DBH as grey crosses). The
     scatter plots the predicted against the true DBH of every matched tree
-    (:func:`cubeseg.inventory.score_inventory`) with the 1:1 line and the pooled figures;
+    (:func:`cubeseg.inventory.inventory.score_inventory`) with the 1:1 line and the pooled figures;
     without any truth table it is a histogram of the predicted DBHs.
 
     Returns the pooled ``dbh_rmse_cm``, ``dbh_bias_cm`` and ``dbh_share`` (NaN without truth).
@@ -168,7 +168,7 @@ def write_inventory_figures(
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle
 
-    from cubeseg.inventory import read_inventory, score_inventory
+    from cubeseg.inventory.inventory import read_inventory, score_inventory
 
     n = len(scans)
     if not (len(inventories) == len(truths) == len(scanners) == n):

@@ -36,8 +36,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from cubeseg._io import atomic_output
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
+from cubeseg.io.files import atomic_output
 
 __all__ = [
     "METRICS_COLUMNS",

@@ -36,8 +36,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from scipy import ndimage
 
-from cubeseg._io import atomic_output
 from cubeseg.errors import ConfigError, FormatError
+from cubeseg.io.files import atomic_output
 
 __all__ = [
     "GROUND_METHODS",

@@ -6,7 +6,7 @@ breast height (DBH) from a robust circle fit to a thin slice of its points, the 
 quality figures, and why a DBH is missing where none can be trusted.
 
 ```python
-from cubeseg.inventory import write_inventory, fit_circle
+from cubeseg.inventory.inventory import write_inventory, fit_circle
 summary = write_inventory("results/labeled/dataset1/plot1.laz", "results/ground/plot1.parquet",
                           "results/spherical/plot1.parquet", "results/inventory/dataset1/plot1.csv")
 ```
@@ -35,8 +35,8 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
 
-from cubeseg._io import atomic_output
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
+from cubeseg.io.files import atomic_output
 
 __all__ = [
     "INVENTORY_COLUMNS",
@@ -1144,7 +1144,7 @@ def scanner_position(spherical_parquet: str | os.PathLike[str]) -> np.ndarray:
 
     import pyarrow.parquet as pq
 
-    from cubeseg.readers import quaternion_to_matrix
+    from cubeseg.io.readers import quaternion_to_matrix
 
     try:
         raw = pq.read_schema(str(spherical_parquet)).metadata or {}
@@ -1318,8 +1318,8 @@ def write_inventory(
     """
     import pyarrow.parquet as pq
 
-    from cubeseg.gpkg import crs_from_las_header, write_points_gpkg
-    from cubeseg.ground import read_ground
+    from cubeseg.inventory.gpkg import crs_from_las_header, write_points_gpkg
+    from cubeseg.pointcloud.ground import read_ground
 
     t0 = time.perf_counter()
     s = _settings(settings)
@@ -1396,7 +1396,7 @@ def read_inventory(path: str | os.PathLike[str]) -> pd.DataFrame:
         raise FormatError(
             f"{path}: the inventory lacks column(s) {', '.join(missing)} (found "
             f"{', '.join(df.columns)}); expected {', '.join(INVENTORY_COLUMNS)} "
-            "(cubeseg.inventory.INVENTORY_COLUMNS). Re-run the rule that wrote it."
+            "(cubeseg.inventory.inventory.INVENTORY_COLUMNS). Re-run the rule that wrote it."
         )
     for c in ("dbh_method", "dbh_reason"):
         df[c] = df[c].astype(object).where(df[c].notna(), "").astype(str)

@@ -51,8 +51,8 @@ from typing import Any
 import numpy as np
 
 from cubeseg import _kernels
-from cubeseg._io import atomic_output
 from cubeseg.errors import ConfigError, EmptyScanError, FormatError
+from cubeseg.io.files import atomic_output
 
 __all__ = [
     "FACE_NAMES",

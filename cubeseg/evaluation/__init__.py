@@ -1,0 +1,1 @@
+"""Evaluation: the paper's tables, the report's figures and runtimes."""

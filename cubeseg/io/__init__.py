@@ -1,0 +1,1 @@
+"""The files that pass between rules: scan readers, the labelled LAZ, atomic writes."""

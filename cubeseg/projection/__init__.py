@@ -1,0 +1,1 @@
+"""Projection stages: spherical coordinates, cube faces, labels back to the points."""
