@@ -518,3 +518,95 @@ def test_photos_have_their_own_exposure(tmp_path):
     assert all(-1 <= e <= 1 for e in ev) and len(set(ev)) == 3
     with pytest.raises(ConfigError, match="exposure_ev"):
         write_synthetic_photos(tmp_path / "q", seed=1, count=1, exposure_ev=(1, -1))
+
+
+# ----------------------------------------------------------------------------- the settings
+def test_settings_defaults_are_the_config_schemas(repo_root):
+    """SceneSettings, ScanSettings, ScannerCamera and PhotoSettings hold the schema's keys
+    and defaults: the config, the library and the workflow script share them."""
+    import dataclasses
+
+    import yaml
+
+    from cubeseg.synthetic import PhotoSettings
+    from cubeseg.synthetic.scanner import SCAN_DEFAULTS
+
+    schema = yaml.safe_load((repo_root / "workflow/schemas/config.schema.yaml").read_text())
+    defs = schema["$defs"]
+
+    def plain(v):
+        return list(v) if isinstance(v, tuple) else v
+
+    scan = {k: v["default"] for k, v in defs["synthetic_scan"]["properties"].items() if k != "seed"}
+    assert list(SCAN_DEFAULTS) == list(scan)
+    assert {k: plain(v) for k, v in SCAN_DEFAULTS.items()} == scan
+    photos = {f.name: plain(f.default) for f in dataclasses.fields(PhotoSettings)}
+    photos.pop("seed")
+    assert photos == {
+        k: v["default"] for k, v in defs["synthetic_photos"]["properties"].items() if k != "seed"
+    }
+
+
+def test_scan_settings_from_config_and_keywords_agree():
+    from cubeseg.synthetic import ScanSettings
+
+    entry = {"seed": 3, "angular_step_deg": 2, "plot_radius_m": 25, "camera_shots": 4}
+    s = ScanSettings.from_config(entry)
+    assert s.angular_step_deg == 2.0 and s.scene.plot_radius_m == 25.0 and s.camera.shots == 4
+    # The forest reaches as far as the scanner sees unless told otherwise.
+    assert s.scene.outer_radius_m == 100.0
+    assert ScanSettings.from_config({**entry, "outer_radius_m": 30}).scene.outer_radius_m == 30.0
+    by_object = scan_synthetic(s)
+    by_keywords = scan_synthetic(**entry)
+    for k in SCAN_FIELDS:
+        np.testing.assert_array_equal(by_object[k], by_keywords[k], err_msg=k)
+    with pytest.raises(TypeError, match="not both"):
+        scan_synthetic(s, seed=4)
+    with pytest.raises(ConfigError, match="unknown synthetic scan setting.*plot_radius"):
+        ScanSettings.from_config({"seed": 1, "plot_radius": 20})
+    with pytest.raises(ConfigError, match="seed is missing"):
+        ScanSettings.from_config({"angular_step_deg": 1})
+    with pytest.raises(ConfigError, match="scanner_height_m"):
+        ScanSettings.from_config({"seed": 1, "scanner_height_m": 0})
+    with pytest.raises(ConfigError, match="range_noise_m"):
+        ScanSettings(seed=1, range_noise_m=-0.1)
+
+
+def test_scene_settings_are_checked_and_normalised():
+    from cubeseg.synthetic import SceneSettings
+
+    s = SceneSettings(dbh_range_cm=[12, 40], n_poles=2.0, plot_radius_m=20)
+    assert s.dbh_range_cm == (12.0, 40.0) and s.n_poles == 2 and s.plot_radius_m == 20.0
+    assert s.outer_radius_m is None and s.forest_radius_m == 20.0
+    np.testing.assert_array_equal(
+        make_scene(5, s).tree_xy,
+        make_scene(5, dbh_range_cm=(12, 40), n_poles=2, plot_radius_m=20).tree_xy,
+    )
+    assert make_scene(5, s, plot_radius_m=15).settings.plot_radius_m == 15.0
+    for bad, key in (
+        (dict(plot_radius_m=0), "plot_radius_m"),
+        (dict(max_lean_deg=31), "max_lean_deg"),
+        (dict(slope_deg=-1), "slope_deg"),
+        (dict(tree_density_per_ha=-1), "tree_density_per_ha"),
+        (dict(height_range_m="tall"), r"height_range_m='tall': expected two numbers"),
+    ):
+        with pytest.raises(ConfigError, match=key):
+            SceneSettings(**bad)
+
+
+def test_photo_settings_are_checked(tmp_path):
+    from cubeseg.synthetic import PhotoSettings
+
+    assert PhotoSettings(seed=1, fov_deg=[40, 60]).fov_deg == (40.0, 60.0)
+    for bad, key in (
+        (dict(seed=-1), "seed"),
+        (dict(seed=1, count=0), "count"),
+        (dict(seed=1, width=16), "width"),
+        (dict(seed=1, max_pitch_deg=50), "max_pitch_deg"),
+        (dict(seed=1, fov_deg="wide"), "fov_deg"),
+    ):
+        with pytest.raises(ConfigError, match=key):
+            PhotoSettings(**bad)
+    with pytest.raises(ConfigError, match="count"):
+        write_synthetic_photos(tmp_path / "p", PhotoSettings(seed=1, count=2), count=0)
+    assert not (tmp_path / "p").exists()

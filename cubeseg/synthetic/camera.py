@@ -14,20 +14,21 @@ import logging
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
-import numba
 import numpy as np
 from PIL import Image
 
 from cubeseg.errors import ConfigError
 from cubeseg.io.files import atomic_output
 from cubeseg.synthetic import raycast
+from cubeseg.synthetic.checks import assign, number_pair, seed_value
 from cubeseg.synthetic.packing import CullTable, PackedScene, cull_table, pack_scene
 from cubeseg.synthetic.scene import Scene, make_scene, terrain_height
 
 __all__ = [
     "PHOTO_CSV_COLUMNS",
+    "PhotoSettings",
     "Pinhole",
     "pinhole_axes",
     "render_linear",
@@ -228,17 +229,96 @@ def render_photo(
     return np.clip(np.rint(rgb), 0, 255).astype(np.uint8), mask
 
 
+_WHAT = "synthetic_photos setting"
+
+
+@dataclass(frozen=True)
+class PhotoSettings:
+    """The settings of a synthetic photo set (the config schema's ``synthetic_photos``),
+    checked and normalised on creation (a bad value raises
+    :class:`~cubeseg.errors.ConfigError` naming the key).
+
+    Attributes
+    ----------
+    seed
+        First seed; photo ``i`` renders a scene drawn from ``seed + i``.
+    count
+        Number of photos.
+    width, height
+        Image size in pixels (at least 32).
+    fov_deg
+        Range ``[low, high]`` of the horizontal field of view (deg), uniform.
+    max_pitch_deg
+        Largest camera pitch up or down (deg, 0..45).
+    exposure_ev
+        Range ``[low, high]`` of each photo's exposure (stops, uniform): a handheld
+        camera's own metering, with a linear response clipped at 255.
+    """
+
+    seed: int
+    count: int = 150
+    width: int = 640
+    height: int = 480
+    fov_deg: tuple[float, float] = (50, 70)
+    max_pitch_deg: float = 10.0
+    exposure_ev: tuple[float, float] = (-0.4, 0.4)
+
+    def __post_init__(self) -> None:
+        seed = seed_value(_WHAT, self.seed)
+        if int(self.count) < 1:
+            raise ConfigError(f"{_WHAT} count={self.count!r}: expected >= 1")
+        if int(self.width) < 32 or int(self.height) < 32:
+            raise ConfigError(
+                f"synthetic_photos settings width={self.width!r}, height={self.height!r}: "
+                "expected >= 32 pixels"
+            )
+        fov = number_pair(_WHAT, "fov_deg", self.fov_deg, "[low, high] in degrees")
+        if not 0 < fov[0] <= fov[1] < 180:
+            raise ConfigError(f"{_WHAT} fov_deg={self.fov_deg!r}: expected 0 < low <= high < 180")
+        ev = number_pair(_WHAT, "exposure_ev", self.exposure_ev, "[low, high] stops")
+        if not -4 <= ev[0] <= ev[1] <= 4:
+            raise ConfigError(
+                f"{_WHAT} exposure_ev={self.exposure_ev!r}: expected -4 <= low <= high <= 4"
+            )
+        if not 0 <= self.max_pitch_deg <= 45:
+            raise ConfigError(f"{_WHAT} max_pitch_deg={self.max_pitch_deg!r}: expected 0..45")
+        normalised = {
+            "seed": seed,
+            "count": int(self.count),
+            "width": int(self.width),
+            "height": int(self.height),
+            "fov_deg": fov,
+            "max_pitch_deg": float(self.max_pitch_deg),
+            "exposure_ev": ev,
+        }
+        assign(self, normalised)
+
+
+def _photo(s: PhotoSettings, i: int) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Photo ``i`` of the set: image, mask and its row of ``photos.csv`` (but ``stem``)."""
+    seed = s.seed + i
+    # The forest goes on beyond the plot up to the camera's range.
+    scene = make_scene(seed, outer_radius_m=_PHOTO_FOREST_RADIUS_M)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xCA3E4A]))
+    fov = float(rng.uniform(*s.fov_deg))
+    origin, heading, pitch, eye = _camera_pose(scene, rng, fov, s.max_pitch_deg)
+    ev = float(rng.uniform(*s.exposure_ev))
+    rgb, mask = render_photo(scene, origin, heading, pitch, fov, s.width, s.height, exposure_ev=ev)
+    row = (
+        [seed, round(fov, 4), round(pitch, 4), round(heading, 4)]
+        + [round(float(v), 4) for v in origin]
+        + [round(eye, 4), round(ev, 4), round(float(np.mean(mask > 0)), 5)]
+    )
+    return rgb, mask, row
+
+
 def write_synthetic_photos(
     out_dir: str | os.PathLike[str],
+    settings: PhotoSettings | None = None,
+    /,
     *,
-    seed: int,
-    count: int = 150,
-    width: int = 640,
-    height: int = 480,
-    fov_deg=(50, 70),
-    max_pitch_deg: float = 10.0,
-    exposure_ev=(-0.4, 0.4),
     threads: int = 1,
+    **keywords,
 ) -> dict:
     """Render a synthetic photo set with stem masks.
 
@@ -247,19 +327,10 @@ def write_synthetic_photos(
     out_dir
         Output folder (written atomically): ``images/NNN.png`` (RGB), ``masks/NNN.png``
         (L, 255 stem, 0 else) and ``photos.csv``.
-    seed
-        First seed; photo ``i`` renders a scene drawn from ``seed + i``.
-    count
-        Number of photos.
-    width, height
-        Image size in pixels.
-    fov_deg
-        Range ``[low, high]`` of the horizontal field of view (deg), uniform.
-    max_pitch_deg
-        Largest camera pitch up or down (deg).
-    exposure_ev
-        Range ``[low, high]`` of each photo's exposure (stops, uniform): a handheld
-        camera's own metering, with a linear response clipped at 255.
+    settings
+        The set's settings (:class:`PhotoSettings`), or none and its fields as keywords
+        (``seed``, ``count``, ``width``, ``height``, ``fov_deg``, ``max_pitch_deg``,
+        ``exposure_ev``).
     threads
         Numba threads (results do not depend on it).
 
@@ -273,79 +344,34 @@ def write_synthetic_photos(
     Memory: one scene (a few MB of ground rasters) and one image at a time.
     """
     t0 = time.perf_counter()
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ConfigError(f"synthetic_photos setting seed={seed!r}: expected an integer >= 0")
-    if int(count) < 1:
-        raise ConfigError(f"synthetic_photos setting count={count!r}: expected >= 1")
-    if int(width) < 32 or int(height) < 32:
-        raise ConfigError(
-            f"synthetic_photos settings width={width!r}, height={height!r}: expected >= 32 pixels"
-        )
-    try:
-        f_lo, f_hi = (float(v) for v in fov_deg)
-    except (TypeError, ValueError):
-        raise ConfigError(
-            f"synthetic_photos setting fov_deg={fov_deg!r}: expected [low, high] in degrees"
-        ) from None
-    if not 0 < f_lo <= f_hi < 180:
-        raise ConfigError(
-            f"synthetic_photos setting fov_deg={fov_deg!r}: expected 0 < low <= high < 180"
-        )
-    try:
-        ev_lo, ev_hi = (float(v) for v in exposure_ev)
-    except (TypeError, ValueError):
-        raise ConfigError(
-            f"synthetic_photos setting exposure_ev={exposure_ev!r}: expected [low, high] stops"
-        ) from None
-    if not -4 <= ev_lo <= ev_hi <= 4:
-        raise ConfigError(
-            f"synthetic_photos setting exposure_ev={exposure_ev!r}: expected -4 <= low <= high <= 4"
-        )
-    if not 0 <= max_pitch_deg <= 45:
-        raise ConfigError(
-            f"synthetic_photos setting max_pitch_deg={max_pitch_deg!r}: expected 0..45"
-        )
-    n_digits = max(3, len(str(int(count) - 1)))
+    if settings is None:
+        settings = PhotoSettings(**keywords)
+    elif keywords:
+        settings = replace(settings, **keywords)
+    s = settings
+    n_digits = max(3, len(str(s.count - 1)))
     rows = []
-    old_threads = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        with atomic_output(out_dir, directory=True) as tmp:
-            (tmp / "images").mkdir()
-            (tmp / "masks").mkdir()
-            for i in range(int(count)):
-                s = int(seed) + i
-                # The forest goes on beyond the plot up to the camera's range.
-                scene = make_scene(s, outer_radius_m=_PHOTO_FOREST_RADIUS_M)
-                rng = np.random.default_rng(np.random.SeedSequence([s, 0xCA3E4A]))
-                fov = float(rng.uniform(f_lo, f_hi))
-                origin, heading, pitch, eye = _camera_pose(scene, rng, fov, max_pitch_deg)
-                ev = float(rng.uniform(ev_lo, ev_hi))
-                rgb, mask = render_photo(
-                    scene, origin, heading, pitch, fov, int(width), int(height), exposure_ev=ev
-                )
-                stem = f"{i:0{n_digits}d}"
-                Image.fromarray(rgb).save(tmp / "images" / f"{stem}.png", compress_level=3)
-                Image.fromarray(mask).save(tmp / "masks" / f"{stem}.png", compress_level=3)
-                rows.append(
-                    [stem, s, round(fov, 4), round(pitch, 4), round(heading, 4)]
-                    + [round(float(v), 4) for v in origin]
-                    + [round(eye, 4), round(ev, 4), round(float(np.mean(mask > 0)), 5)]
-                )
-                log.info("photo %s (seed %d): stem fraction %.3f", stem, s, rows[-1][-1])
-            with open(tmp / "photos.csv", "w", newline="") as fh:
-                w = csv.writer(fh)
-                w.writerow(PHOTO_CSV_COLUMNS)
-                w.writerows(rows)
-    finally:
-        numba.set_num_threads(old_threads)
+    with raycast.numba_threads(threads), atomic_output(out_dir, directory=True) as tmp:
+        (tmp / "images").mkdir()
+        (tmp / "masks").mkdir()
+        for i in range(s.count):
+            rgb, mask, row = _photo(s, i)
+            stem = f"{i:0{n_digits}d}"
+            Image.fromarray(rgb).save(tmp / "images" / f"{stem}.png", compress_level=3)
+            Image.fromarray(mask).save(tmp / "masks" / f"{stem}.png", compress_level=3)
+            rows.append([stem, *row])
+            log.info("photo %s (seed %d): stem fraction %.3f", stem, row[0], row[-1])
+        with open(tmp / "photos.csv", "w", newline="") as fh:
+            w = csv.writer(fh)
+            w.writerow(PHOTO_CSV_COLUMNS)
+            w.writerows(rows)
     summary = {
         "path": str(out_dir),
-        "count": int(count),
-        "width": int(width),
-        "height": int(height),
+        "count": s.count,
+        "width": s.width,
+        "height": s.height,
         "mean_stem_fraction": float(np.mean([r[-1] for r in rows])),
         "seconds": time.perf_counter() - t0,
     }
-    log.info("synthetic photos %s: %d photos in %.1f s", out_dir, count, summary["seconds"])
+    log.info("synthetic photos %s: %d photos in %.1f s", out_dir, s.count, summary["seconds"])
     return summary

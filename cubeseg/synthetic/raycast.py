@@ -21,8 +21,11 @@ dataclasses; numba takes plain arrays, so the kernels get their fields as tuples
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -44,6 +47,7 @@ __all__ = [
     "ColumnRays",
     "ImageRays",
     "candidates",
+    "numba_threads",
     "render_image",
     "scan_columns",
     "trace",
@@ -344,3 +348,15 @@ def render_image(
     mask = np.zeros((view.height, view.width), dtype=np.uint8)
     _image_kernel(view.arrays(), cull.arrays(), scene.arrays(), rgb, mask)
     return rgb, mask
+
+
+@contextmanager
+def numba_threads(threads: int) -> Iterator[None]:
+    """Run the kernels on ``threads`` numba threads inside the block (results do not
+    depend on it), then restore the previous number."""
+    old = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(old)

@@ -14,34 +14,27 @@ import csv
 import logging
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field, fields, replace
 
 import laspy
-import numba
 import numpy as np
 
 from cubeseg.errors import ConfigError
 from cubeseg.io.files import atomic_output
 from cubeseg.synthetic import raycast
-from cubeseg.synthetic.packing import cull_table, pack_scene
-from cubeseg.synthetic.scene import Scene, make_scene, terrain_height
-from cubeseg.synthetic.tlscamera import (
-    CAMERA_DEFAULTS,
-    ScannerCamera,
-    colour_points,
-    plan_shots,
-    render_shots,
-    shot_index,
-    shot_tables,
-)
+from cubeseg.synthetic.checks import assign, number_pair, seed_value
+from cubeseg.synthetic.packing import CullTable, PackedScene, cull_table, pack_scene
+from cubeseg.synthetic.scene import SPECIES, Scene, SceneSettings, make_scene, terrain_height
+from cubeseg.synthetic.tlscamera import CAMERA_DEFAULTS, ScannerCamera, ShotImages, take_shots
 
 __all__ = [
     "SCAN_DEFAULTS",
     "SCAN_FIELDS",
     "SCENE_DEFAULTS",
     "TREE_CSV_COLUMNS",
+    "ScanSettings",
     "scan_geometry",
-    "scan_settings",
     "tree_table",
     "write_tree_table",
     "scan_ground_truth",
@@ -70,51 +63,142 @@ SCAN_FIELDS: dict[str, np.dtype] = {
 _COLUMN_PERIOD_S = 0.02
 _RAYS_PER_CHUNK = 1_500_000
 
-#: Scene settings (passed to :func:`cubeseg.synthetic.make_scene`) and their defaults.
-SCENE_DEFAULTS: dict[str, object] = {
-    "plot_radius_m": 40.0,
-    "outer_radius_m": None,
-    "tree_density_per_ha": 420.0,
-    "dbh_range_cm": (10, 60),
-    "height_range_m": (10, 30),
-    "max_lean_deg": 4.0,
-    "shrub_density_per_ha": 600.0,
-    "n_poles": 3,
-    "slope_deg": 5.0,
-    "terrain_noise_m": 0.3,
-}
+
+def _check_step(angular_step_deg) -> float:
+    step = float(angular_step_deg)
+    if not 0 < step <= 2:
+        raise ConfigError(
+            f"synthetic setting angular_step_deg={angular_step_deg!r}: expected 0 < step <= 2 "
+            "(the paper's scans use 0.04)"
+        )
+    return step
+
+
+def _check_fov(vertical_fov_deg) -> tuple[float, float]:
+    lo, hi = number_pair(
+        "synthetic setting", "vertical_fov_deg", vertical_fov_deg,
+        "[low, high] in degrees, e.g. [-40, 60]",
+    )  # fmt: skip
+    if not -90 <= lo < hi <= 90:
+        raise ConfigError(
+            f"synthetic setting vertical_fov_deg={vertical_fov_deg!r}: expected "
+            "-90 <= low < high <= 90"
+        )
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class ScanSettings:
+    """Every setting of a synthetic scan (the config schema's ``synthetic_scan``),
+    checked and normalised on creation (a bad value raises
+    :class:`~cubeseg.errors.ConfigError` naming the key).
+
+    Attributes
+    ----------
+    seed
+        Scene, scanner and camera seed.
+    angular_step_deg
+        Horizontal and vertical step (the paper's scans use 0.04).
+    scene
+        The forest (:class:`~cubeseg.synthetic.scene.SceneSettings`); its
+        ``outer_radius_m: None`` becomes ``max_range_m``: the forest reaches as far as
+        the scanner sees.
+    scanner_height_m, heading_deg
+        The station above the terrain at the plot centre; scene-frame azimuth of the
+        scanner's x axis (``None`` draws it from the seed).
+    vertical_fov_deg, range_noise_m, max_range_m
+        Elevations scanned; Gaussian range noise; rays with no hit closer give no point.
+    camera
+        The scanner's camera (:class:`~cubeseg.synthetic.tlscamera.ScannerCamera`).
+    """
+
+    seed: int
+    angular_step_deg: float = 0.1
+    scene: SceneSettings = field(default_factory=SceneSettings)
+    scanner_height_m: float = 1.5
+    heading_deg: float | None = None
+    vertical_fov_deg: tuple[float, float] = (-40, 60)
+    range_noise_m: float = 0.005
+    max_range_m: float = 100.0
+    camera: ScannerCamera = field(default_factory=ScannerCamera)
+
+    def __post_init__(self) -> None:
+        if not self.range_noise_m >= 0:
+            raise ConfigError(
+                f"synthetic setting range_noise_m={self.range_noise_m!r}: expected >= 0"
+            )
+        if not self.max_range_m > 0:
+            raise ConfigError(f"synthetic setting max_range_m={self.max_range_m!r}: expected > 0")
+        if not self.scanner_height_m > 0:
+            raise ConfigError(
+                f"synthetic setting scanner_height_m={self.scanner_height_m!r}: expected > 0"
+            )
+        scene = self.scene
+        if scene.outer_radius_m is None:
+            outer = max(float(self.max_range_m), scene.plot_radius_m)
+            scene = replace(scene, outer_radius_m=outer)
+        normalised = {
+            "seed": seed_value("synthetic setting", self.seed),
+            "angular_step_deg": _check_step(self.angular_step_deg),
+            "scene": scene,
+            "scanner_height_m": float(self.scanner_height_m),
+            "heading_deg": None if self.heading_deg is None else float(self.heading_deg),
+            "vertical_fov_deg": _check_fov(self.vertical_fov_deg),
+            "range_noise_m": float(self.range_noise_m),
+            "max_range_m": float(self.max_range_m),
+        }
+        assign(self, normalised)
+
+    @classmethod
+    def from_config(cls, settings: Mapping) -> ScanSettings:
+        """The settings of a config entry ``scans.<name>.synthetic`` (flat keys: ``seed``
+        and :data:`SCAN_DEFAULTS`; missing keys take their defaults)."""
+        unknown = sorted(set(settings) - {"seed"} - set(SCAN_DEFAULTS))
+        if unknown:
+            raise ConfigError(
+                f"unknown synthetic scan setting(s) {', '.join(unknown)}; known settings: "
+                f"seed, {', '.join(SCAN_DEFAULTS)}"
+            )
+        if "seed" not in settings:
+            raise ConfigError("synthetic scan settings: seed is missing; add e.g. seed: 1")
+        own = {f.name for f in fields(cls)} - {"scene", "camera"}
+        return cls(
+            **{k: v for k, v in settings.items() if k in own},
+            scene=SceneSettings(**{k: v for k, v in settings.items() if k in SCENE_DEFAULTS}),
+            camera=ScannerCamera.from_settings(settings),
+        )
+
+
+#: Scene settings (:class:`~cubeseg.synthetic.scene.SceneSettings`) and their defaults.
+SCENE_DEFAULTS: dict[str, object] = {f.name: f.default for f in fields(SceneSettings)}
+
+
+def _scan_defaults() -> dict[str, object]:
+    out: dict[str, object] = {}
+    for f in fields(ScanSettings):
+        if f.name == "scene":
+            out.update(SCENE_DEFAULTS)
+        elif f.name == "camera":
+            out.update(CAMERA_DEFAULTS)
+        elif f.name != "seed":
+            out[f.name] = f.default
+    return out
+
 
 #: Every setting of a synthetic scan besides ``seed`` (the config schema's
-#: ``synthetic_scan``), with its default: scene, scanner and scanner camera.
-SCAN_DEFAULTS: dict[str, object] = {
-    "angular_step_deg": 0.1,
-    **SCENE_DEFAULTS,
-    "scanner_height_m": 1.5,
-    "heading_deg": None,
-    "vertical_fov_deg": (-40, 60),
-    "range_noise_m": 0.005,
-    "max_range_m": 100.0,
-    **CAMERA_DEFAULTS,
-}
+#: ``synthetic_scan``), with its default: scanner, scene and scanner camera.
+SCAN_DEFAULTS: dict[str, object] = _scan_defaults()
 
 
-def scan_settings(settings: dict) -> dict:
-    """``settings`` completed with :data:`SCAN_DEFAULTS` (raises on an unknown key).
-
-    ``outer_radius_m: None`` becomes ``max_range_m``: the forest reaches as far as the
-    scanner sees.
-    """
-    unknown = sorted(set(settings) - set(SCAN_DEFAULTS))
-    if unknown:
-        raise ConfigError(
-            f"unknown synthetic scan setting(s) {', '.join(unknown)}; known settings: "
-            f"seed, {', '.join(SCAN_DEFAULTS)}"
+def _settings(settings: ScanSettings | None, keywords: dict) -> ScanSettings:
+    if settings is None:
+        return ScanSettings.from_config(keywords)
+    if keywords:
+        raise TypeError(
+            f"give the scan settings as a ScanSettings or as keywords, not both "
+            f"(got {', '.join(sorted(keywords))} beside a ScanSettings)"
         )
-    out = dict(SCAN_DEFAULTS)
-    out.update(settings)
-    if out["outer_radius_m"] is None:
-        out["outer_radius_m"] = max(float(out["max_range_m"]), float(out["plot_radius_m"]))
-    return out
+    return settings
 
 
 def scan_geometry(angular_step_deg: float, vertical_fov_deg) -> tuple[np.ndarray, np.ndarray]:
@@ -123,24 +207,8 @@ def scan_geometry(angular_step_deg: float, vertical_fov_deg) -> tuple[np.ndarray
     Azimuths ``j * step`` for ``j`` in ``0 .. round(360 / step) - 1``; elevations
     ``lo + (i + 0.5) * step`` for ``i`` in ``0 .. round((hi - lo) / step) - 1``.
     """
-    step = float(angular_step_deg)
-    if not 0 < step <= 2:
-        raise ConfigError(
-            f"synthetic setting angular_step_deg={angular_step_deg!r}: expected 0 < step <= 2 "
-            "(the paper's scans use 0.04)"
-        )
-    try:
-        lo, hi = (float(v) for v in vertical_fov_deg)
-    except (TypeError, ValueError):
-        raise ConfigError(
-            f"synthetic setting vertical_fov_deg={vertical_fov_deg!r}: expected [low, high] in "
-            "degrees, e.g. [-40, 60]"
-        ) from None
-    if not -90 <= lo < hi <= 90:
-        raise ConfigError(
-            f"synthetic setting vertical_fov_deg={vertical_fov_deg!r}: expected "
-            "-90 <= low < high <= 90"
-        )
+    step = _check_step(angular_step_deg)
+    lo, hi = _check_fov(vertical_fov_deg)
     n_cols = max(1, round(360.0 / step))
     n_rows = max(1, round((hi - lo) / step))
     az = np.arange(n_cols) * (360.0 / n_cols)
@@ -148,114 +216,101 @@ def scan_geometry(angular_step_deg: float, vertical_fov_deg) -> tuple[np.ndarray
     return az, el
 
 
-def _scanner_pose(scene: Scene, seed: int, scanner_height_m: float, heading_deg):
-    if not scanner_height_m > 0:
-        raise ConfigError(f"synthetic setting scanner_height_m={scanner_height_m!r}: expected > 0")
-    origin = np.array([0.0, 0.0, float(terrain_height(scene, 0.0, 0.0)) + scanner_height_m])
+def _scanner_pose(scene: Scene, s: ScanSettings) -> tuple[np.ndarray, float]:
+    origin = np.array([0.0, 0.0, float(terrain_height(scene, 0.0, 0.0)) + s.scanner_height_m])
+    heading_deg = s.heading_deg
     if heading_deg is None:
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x4EAD]))
+        rng = np.random.default_rng(np.random.SeedSequence([int(s.seed), 0x4EAD]))
         heading_deg = float(rng.random() * 360.0)
     return origin, float(heading_deg)
 
 
-def _scene(seed: int, s: dict) -> Scene:
-    return make_scene(seed, **{k: s[k] for k in SCENE_DEFAULTS})
+@dataclass(frozen=True, eq=False)
+class _Station:
+    """One scan set up: the scene seen from the scanner, and the scan's rays."""
 
+    settings: ScanSettings
+    scene: Scene
+    packed: PackedScene
+    cull: CullTable
+    origin: np.ndarray
+    heading_deg: float
+    az_deg: np.ndarray
+    el_deg: np.ndarray
 
-def _iter_scan(seed: int, s: dict, *, threads: int, chunk_rays: int) -> Iterator[dict]:
-    """Yield the scan as dicts of arrays, chunk of columns by chunk, plus a final summary.
+    @classmethod
+    def set_up(cls, s: ScanSettings) -> _Station:
+        az_deg, el_deg = scan_geometry(s.angular_step_deg, s.vertical_fov_deg)
+        scene = make_scene(s.seed, s.scene)
+        origin, heading = _scanner_pose(scene, s)
+        packed = pack_scene(scene)
+        return cls(s, scene, packed, cull_table(packed, origin), origin, heading, az_deg, el_deg)
 
-    ``s`` holds every setting (:func:`scan_settings`).
-    """
-    if s["range_noise_m"] < 0:
-        raise ConfigError(f"synthetic setting range_noise_m={s['range_noise_m']!r}: expected >= 0")
-    if not s["max_range_m"] > 0:
-        raise ConfigError(f"synthetic setting max_range_m={s['max_range_m']!r}: expected > 0")
-    cam = ScannerCamera.from_settings(s)
-    az_deg, el_deg = scan_geometry(s["angular_step_deg"], s["vertical_fov_deg"])
-    scene = _scene(seed, s)
-    origin, heading = _scanner_pose(scene, seed, s["scanner_height_m"], s["heading_deg"])
-    packed = pack_scene(scene)
-    cull = cull_table(packed, origin)
-    n_cols, n_rows = az_deg.size, el_deg.size
-    el = np.radians(el_deg)
-    ce, se = np.cos(el), np.sin(el)
-    row_period = _COLUMN_PERIOD_S / n_rows
-    cols_per_chunk = max(1, int(chunk_rays) // n_rows)
-    stem_counts = np.zeros(scene.n_trees + 1, dtype=np.int64)
-    old_threads = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
-    camera_summary: dict = {"camera_shots": cam.shots}
-    try:
-        if cam.shots:
-            t_cam = time.perf_counter()
-            shots, response = plan_shots(
-                cam,
-                seed=seed,
-                vertical_fov_deg=s["vertical_fov_deg"],
-                angular_step_deg=s["angular_step_deg"],
-                heading_deg=heading,
-                origin=origin,
+    def shots(self) -> tuple[ShotImages | None, dict]:
+        """The scanner camera's images (``None`` without a camera) and their summary."""
+        cam = self.settings.camera
+        summary: dict = {"camera_shots": cam.shots}
+        if not cam.shots:
+            return None, summary
+        images, figures = take_shots(
+            cam, self.scene, self.packed, seed=self.settings.seed,
+            vertical_fov_deg=self.settings.vertical_fov_deg,
+            angular_step_deg=self.settings.angular_step_deg, heading_deg=self.heading_deg,
+            origin=self.origin,
+        )  # fmt: skip
+        return images, {**summary, **figures}
+
+    def cast(self, c0: int, c1: int, images: ShotImages | None) -> dict[str, np.ndarray]:
+        """The points of columns ``c0 .. c1 - 1`` (:data:`SCAN_FIELDS`), in scan order."""
+        s, az_deg, el_deg, heading, origin = (
+            self.settings,
+            self.az_deg,
+            self.el_deg,
+            self.heading_deg,
+            self.origin,
+        )
+        el = np.radians(el_deg)
+        rays = raycast.ColumnRays(
+            az=np.ascontiguousarray(np.radians(az_deg[c0:c1] + heading)),
+            index=np.arange(c0, c1, dtype=np.int64),
+            el=el, origin=origin, t_max=s.max_range_m, noise_sd=s.range_noise_m,
+        )  # fmt: skip
+        hits = raycast.scan_columns(rays, self.packed, self.cull)
+        jj, ii = np.nonzero(hits.t > 0)  # row-major: column by column, bottom to top
+        t = hits.t[jj, ii]
+        az_s = np.radians(az_deg[c0:c1])
+        cos_a, sin_a = np.cos(az_s)[jj], np.sin(az_s)[jj]
+        ce, se = np.cos(el), np.sin(el)
+        x = t * ce[ii] * cos_a
+        y = t * ce[ii] * sin_a
+        z = t * se[ii]
+        if images is not None:
+            # The point in the scene frame, coloured from the camera's shots.
+            ch, sh = np.cos(np.radians(heading)), np.sin(np.radians(heading))
+            pts = np.column_stack(
+                [origin[0] + ch * x - sh * y, origin[1] + sh * x + ch * y, origin[2] + z]
             )
-            pixels, offsets = render_shots(scene, packed, shots, response, cam)
-            tables = shot_tables(shots)
-            camera_summary.update(
-                camera_images=len(shots),
-                camera_image_size=[shots[0].width, shots[0].height],
-                camera_gamma=response["gamma"],
-                camera_saturation=response["saturation"],
-                camera_seconds=time.perf_counter() - t_cam,
-            )
-        for c0 in range(0, n_cols, cols_per_chunk):
-            c1 = min(n_cols, c0 + cols_per_chunk)
-            col_index = np.arange(c0, c1, dtype=np.int64)
-            az_s = np.radians(az_deg[c0:c1])
-            col_az = np.ascontiguousarray(np.radians(az_deg[c0:c1] + heading))
-            rays = raycast.ColumnRays(
-                col_az, col_index, el, origin, float(s["max_range_m"]), float(s["range_noise_m"])
-            )
-            hits = raycast.scan_columns(rays, packed, cull)
-            out_t, out_rgb, out_refl, out_cls, out_gt, out_tid = hits.arrays()
-            hit = out_t > 0
-            jj, ii = np.nonzero(hit)  # row-major: column by column, bottom to top
-            t = out_t[jj, ii]
-            cos_a, sin_a = np.cos(az_s)[jj], np.sin(az_s)[jj]
-            x = t * ce[ii] * cos_a
-            y = t * ce[ii] * sin_a
-            z = t * se[ii]
-            if cam.shots:
-                # The point in the scene frame, coloured from the camera's shots.
-                ch, sh = np.cos(np.radians(heading)), np.sin(np.radians(heading))
-                pts = np.column_stack(
-                    [origin[0] + ch * x - sh * y, origin[1] + sh * x + ch * y, origin[2] + z]
-                )
-                k = shot_index(cam, s["vertical_fov_deg"], az_deg[c0 + jj], el_deg[ii])
-                rgb = colour_points(pts, k, tables, pixels, offsets) / 255.0
-            else:
-                rgb = np.clip(out_rgb[jj, ii] / 255.0, 0.0, 1.0)
-            rgb16 = np.rint(rgb * 65535.0).astype(np.uint16)
-            gt = out_gt[jj, ii]
-            tid = out_tid[jj, ii]
-            stem_counts += np.bincount(tid[gt == 1], minlength=stem_counts.size)
-            yield {
-                "x": x,
-                "y": y,
-                "z": z,
-                "intensity": np.rint(np.clip(out_refl[jj, ii], 0, 1) * 65535).astype(np.uint16),
-                "red": rgb16[:, 0],
-                "green": rgb16[:, 1],
-                "blue": rgb16[:, 2],
-                "classification": out_cls[jj, ii],
-                "gps_time": (c0 + jj) * _COLUMN_PERIOD_S + ii * row_period,
-                "gt_label": gt,
-                "tree_id": tid,
-            }
-    finally:
-        numba.set_num_threads(old_threads)
-    trees = tree_table(scene, origin, heading)
-    trees["n_stem_points"] = stem_counts[1:]
-    yield {
-        "_summary": {
+            rgb = images.colour(pts, az_deg[c0 + jj], el_deg[ii]) / 255.0
+        else:
+            rgb = np.clip(hits.rgb[jj, ii] / 255.0, 0.0, 1.0)
+        rgb16 = np.rint(rgb * 65535.0).astype(np.uint16)
+        return {
+            "x": x,
+            "y": y,
+            "z": z,
+            "intensity": np.rint(np.clip(hits.refl[jj, ii], 0, 1) * 65535).astype(np.uint16),
+            "red": rgb16[:, 0],
+            "green": rgb16[:, 1],
+            "blue": rgb16[:, 2],
+            "classification": hits.cls[jj, ii],
+            "gps_time": (c0 + jj) * _COLUMN_PERIOD_S + ii * (_COLUMN_PERIOD_S / el_deg.size),
+            "gt_label": hits.gt[jj, ii],
+            "tree_id": hits.tid[jj, ii],
+        }
+
+    def summary(self, trees: dict[str, np.ndarray], camera: dict) -> dict:
+        scene, n_cols, n_rows = self.scene, self.az_deg.size, self.el_deg.size
+        return {
             "n_rays": int(n_cols * n_rows),
             "n_columns": int(n_cols),
             "n_rows": int(n_rows),
@@ -264,30 +319,51 @@ def _iter_scan(seed: int, s: dict, *, threads: int, chunk_rays: int) -> Iterator
             "n_shrubs": int(scene.shrub_xyz.shape[0]),
             "n_poles": int(scene.pole_xy.shape[0]),
             "n_logs": int(scene.log_xyz.shape[0]),
-            "heading_deg": heading,
-            "scanner_origin_scene": origin.tolist(),
+            "heading_deg": self.heading_deg,
+            "scanner_origin_scene": self.origin.tolist(),
             "outer_radius_m": float(scene.outer_radius_m),
-            **camera_summary,
-        },
-        "_trees": trees,
-    }
+            **camera,
+        }
+
+
+def _iter_scan(s: ScanSettings, *, threads: int, chunk_rays: int) -> Iterator[dict]:
+    """Yield the scan as dicts of arrays, chunk of columns by chunk, plus a final summary."""
+    station = _Station.set_up(s)
+    n_cols, n_rows = station.az_deg.size, station.el_deg.size
+    cols_per_chunk = max(1, int(chunk_rays) // n_rows)
+    stem_counts = np.zeros(station.scene.n_trees + 1, dtype=np.int64)
+    with raycast.numba_threads(threads):
+        images, camera_summary = station.shots()
+        for c0 in range(0, n_cols, cols_per_chunk):
+            part = station.cast(c0, min(n_cols, c0 + cols_per_chunk), images)
+            stem = part["gt_label"] == 1
+            stem_counts += np.bincount(part["tree_id"][stem], minlength=stem_counts.size)
+            yield part
+    trees = tree_table(station.scene, station.origin, station.heading_deg)
+    trees["n_stem_points"] = stem_counts[1:]
+    yield {"_summary": station.summary(trees, camera_summary), "_trees": trees}
 
 
 def scan_synthetic(
-    *, seed: int, threads: int = 1, chunk_rays: int = _RAYS_PER_CHUNK, **settings
+    settings: ScanSettings | None = None,
+    /,
+    *,
+    threads: int = 1,
+    chunk_rays: int = _RAYS_PER_CHUNK,
+    **keywords,
 ) -> dict[str, np.ndarray]:
     """Scan a procedural forest plot in memory.
 
     Parameters
     ----------
-    seed
-        Scene, scanner and camera seed.
+    settings
+        The scan's settings (:class:`ScanSettings`), or none and the settings as
+        keywords: ``seed`` and any of :data:`SCAN_DEFAULTS` (see
+        :func:`write_synthetic_scan`).
     threads
         Numba threads (results do not depend on it).
     chunk_rays
         Rays cast per block of columns (results do not depend on it).
-    **settings
-        Any of :data:`SCAN_DEFAULTS` (see :func:`write_synthetic_scan`).
 
     Returns
     -------
@@ -305,10 +381,11 @@ def scan_synthetic(
     (0.04 deg gives ~20 M points).
     """
     t0 = time.perf_counter()
+    s = _settings(settings, keywords)
     chunks: list[dict] = []
     summary: dict = {}
     trees: dict = {}
-    for part in _iter_scan(seed, scan_settings(settings), threads=threads, chunk_rays=chunk_rays):
+    for part in _iter_scan(s, threads=threads, chunk_rays=chunk_rays):
         if "_summary" in part:
             summary, trees = part["_summary"], part["_trees"]
         else:
@@ -339,8 +416,6 @@ def tree_table(scene: Scene, origin: np.ndarray, heading_deg: float) -> dict[str
         ``distance_m`` (horizontal distance of the breast-height point to the scanner);
         ``in_plot`` (bool: the stem base lies within ``plot_radius_m`` of the plot centre).
     """
-    from cubeseg.synthetic.scene import SPECIES
-
     h = np.radians(heading_deg)
     rot = np.array([[np.cos(h), np.sin(h)], [-np.sin(h), np.cos(h)]])  # scene -> scanner
     T = scene.n_trees
@@ -409,11 +484,11 @@ def write_tree_table(path: str | os.PathLike[str], trees: dict[str, np.ndarray])
             w.writerow([c[i] for c in cols])
 
 
-def scan_ground_truth(*, seed: int, **settings) -> dict[str, np.ndarray]:
+def scan_ground_truth(settings: ScanSettings | None = None, /, **keywords) -> dict[str, np.ndarray]:
     """Trees and poles of a synthetic scan, in the scan's (scanner-centred) frame.
 
-    Takes the same keyword settings as :func:`write_synthetic_scan` (scanner-only
-    settings such as ``angular_step_deg`` do not change the result).
+    Takes the same settings as :func:`write_synthetic_scan` (scanner-only settings such
+    as ``angular_step_deg`` do not change the result).
 
     Returns
     -------
@@ -421,9 +496,9 @@ def scan_ground_truth(*, seed: int, **settings) -> dict[str, np.ndarray]:
         The tree table of :func:`tree_table` (without ``n_stem_points``, which needs the
         scan), plus the poles: ``pole_x``, ``pole_y`` (m), ``pole_radius_m``.
     """
-    s = scan_settings(settings)
-    scene = _scene(seed, s)
-    origin, heading = _scanner_pose(scene, seed, s["scanner_height_m"], s["heading_deg"])
+    s = _settings(settings, keywords)
+    scene = make_scene(s.seed, s.scene)
+    origin, heading = _scanner_pose(scene, s)
     h = np.radians(heading)
     rot = np.array([[np.cos(h), np.sin(h)], [-np.sin(h), np.cos(h)]])  # scene -> scanner
     out = tree_table(scene, origin, heading)
@@ -451,14 +526,25 @@ def _las_header(seed: int) -> laspy.LasHeader:
     return header
 
 
+def _write_points(writer: laspy.LasWriter, header: laspy.LasHeader, part: dict) -> None:
+    n = part["x"].size
+    rec = laspy.ScaleAwarePointRecord.zeros(n, header=header)
+    for name in SCAN_FIELDS:
+        setattr(rec, name, part[name])
+    rec.return_number = np.ones(n, dtype=np.uint8)
+    rec.number_of_returns = np.ones(n, dtype=np.uint8)
+    writer.write_points(rec)
+
+
 def write_synthetic_scan(
     out_path: str | os.PathLike[str],
+    settings: ScanSettings | None = None,
+    /,
     *,
-    seed: int,
     trees_path: str | os.PathLike[str] | None = None,
     threads: int = 1,
     chunk_rays: int = _RAYS_PER_CHUNK,
-    **settings,
+    **keywords,
 ) -> dict:
     """Scan a procedural forest plot and write it as a LAZ file (and its tree table).
 
@@ -466,8 +552,19 @@ def write_synthetic_scan(
     ----------
     out_path
         Output ``.laz`` path (written atomically).
-    seed
-        Scene, scanner and camera seed (same seed and settings -> identical points).
+    settings
+        The scan's settings (:class:`ScanSettings`, e.g.
+        ``ScanSettings.from_config(config_entry)``), or none and the settings as
+        keywords: ``seed`` (scene, scanner and camera seed: same seed and settings ->
+        identical points) and any of :data:`SCAN_DEFAULTS`, as in the config schema
+        ``synthetic_scan`` and ``docs/synthetic.md``: ``angular_step_deg`` (horizontal
+        and vertical step, the paper's scans use 0.04); the scene (``plot_radius_m``,
+        ``outer_radius_m``, tree, shrub, pole and terrain settings, see
+        :class:`cubeseg.synthetic.SceneSettings`); the scanner (``scanner_height_m``,
+        ``heading_deg``: scene-frame azimuth of the scanner's x axis, ``None`` draws it
+        from the seed; ``vertical_fov_deg``, ``range_noise_m``, ``max_range_m``: rays
+        with no hit closer give no point); the scanner's camera (``camera_*``, see
+        :mod:`cubeseg.synthetic.tlscamera`).
     trees_path
         Where to write the per-tree truth as CSV (:data:`TREE_CSV_COLUMNS`); ``None``
         writes none.
@@ -475,15 +572,6 @@ def write_synthetic_scan(
         Numba threads (results do not depend on it).
     chunk_rays
         Rays per block of columns cast and appended at once (bounds memory).
-    **settings
-        Any of :data:`SCAN_DEFAULTS`, as in the config schema ``synthetic_scan`` and
-        ``docs/synthetic.md``: ``angular_step_deg`` (horizontal and vertical step, the
-        paper's scans use 0.04); the scene (``plot_radius_m``, ``outer_radius_m``, tree,
-        shrub, pole and terrain settings, see :func:`cubeseg.synthetic.make_scene`); the
-        scanner (``scanner_height_m``, ``heading_deg``: scene-frame azimuth of the
-        scanner's x axis, ``None`` draws it from the seed; ``vertical_fov_deg``,
-        ``range_noise_m``, ``max_range_m``: rays with no hit closer give no point); the
-        scanner's camera (``camera_*``, see :mod:`cubeseg.synthetic.tlscamera`).
 
     Returns
     -------
@@ -502,38 +590,21 @@ def write_synthetic_scan(
     lazrs's buffers, whatever the angular step.
     """
     t0 = time.perf_counter()
-    s = scan_settings(settings)
-    header = _las_header(seed)
+    s = _settings(settings, keywords)
+    header = _las_header(s.seed)
     summary: dict = {}
     trees: dict = {}
     n_points = 0
     n_stem = 0
     with atomic_output(out_path) as tmp:
         with laspy.open(tmp, mode="w", header=header, laz_backend=laspy.LazBackend.Lazrs) as writer:
-            for part in _iter_scan(seed, s, threads=threads, chunk_rays=chunk_rays):
+            for part in _iter_scan(s, threads=threads, chunk_rays=chunk_rays):
                 if "_summary" in part:
                     summary, trees = part["_summary"], part["_trees"]
-                    continue
-                n = part["x"].size
-                if n == 0:
-                    continue
-                rec = laspy.ScaleAwarePointRecord.zeros(n, header=header)
-                rec.x = part["x"]
-                rec.y = part["y"]
-                rec.z = part["z"]
-                rec.intensity = part["intensity"]
-                rec.red = part["red"]
-                rec.green = part["green"]
-                rec.blue = part["blue"]
-                rec.classification = part["classification"]
-                rec.gps_time = part["gps_time"]
-                rec.return_number = np.ones(n, dtype=np.uint8)
-                rec.number_of_returns = np.ones(n, dtype=np.uint8)
-                rec.gt_label = part["gt_label"]
-                rec.tree_id = part["tree_id"]
-                writer.write_points(rec)
-                n_points += n
-                n_stem += int(np.count_nonzero(part["gt_label"]))
+                elif part["x"].size:
+                    _write_points(writer, header, part)
+                    n_points += part["x"].size
+                    n_stem += int(np.count_nonzero(part["gt_label"]))
         if trees_path is not None:
             write_tree_table(trees_path, trees)
     summary.update(
@@ -542,8 +613,8 @@ def write_synthetic_scan(
         n_points=n_points,
         n_stem_points=n_stem,
         seconds=time.perf_counter() - t0,
-        angular_step_deg=float(s["angular_step_deg"]),
-        seed=int(seed),
+        angular_step_deg=s.angular_step_deg,
+        seed=s.seed,
     )
     log.info(
         "synthetic scan %s: %d points from %d rays, %d trees (%d within 15 m), %.1f s",

@@ -14,18 +14,19 @@ density does not move the trees.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from cubeseg.errors import ConfigError
+from cubeseg.synthetic.checks import assign, number_pair, seed_value
 
 __all__ = [
     "SPECIES",
     "Scene",
+    "SceneSettings",
     "make_scene",
     "terrain_height",
-    "validate_scene_settings",
 ]
 
 #: Species-like bark presets, index = value of :attr:`Scene.tree_species`.
@@ -44,6 +45,95 @@ CLASS_GROUND, CLASS_LOW_VEG, CLASS_HIGH_VEG, CLASS_POLE = 2, 3, 5, 64
 BREAST_HEIGHT_M = 1.3
 # Radius around the plot centre (the scanner station) kept free of stems and shrubs.
 _CLEAR_M = 1.5
+
+
+def _pair(name: str, value) -> tuple[float, float]:
+    lo, hi = number_pair(
+        "synthetic setting", name, value, f"two numbers [low, high]; write e.g. {name}: [10, 60]"
+    )
+    if lo > hi or lo <= 0:
+        raise ConfigError(
+            f"synthetic setting {name}={value!r}: expected 0 < low <= high; "
+            "swap or correct the two values"
+        )
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class SceneSettings:
+    """The settings of a procedural forest scene, checked and normalised on creation.
+
+    The scene keys of the config schema's ``synthetic_scan`` with their defaults; a bad
+    value raises :class:`~cubeseg.errors.ConfigError` naming the key.
+
+    Attributes
+    ----------
+    plot_radius_m
+        Radius of the plot (trees, shrubs and logs from the plot's own seeds).
+    outer_radius_m
+        The forest continues around the plot up to this radius (``None``: it ends at the
+        plot's edge, :attr:`forest_radius_m`). The ring's trees, shrubs and logs come from
+        seeds of their own, so the plot's objects do not move when it changes; its trees
+        follow the plot's (ids ``T_plot + 1 ..``).
+    tree_density_per_ha, dbh_range_cm, height_range_m, max_lean_deg
+        Trees: mean density, DBH range, height range (correlated with the DBH), largest
+        lean from vertical (0..30).
+    shrub_density_per_ha, n_poles
+        Understory shrubs per hectare; artificial poles within 15 m of the centre.
+    slope_deg, terrain_noise_m
+        Terrain slope (0..30) and the standard deviation of its waves.
+    """
+
+    plot_radius_m: float = 40.0
+    outer_radius_m: float | None = None
+    tree_density_per_ha: float = 420.0
+    dbh_range_cm: tuple[float, float] = (10, 60)
+    height_range_m: tuple[float, float] = (10, 30)
+    max_lean_deg: float = 4.0
+    shrub_density_per_ha: float = 600.0
+    n_poles: int = 3
+    slope_deg: float = 5.0
+    terrain_noise_m: float = 0.3
+
+    def __post_init__(self) -> None:
+        plot = self.plot_radius_m
+        if not plot > 0:
+            raise ConfigError(f"synthetic setting plot_radius_m={plot!r}: expected > 0")
+        outer = plot if self.outer_radius_m is None else self.outer_radius_m
+        if not outer >= plot:
+            raise ConfigError(
+                f"synthetic setting outer_radius_m={self.outer_radius_m!r}: expected >= "
+                f"plot_radius_m ({plot!r}); the forest around the plot reaches at least its edge"
+            )
+        for name in ("tree_density_per_ha", "shrub_density_per_ha", "terrain_noise_m", "n_poles"):
+            if getattr(self, name) < 0:
+                raise ConfigError(
+                    f"synthetic setting {name}={getattr(self, name)!r}: expected >= 0"
+                )
+        if not 0 <= self.max_lean_deg <= 30:
+            raise ConfigError(
+                f"synthetic setting max_lean_deg={self.max_lean_deg!r}: expected 0..30"
+            )
+        if not 0 <= self.slope_deg <= 30:
+            raise ConfigError(f"synthetic setting slope_deg={self.slope_deg!r}: expected 0..30")
+        normalised = {
+            "plot_radius_m": float(plot),
+            "outer_radius_m": None if self.outer_radius_m is None else float(outer),
+            "tree_density_per_ha": float(self.tree_density_per_ha),
+            "dbh_range_cm": _pair("dbh_range_cm", self.dbh_range_cm),
+            "height_range_m": _pair("height_range_m", self.height_range_m),
+            "max_lean_deg": float(self.max_lean_deg),
+            "shrub_density_per_ha": float(self.shrub_density_per_ha),
+            "n_poles": int(self.n_poles),
+            "slope_deg": float(self.slope_deg),
+            "terrain_noise_m": float(self.terrain_noise_m),
+        }
+        assign(self, normalised)
+
+    @property
+    def forest_radius_m(self) -> float:
+        """How far the forest goes: ``outer_radius_m``, or the plot's edge when ``None``."""
+        return self.plot_radius_m if self.outer_radius_m is None else self.outer_radius_m
 
 
 @dataclass
@@ -87,6 +177,8 @@ class Scene:
         Fallen logs lying on the ground (litter objects, class 3).
     sun_direction
         Unit vector towards the sun.
+    settings
+        The :class:`SceneSettings` the scene was drawn with.
     """
 
     seed: int
@@ -117,7 +209,7 @@ class Scene:
     log_length_m: np.ndarray
     log_radius_m: np.ndarray
     sun_direction: np.ndarray
-    settings: dict = field(default_factory=dict)
+    settings: SceneSettings = field(default_factory=SceneSettings)
 
     @property
     def n_trees(self) -> int:
@@ -167,77 +259,17 @@ class Scene:
 
 def terrain_height(scene: Scene, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
     """Terrain height of ``scene`` at scene-frame ``(x, y)`` (vectorised)."""
+    return _terrain_z(scene.terrain_plane, scene.terrain_waves, scene.terrain_z0, x, y)
+
+
+def _terrain_z(plane, waves: np.ndarray, z0: float, x, y) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
-    gx, gy = scene.terrain_plane
-    z = gx * x + gy * y - scene.terrain_z0
-    for a, kx, ky, ph in scene.terrain_waves:
+    gx, gy = plane
+    z = gx * x + gy * y - z0
+    for a, kx, ky, ph in waves:
         z = z + a * np.cos(kx * x + ky * y + ph)
     return z
-
-
-def _pair(name: str, value, *, positive: bool = True) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ConfigError(
-            f"synthetic setting {name}={value!r}: expected two numbers [low, high]; "
-            f"write e.g. {name}: [10, 60]"
-        ) from None
-    if lo > hi or (positive and lo <= 0):
-        raise ConfigError(
-            f"synthetic setting {name}={value!r}: expected 0 < low <= high; "
-            "swap or correct the two values"
-        )
-    return lo, hi
-
-
-def validate_scene_settings(
-    *,
-    plot_radius_m: float,
-    outer_radius_m: float | None = None,
-    tree_density_per_ha: float,
-    dbh_range_cm,
-    height_range_m,
-    max_lean_deg: float,
-    shrub_density_per_ha: float,
-    n_poles: int,
-    slope_deg: float,
-    terrain_noise_m: float,
-) -> dict:
-    """Check scene settings and return them normalised (raises :class:`ConfigError`)."""
-    if not plot_radius_m > 0:
-        raise ConfigError(f"synthetic setting plot_radius_m={plot_radius_m!r}: expected > 0")
-    outer = plot_radius_m if outer_radius_m is None else outer_radius_m
-    if not outer >= plot_radius_m:
-        raise ConfigError(
-            f"synthetic setting outer_radius_m={outer_radius_m!r}: expected >= plot_radius_m "
-            f"({plot_radius_m!r}); the forest around the plot reaches at least its edge"
-        )
-    for name, value in (
-        ("tree_density_per_ha", tree_density_per_ha),
-        ("shrub_density_per_ha", shrub_density_per_ha),
-        ("terrain_noise_m", terrain_noise_m),
-        ("n_poles", n_poles),
-    ):
-        if value < 0:
-            raise ConfigError(f"synthetic setting {name}={value!r}: expected >= 0")
-    if not 0 <= max_lean_deg <= 30:
-        raise ConfigError(f"synthetic setting max_lean_deg={max_lean_deg!r}: expected 0..30")
-    if not 0 <= slope_deg <= 30:
-        raise ConfigError(f"synthetic setting slope_deg={slope_deg!r}: expected 0..30")
-    return {
-        "plot_radius_m": float(plot_radius_m),
-        "outer_radius_m": float(outer),
-        "tree_density_per_ha": float(tree_density_per_ha),
-        "dbh_range_cm": _pair("dbh_range_cm", dbh_range_cm),
-        "height_range_m": _pair("height_range_m", height_range_m),
-        "max_lean_deg": float(max_lean_deg),
-        "shrub_density_per_ha": float(shrub_density_per_ha),
-        "n_poles": int(n_poles),
-        "slope_deg": float(slope_deg),
-        "terrain_noise_m": float(terrain_noise_m),
-    }
 
 
 def _disc_points(rng: np.random.Generator, n: int, radius: float, inner: float = 0.0) -> np.ndarray:
@@ -290,7 +322,7 @@ def _place_trees(
 
 def _draw_trees(
     rng: np.random.Generator,
-    s: dict,
+    s: SceneSettings,
     inner: float,
     outer: float,
     fixed_xy: np.ndarray | None = None,
@@ -298,16 +330,16 @@ def _draw_trees(
 ) -> dict[str, np.ndarray]:
     """Trees of the disc (or annulus ``inner..outer``) at the density of ``s``."""
     area_ha = math.pi * (outer**2 - inner**2) / 1e4
-    n = int(rng.poisson(s["tree_density_per_ha"] * area_ha))
-    dlo, dhi = s["dbh_range_cm"]
-    hlo, hhi = s["height_range_m"]
+    n = int(rng.poisson(s.tree_density_per_ha * area_ha))
+    dlo, dhi = s.dbh_range_cm
+    hlo, hhi = s.height_range_m
     dbh = rng.uniform(dlo, dhi, n) / 100.0
     # Height correlates with DBH (plus scatter), clipped to the range.
     rel = (dbh * 100 - dlo) / max(dhi - dlo, 1e-9)
     height = hlo + (hhi - hlo) * np.clip(0.75 * rel + 0.25 * rng.random(n), 0, 1)
     height = np.maximum(height, 3.0)
     xy = _place_trees(rng, n, outer, dbh, inner=inner, fixed_xy=fixed_xy, fixed_dbh=fixed_dbh)
-    lean = s["max_lean_deg"] * np.sqrt(rng.random(n))
+    lean = s.max_lean_deg * np.sqrt(rng.random(n))
     lean_az = rng.random(n) * 360.0
     species = rng.integers(0, len(SPECIES), n).astype(np.int8)
     crown_base = height * rng.uniform(0.35, 0.6, n)
@@ -327,11 +359,11 @@ def _draw_trees(
 
 
 def _draw_shrubs(
-    rng: np.random.Generator, s: dict, inner: float, outer: float, txy: np.ndarray, dbh
+    rng: np.random.Generator, s: SceneSettings, inner: float, outer: float, txy: np.ndarray, dbh
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Shrub centres (x, y), radii and heights in the disc or annulus, clear of stems."""
     area_ha = math.pi * (outer**2 - inner**2) / 1e4
-    n = int(rng.poisson(s["shrub_density_per_ha"] * area_ha))
+    n = int(rng.poisson(s.shrub_density_per_ha * area_ha))
     sxy = _disc_points(rng, n, outer, inner)
     shrub_r = rng.uniform(0.3, 1.1, n)
     shrub_h = rng.uniform(0.4, 1.6, n)
@@ -356,36 +388,72 @@ def _draw_logs(
     return lxy[keep], log_az[keep], log_len[keep], log_r[keep]
 
 
-def make_scene(
-    seed: int,
-    *,
-    plot_radius_m: float = 40.0,
-    outer_radius_m: float | None = None,
-    tree_density_per_ha: float = 420.0,
-    dbh_range_cm=(10, 60),
-    height_range_m=(10, 30),
-    max_lean_deg: float = 4.0,
-    shrub_density_per_ha: float = 600.0,
-    n_poles: int = 3,
-    slope_deg: float = 5.0,
-    terrain_noise_m: float = 0.3,
-) -> Scene:
+def _draw_terrain(rng: np.random.Generator, s: SceneSettings):
+    """A plane of the given slope plus a few cosine waves: ``(plane, waves, z0)``."""
+    slope_az = rng.random() * 2 * np.pi
+    g = math.tan(math.radians(s.slope_deg))
+    plane = (g * math.cos(slope_az), g * math.sin(slope_az))
+    wavelengths = np.array([31.0, 17.0, 9.0, 4.5])
+    weights = np.array([1.0, 0.7, 0.45, 0.25])
+    amps = s.terrain_noise_m * weights / np.sqrt(np.sum(weights**2) / 2.0)
+    dirs = rng.random(len(wavelengths)) * 2 * np.pi
+    k = 2 * np.pi / wavelengths
+    waves = np.column_stack(
+        [amps, k * np.cos(dirs), k * np.sin(dirs), rng.random(len(k)) * 2 * np.pi]
+    )
+    z0 = float(np.sum(waves[:, 0] * np.cos(waves[:, 3])))
+    return plane, waves, z0
+
+
+def _buried_base_z(ground, xy: np.ndarray, dbh: np.ndarray) -> np.ndarray:
+    """Stem base z: 0.3 m below the lowest terrain point of the base disc."""
+    if not xy.shape[0]:
+        return np.zeros(0)
+    r_base = 0.5 * dbh * 1.3
+    zs = [
+        ground(xy[:, 0] + r_base * c, xy[:, 1] + r_base * sn)
+        for c, sn in ((1, 0), (-1, 0), (0, 1), (0, -1), (0, 0))
+    ]
+    return np.min(zs, axis=0) - 0.3
+
+
+def _draw_poles(rng: np.random.Generator, n: int, radius: float, ground) -> dict:
+    """Poles: thin, straight, vertical, grey or wooden-brown, 3-15 m from the centre."""
+    pxy = _disc_points(rng, n, min(radius, 15.0) * 0.95)
+    pxy = pxy * np.maximum(3.0 / np.maximum(np.hypot(pxy[:, 0], pxy[:, 1]), 1e-9), 1.0)[:, None]
+    return {
+        "pole_xy": pxy,
+        "pole_radius_m": rng.uniform(0.04, 0.1, n),
+        "pole_height_m": rng.uniform(2.0, 6.0, n),
+        "pole_material": rng.choice(np.array([MAT_POLE_GREY, MAT_POLE_WOOD], dtype=np.int8), n),
+        "pole_base_z": ground(pxy[:, 0], pxy[:, 1]) - 0.5,
+    }
+
+
+def _sun_direction(rng: np.random.Generator) -> np.ndarray:
+    """Unit vector towards the sun: 35..60 deg elevation, any azimuth."""
+    el = math.radians(rng.uniform(35.0, 60.0))
+    az = rng.random() * 2 * np.pi
+    return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+def _concat(parts: list[tuple]) -> list[np.ndarray]:
+    """The plot's and the ring's arrays, column by column."""
+    return [np.concatenate(cols) for cols in zip(*parts, strict=True)]
+
+
+def make_scene(seed: int, settings: SceneSettings | None = None, /, **keywords) -> Scene:
     """Draw a procedural conifer forest plot from ``seed``.
 
     Parameters
     ----------
     seed
         Scene seed (same seed and settings -> identical scene).
-    plot_radius_m
-        Radius of the plot (trees, shrubs and logs from the plot's own seeds).
-    outer_radius_m
-        The forest continues around the plot up to this radius (``None``: it ends at the
-        plot's edge). The ring's trees, shrubs and logs come from seeds of their own, so
-        the plot's objects do not move when it changes; its trees follow the plot's
-        (ids ``T_plot + 1 ..``).
-    tree_density_per_ha, dbh_range_cm, height_range_m, max_lean_deg,
-    shrub_density_per_ha, n_poles, slope_deg, terrain_noise_m
-        As in the config schema ``synthetic_scan``.
+    settings
+        The scene settings (:class:`SceneSettings`; its defaults when omitted).
+    **keywords
+        Fields of :class:`SceneSettings` given one by one (they replace those of
+        ``settings``), e.g. ``make_scene(3, outer_radius_m=90.0)``.
 
     Returns
     -------
@@ -398,61 +466,48 @@ def make_scene(
     Memory is O(number of objects) (about 850 trees, 1,200 shrubs and 50 logs within
     80 m at the defaults).
     """
-    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
-        raise ConfigError(f"synthetic setting seed={seed!r}: expected an integer >= 0")
-    s = validate_scene_settings(
-        plot_radius_m=plot_radius_m,
-        outer_radius_m=outer_radius_m,
-        tree_density_per_ha=tree_density_per_ha,
-        dbh_range_cm=dbh_range_cm,
-        height_range_m=height_range_m,
-        max_lean_deg=max_lean_deg,
-        shrub_density_per_ha=shrub_density_per_ha,
-        n_poles=n_poles,
-        slope_deg=slope_deg,
-        terrain_noise_m=terrain_noise_m,
-    )
-    ss = np.random.SeedSequence([int(seed), 0x5CE4E])
+    seed = seed_value("synthetic setting", seed)
+    s = SceneSettings(**keywords) if settings is None else replace(settings, **keywords)
+    ss = np.random.SeedSequence([seed, 0x5CE4E])
     r_terrain, r_trees, r_shrubs, r_poles, r_logs, r_sun = (
         np.random.default_rng(c) for c in ss.spawn(6)
     )
     # The ring around the plot: children spawned after the plot's, so the plot keeps its
     # objects whatever the outer radius.
     r_ring_trees, r_ring_shrubs, r_ring_logs = (np.random.default_rng(c) for c in ss.spawn(3))
-    radius = s["plot_radius_m"]
-    outer = s["outer_radius_m"]
+    radius = s.plot_radius_m
+    outer = s.forest_radius_m
+    ring = outer > radius
+    plane, waves, z0 = _draw_terrain(r_terrain, s)
 
-    # Terrain: a plane of the given slope plus a few cosine waves.
-    slope_az = r_terrain.random() * 2 * np.pi
-    g = math.tan(math.radians(s["slope_deg"]))
-    plane = (g * math.cos(slope_az), g * math.sin(slope_az))
-    wavelengths = np.array([31.0, 17.0, 9.0, 4.5])
-    weights = np.array([1.0, 0.7, 0.45, 0.25])
-    amps = s["terrain_noise_m"] * weights / np.sqrt(np.sum(weights**2) / 2.0)
-    dirs = r_terrain.random(len(wavelengths)) * 2 * np.pi
-    k = 2 * np.pi / wavelengths
-    waves = np.column_stack(
-        [amps, k * np.cos(dirs), k * np.sin(dirs), r_terrain.random(len(k)) * 2 * np.pi]
-    )
-    z0 = float(np.sum(waves[:, 0] * np.cos(waves[:, 3])))
+    def ground(x, y):
+        return _terrain_z(plane, waves, z0, x, y)
 
     # Trees: the plot's, then the ring's (spaced from the plot's).
     trees = _draw_trees(r_trees, s, 0.0, radius)
-    if outer > radius:
-        ring = _draw_trees(r_ring_trees, s, radius, outer, trees["xy"], trees["dbh"])
-        trees = {key: np.concatenate([trees[key], ring[key]]) for key in trees}
+    if ring:
+        more = _draw_trees(r_ring_trees, s, radius, outer, trees["xy"], trees["dbh"])
+        trees = {key: np.concatenate([trees[key], more[key]]) for key in trees}
     xy, dbh = trees["xy"], trees["dbh"]
-    n_trees = xy.shape[0]
-
-    scene = Scene(
-        seed=int(seed),
+    # Shrubs (clumps, clear of stems) and fallen logs (litter objects).
+    shrubs = [_draw_shrubs(r_shrubs, s, 0.0, radius, xy, dbh)]
+    logs = [_draw_logs(r_logs, 0.0, radius)]
+    if ring:
+        shrubs.append(_draw_shrubs(r_ring_shrubs, s, radius, outer, xy, dbh))
+        logs.append(_draw_logs(r_ring_logs, radius, outer))
+    sxy, shrub_r, shrub_h = _concat(shrubs)
+    sxy = sxy.reshape(-1, 2)
+    lxy, log_az, log_len, log_r = _concat(logs)
+    lxy = lxy.reshape(-1, 2)
+    return Scene(
+        seed=seed,
         plot_radius_m=radius,
         outer_radius_m=outer,
         terrain_plane=plane,
         terrain_waves=waves,
         terrain_z0=z0,
         tree_xy=xy,
-        tree_base_z=np.zeros(n_trees),
+        tree_base_z=_buried_base_z(ground, xy, dbh),
         tree_dbh_m=dbh,
         tree_height_m=trees["height"],
         tree_lean_deg=trees["lean"],
@@ -460,67 +515,14 @@ def make_scene(
         tree_species=trees["species"],
         tree_crown_base_m=trees["crown_base"],
         tree_crown_radius_m=trees["crown_radius"],
-        shrub_xyz=np.zeros((0, 3)),
-        shrub_radius_m=np.zeros(0),
-        shrub_height_m=np.zeros(0),
-        pole_xy=np.zeros((0, 2)),
-        pole_base_z=np.zeros(0),
-        pole_radius_m=np.zeros(0),
-        pole_height_m=np.zeros(0),
-        pole_material=np.zeros(0, dtype=np.int8),
-        log_xyz=np.zeros((0, 3)),
-        log_azimuth_deg=np.zeros(0),
-        log_length_m=np.zeros(0),
-        log_radius_m=np.zeros(0),
-        sun_direction=np.zeros(3),
-        settings=dict(s, seed=int(seed)),
+        shrub_xyz=np.column_stack([sxy, ground(sxy[:, 0], sxy[:, 1]) - 0.1]),
+        shrub_radius_m=shrub_r,
+        shrub_height_m=shrub_h,
+        **_draw_poles(r_poles, s.n_poles, radius, ground),
+        log_xyz=np.column_stack([lxy, ground(lxy[:, 0], lxy[:, 1]) + 0.5 * log_r]),
+        log_azimuth_deg=log_az,
+        log_length_m=log_len,
+        log_radius_m=log_r,
+        sun_direction=_sun_direction(r_sun),
+        settings=s,
     )
-    if n_trees:
-        # Bury the base below the lowest terrain point of the base disc.
-        r_base = 0.5 * dbh * 1.3
-        zs = [
-            terrain_height(scene, xy[:, 0] + r_base * c, xy[:, 1] + r_base * sn)
-            for c, sn in ((1, 0), (-1, 0), (0, 1), (0, -1), (0, 0))
-        ]
-        scene.tree_base_z = np.min(zs, axis=0) - 0.3
-
-    # Shrubs: clumps, avoid stems.
-    parts = [_draw_shrubs(r_shrubs, s, 0.0, radius, xy, dbh)]
-    if outer > radius:
-        parts.append(_draw_shrubs(r_ring_shrubs, s, radius, outer, xy, dbh))
-    sxy = np.concatenate([p[0] for p in parts]).reshape(-1, 2)
-    scene.shrub_radius_m = np.concatenate([p[1] for p in parts])
-    scene.shrub_height_m = np.concatenate([p[2] for p in parts])
-    scene.shrub_xyz = np.column_stack([sxy, terrain_height(scene, sxy[:, 0], sxy[:, 1]) - 0.1])
-
-    # Poles: thin, straight, vertical, grey or wooden-brown.
-    n_p = s["n_poles"]
-    pxy = _disc_points(r_poles, n_p, min(radius, 15.0) * 0.95)
-    pxy = pxy * np.maximum(3.0 / np.maximum(np.hypot(pxy[:, 0], pxy[:, 1]), 1e-9), 1.0)[:, None]
-    scene.pole_xy = pxy
-    scene.pole_radius_m = r_poles.uniform(0.04, 0.1, n_p)
-    scene.pole_height_m = r_poles.uniform(2.0, 6.0, n_p)
-    scene.pole_material = r_poles.choice(
-        np.array([MAT_POLE_GREY, MAT_POLE_WOOD], dtype=np.int8), n_p
-    )
-    scene.pole_base_z = terrain_height(scene, pxy[:, 0], pxy[:, 1]) - 0.5
-
-    # Fallen logs: bark-brown cylinders lying on the ground (litter objects).
-    logs = [_draw_logs(r_logs, 0.0, radius)]
-    if outer > radius:
-        logs.append(_draw_logs(r_ring_logs, radius, outer))
-    lxy = np.concatenate([p[0] for p in logs]).reshape(-1, 2)
-    scene.log_azimuth_deg = np.concatenate([p[1] for p in logs])
-    scene.log_length_m = np.concatenate([p[2] for p in logs])
-    scene.log_radius_m = np.concatenate([p[3] for p in logs])
-    scene.log_xyz = np.column_stack(
-        [lxy, terrain_height(scene, lxy[:, 0], lxy[:, 1]) + 0.5 * scene.log_radius_m]
-    )
-
-    # Sun: 35..60 deg elevation, any azimuth.
-    el = math.radians(r_sun.uniform(35.0, 60.0))
-    az = r_sun.random() * 2 * np.pi
-    scene.sun_direction = np.array(
-        [math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)]
-    )
-    return scene

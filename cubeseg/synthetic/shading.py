@@ -16,7 +16,13 @@ from numba import njit
 
 from cubeseg.synthetic.noise import hash4, mix32, u01, vnoise2
 from cubeseg.synthetic.scene import CLASS_GROUND, CLASS_HIGH_VEG, CLASS_LOW_VEG, VOL_CROWN
-from cubeseg.synthetic.surfaces import KIND_FRUSTUM, KIND_GROUND, terrain_grad, terrain_z
+from cubeseg.synthetic.surfaces import (
+    KIND_FRUSTUM,
+    KIND_GROUND,
+    frustum_row,
+    terrain_grad,
+    terrain_z,
+)
 
 __all__ = ["MATERIALS", "clamped_cell", "raster", "shade"]
 
@@ -79,15 +85,8 @@ def _shade_ground(px, py, TW, TP, GC, GR, seed):
 @njit(cache=True)
 def _shade_frustum(px, py, pz, idx, FR, FI, TW, TP, MAT, seed):
     """Bark (or pole) colour, reflectance and normal of frustum ``idx`` at (px, py, pz)."""
-    bx = FR[idx, 0]
-    by = FR[idx, 1]
-    bz = FR[idx, 2]
-    ax = FR[idx, 3]
-    ay = FR[idx, 4]
-    az = FR[idx, 5]
-    L = FR[idx, 6]
-    r0 = FR[idx, 7]
-    k = (FR[idx, 8] - r0) / L
+    bx, by, bz, ax, ay, az, L, r0, r1 = frustum_row(FR, idx)
+    k = (r1 - r0) / L
     qx = px - bx
     qy = py - by
     qz = pz - bz

@@ -27,6 +27,7 @@ __all__ = [
     "KIND_GROUND",
     "KIND_NONE",
     "KIND_VOLUME",
+    "frustum_row",
     "hit_frustum",
     "hit_terrain",
     "hit_volume",
@@ -179,18 +180,16 @@ def hit_terrain(ox, oy, oz, dx, dy, dz, t_max, TW, TP, t_min):
 
 
 # ----------------------------------------------------------------------------- frusta
+@njit(cache=True, inline="always")
+def frustum_row(FR, i):
+    """Frustum i: base x, y, z, unit axis x, y, z, length, base radius, top radius."""
+    return FR[i, 0], FR[i, 1], FR[i, 2], FR[i, 3], FR[i, 4], FR[i, 5], FR[i, 6], FR[i, 7], FR[i, 8]
+
+
 @njit(cache=True)
 def hit_frustum(ox, oy, oz, dx, dy, dz, FR, i, t_max):
     """Nearest t in (1e-6, t_max) where the ray meets the side of frustum i, or -1."""
-    bx = FR[i, 0]
-    by = FR[i, 1]
-    bz = FR[i, 2]
-    ax = FR[i, 3]
-    ay = FR[i, 4]
-    az = FR[i, 5]
-    L = FR[i, 6]
-    r0 = FR[i, 7]
-    r1 = FR[i, 8]
+    bx, by, bz, ax, ay, az, L, r0, r1 = frustum_row(FR, i)
     k = (r1 - r0) / L
     wx = ox - bx
     wy = oy - by

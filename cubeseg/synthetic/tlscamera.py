@@ -23,13 +23,16 @@ All draws come from the scan seed. See ``docs/synthetic.md``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 
 import numpy as np
 from numba import njit, prange
 
 from cubeseg.errors import ConfigError
 from cubeseg.synthetic.camera import Pinhole, pinhole_axes, render_linear
+from cubeseg.synthetic.checks import assign, number_pair
 from cubeseg.synthetic.packing import PackedScene
 from cubeseg.synthetic.scene import Scene
 from cubeseg.synthetic.shading import clamped_cell
@@ -38,27 +41,16 @@ __all__ = [
     "CAMERA_DEFAULTS",
     "CameraShot",
     "ScannerCamera",
+    "ShotImages",
     "camera_rows",
     "colour_points",
     "plan_shots",
     "render_shots",
     "shot_index",
     "shot_tables",
+    "take_shots",
     "tone_map",
 ]
-
-#: Settings of the scanner camera (config keys ``camera_*`` of ``synthetic_scan``).
-CAMERA_DEFAULTS: dict[str, object] = {
-    "camera_shots": 8,
-    "camera_offset_m": (0.0, 0.1, 0.12),
-    "camera_pixel_deg": None,
-    "camera_exposure_ev": (-0.6, 0.6),
-    "camera_white_balance": (0.8, 1.2),
-    "camera_gamma": (0.7, 1.5),
-    "camera_saturation": (0.55, 0.85),
-    "camera_vignetting": 0.35,
-    "camera_misregistration_deg": 0.2,
-}
 
 # The camera's clipping: values below BLACK become 0, above WHITE saturate (the photo
 # camera clips only at 255).
@@ -71,91 +63,104 @@ _MARGIN_DEG = 3.0
 _MAX_RANGE_M = 400.0
 
 
+def _camera_pair(name: str, value, lo_min: float, hi_max: float) -> tuple[float, float]:
+    lo, hi = number_pair("synthetic setting", name, value, "two numbers [low, high]")
+    if not lo_min <= lo <= hi <= hi_max:
+        raise ConfigError(
+            f"synthetic setting {name}={value!r}: expected {lo_min} <= low <= high <= {hi_max}"
+        )
+    return lo, hi
+
+
+def _check_shots(shots) -> int:
+    if isinstance(shots, bool) or not isinstance(shots, int | np.integer) or shots < 0:
+        raise ConfigError(
+            f"synthetic setting camera_shots={shots!r}: expected an integer >= 3, or 0 "
+            "for points coloured by the true surface colour (no scanner camera)"
+        )
+    if 0 < shots < 3:
+        raise ConfigError(
+            f"synthetic setting camera_shots={shots!r}: expected >= 3 (a ring of shots "
+            "around the scanner; 8 at 45 degrees is the usual), or 0 for no camera"
+        )
+    return int(shots)
+
+
+def _check_offset(value) -> tuple[float, float, float]:
+    try:
+        offset = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        offset = ()
+    if len(offset) != 3 or not all(math.isfinite(v) for v in offset):
+        raise ConfigError(
+            f"synthetic setting camera_offset_m={value!r}: expected three "
+            "numbers [forward, left, up] in metres, e.g. [0.0, 0.1, 0.12]"
+        )
+    if math.hypot(*offset) > 1.0:
+        raise ConfigError(
+            f"synthetic setting camera_offset_m={value!r}: the camera sits "
+            "more than 1 m from the laser's centre; a scanner-mounted camera is 0.1-0.2 m"
+        )
+    return offset  # type: ignore[return-value]
+
+
 @dataclass(frozen=True)
 class ScannerCamera:
-    """Validated scanner-camera settings (see :data:`CAMERA_DEFAULTS`)."""
+    """The scanner camera's settings (config keys ``camera_<field>`` of ``synthetic_scan``,
+    :data:`CAMERA_DEFAULTS`), checked and normalised on creation (a bad value raises
+    :class:`~cubeseg.errors.ConfigError` naming the key)."""
 
-    shots: int
-    offset_m: tuple[float, float, float]
-    pixel_deg: float | None
-    exposure_ev: tuple[float, float]
-    white_balance: tuple[float, float]
-    gamma: tuple[float, float]
-    saturation: tuple[float, float]
-    vignetting: float
-    misregistration_deg: float
+    shots: int = 8
+    offset_m: tuple[float, float, float] = (0.0, 0.1, 0.12)
+    pixel_deg: float | None = None
+    exposure_ev: tuple[float, float] = (-0.6, 0.6)
+    white_balance: tuple[float, float] = (0.8, 1.2)
+    gamma: tuple[float, float] = (0.7, 1.5)
+    saturation: tuple[float, float] = (0.55, 0.85)
+    vignetting: float = 0.35
+    misregistration_deg: float = 0.2
 
-    @classmethod
-    def from_settings(cls, settings: dict) -> ScannerCamera:
-        """Check the ``camera_*`` settings (raises :class:`ConfigError` naming the key)."""
-        s = dict(CAMERA_DEFAULTS)
-        s.update({k: v for k, v in settings.items() if k in CAMERA_DEFAULTS})
-        shots = s["camera_shots"]
-        if isinstance(shots, bool) or not isinstance(shots, int | np.integer) or shots < 0:
-            raise ConfigError(
-                f"synthetic setting camera_shots={shots!r}: expected an integer >= 3, or 0 "
-                "for points coloured by the true surface colour (no scanner camera)"
-            )
-        if 0 < shots < 3:
-            raise ConfigError(
-                f"synthetic setting camera_shots={shots!r}: expected >= 3 (a ring of shots "
-                "around the scanner; 8 at 45 degrees is the usual), or 0 for no camera"
-            )
-        try:
-            offset = tuple(float(v) for v in s["camera_offset_m"])
-        except (TypeError, ValueError):
-            offset = ()
-        if len(offset) != 3 or not all(math.isfinite(v) for v in offset):
-            raise ConfigError(
-                f"synthetic setting camera_offset_m={s['camera_offset_m']!r}: expected three "
-                "numbers [forward, left, up] in metres, e.g. [0.0, 0.1, 0.12]"
-            )
-        if math.hypot(*offset) > 1.0:
-            raise ConfigError(
-                f"synthetic setting camera_offset_m={s['camera_offset_m']!r}: the camera sits "
-                "more than 1 m from the laser's centre; a scanner-mounted camera is 0.1-0.2 m"
-            )
-        pixel = s["camera_pixel_deg"]
+    def __post_init__(self) -> None:
+        shots = _check_shots(self.shots)
+        offset = _check_offset(self.offset_m)
+        pixel = self.pixel_deg
         if pixel is not None and not (isinstance(pixel, int | float) and 0.005 <= pixel <= 2):
             raise ConfigError(
                 f"synthetic setting camera_pixel_deg={pixel!r}: expected 0.005..2 degrees, or "
                 "null for the scan's angular step"
             )
-
-        def pair(name, lo_min, hi_max):
-            value = s[name]
-            try:
-                lo, hi = (float(v) for v in value)
-            except (TypeError, ValueError):
-                raise ConfigError(
-                    f"synthetic setting {name}={value!r}: expected two numbers [low, high]"
-                ) from None
-            if not lo_min <= lo <= hi <= hi_max:
-                raise ConfigError(
-                    f"synthetic setting {name}={value!r}: expected {lo_min} <= low <= high "
-                    f"<= {hi_max}"
-                )
-            return lo, hi
-
-        vig = s["camera_vignetting"]
-        mis = s["camera_misregistration_deg"]
+        vig = self.vignetting
+        mis = self.misregistration_deg
         if not isinstance(vig, int | float) or not 0 <= vig <= 0.9:
             raise ConfigError(f"synthetic setting camera_vignetting={vig!r}: expected 0..0.9")
         if not isinstance(mis, int | float) or not 0 <= mis <= 2:
             raise ConfigError(
                 f"synthetic setting camera_misregistration_deg={mis!r}: expected 0..2 degrees"
             )
-        return cls(
-            shots=int(shots),
-            offset_m=offset,  # type: ignore[arg-type]
-            pixel_deg=None if pixel is None else float(pixel),
-            exposure_ev=pair("camera_exposure_ev", -4.0, 4.0),
-            white_balance=pair("camera_white_balance", 0.3, 3.0),
-            gamma=pair("camera_gamma", 0.3, 3.0),
-            saturation=pair("camera_saturation", 0.0, 2.0),
-            vignetting=float(vig),
-            misregistration_deg=float(mis),
-        )
+        normalised = {
+            "shots": shots,
+            "offset_m": offset,
+            "pixel_deg": None if pixel is None else float(pixel),
+            "exposure_ev": _camera_pair("camera_exposure_ev", self.exposure_ev, -4.0, 4.0),
+            "white_balance": _camera_pair("camera_white_balance", self.white_balance, 0.3, 3.0),
+            "gamma": _camera_pair("camera_gamma", self.gamma, 0.3, 3.0),
+            "saturation": _camera_pair("camera_saturation", self.saturation, 0.0, 2.0),
+            "vignetting": float(vig),
+            "misregistration_deg": float(mis),
+        }
+        assign(self, normalised)
+
+    @classmethod
+    def from_settings(cls, settings: Mapping) -> ScannerCamera:
+        """The camera of the ``camera_*`` keys of ``settings`` (other keys are ignored)."""
+        n = len(_PREFIX)
+        return cls(**{k[n:]: v for k, v in settings.items() if k in CAMERA_DEFAULTS})
+
+
+_PREFIX = "camera_"
+#: Settings of the scanner camera (config keys ``camera_*`` of ``synthetic_scan``) and
+#: their defaults: the fields of :class:`ScannerCamera`.
+CAMERA_DEFAULTS: dict[str, object] = {_PREFIX + f.name: f.default for f in fields(ScannerCamera)}
 
 
 @dataclass
@@ -402,3 +407,55 @@ def colour_points(
             out,
         )
     return out
+
+
+@dataclass(frozen=True, eq=False)
+class ShotImages:
+    """The scanner camera's shots of one scan, rendered and tone-mapped, ready to colour
+    points (:meth:`colour`)."""
+
+    camera: ScannerCamera
+    vertical_fov_deg: tuple[float, float]
+    tables: dict[str, np.ndarray]
+    pixels: np.ndarray
+    offsets: np.ndarray
+
+    def colour(self, points: np.ndarray, az_deg: np.ndarray, el_deg: np.ndarray) -> np.ndarray:
+        """``(N, 3)`` float32 colours (8-bit scale) of scene-frame ``points`` seen by the
+        scanner at scanner-frame azimuths ``az_deg`` and elevations ``el_deg``."""
+        k = shot_index(self.camera, self.vertical_fov_deg, az_deg, el_deg)
+        return colour_points(points, k, self.tables, self.pixels, self.offsets)
+
+
+def take_shots(
+    cam: ScannerCamera,
+    scene: Scene,
+    packed: PackedScene,
+    *,
+    seed: int,
+    vertical_fov_deg: tuple[float, float],
+    angular_step_deg: float,
+    heading_deg: float,
+    origin: np.ndarray,
+) -> tuple[ShotImages, dict]:
+    """Plan, render and tone-map the shots of one scan (:func:`plan_shots`,
+    :func:`render_shots`); returns them and the summary's ``camera_*`` figures."""
+    t0 = time.perf_counter()
+    shots, response = plan_shots(
+        cam,
+        seed=seed,
+        vertical_fov_deg=vertical_fov_deg,
+        angular_step_deg=angular_step_deg,
+        heading_deg=heading_deg,
+        origin=origin,
+    )
+    pixels, offsets = render_shots(scene, packed, shots, response, cam)
+    images = ShotImages(cam, vertical_fov_deg, shot_tables(shots), pixels, offsets)
+    summary = {
+        "camera_images": len(shots),
+        "camera_image_size": [shots[0].width, shots[0].height],
+        "camera_gamma": response["gamma"],
+        "camera_saturation": response["saturation"],
+        "camera_seconds": time.perf_counter() - t0,
+    }
+    return images, summary
