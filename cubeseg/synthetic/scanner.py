@@ -554,17 +554,10 @@ def write_synthetic_scan(
         Output ``.laz`` path (written atomically).
     settings
         The scan's settings (:class:`ScanSettings`, e.g.
-        ``ScanSettings.from_config(config_entry)``), or none and the settings as
-        keywords: ``seed`` (scene, scanner and camera seed: same seed and settings ->
-        identical points) and any of :data:`SCAN_DEFAULTS`, as in the config schema
-        ``synthetic_scan`` and ``docs/synthetic.md``: ``angular_step_deg`` (horizontal
-        and vertical step, the paper's scans use 0.04); the scene (``plot_radius_m``,
-        ``outer_radius_m``, tree, shrub, pole and terrain settings, see
-        :class:`cubeseg.synthetic.SceneSettings`); the scanner (``scanner_height_m``,
-        ``heading_deg``: scene-frame azimuth of the scanner's x axis, ``None`` draws it
-        from the seed; ``vertical_fov_deg``, ``range_noise_m``, ``max_range_m``: rays
-        with no hit closer give no point); the scanner's camera (``camera_*``, see
-        :mod:`cubeseg.synthetic.tlscamera`).
+        ``ScanSettings.from_config(config_entry)``), or none and the same settings as
+        keywords: ``seed`` (same seed and settings -> identical points) and any of
+        :data:`SCAN_DEFAULTS` (the config schema's ``synthetic_scan``, described in
+        ``docs/synthetic.md``).
     trees_path
         Where to write the per-tree truth as CSV (:data:`TREE_CSV_COLUMNS`); ``None``
         writes none.
