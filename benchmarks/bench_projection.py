@@ -193,7 +193,7 @@ elif mode == "spherical":
 else:
     # exactly the imports of workflow/scripts/cubemap.py: what write_faces imports itself
     # (pyarrow.parquet, zarr, PIL) is inside the clock, as it is in the rule's job
-    from cubeseg import _kernels  # noqa: F401
+    from cubeseg import kernels  # noqa: F401
     from cubeseg.io.files import keep_freed_memory
     from cubeseg.projection.cubemap import write_faces
     keep_freed_memory()  # as workflow/scripts/cubemap.py does
@@ -263,9 +263,9 @@ def bench_laz(
 ) -> dict:
     """(b) and (c): best of ``repeat`` rounds, each round laspy.read, spherical, cubemap.
 
-    A fresh process first runs both stages on a small LAZ, so that with the numba fallback
-    kernels (``CUBESEG_KERNELS=numba``) numba's cache holds every specialisation (also the
-    read-only arrays of a memory-mapped Parquet); the C kernels need no warm-up.
+    A fresh process first runs both stages on a small LAZ, so that numba's cache holds every
+    specialisation of the kernels (also for the read-only arrays of a memory-mapped Parquet):
+    the measured processes load the kernels, as every job after the first does.
 
     Before each stage its outputs of the previous round are deleted, as Snakemake deletes a
     job's existing outputs before it runs the job (``Job.prepare``).
@@ -397,15 +397,15 @@ def main() -> None:
         return
     n = 2_000_000 if args.quick else args.points
     load = os.getloadavg()
-    from cubeseg import _kernels
+    from cubeseg import kernels
 
-    print(f"points {n:,}  faces {FACES} S={SIZE}  kernels {_kernels.backend()}, "
-          f"{_kernels.get_num_threads()} threads  cpus {os.cpu_count()}")  # fmt: skip
+    print(f"points {n:,}  faces {FACES} S={SIZE}  kernels: {kernels.get_num_threads()} "
+          f"threads  cpus {os.cpu_count()}")  # fmt: skip
     t = time.perf_counter()
     scan = make_scan(n)
     print(f"scan built in {time.perf_counter() - t:.1f} s; ranges "
           f"{scan['range'].min():.1f}-{scan['range'].max():.1f} m")  # fmt: skip
-    ours({k: v[:1000] for k, v in scan.items()})  # numba fallback: compile / load its cache
+    ours({k: v[:1000] for k, v in scan.items()})  # compile the kernels / load numba's cache
     rows = []
     t_ours, c_ours, (idx, cnt) = best_of(ours, scan, args.repeat)
     t_np, c_np, (idx_np, cnt_np) = best_of(numpy_baseline, scan, max(1, args.repeat - 1))

@@ -1,24 +1,22 @@
-"""The C kernels (cubeseg._ckernels) against their numba fallback, bit for bit.
+"""The per-point kernels (cubeseg.kernels) against plain numpy references, bit for bit.
 
-Every stage test elsewhere runs on the default (C) kernels; here each kernel gets the same
-inputs in both implementations, edge cases included (NaN, infinities, zero, face ties,
-negative ranges, pixels out of range), and the whole cubemap stage is run with each.
+Each kernel gets inputs with its edge cases (NaN, infinities, zero, face ties, negative
+ranges, pixels out of range) and is compared with the numpy expressions it replaces.
 """
 
 from __future__ import annotations
 
-import os
-import signal
-import time
+import math
+import subprocess
+import sys
 
 import laspy
 import numpy as np
 import pytest
 
-from cubeseg import _kernels
-from cubeseg.errors import ConfigError
-from cubeseg.io.readers import _unpack_las
-from cubeseg.projection.cubemap import FaceRaster, project_to_faces, write_faces
+from cubeseg import kernels
+from cubeseg.io.readers import _unpack_las as unpack_las
+from cubeseg.projection.cubemap import FACE_NAMES, FaceRaster, project_to_faces, write_faces
 from cubeseg.projection.spherical import cartesian_to_spherical, write_spherical
 
 
@@ -43,57 +41,11 @@ def write_las(path, *, x, y, z, point_format, rgb=None, intensity=None, extra=No
 
 
 @pytest.fixture
-def backend():
-    """Run a block with a given backend and restore the default afterwards."""
-    before, threads = _kernels.backend(), _kernels.get_num_threads()
-
-    def use(name: str, threads_: int | None = None) -> None:
-        _kernels.use(name)
-        if threads_ is not None:
-            _kernels.set_num_threads(threads_)
-
-    yield use
-    _kernels.use(before)
-    _kernels.set_num_threads(threads)
-
-
-def both(backend, fn, *, threads=(1, 2)):
-    """fn() under numba and under C with each thread count; returns the list of results."""
-    out = []
-    backend("numba")
-    out.append(fn())
-    for t in threads:
-        backend("c", t)
-        out.append(fn())
-    return out
-
-
-def assert_same(results):
-    ref = results[0]
-    for other in results[1:]:
-        if isinstance(ref, tuple):
-            for a, b in zip(ref, other, strict=True):
-                np.testing.assert_array_equal(a, b)
-                assert a.dtype == b.dtype
-        else:
-            np.testing.assert_array_equal(ref, other)
-
-
-def test_c_extension_is_built_and_default():
-    """The install step builds the extension (CI's fresh clone shows that it compiles)."""
-    if os.environ.get("CUBESEG_KERNELS", "auto") == "numba":
-        pytest.skip("CUBESEG_KERNELS=numba")
-    assert _kernels._c is not None, "cubeseg._ckernels was not built; see setup.py"
-    assert _kernels.backend() == "c"
-
-
-def test_use_rejects_unknown_and_missing_extension(backend, monkeypatch):
-    with pytest.raises(ConfigError, match="expected one of auto, c, numba"):
-        _kernels.use("fortran")
-    monkeypatch.setattr(_kernels, "_c", None)
-    with pytest.raises(ConfigError, match="not built.*CUBESEG_KERNELS=numba"):
-        _kernels.use("c")
-    assert _kernels.use("auto") == "numba"
+def threads():
+    """Set the kernels' thread count for a test; the previous one is restored afterwards."""
+    before = kernels.get_num_threads()
+    yield kernels.set_num_threads
+    kernels.set_num_threads(before)
 
 
 def _points(n, seed=0):
@@ -115,87 +67,136 @@ def _points(n, seed=0):
     return xyz[0].copy(), xyz[1].copy(), xyz[2].copy(), valid
 
 
+def numpy_assign(x, y, z, valid, faces, size, yaw_deg):
+    """Face and pixel per point with numpy: the rules of docs/projection.md, vectorised."""
+    if yaw_deg % 90.0 == 0.0:
+        ca, sa = ((1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0))[int(yaw_deg // 90.0) % 4]
+    else:
+        ca, sa = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    with np.errstate(invalid="ignore"):  # inf * 0
+        xr, yr, zr = x * ca + y * sa, y * ca - x * sa, z
+    ax, ay, az = np.abs(xr), np.abs(yr), np.abs(zr)
+    isx = (ax >= ay) & (ax >= az)  # first maximum: x before y before z
+    isy = ~isx & (ay >= az)
+    full = np.where(isx, np.where(xr > 0, 0, 1), np.where(isy, np.where(yr > 0, 2, 3), 0))
+    full = np.where(~isx & ~isy, np.where(zr > 0, 4, 5), full)
+    m = np.where(isx, ax, np.where(isy, ay, az))
+    face_of = np.full(6, -1, dtype=np.int8)
+    for i, name in enumerate(faces):
+        face_of[FACE_NAMES.index(name)] = i
+    ok = valid & (m > 0) & (m < np.inf)
+    ok &= face_of[full] >= 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / m
+        # (right, up) per face: px (-y, z), nx (y, z), py (x, z), ny (-x, z), pz (y, x), nz (-y, x)
+        right = np.choose(full, [-yr, yr, xr, -xr, yr, -yr]) * inv
+        up = np.choose(full, [zr, zr, zr, zr, xr, xr]) * inv
+        col = np.clip(np.floor((right + 1.0) * 0.5 * size), 0, size - 1)
+        row = np.clip(np.floor((1.0 - up) * 0.5 * size), 0, size - 1)
+    face = np.where(ok, face_of[full], -1).astype(np.int8)
+    pixel = np.where(ok, row * size + col, -1).astype(np.int32)
+    return face, pixel
+
+
 @pytest.mark.parametrize("yaw", [0.0, 45.0, 90.0, 17.3, -135.0])
 @pytest.mark.parametrize(
     "faces", [("px", "py", "nx", "ny"), ("px", "nx", "py", "ny", "pz", "nz"), ("nz",)]
 )
-def test_assign_same_in_both(backend, yaw, faces):
+def test_assign_matches_numpy(threads, yaw, faces):
     x, y, z, valid = _points(200_003)
-    res = both(
-        backend, lambda: project_to_faces(x, y, z, valid, faces=faces, face_size=97, yaw_deg=yaw)
-    )
-    assert_same(res)
-    face, pixel = res[0]
+    ref_face, ref_pixel = numpy_assign(x, y, z, valid, faces, 97, yaw)
+    for n in (1, 2):
+        threads(n)
+        face, pixel = project_to_faces(x, y, z, valid, faces=faces, face_size=97, yaw_deg=yaw)
+        np.testing.assert_array_equal(face, ref_face)
+        np.testing.assert_array_equal(pixel, ref_pixel)
+        assert face.dtype == np.int8 and pixel.dtype == np.int32
     assert (face >= 0).sum() > 1000 and (pixel[face < 0] == -1).all()
 
 
-def test_range_cos_same_in_both(backend):
+def test_range_cos_matches_numpy():
     x, y, z, _ = _points(100_000, seed=3)
-    assert_same(both(backend, lambda: cartesian_to_spherical(x, y, z), threads=(1,)))
+    r32 = np.empty(x.size, dtype=np.float32)
+    cos_polar = np.empty(x.size, dtype=np.float64)
+    kernels.range_cos(x, y, z, r32, cos_polar)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.sqrt(x * x + y * y + z * z)
+        ref = np.clip(z / r, -1.0, 1.0)
+    np.testing.assert_array_equal(r32, r.astype(np.float32))
+    np.testing.assert_array_equal(cos_polar, ref)  # NaN where it is NaN
+    assert np.isnan(cos_polar).any()
+    _, _, polar = cartesian_to_spherical(x, y, z)
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(polar, np.arccos(ref).astype(np.float32))
 
 
-def test_raster_same_in_both(backend):
+def numpy_nearest(face, pixel, rng, n_faces, size, attrs, start=0):
+    """Nearest point per pixel with numpy: smallest range, then lowest index; and counts.
+
+    Ranges with the sign bit set (-0.0 too), infinite or NaN never enter an image.
+    """
+    npix = size * size
+    ok = (face >= 0) & ~np.signbit(rng) & np.isfinite(rng)
+    k = face[ok].astype(np.int64) * npix + pixel[ok]
+    idx = np.flatnonzero(ok) + start
+    order = np.lexsort((idx, rng[ok]))  # by range, then by index
+    first = np.unique(k[order], return_index=True)[1]
+    winner_k, winner = k[order][first], order[first]
+    index = np.full(n_faces * npix, -1, dtype=np.int64)
+    index[winner_k] = idx[winner]
+    depth = np.full(n_faces * npix, np.nan, dtype=np.float32)
+    depth[winner_k] = rng[ok][winner]
+    dst = np.zeros((n_faces * npix, attrs.shape[1]), dtype=np.uint8)
+    dst[winner_k] = attrs[ok][winner]
+    count = np.bincount(k, minlength=n_faces * npix).astype(np.uint32)
+    shape = (n_faces, size, size)
+    return index.reshape(shape), depth.reshape(shape), count.reshape(shape), dst
+
+
+def test_raster_and_finish_match_numpy(threads):
     x, y, z, valid = _points(300_000, seed=5)
     rng = np.random.default_rng(7)
     r = np.sqrt(x * x + y * y + z * z).astype(np.float32)
     r[rng.random(r.size) < 0.01] = -1.0  # negative ranges never enter an image
     r[:50] = np.float32(3.0)  # exact range ties: the lowest index wins
+    r[60:70] = np.float32(-0.0)
     attrs = rng.integers(0, 256, size=(r.size, 4), dtype=np.uint8)
     face, pixel = project_to_faces(x, y, z, valid, face_size=64)
-
-    def run():
+    ref = numpy_nearest(face, pixel, r, 4, 64, attrs)
+    for n in (1, 2):
+        threads(n)
         raster = FaceRaster(4, 64, 4)
         for lo in range(0, r.size, 70_000):  # several chunks, indices offset by start
             sl = slice(lo, lo + 70_000)
             raster.add(face[sl], pixel[sl], r[sl], start=lo, attributes=attrs[sl])
-        return (*raster.images(), raster.attributes)
-
-    res = both(backend, run)
-    assert_same(res)
-    idx = res[0][0]
+        idx, depth, count = raster.images()
+        np.testing.assert_array_equal(idx, ref[0])
+        np.testing.assert_array_equal(depth, ref[1])  # NaN where empty
+        np.testing.assert_array_equal(count, ref[2])
+        np.testing.assert_array_equal(raster.attributes.reshape(-1, 4), ref[3])
     assert (idx >= 0).mean() > 0.9
 
 
-def test_raster_without_attributes_and_bad_pixels(backend):
-    face = np.zeros(100_000, dtype=np.int8)
-    pixel = np.arange(100_000, dtype=np.int32) % 300
-    rng = np.ones(100_000, dtype=np.float32)
-    for name in ("numba", "c"):
-        backend(name, 2)
-        raster = FaceRaster(2, 16, 0)
-        with pytest.raises(ValueError, match=r"pixel outside \[0, 256\)"):
-            raster.add(face, pixel, rng)
-
-
-def test_c_kernels_check_buffer_sizes(backend):
-    """A wrong call raises instead of reading or writing out of bounds."""
-    from cubeseg import _ckernels
-
-    x = np.zeros(10)
-    with pytest.raises(ValueError, match="r32: expected 40 bytes"):
-        _ckernels.range_cos(x, x, x, np.zeros(9, np.float32), x)
-    with pytest.raises(ValueError, match="bad range"):
-        _ckernels.assign(
-            x, x, x, np.ones(10, np.uint8), 1.0, 0.0, np.zeros(6, np.int8), 8,
-            np.empty(10, np.int8), np.empty(10, np.int32), 0, 11,
-        )  # fmt: skip
-    with pytest.raises(ValueError, match="key: expected"):
-        _ckernels.raster(
-            np.zeros(10, np.int8), np.zeros(10, np.int32), np.zeros(10, np.uint32), 0, 1, 8,
-            np.zeros(63, np.uint64), np.zeros(64, np.uint32), np.zeros((10, 0), np.uint8), 0,
-            np.zeros((64, 0), np.uint8), 0, 1,
-        )  # fmt: skip
-    with pytest.raises(ValueError, match="expected an integer buffer"):
-        _ckernels.unpack(
-            np.zeros(4, np.float32), *([np.zeros(0, np.int32)] * 2), np.ones(3), np.zeros(3),
-            *([np.zeros(0, np.uint16)] * 6), *([np.zeros(4)] * 3), np.zeros((3, 0), np.uint16),
-            np.zeros(0, np.float32), np.zeros(0, np.uint8), np.zeros(0, np.int32),
-        )  # fmt: skip
+def test_raster_counts_pixels_out_of_range():
+    face = np.zeros(1_000, dtype=np.int8)
+    face[::7] = -1
+    pixel = (np.arange(1_000, dtype=np.int32) % 300) - 20
+    rbits = np.ones(1_000, dtype=np.float32).view(np.uint32)
+    key = np.full(2 * 256, np.iinfo(np.uint64).max, dtype=np.uint64)
+    count = np.zeros(2 * 256, dtype=np.uint32)
+    src, dst = np.empty((1_000, 0), np.uint8), np.empty((2 * 256, 0), np.uint8)
+    bad = kernels.raster(face, pixel, rbits, 0, 2, 16, key, count, src, dst)
+    on_face = face == 0
+    assert bad == int((on_face & ((pixel < 0) | (pixel >= 256))).sum())
+    assert count.sum() == int((on_face & (pixel >= 0) & (pixel < 256)).sum())
+    raster = FaceRaster(2, 16, 0)
+    with pytest.raises(ValueError, match=r"pixel outside \[0, 256\)"):
+        raster.add(face, pixel, np.ones(1_000, dtype=np.float32))
 
 
 @pytest.mark.parametrize("fmt", [2, 3, 7, 8])
 @pytest.mark.parametrize("gt_types", [("u1", "i4"), ("i2", "u8"), ("u4", "i1"), None])
-def test_unpack_same_in_both(backend, tmp_path, fmt, gt_types):
+def test_unpack_matches_laspy(tmp_path, fmt, gt_types):
     rng = np.random.default_rng(fmt)
     n = 5_000
     extra = {}
@@ -213,24 +214,19 @@ def test_unpack_same_in_both(backend, tmp_path, fmt, gt_types):
     las = laspy.read(path)
     scales, offsets = np.asarray(las.header.scales), np.asarray(las.header.offsets)
     names = tuple(extra)
-
-    def run():
-        out, peak = _unpack_las(las.points, scales, offsets, rgb=True, intensity=True, extra=names)
-        return (*(out[k] for k in sorted(out)), np.array(peak))
-
-    res = both(backend, run, threads=(1,))
-    assert_same(res)
-    out, peak = _unpack_las(las.points, scales, offsets, rgb=True, intensity=True, extra=names)
-    np.testing.assert_array_equal(out["x"], las.x)  # laspy's scaling, bit for bit
+    out, peak = unpack_las(las.points, scales, offsets, rgb=True, intensity=True, extra=names)
+    for axis in "xyz":  # laspy's scaling, bit for bit
+        np.testing.assert_array_equal(out[axis], las[axis])
     for c, name in enumerate(("red", "green", "blue")):
         np.testing.assert_array_equal(out["rgb_bytes"][0, c], las[name] >> 8)
         np.testing.assert_array_equal(out["rgb_bytes"][1, c], las[name] & 0xFF)
+    np.testing.assert_array_equal(out["intensity"], las.intensity.astype(np.float32))
     assert peak == max(int(las.red.max()), int(las.green.max()), int(las.blue.max()))
     for k in names:
         np.testing.assert_array_equal(out[k], np.asarray(las[k]).astype(out[k].dtype))
 
 
-def test_unpack_without_colour_or_intensity(backend, tmp_path):
+def test_unpack_without_colour_or_intensity(tmp_path):
     rng = np.random.default_rng(1)
     n = 1_000
     path = write_las(
@@ -239,17 +235,13 @@ def test_unpack_without_colour_or_intensity(backend, tmp_path):
     )  # fmt: skip
     las = laspy.read(path)
     sc, of = np.asarray(las.header.scales), np.asarray(las.header.offsets)
-    res = both(
-        backend,
-        lambda: _unpack_las(las.points, sc, of, rgb=False, intensity=False, extra=())[0]["z"],
-        threads=(1,),
-    )
-    assert_same(res)
-    np.testing.assert_array_equal(res[1], las.z)
+    out, peak = unpack_las(las.points, sc, of, rgb=False, intensity=False, extra=())
+    assert sorted(out) == ["x", "y", "z"] and peak == 0
+    np.testing.assert_array_equal(out["z"], las.z)
 
 
-def test_both_stages_same_in_both(backend, tmp_path):
-    """LAZ -> spherical Parquet -> faces Zarr: identical files under either kernels."""
+def test_both_stages_independent_of_the_thread_count(threads, tmp_path):
+    """LAZ -> spherical Parquet -> faces Zarr: identical files with 1 and 2 threads."""
     import pyarrow.parquet as pq
     import zarr
 
@@ -264,92 +256,35 @@ def test_both_stages_same_in_both(backend, tmp_path):
                "tree_id": rng.integers(0, 9, n).astype("i4")},
     )  # fmt: skip
     tables, stores = [], []
-    for name, threads in (("numba", 2), ("c", 1), ("c", 2)):
-        backend(name, threads)
-        sph = tmp_path / f"{name}{threads}.parquet"
-        out = tmp_path / f"{name}{threads}.zarr"
+    for n_threads in (1, 2):
+        threads(n_threads)
+        sph = tmp_path / f"t{n_threads}.parquet"
+        out = tmp_path / f"t{n_threads}.zarr"
         write_spherical(laz, sph, scan_name="s", chunk_size=40_000)
         write_faces(sph, out, face_size=48, yaw_offsets_deg=[0, 45], chunk_size=50_000)
         tables.append(pq.read_table(sph))
         stores.append(zarr.open_group(str(out), mode="r"))
-    for table, store in zip(tables[1:], stores[1:], strict=True):
-        assert table.equals(tables[0])
-        assert sorted(store.array_keys()) == sorted(stores[0].array_keys())
-        for key in stores[0].array_keys():
-            np.testing.assert_array_equal(stores[0][key][...], store[key][...])
+    assert tables[1].equals(tables[0])
+    assert sorted(stores[1].array_keys()) == sorted(stores[0].array_keys())
+    for key in stores[0].array_keys():
+        np.testing.assert_array_equal(stores[0][key][...], stores[1][key][...])
 
 
-def test_thread_pool_resized_and_reset_after_fork(backend):
-    """set_num_threads takes effect at once; a forked child does not reuse dead threads."""
-    x, y, z, valid = _points(200_000, seed=2)
-    backend("c", 2)
-    ref = project_to_faces(x, y, z, valid)
-    assert _kernels._state["pool"] is not None
-    _kernels.set_num_threads(1)
-    assert _kernels._state["pool"] is None
-    _kernels.set_num_threads(2)
-    project_to_faces(x, y, z, valid)
-    pid = os.fork()
-    if pid == 0:  # pragma: no cover - the child reports through its exit status
-        try:
-            face, pixel = project_to_faces(x, y, z, valid)
-            os._exit(0 if np.array_equal(face, ref[0]) and np.array_equal(pixel, ref[1]) else 1)
-        except BaseException:
-            os._exit(2)
-    deadline = time.monotonic() + 60
-    while (done := os.waitpid(pid, os.WNOHANG))[0] == 0:
-        if time.monotonic() > deadline:  # a child waiting on the parent's dead threads
-            os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
-            pytest.fail("the forked child hung in the kernels' thread pool")
-        time.sleep(0.05)
-    assert os.waitstatus_to_exitcode(done[1]) == 0
-
-
-@pytest.mark.parametrize(
-    ("value", "expected"), [("numba", "numba"), ("auto", "c"), ("", "c"), (" C ", "c")]
-)
-def test_environment_variable_selects_the_kernels(value, expected):
-    import subprocess
-    import sys
-
-    env = {**os.environ, "CUBESEG_KERNELS": value}
-    code = "from cubeseg import _kernels; print(_kernels.backend())"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == expected
-
-
-def test_environment_variable_rejects_unknown_value():
-    import subprocess
-    import sys
-
-    env = {**os.environ, "CUBESEG_KERNELS": "fortran"}
-    out = subprocess.run(
-        [sys.executable, "-c", "import cubeseg.projection.cubemap"],
-        env=env,
-        capture_output=True,
-        text=True,
-    )
-    assert out.returncode != 0
-    assert "CUBESEG_KERNELS is 'fortran'; expected one of auto, c, numba" in out.stderr
-
-
-def test_numba_fallback_gets_the_thread_count_set_before_its_first_use():
-    import subprocess
-    import sys
-
+def test_numba_is_imported_on_first_use_with_the_thread_count_set_before():
     code = (
         "import numpy as np, sys\n"
-        "from cubeseg import _kernels\n"
+        "from cubeseg import kernels\n"
         "from cubeseg.projection.cubemap import project_to_faces\n"
-        "_kernels.set_num_threads(1)\n"
-        "assert 'numba' not in sys.modules\n"
+        "assert 'numba' not in sys.modules, 'imported with the package'\n"
+        "kernels.set_num_threads(1)\n"
         "project_to_faces(np.ones(4), np.ones(4), np.ones(4), np.ones(4, bool))\n"
-        "import numba\n"
-        "print(_kernels.backend(), numba.get_num_threads())\n"
+        "print(kernels.get_num_threads())\n"
     )
-    env = {**os.environ, "CUBESEG_KERNELS": "numba"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["numba", "1"]
+    assert out.stdout.split() == ["1"]
+
+
+def test_unknown_attribute_is_an_attribute_error():
+    with pytest.raises(AttributeError, match="has no attribute 'fortran'"):
+        kernels.fortran  # noqa: B018

@@ -42,7 +42,7 @@ from typing import Any
 import laspy
 import numpy as np
 
-from cubeseg import _kernels
+from cubeseg import kernels
 from cubeseg.errors import ConfigError, EmptyScanError, MissingColorError, ScanReadError
 from cubeseg.io import lazworker
 
@@ -158,7 +158,7 @@ def _unpack_las(
     kinds = {"gt_label": np.uint8, "tree_id": np.int32}
     ext = [np.empty(n, dtype=kinds[k]) for k in extra] + [np.empty(0, np.uint8)] * 2
     src = [a[k] for k in extra] + [np.empty(0, np.uint8)] * 2
-    peak = _kernels.unpack(
+    peak = kernels.unpack(
         a["X"], a["Y"], a["Z"], np.asarray(scales, np.float64), np.asarray(offsets, np.float64),
         a["red"] if rgb else empty, a["green"] if rgb else empty, a["blue"] if rgb else empty,
         a["intensity"] if intensity else empty, src[0], src[1],

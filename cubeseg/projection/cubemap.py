@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from cubeseg import _kernels
+from cubeseg import kernels
 from cubeseg.errors import ConfigError, EmptyScanError, FormatError
 from cubeseg.io.files import atomic_output
 
@@ -182,7 +182,7 @@ def project_to_faces(
     Ties of the largest absolute component go to x before y before z (first maximum):
     a point with ``|x| == |y|`` lies on px/nx, one with ``|y| == |z| > |x|`` on py/ny.
     Memory: the two outputs, 5 bytes per point; the kernel runs in parallel
-    (:func:`cubeseg._kernels.set_num_threads`).
+    (:func:`cubeseg.kernels.set_num_threads`).
     """
     faces = _check_faces(faces)
     size = _check_size(face_size)
@@ -205,7 +205,7 @@ def project_to_faces(
         cos_a, sin_a = math.cos(a), math.sin(a)
     out_face = np.empty(n, dtype=np.int8)
     out_pixel = np.empty(n, dtype=np.int32)
-    _kernels.assign(x, y, z, valid, cos_a, sin_a, _face_map(faces), size, out_face, out_pixel)
+    kernels.assign(x, y, z, valid, cos_a, sin_a, _face_map(faces), size, out_face, out_pixel)
     return out_face, out_pixel
 
 
@@ -326,7 +326,7 @@ class FaceRaster:
                 "same faces as the raster"
             )
         npix = self.face_size * self.face_size
-        bad = _kernels.raster(
+        bad = kernels.raster(
             face, pixel, rng.view(np.uint32), int(start), self.n_faces, self.face_size,
             self._key, self._count, attributes, self._attr,
         )  # fmt: skip
@@ -361,7 +361,7 @@ class FaceRaster:
             depth[empty] = np.nan
             count[:] = self._count.reshape(F, S, S).swapaxes(1, 2)
         else:
-            _kernels.finish(self._key, self._count, F, S, idx, depth, count)
+            kernels.finish(self._key, self._count, F, S, idx, depth, count)
         return idx, depth, count
 
     @property

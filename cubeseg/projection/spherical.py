@@ -30,7 +30,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from cubeseg import _kernels
+from cubeseg import kernels
 from cubeseg.errors import ConfigError, EmptyScanError
 from cubeseg.io.files import atomic_output, sha256_file
 from cubeseg.io.readers import COLOR_MODES, ScanSource, _ColorRuleChanged, open_scan
@@ -134,7 +134,7 @@ def cartesian_to_spherical(
     Notes
     -----
     Computed in float64 and rounded once to float32. The range and ``z / range`` come
-    from one compiled pass (no temporaries; :mod:`cubeseg._kernels`); ``arctan2`` and
+    from one compiled pass (no temporaries; :mod:`cubeseg.kernels`); ``arctan2`` and
     ``arccos`` are numpy's vectorised ones. Results are identical to the plain numpy
     expressions.
     """
@@ -142,7 +142,7 @@ def cartesian_to_spherical(
     x, y, z = (np.ascontiguousarray(a, dtype=np.float64).reshape(-1) for a in (x, y, z))
     r32 = np.empty(x.shape, dtype=np.float32)
     c = np.empty(x.shape, dtype=np.float64)
-    _kernels.range_cos(x, y, z, r32, c)
+    kernels.range_cos(x, y, z, r32, c)
     az = np.arctan2(y, x).astype(np.float32)
     az[az >= _PI32] = -_PI32
     polar = np.arccos(c).astype(np.float32)

@@ -1,10 +1,7 @@
-"""numba versions of the per-point kernels: the fallback of :mod:`cubeseg._ckernels`.
+"""The per-point kernels, compiled by numba (see :mod:`cubeseg.kernels` for who calls them).
 
-Used when the C extension was not built (an install without a C compiler) or when
-``CUBESEG_KERNELS=numba`` asks for them (see :mod:`cubeseg._kernels`). They give the same
-results as the C kernels bit for bit (tests/test_kernels.py). Importing this module imports
-numba; the first call in a process loads numba's registries (0.35-0.45 s measured), which
-is why the C kernels are the default.
+Floating point follows the numpy expressions they replace bit for bit: numba does not fuse
+multiply-adds unless asked (no ``fastmath``), and the sums run in numpy's order.
 """
 
 import math
@@ -14,7 +11,7 @@ from numba import njit, prange
 
 
 @njit(cache=True, nogil=True)
-def _unpack_kernel(
+def unpack(
     X, Y, Z, scale, offset, R, G, B, inten_in, e1_in, e2_in, x, y, z, rgb, inten, e1, e2
 ):  # pragma: no cover - compiled by numba
     """One pass over LAS point records (strided field views) into contiguous arrays.
@@ -52,7 +49,7 @@ def _unpack_kernel(
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def _range_cos_kernel(x, y, z, r32, cos_polar):  # pragma: no cover - compiled by numba
+def range_cos(x, y, z, r32, cos_polar):  # pragma: no cover - compiled by numba
     """range (float32) and z / range clipped to [-1, 1] (float64, NaN kept), in one pass."""
     for i in range(x.shape[0]):
         r = math.sqrt(x[i] * x[i] + y[i] * y[i] + z[i] * z[i])  # numpy's order, no FMA
@@ -66,7 +63,7 @@ def _range_cos_kernel(x, y, z, r32, cos_polar):  # pragma: no cover - compiled b
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _assign_kernel(
+def assign(
     x, y, z, valid, cos_a, sin_a, face_map, size, out_face, out_pixel
 ):  # pragma: no cover - compiled
     n = x.shape[0]
@@ -132,7 +129,7 @@ def _assign_kernel(
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def _raster_kernel(
+def raster(
     face, pixel, rbits, start, n_faces, size, key, count, src, dst
 ):  # pragma: no cover - compiled
     # Nearest-point rasterisation of one chunk into ``key`` / ``count`` (F*S*S each).
@@ -182,13 +179,12 @@ def _raster_kernel(
 
 
 @njit(cache=True, nogil=True)
-def _finish_kernel(
-    key, halves, count, n_faces, size, out_index, out_depth, out_count
-):  # pragma: no cover - compiled
+def finish(key, count, n_faces, size, out_index, out_depth, out_count):  # pragma: no cover
     # Unpack the column-major keys into row-major (F, S, S) point index / depth / count.
-    # ``halves`` is ``key.view(float32)``: element 2k+1 is the high word, the range
+    # In ``key.view(float32)`` element 2k+1 is the high word of key k, the range
     # (little-endian, checked by the caller).
     # Blocked transpose (32 x 32 tiles) so that neither side is walked with a large stride.
+    halves = key.view(np.float32)
     tile = 32
     nt = (size + tile - 1) // tile
     for job in range(n_faces * nt):
