@@ -27,8 +27,15 @@ __all__ = [
 ]
 
 NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_-]*"
-#: Names the workflow uses for its own outputs, so no dataset may take them.
-RESERVED_NAMES = frozenset({"color_baseline", "all"})
+#: Names the workflow uses for its own outputs, so no scan or dataset may take them: the
+#: value says what uses the name. ``color_baseline`` is
+#: :data:`cubeseg.segmentation.baseline.BASELINE_DATASET`, ``3dfin`` is
+#: :data:`cubeseg.peers.threedfin.PEER_NAME` (reserved whether or not the peer is enabled).
+RESERVED_NAMES: Mapping[str, str] = {
+    "all": "the per-dataset summary rows of results/metrics.csv and inventory_metrics.csv",
+    "color_baseline": "the colour-only baseline's model, predictions and table rows",
+    "3dfin": "the 3DFin peer's labelled scans, inventories and table rows",
+}
 SCAN_SUFFIXES = {".las": "las", ".laz": "las", ".e57": "e57", ".ptx": "ptx"}
 
 
@@ -90,9 +97,32 @@ def resolve_config(
     ------
     ConfigError
         Unknown scan file suffix, a dataset naming a photo set that does not exist, a
-        reserved dataset name, or two scans resolving to the same name.
+        scan or dataset taking a reserved name (:data:`RESERVED_NAMES`), or two scans
+        resolving to the same name.
     """
-    counter = count_scans or _count_scans_default
+    scans = _resolve_scans(config["scans"], count_scans or _count_scans_default)
+    photos: dict[str, PhotoSetEntry] = {}
+    for name, entry in config["photos"].items():
+        if "synthetic" in entry:
+            photos[name] = PhotoSetEntry(name, "synthetic", None, dict(entry["synthetic"]))
+        else:
+            photos[name] = PhotoSetEntry(name, "dir", str(entry["dir"]))
+    datasets: dict[str, dict[str, Any]] = {}
+    for name, entry in config["datasets"].items():
+        if entry["photos"] not in photos:
+            raise ConfigError(
+                f"datasets.{name}.photos: no photo set named {entry['photos']!r}; "
+                f"defined photo sets: {', '.join(sorted(photos))}"
+            )
+        datasets[name] = {"augment": False, "seed": 0, **entry}
+    _check_names(scans, photos, datasets)
+    return ResolvedConfig(scans=scans, photos=photos, datasets=datasets)
+
+
+def _resolve_scans(
+    entries: Mapping[str, Mapping[str, Any]], counter: Callable[[str], int]
+) -> dict[str, ScanEntry]:
+    """The scans of the config, a multi-scan E57/PTX file expanded into NAME_INDEX scans."""
     scans: dict[str, ScanEntry] = {}
 
     def add(entry: ScanEntry) -> None:
@@ -103,7 +133,7 @@ def resolve_config(
             )
         scans[entry.name] = entry
 
-    for name, entry in config["scans"].items():
+    for name, entry in entries.items():
         if "synthetic" in entry:
             add(ScanEntry(name, "synthetic", None, dict(entry["synthetic"])))
             continue
@@ -121,44 +151,38 @@ def resolve_config(
             "scan_index": entry.get("scan_index"),
         }
         multi = SCAN_SUFFIXES[suffix] in {"e57", "ptx"}
-        if multi and settings["scan_index"] is None:
-            if not Path(path).exists():
-                raise ConfigError(
-                    f"scans.{name}.path: {path!r} does not exist; put the scan there or fix "
-                    "the path (relative to the working directory)"
-                )
-            n = counter(path)
-            if n == 1:
-                add(ScanEntry(name, "file", path, {**settings, "scan_index": 0}))
-            else:
-                for i in range(n):
-                    add(ScanEntry(f"{name}_{i}", "file", path, {**settings, "scan_index": i}))
-        else:
+        if not (multi and settings["scan_index"] is None):
             add(ScanEntry(name, "file", path, settings))
-
-    photos: dict[str, PhotoSetEntry] = {}
-    for name, entry in config["photos"].items():
-        if "synthetic" in entry:
-            photos[name] = PhotoSetEntry(name, "synthetic", None, dict(entry["synthetic"]))
+            continue
+        if not Path(path).exists():
+            raise ConfigError(
+                f"scans.{name}.path: {path!r} does not exist; put the scan there or fix "
+                "the path (relative to the working directory)"
+            )
+        n = counter(path)
+        if n == 1:
+            add(ScanEntry(name, "file", path, {**settings, "scan_index": 0}))
         else:
-            photos[name] = PhotoSetEntry(name, "dir", str(entry["dir"]))
+            for i in range(n):
+                add(ScanEntry(f"{name}_{i}", "file", path, {**settings, "scan_index": i}))
+    return scans
 
-    datasets: dict[str, dict[str, Any]] = {}
-    for name, entry in config["datasets"].items():
-        if name in RESERVED_NAMES:
-            raise ConfigError(
-                f"datasets.{name}: {name!r} is reserved for the workflow's own outputs "
-                f"(reserved: {', '.join(sorted(RESERVED_NAMES))}); choose another name"
-            )
-        if entry["photos"] not in photos:
-            raise ConfigError(
-                f"datasets.{name}.photos: no photo set named {entry['photos']!r}; "
-                f"defined photo sets: {', '.join(sorted(photos))}"
-            )
-        datasets[name] = {"augment": False, "seed": 0, **entry}
 
+def _check_names(
+    scans: Mapping[str, ScanEntry],
+    photos: Mapping[str, PhotoSetEntry],
+    datasets: Mapping[str, Any],
+) -> None:
+    """Every name is made of letters, digits, '_' and '-'; no scan or dataset is reserved."""
     for group, names in (("scans", scans), ("photos", photos), ("datasets", datasets)):
         for n in names:
             if not re.fullmatch(NAME_PATTERN, n):
                 raise ConfigError(f"{group}: name {n!r} may hold only letters, digits, '_' and '-'")
-    return ResolvedConfig(scans=scans, photos=photos, datasets=datasets)
+    for group, names in (("scans", scans), ("datasets", datasets)):
+        for n in names:
+            if n in RESERVED_NAMES:
+                raise ConfigError(
+                    f"{group}.{n}: the name {n!r} is reserved for {RESERVED_NAMES[n]} "
+                    f"(reserved scan and dataset names: {', '.join(sorted(RESERVED_NAMES))}); "
+                    "choose another name in the config"
+                )

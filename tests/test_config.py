@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import copy
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -10,7 +12,7 @@ import yaml
 from snakemake.exceptions import WorkflowError
 from snakemake.utils import validate
 
-from cubeseg.config import resolve_config
+from cubeseg.config import RESERVED_NAMES, resolve_config
 from cubeseg.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -104,9 +106,40 @@ def test_resolve_rejects_unknown_extension_and_missing_photo_set(tmp_path: Path)
     cfg = _validated(datasets={"d": {"photos": "nope"}})
     with pytest.raises(ConfigError, match=r"no photo set named 'nope'"):
         resolve_config(cfg)
-    cfg = _validated(datasets={"color_baseline": {"photos": "s"}})
-    with pytest.raises(ConfigError, match=r"reserved"):
+
+
+@pytest.mark.parametrize("name", ["all", "color_baseline", "3dfin"])
+@pytest.mark.parametrize("group", ["scans", "datasets"])
+def test_resolve_rejects_reserved_scan_and_dataset_names(group: str, name: str) -> None:
+    entry = {"synthetic": {"seed": 1}} if group == "scans" else {"photos": "s"}
+    cfg = _validated(**{group: {name: entry}})
+    with pytest.raises(ConfigError, match=rf"{group}\.{name}: the name '{name}' is reserved for"):
         resolve_config(cfg)
+
+
+def test_reserved_names_are_the_names_the_workflow_writes() -> None:
+    from cubeseg.evaluation.evaluate import _ALL
+    from cubeseg.peers.threedfin import PEER_NAME
+    from cubeseg.segmentation.baseline import BASELINE_DATASET
+
+    assert set(RESERVED_NAMES) == {_ALL, BASELINE_DATASET, PEER_NAME}
+
+
+def test_reserved_scan_name_stops_the_workflow_before_any_job(tmp_path: Path) -> None:
+    cfg = tmp_path / "all.yaml"
+    cfg.write_text(
+        "scans: {all: {synthetic: {seed: 1}}}\n"
+        "photos: {s: {synthetic: {seed: 2}}}\n"
+        "datasets: {d: {photos: s}}\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "snakemake", "-n", "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
+         "--configfile", str(cfg), "--replace-workflow-config"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode != 0
+    assert "scans.all: the name 'all' is reserved" in proc.stdout + proc.stderr
+    assert not (tmp_path / "results").exists()
 
 
 def test_resolve_reports_missing_multi_scan_file(tmp_path: Path) -> None:

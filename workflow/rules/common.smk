@@ -3,8 +3,9 @@ import re
 from pathlib import Path
 
 from cubeseg.config import resolve_config
-from cubeseg.errors import ConfigError
 
+# resolve_config checks the names before any job runs: no scan or dataset may take a
+# reserved name (all, color_baseline, 3dfin: cubeseg.config.RESERVED_NAMES).
 RESOLVED = resolve_config(config)
 SCANS = RESOLVED.scans
 PHOTOS = RESOLVED.photos
@@ -18,11 +19,6 @@ MODELS = list(DATASETS) + ([BASELINE] if config["evaluation"]["color_baseline"] 
 # are evaluated with the models but get no overlays (docs/threedfin.md).
 THREEDFIN = "3dfin"
 PEERS = [THREEDFIN] if config["peers"]["threedfin"]["enabled"] else []
-if set(PEERS) & set(DATASETS):
-    raise ConfigError(
-        f"config: dataset name(s) {sorted(set(PEERS) & set(DATASETS))} are taken by an enabled "
-        "peer (peers.threedfin writes results/labeled/3dfin/); rename the dataset."
-    )
 
 
 # Every (model, scan) pair the evaluation covers, in one fixed order; IMAGE_PAIRS are those

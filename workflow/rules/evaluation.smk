@@ -30,7 +30,11 @@ rule evaluate:
         origins=[scan_origin(s) for m, s in EVAL_PAIRS],
         with_images=[m in MODELS for m, s in EVAL_PAIRS],
         settings={
-            **{k: v for k, v in config["evaluation"].items() if k != "color_baseline"},
+            **{
+                k: v
+                for k, v in config["evaluation"].items()
+                if k not in ("color_baseline", "color_baseline_bins")
+            },
             "threshold": config["reprojection"]["threshold"],
         },
     script:

@@ -78,6 +78,8 @@ rule color_baseline_train:
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
+    params:
+        settings={"bins": config["evaluation"]["color_baseline_bins"]},
     script:
         "../scripts/color_baseline_train.py"
 

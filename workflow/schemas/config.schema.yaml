@@ -215,6 +215,7 @@ properties:
       partial_fraction: {type: number, minimum: 0, maximum: 1, default: 0.6, description: a TP with less than this share of its stem points labelled is partial}
       fp_range_m: {type: ["null", number], exclusiveMinimum: 0, default: null, description: "only predicted instances whose base (mean x, y of their lowest 0.5 m) lies within this horizontal range can be false positives; null: the detection range. The paper's rule (every instance, trees beyond the detection range included) is always in the paper_fp, paper_precision and paper_f1 columns"}
       color_baseline: {type: boolean, default: true, description: also evaluate a colour-only per-pixel classifier trained on the first dataset's photo set}
+      color_baseline_bins: {type: integer, minimum: 1, maximum: 256, default: 32, description: "the colour baseline's histogram levels per RGB channel (32: 32768 colour bins)"}
   peers:
     type: object
     additionalProperties: false

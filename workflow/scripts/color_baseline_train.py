@@ -1,7 +1,7 @@
 """Snakemake wrapper of cubeseg.segmentation.baseline.train_color_baseline (rule color_baseline_train).
 
 input:  photos (a photo-set folder with images/ and masks/)
-params: settings: {"bins": 32} (optional)
+params: settings: {"bins": config evaluation.color_baseline_bins}
 output: model (results/models/color_baseline.npz)
 """
 
@@ -10,5 +10,5 @@ from cubeseg.segmentation.baseline import train_color_baseline
 
 log_to_file(snakemake.log[0])
 train_color_baseline(
-    snakemake.input.photos, snakemake.output.model, **snakemake.params.get("settings", {})
+    snakemake.input.photos, snakemake.output.model, **dict(snakemake.params.settings)
 )
