@@ -14,7 +14,8 @@ from hypothesis.extra.numpy import arrays
 from PIL import Image
 
 from cubeseg.errors import ConfigError, FormatError, PhotoSetError
-from cubeseg.evaluation.evaluate import evaluate_scan, image_iou
+from cubeseg.evaluation.evaluate import evaluate_scan
+from cubeseg.evaluation.metrics import image_iou
 from cubeseg.segmentation.baseline import (
     BASELINE_DATASET,
     BASELINE_ENCODER,
@@ -137,12 +138,12 @@ def test_bin_index_in_range_and_monotone(rgb, bins):
 
 def test_photo_set_errors(tmp_path, photo_set):
     (photo_set / "masks" / "002.png").unlink()
-    with pytest.raises(PhotoSetError, match=r"no mask for image\(s\) \['002.png'\]"):
+    with pytest.raises(PhotoSetError, match=r"002\.png' has no mask \(1 photo\(s\) without mask"):
         train_color_baseline(photo_set, tmp_path / "m.npz")
     Image.fromarray(np.zeros((10, 10), dtype=np.uint8)).save(photo_set / "masks" / "002.png")
-    with pytest.raises(PhotoSetError, match="masks must have their image's size"):
+    with pytest.raises(PhotoSetError, match="masks must have the size of their photo"):
         train_color_baseline(photo_set, tmp_path / "m.npz")
-    with pytest.raises(PhotoSetError, match="images/ and masks/"):
+    with pytest.raises(PhotoSetError, match="a photo set needs images/ .* and masks/"):
         train_color_baseline(tmp_path / "nowhere", tmp_path / "m.npz")
     with pytest.raises(ConfigError, match="bins must be an integer in 1..256"):
         train_color_baseline(photo_set, tmp_path / "m.npz", bins=0)
@@ -160,7 +161,7 @@ def test_bad_model_and_faces(tmp_path, photo_set):
     train_color_baseline(photo_set, model, bins=8)
     root = zarr.open_group(str(tmp_path / "f.zarr"), mode="w", zarr_format=3)
     root.create_array("point_index", data=np.zeros((1, 1, 4, 4), dtype=np.int64))
-    with pytest.raises(FormatError, match="'rgb' is missing"):
+    with pytest.raises(FormatError, match=r"f\.zarr: array\(s\) 'rgb' missing"):
         predict_color_baseline(model, tmp_path / "f.zarr", tmp_path / "p.zarr")
     assert not (tmp_path / "p.zarr").exists()
     assert math.isfinite(np.load(model)["prior"])

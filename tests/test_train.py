@@ -224,3 +224,21 @@ def test_scan_like_training_is_seeded_and_recorded(tiny_dataset: Path, tmp_path:
     with pytest.raises(ConfigError, match="scan_augment"):
         train_model(tiny_dataset, tmp_path / "d.pt", **kw, scan_augment={"rain": 1})
     assert not (tmp_path / "d.pt").exists()
+
+
+def test_validation_iou_of_an_empty_union_is_nan() -> None:
+    """One IoU rule (cubeseg.evaluation.iou): no stem in the truth and none predicted is NaN."""
+    import math
+
+    from cubeseg.segmentation.train import _evaluate
+
+    class Background(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return -torch.ones_like(x[:, :1])
+
+    images = torch.zeros((3, 3, 8, 8), dtype=torch.uint8)
+    masks = torch.zeros((3, 1, 8, 8), dtype=torch.uint8)
+    loss, iou = _evaluate(Background(), images, masks, [0, 2], 2, torch.device("cpu"))
+    assert math.isfinite(loss) and math.isnan(iou)
+    masks[2, 0, :2] = 1  # a stem the model misses: IoU 0
+    assert _evaluate(Background(), images, masks, [0, 2], 2, torch.device("cpu"))[1] == 0.0

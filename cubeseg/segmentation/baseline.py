@@ -24,12 +24,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image
 
 from cubeseg import __version__
-from cubeseg.errors import ConfigError, FormatError, PhotoSetError
+from cubeseg.errors import ConfigError, FormatError
+from cubeseg.evaluation.iou import iou
 from cubeseg.io.files import atomic_output
 from cubeseg.projection.cubemap import create_prob_store, open_face_images
+from cubeseg.segmentation.photos import read_photo_pair, read_photo_set
 
 __all__ = [
     "BASELINE_DATASET",
@@ -48,7 +49,6 @@ BASELINE_DATASET = "color_baseline"
 BASELINE_ENCODER = "rgb-histogram"
 _ALPHA = 1.0
 _FORMAT = "cubeseg-color-baseline-1"
-_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 def _check_bins(bins: int) -> int:
@@ -81,26 +81,17 @@ def color_bin_index(rgb: np.ndarray, bins: int) -> np.ndarray:
     return (q[..., 0] * bins + q[..., 1]) * bins + q[..., 2]
 
 
-def _photo_pairs(photo_dir: Path) -> list[tuple[Path, Path]]:
-    images_dir, masks_dir = photo_dir / "images", photo_dir / "masks"
-    if not images_dir.is_dir() or not masks_dir.is_dir():
-        raise PhotoSetError(
-            f"{photo_dir}: expected a photo set with folders images/ and masks/; found "
-            f"{sorted(p.name for p in photo_dir.iterdir()) if photo_dir.is_dir() else 'no folder'}. "
-            "Point the colour baseline at results/photos/{set} or a resources/photos/{set}."
-        )
-    images = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
-    masks = {p.stem: p for p in masks_dir.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES}
-    if not images:
-        raise PhotoSetError(f"{images_dir}: no .png/.jpg image found; add the photos.")
-    missing = [p.name for p in images if p.stem not in masks]
-    if missing:
-        raise PhotoSetError(
-            f"{masks_dir}: no mask for image(s) {missing[:10]}"
-            f"{' ...' if len(missing) > 10 else ''}; every images/NNN.png needs masks/NNN.png "
-            "(L uint8, non-zero = stem)."
-        )
-    return [(p, masks[p.stem]) for p in images]
+def _histograms(pairs: list[tuple[str, Path, Path]], bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Stem and total pixel counts per colour bin over the photo set, one photo at a time."""
+    n_bins = bins**3
+    stem = np.zeros(n_bins, dtype=np.int64)
+    total = np.zeros(n_bins, dtype=np.int64)
+    for _, image_path, mask_path in pairs:
+        rgb, mask = read_photo_pair(image_path, mask_path)
+        idx = color_bin_index(rgb, bins).ravel()
+        total += np.bincount(idx, minlength=n_bins)
+        stem += np.bincount(idx[mask.ravel()], minlength=n_bins)
+    return stem, total
 
 
 def train_color_baseline(
@@ -132,37 +123,14 @@ def train_color_baseline(
     bytes (0.5 MB at 32 bins).
     """
     bins = _check_bins(bins)
-    pairs = _photo_pairs(Path(photo_dir))
-    n_bins = bins**3
-    stem = np.zeros(n_bins, dtype=np.int64)
-    total = np.zeros(n_bins, dtype=np.int64)
-    for image_path, mask_path in pairs:
-        try:
-            with Image.open(image_path) as im:
-                rgb = np.asarray(im.convert("RGB"))
-            with Image.open(mask_path) as im:
-                mask = np.asarray(im.convert("L")) != 0
-        except OSError as exc:
-            raise PhotoSetError(
-                f"{image_path}: cannot read the photo or its mask {mask_path} ({exc}); "
-                "replace or remove the pair."
-            ) from exc
-        if rgb.shape[:2] != mask.shape:
-            raise PhotoSetError(
-                f"{mask_path}: mask is {mask.shape[1]}x{mask.shape[0]} but {image_path} is "
-                f"{rgb.shape[1]}x{rgb.shape[0]}; masks must have their image's size."
-            )
-        idx = color_bin_index(rgb, bins).ravel()
-        total += np.bincount(idx, minlength=n_bins)
-        stem += np.bincount(idx[mask.ravel()], minlength=n_bins)
+    pairs = read_photo_set(photo_dir)
+    stem, total = _histograms(pairs, bins)
     other = total - stem
     n_pixels = int(total.sum())
     prior = float(stem.sum()) / n_pixels if n_pixels else 0.0
     prob = ((stem + _ALPHA * prior) / (total + _ALPHA)).astype(np.float32)
     predicted = prob >= 0.5
-    inter = int(stem[predicted].sum())
-    union = int(stem.sum() + other[predicted].sum())
-    train_iou = inter / union if union else float("nan")
+    train_iou = iou(int(stem[predicted].sum()), int(stem.sum() + other[predicted].sum()))
     with atomic_output(out_path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez_compressed(

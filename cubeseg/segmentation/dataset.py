@@ -38,27 +38,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
-from cubeseg.errors import PhotoSetError
 from cubeseg.io.files import atomic_output
+from cubeseg.segmentation.photos import read_photo_pair, read_photo_set
 
 __all__ = [
     "GAMMA_RANGE",
-    "IMAGE_SUFFIXES",
     "MANIFEST_COLUMNS",
     "adjust_brightness",
     "adjust_saturation",
     "build_dataset",
-    "read_photo_set",
 ]
 
 log = logging.getLogger(__name__)
 
 #: Range of the augmentation gammas (paper section 3.1).
 GAMMA_RANGE: tuple[float, float] = (0.6, 3.0)
-#: File suffixes read as photos or masks (case-insensitive).
-IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
 #: zlib level of the written PNGs: 1 is ~3x faster to write than Pillow's 6, ~15 % larger.
 PNG_COMPRESS_LEVEL = 1
 #: Columns of ``manifest.csv``.
@@ -98,97 +94,36 @@ def adjust_saturation(rgb: np.ndarray, gamma: float) -> np.ndarray:
     return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
-def _list_images(folder: Path, what: str) -> dict[str, Path]:
-    if not folder.is_dir():
-        raise PhotoSetError(
-            f"photo set: folder {str(folder)!r} is missing; a photo set needs images/ (RGB "
-            f"photos) and masks/ (stem masks) with matching file stems ({what})."
-        )
-    found: dict[str, Path] = {}
-    for p in sorted(folder.iterdir()):
-        if p.name.startswith(".") or not p.is_file():
-            continue
-        if p.suffix.lower() not in IMAGE_SUFFIXES:
-            log.warning("photo set: ignoring %s (not PNG/JPEG)", p)
-            continue
-        if p.stem in found:
-            raise PhotoSetError(
-                f"photo set: {str(found[p.stem])!r} and {str(p)!r} have the same stem; "
-                "keep one file per stem in each folder."
-            )
-        found[p.stem] = p
-    return found
-
-
-def _read_rgb(path: Path) -> np.ndarray:
-    try:
-        with Image.open(path) as im:
-            im.load()
-            if im.mode in ("RGBA", "LA", "P", "PA"):
-                im = im.convert("RGBA").convert("RGB")
-            return np.asarray(im.convert("RGB"), dtype=np.uint8).copy()
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
-        raise PhotoSetError(
-            f"photo set: cannot read image {str(path)!r} ({exc}); replace it with a valid "
-            "PNG/JPEG file or remove it together with its mask."
-        ) from exc
-
-
-def _read_mask(path: Path) -> np.ndarray:
-    try:
-        with Image.open(path) as im:
-            im.load()
-            arr = np.asarray(im)
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
-        raise PhotoSetError(
-            f"photo set: cannot read mask {str(path)!r} ({exc}); replace it with a valid "
-            "PNG (L uint8, non-zero = stem) or remove it together with its photo."
-        ) from exc
-    if arr.ndim == 3:  # RGB(A) masks: any non-zero colour channel is stem
-        arr = arr[..., :3].max(axis=2)
-    if path.suffix.lower() in (".jpg", ".jpeg"):
-        log.warning("photo set: mask %s is JPEG; lossy noise near 0 counts as stem", path)
-    return arr != 0
-
-
-def read_photo_set(photo_dir: str | os.PathLike[str]) -> list[tuple[str, Path, Path]]:
-    """List and check the (stem, image path, mask path) triples of a photo set.
-
-    Checks pairing only (sizes and readability are checked while reading).
-
-    Raises
-    ------
-    PhotoSetError
-        Missing folder, empty set, a photo without mask or a mask without photo.
-    """
-    root = Path(photo_dir)
-    images = _list_images(root / "images", "no images/ folder")
-    masks = _list_images(root / "masks", "no masks/ folder")
-    no_mask = sorted(set(images) - set(masks))
-    if no_mask:
-        raise PhotoSetError(
-            f"photo set {str(root)!r}: photo {str(images[no_mask[0]])!r} has no mask "
-            f"({len(no_mask)} photo(s) without mask: {no_mask[:5]}); add masks/<stem>.png "
-            "(non-zero = stem) or remove the photo."
-        )
-    no_photo = sorted(set(masks) - set(images))
-    if no_photo:
-        raise PhotoSetError(
-            f"photo set {str(root)!r}: mask {str(masks[no_photo[0]])!r} has no photo "
-            f"({len(no_photo)} mask(s) without photo: {no_photo[:5]}); add images/<stem>.png "
-            "or remove the mask."
-        )
-    if not images:
-        raise PhotoSetError(
-            f"photo set {str(root)!r}: images/ holds no PNG/JPEG photo; expected "
-            "images/<stem>.png and masks/<stem>.png pairs."
-        )
-    return [(stem, images[stem], masks[stem]) for stem in sorted(images)]
-
-
 def _gammas(seed: int, stem: str) -> np.ndarray:
     rng = np.random.default_rng([int(seed), zlib.crc32(stem.encode("utf-8"))])
     return rng.uniform(GAMMA_RANGE[0], GAMMA_RANGE[1], size=4)
+
+
+def _variants(
+    rgb: np.ndarray, mask: np.ndarray, augment: bool, seed: int, stem: str
+) -> list[tuple[np.ndarray, np.ndarray, bool, float, float]]:
+    """The images written for one photo: (image, mask, flip, brightness gamma, saturation gamma)."""
+    if not augment:
+        return [(rgb, mask, False, 1.0, 1.0)]
+    g = _gammas(seed, stem)
+    flipped, fmask = rgb[:, ::-1], mask[:, ::-1]
+    return [
+        (rgb, mask, False, 1.0, 1.0),
+        (adjust_brightness(rgb, g[0]), mask, False, g[0], 1.0),
+        (adjust_saturation(rgb, g[1]), mask, False, 1.0, g[1]),
+        (flipped, fmask, True, 1.0, 1.0),
+        (adjust_brightness(flipped, g[2]), fmask, True, g[2], 1.0),
+        (adjust_saturation(flipped, g[3]), fmask, True, 1.0, g[3]),
+    ]
+
+
+def _write_pair(root: Path, name: str, img: np.ndarray, mask: np.ndarray) -> None:
+    Image.fromarray(np.ascontiguousarray(img)).save(
+        root / "images" / f"{name}.png", compress_level=PNG_COMPRESS_LEVEL
+    )
+    Image.fromarray(np.where(mask, 255, 0).astype(np.uint8)).save(
+        root / "masks" / f"{name}.png", compress_level=PNG_COMPRESS_LEVEL
+    )
 
 
 def build_dataset(
@@ -238,35 +173,10 @@ def build_dataset(
         (tmp / "masks").mkdir()
         index = 0
         for stem, image_path, mask_path in photos:
-            rgb = _read_rgb(image_path)
-            mask = _read_mask(mask_path)
-            if mask.shape != rgb.shape[:2]:
-                raise PhotoSetError(
-                    f"photo set: mask {str(mask_path)!r} is {mask.shape[1]}x{mask.shape[0]} "
-                    f"pixels but its photo {str(image_path)!r} is {rgb.shape[1]}x{rgb.shape[0]}; "
-                    "masks must have the size of their photo."
-                )
-            if augment:
-                g = _gammas(seed, stem)
-                flipped, fmask = rgb[:, ::-1], mask[:, ::-1]
-                outs = [
-                    (rgb, mask, False, 1.0, 1.0),
-                    (adjust_brightness(rgb, g[0]), mask, False, g[0], 1.0),
-                    (adjust_saturation(rgb, g[1]), mask, False, 1.0, g[1]),
-                    (flipped, fmask, True, 1.0, 1.0),
-                    (adjust_brightness(flipped, g[2]), fmask, True, g[2], 1.0),
-                    (adjust_saturation(flipped, g[3]), fmask, True, 1.0, g[3]),
-                ]
-            else:
-                outs = [(rgb, mask, False, 1.0, 1.0)]
-            for img, msk, flip, bg, sg in outs:
+            rgb, mask = read_photo_pair(image_path, mask_path)
+            for img, msk, flip, bg, sg in _variants(rgb, mask, augment, seed, stem):
                 name = f"{index:0{width}d}"
-                Image.fromarray(np.ascontiguousarray(img)).save(
-                    tmp / "images" / f"{name}.png", compress_level=PNG_COMPRESS_LEVEL
-                )
-                Image.fromarray(np.where(msk, 255, 0).astype(np.uint8)).save(
-                    tmp / "masks" / f"{name}.png", compress_level=PNG_COMPRESS_LEVEL
-                )
+                _write_pair(tmp, name, img, msk)
                 rows.append(
                     {
                         "stem": name,

@@ -11,6 +11,7 @@ import logging
 import math
 import os
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -81,6 +82,52 @@ def predict_images(
     return prob.clamp_(0, 1).cpu().numpy().astype(np.float32)
 
 
+def _ground_flags(ground_parquet: str | os.PathLike[str], faces: Any) -> np.ndarray:
+    """The ground flag of every point of the faces store's scan, from the ground file."""
+    from cubeseg.pointcloud.ground import read_ground
+
+    n_points = faces.attrs.get("n_points")
+    return read_ground(ground_parquet, int(n_points) if n_points is not None else -1)[0]
+
+
+@dataclass(frozen=True)
+class _FacePredictor:
+    """Stem probabilities of a batch of faces: ground pixels blacked out, the mirrored faces
+    averaged in with ``flip``, NaN at empty pixels."""
+
+    model: torch.nn.Module
+    size: str
+    train_size: int
+    multiple: int
+    device: torch.device
+    flip: bool
+    ground: np.ndarray | None  # (N,) bool per point of the scan, or None
+
+    def _images(self, rgb: np.ndarray) -> np.ndarray:
+        return predict_images(
+            self.model,
+            rgb,
+            size=self.size,
+            train_size=self.train_size,
+            multiple=self.multiple,
+            device=self.device,
+        )
+
+    def __call__(self, rgb_faces: Any, idx_faces: Any) -> np.ndarray:
+        rgb = np.asarray(rgb_faces)
+        idx = np.asarray(idx_faces)
+        empty = idx < 0
+        if self.ground is not None:
+            rgb = rgb.copy()
+            rgb[~empty & self.ground[np.maximum(idx, 0)]] = 0
+        prob = self._images(rgb)
+        if self.flip:  # test-time augmentation: mean with the mirrored faces
+            mirrored = self._images(np.ascontiguousarray(rgb[:, :, ::-1]))
+            prob = 0.5 * (prob + mirrored[:, :, ::-1])
+        prob[empty] = np.nan
+        return prob
+
+
 def predict_faces(
     model_path: str | os.PathLike[str],
     faces_zarr: str | os.PathLike[str],
@@ -141,7 +188,6 @@ def predict_faces(
     ``batch_size * S^2 * (3 + 8 + 4)`` bytes of inputs plus the network's
     activations (resnet18 U-Net at 512: roughly 0.3 GB per face on CPU).
     """
-
     if size not in INFERENCE_SIZES:
         raise ConfigError(
             f"inference.size: unknown value {size!r}; valid ones are {list(INFERENCE_SIZES)}."
@@ -151,12 +197,7 @@ def predict_faces(
     batch_size = int(batch_size)
     src, rgb_arr, idx_arr = open_face_images(faces_zarr)
     n_views, n_faces, s = (int(v) for v in rgb_arr.shape[:3])
-    ground = None
-    if ground_parquet is not None:
-        from cubeseg.pointcloud.ground import read_ground
-
-        n_points = src.attrs.get("n_points")
-        ground, _ = read_ground(ground_parquet, int(n_points) if n_points is not None else -1)
+    ground = None if ground_parquet is None else _ground_flags(ground_parquet, src)
 
     old_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, int(threads)))
@@ -177,35 +218,13 @@ def predict_faces(
                 train_size=int(settings["train_size"]),
                 cubeseg_version=str(settings.get("cubeseg_version", "")),
             )
+            predict = _FacePredictor(
+                model, size, int(settings["train_size"]), multiple, device, flip, ground
+            )
             for v in range(n_views):
                 for f0 in range(0, n_faces, batch_size):
                     f1 = min(f0 + batch_size, n_faces)
-                    rgb = np.asarray(rgb_arr[v, f0:f1])
-                    idx = np.asarray(idx_arr[v, f0:f1])
-                    empty = idx < 0
-                    if ground is not None:
-                        rgb = rgb.copy()
-                        rgb[~empty & ground[np.maximum(idx, 0)]] = 0
-                    prob = predict_images(
-                        model,
-                        rgb,
-                        size=size,
-                        train_size=int(settings["train_size"]),
-                        multiple=multiple,
-                        device=device,
-                    )
-                    if flip:  # test-time augmentation: mean with the mirrored faces
-                        mirrored = predict_images(
-                            model,
-                            np.ascontiguousarray(rgb[:, :, ::-1]),
-                            size=size,
-                            train_size=int(settings["train_size"]),
-                            multiple=multiple,
-                            device=device,
-                        )
-                        prob = 0.5 * (prob + mirrored[:, :, ::-1])
-                    prob[empty] = np.nan
-                    prob_arr[v, f0:f1] = prob
+                    prob_arr[v, f0:f1] = predict(rgb_arr[v, f0:f1], idx_arr[v, f0:f1])
     finally:
         torch.set_num_threads(old_threads)
     seconds = time.perf_counter() - t0

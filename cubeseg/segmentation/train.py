@@ -26,6 +26,7 @@ import os
 import random
 import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,11 +37,19 @@ from PIL import Image
 
 import cubeseg
 from cubeseg.errors import ConfigError, FormatError, PhotoSetError
+from cubeseg.evaluation.iou import iou
 from cubeseg.io.files import atomic_output
 from cubeseg.segmentation.augment import check_scan_augment, scan_like_batch
 from cubeseg.segmentation.model import IMAGENET_MEAN, IMAGENET_STD, create_model, normalize
 
-__all__ = ["LOG_COLUMNS", "dice_bce_loss", "load_model", "load_training_set", "train_model"]
+__all__ = [
+    "LOG_COLUMNS",
+    "TrainSettings",
+    "dice_bce_loss",
+    "load_model",
+    "load_training_set",
+    "train_model",
+]
 
 log = logging.getLogger(__name__)
 
@@ -202,7 +211,297 @@ def _evaluate(
             truth = y >= 0.5
             inter += int((pred & truth).sum())
             union += int((pred | truth).sum())
-    return total / len(idx), (inter / union if union else 1.0)
+    return total / len(idx), iou(inter, union)
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """The checked settings of one training (config ``model``; see :func:`train_model`).
+
+    Attributes
+    ----------
+    encoder, encoder_weights, decoder_channels
+        Passed to :func:`cubeseg.segmentation.model.create_model`.
+    train_size
+        Side of the square training images; a multiple of ``2 ** len(decoder_channels)``.
+    epochs, batch_size, learning_rate
+        Passes over the training images, images per Adam step, Adam step size.
+    val_fraction
+        Share of source photos held out for validation (0: none; val columns NaN).
+    seed
+        Seeds the weight initialisation, the split and the batch order.
+    scan_augment
+        Scan-like augmentations drawn anew for every training image of every epoch
+        (:mod:`cubeseg.segmentation.augment`, config ``model.scan_augment``), or ``None``. With a
+        ``zoom`` the training set is held at twice ``train_size``, so that zoomed crops
+        keep their detail; validation always sees the plain images at ``train_size``.
+    """
+
+    encoder: str
+    encoder_weights: str | None
+    decoder_channels: tuple[int, ...]
+    train_size: int
+    epochs: int
+    batch_size: int
+    learning_rate: float
+    val_fraction: float
+    seed: int
+    scan_augment: dict[str, Any] | None
+
+    @property
+    def load_size(self) -> int:
+        """Side at which the training set is held: twice ``train_size`` with a zoom."""
+        zoom = self.scan_augment is not None and self.scan_augment["zoom"] is not None
+        return 2 * self.train_size if zoom else self.train_size
+
+
+def _check_settings(
+    *,
+    encoder: str,
+    encoder_weights: str | None,
+    decoder_channels: tuple[int, ...] | list[int],
+    train_size: int,
+    epochs: int,
+    batch_size: int,
+    learning_rate: float,
+    val_fraction: float,
+    seed: int,
+    scan_augment: Mapping[str, Any] | None,
+) -> TrainSettings:
+    """Check the settings (:class:`ConfigError` naming the key) and fix their types."""
+    depth = len(list(decoder_channels))
+    multiple = 2 ** max(depth, 1)
+    if int(train_size) < multiple or int(train_size) % multiple:
+        raise ConfigError(
+            f"model.train_size: {train_size} is not a positive multiple of {multiple} "
+            f"(2 ** number of decoder blocks); use e.g. 224."
+        )
+    for key, value, ok in (
+        ("epochs", epochs, int(epochs) >= 1),
+        ("batch_size", batch_size, int(batch_size) >= 1),
+        ("learning_rate", learning_rate, float(learning_rate) > 0),
+        ("val_fraction", val_fraction, 0 <= float(val_fraction) < 1),
+    ):
+        if not ok:
+            raise ConfigError(
+                f"model.{key}: got {value!r}; expected epochs >= 1, batch_size >= 1, "
+                "learning_rate > 0, 0 <= val_fraction < 1."
+            )
+    return TrainSettings(
+        encoder=str(encoder),
+        encoder_weights=None if encoder_weights is None else str(encoder_weights),
+        decoder_channels=tuple(int(c) for c in decoder_channels),
+        train_size=int(train_size),
+        epochs=int(epochs),
+        batch_size=int(batch_size),
+        learning_rate=float(learning_rate),
+        val_fraction=float(val_fraction),
+        seed=int(seed),
+        scan_augment=check_scan_augment(scan_augment),
+    )
+
+
+def _seed_everything(seed: int) -> torch.device:
+    """Seed Python's, numpy's and torch's global RNGs, make cuDNN deterministic; the device."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - seeds code using the global RNG
+    torch.manual_seed(seed)
+    torch.backends.cudnn.benchmark = False
+    torch.backends.cudnn.deterministic = True
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+@dataclass
+class _Data:
+    """The training set in memory and its split by source photo."""
+
+    images: torch.Tensor  # (N, 3, L, L) uint8 at the load size
+    masks: torch.Tensor  # (N, 1, L, L) uint8
+    val_images: torch.Tensor  # (N, 3, T, T) uint8 at train_size (the same tensor when L == T)
+    val_masks: torch.Tensor  # (N, 1, T, T) uint8
+    train_idx: list[int]
+    val_idx: list[int]
+    val_sources: list[str]
+
+
+def _load_split(
+    dataset_dir: str | os.PathLike[str], cfg: TrainSettings, device: torch.device
+) -> _Data:
+    """Load the training set at the load size, its validation copies at ``train_size``, split."""
+    t_load = time.perf_counter()
+    images, masks, rows = load_training_set(dataset_dir, cfg.load_size)
+    val_images, val_masks = images, masks
+    if cfg.load_size != cfg.train_size:
+        size = (cfg.train_size, cfg.train_size)
+        val_images = F.interpolate(images.float(), size=size, mode="area").round().to(torch.uint8)
+        val_masks = (F.interpolate(masks.float(), size=size, mode="area") >= 0.5).to(torch.uint8)
+    train_idx, val_idx, val_sources = _split(rows, cfg.val_fraction, cfg.seed)
+    log.info(
+        "training set %s: %d images (%d train, %d val from %d held-out photos), "
+        "loaded in %.1f s; device %s, %d thread(s)",
+        dataset_dir,
+        len(rows),
+        len(train_idx),
+        len(val_idx),
+        len(val_sources),
+        time.perf_counter() - t_load,
+        device,
+        torch.get_num_threads(),
+    )
+    return _Data(images, masks, val_images, val_masks, train_idx, val_idx, val_sources)
+
+
+@dataclass
+class _Fit:
+    """What the epochs leave: the log, the chosen weights and the time they took."""
+
+    history: list[dict[str, float]]
+    best_state: dict[str, torch.Tensor]
+    best_epoch: int
+    best_val_iou: float  # NaN without a validation IoU (the last epoch's weights are kept)
+    seconds: float
+
+
+def _batches(train_idx: list[int], batch_size: int, gen: torch.Generator) -> list[list[int]]:
+    """One epoch's batches in a seeded random order; a last batch of one is dropped."""
+    perm = torch.randperm(len(train_idx), generator=gen).tolist()
+    batches = [
+        [train_idx[j] for j in perm[s : s + batch_size]] for s in range(0, len(perm), batch_size)
+    ]
+    if len(batches) > 1 and len(batches[-1]) == 1:
+        batches.pop()  # a batch of one breaks BatchNorm at small sizes
+    return batches
+
+
+def _train_epoch(
+    model: torch.nn.Module,
+    opt: torch.optim.Optimizer,
+    data: _Data,
+    batches: list[list[int]],
+    cfg: TrainSettings,
+    aug_rng: np.random.Generator,
+    device: torch.device,
+) -> float:
+    """One pass of Adam steps over the batches; the mean training loss per image."""
+    model.train()
+    running, seen = 0.0, 0
+    for b in batches:
+        if cfg.scan_augment is not None:
+            xa, ya = scan_like_batch(
+                data.images[b], data.masks[b], aug_rng, cfg.scan_augment, cfg.train_size
+            )
+            x, y = normalize(xa.to(device)), ya.to(device)
+        else:
+            x = normalize(data.images[b].to(device).float() / 255.0)
+            y = data.masks[b].to(device).float()
+        loss = dice_bce_loss(model(x), y)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        running += loss.item() * len(b)
+        seen += len(b)
+    return running / max(seen, 1)
+
+
+def _fit(model: torch.nn.Module, data: _Data, cfg: TrainSettings, device: torch.device) -> _Fit:
+    """Train for ``cfg.epochs`` epochs, validating after each; keep the best epoch's weights."""
+    model.to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    aug_rng = np.random.default_rng([cfg.seed, 7])
+    history: list[dict[str, float]] = []
+    best_state: dict[str, torch.Tensor] | None = None
+    best_epoch, best_iou = cfg.epochs, -1.0
+    t_all = time.perf_counter()
+    for epoch in range(1, cfg.epochs + 1):
+        t0 = time.perf_counter()
+        batches = _batches(data.train_idx, cfg.batch_size, gen)
+        train_loss = _train_epoch(model, opt, data, batches, cfg, aug_rng, device)
+        val_loss, val_iou = _evaluate(
+            model, data.val_images, data.val_masks, data.val_idx, cfg.batch_size, device
+        )
+        rec = {
+            "epoch": epoch,
+            "train_loss": train_loss,
+            "val_loss": val_loss,
+            "val_iou": val_iou,
+            "seconds": time.perf_counter() - t0,
+        }
+        history.append(rec)
+        if data.val_idx and val_iou > best_iou:  # False for a NaN IoU
+            best_epoch, best_iou = epoch, val_iou
+            best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+        log.info(
+            "epoch %d/%d: train loss %.4f, val loss %.4f, val IoU %.3f, %.1f s",
+            epoch,
+            cfg.epochs,
+            train_loss,
+            val_loss,
+            val_iou,
+            rec["seconds"],
+        )
+    seconds = time.perf_counter() - t_all
+    if best_state is None:
+        best_state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+        best_iou = math.nan
+    return _Fit(history, best_state, best_epoch, float(best_iou), seconds)
+
+
+def _checkpoint_settings(
+    cfg: TrainSettings, data: _Data, fit: _Fit, dataset_name: str
+) -> dict[str, Any]:
+    """The checkpoint's ``settings``: the recipe, the split and the chosen epoch."""
+    return {
+        "arch": "Unet",
+        "encoder": cfg.encoder,
+        "encoder_weights": "" if cfg.encoder_weights is None else cfg.encoder_weights,
+        "decoder_channels": list(cfg.decoder_channels),
+        "train_size": cfg.train_size,
+        "in_channels": 3,
+        "classes": 1,
+        "normalization": {
+            "input_range": [0.0, 1.0],
+            "mean": [float(v) for v in IMAGENET_MEAN],
+            "std": [float(v) for v in IMAGENET_STD],
+        },
+        "loss": "bce+dice",
+        "epochs": cfg.epochs,
+        "batch_size": cfg.batch_size,
+        "learning_rate": cfg.learning_rate,
+        "val_fraction": cfg.val_fraction,
+        "seed": cfg.seed,
+        "scan_augment": cfg.scan_augment,
+        "dataset": dataset_name,
+        "n_train": len(data.train_idx),
+        "n_val": len(data.val_idx),
+        "val_photos": list(data.val_sources),
+        "final_train_loss": float(fit.history[-1]["train_loss"]),
+        "final_val_iou": float(fit.history[-1]["val_iou"]),
+        "best_epoch": int(fit.best_epoch),
+        "best_val_iou": fit.best_val_iou,
+    }
+
+
+def _write_outputs(
+    checkpoint: dict[str, Any],
+    history: list[dict[str, float]],
+    out_path: str | os.PathLike[str],
+    log_csv: str | os.PathLike[str] | None,
+    curve_png: str | os.PathLike[str] | None,
+    title: str,
+) -> None:
+    """Write the checkpoint, and the per-epoch log CSV and curve PNG when asked, atomically."""
+    with atomic_output(out_path) as tmp:
+        torch.save(checkpoint, tmp)
+    if log_csv is not None:
+        with atomic_output(log_csv) as tmp, open(tmp, "w", newline="", encoding="utf-8") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(LOG_COLUMNS))
+            writer.writeheader()
+            for h in history:
+                writer.writerow({k: (h[k] if k == "epoch" else f"{h[k]:.6g}") for k in LOG_COLUMNS})
+    if curve_png is not None:
+        with atomic_output(curve_png) as tmp:
+            _write_curve(history, tmp, title)
 
 
 def train_model(
@@ -231,26 +530,13 @@ def train_model(
         Training set folder (``images/``, ``masks/``, ``manifest.csv``).
     out_path
         Checkpoint file (``.pt``), written atomically; see docs/segmentation.md.
-    encoder, encoder_weights, decoder_channels
-        Passed to :func:`cubeseg.segmentation.model.create_model`.
-    train_size
-        Side of the square training images; a multiple of ``2 ** len(decoder_channels)``.
-    epochs, batch_size, learning_rate
-        Passes over the training images, images per Adam step, Adam step size.
-    val_fraction
-        Share of source photos held out for validation (0: none; val columns NaN).
-    seed
-        Seeds the weight initialisation, the split and the batch order.
+    encoder ... scan_augment
+        The settings of config ``model``: see :class:`TrainSettings`.
     threads
         ``torch.set_num_threads`` during training (restored afterwards).
     log_csv, curve_png
         Optional per-epoch log (columns ``epoch, train_loss, val_loss, val_iou, seconds``)
         and training-curve PNG, both written atomically.
-    scan_augment
-        Scan-like augmentations drawn anew for every training image of every epoch
-        (:mod:`cubeseg.segmentation.augment`, config ``model.scan_augment``), or ``None``. With a
-        ``zoom`` the training set is held at twice ``train_size``, so that zoomed crops
-        keep their detail; validation always sees the plain images at ``train_size``.
 
     Returns
     -------
@@ -276,176 +562,44 @@ def train_model(
     resnet18 U-Net: 14 M params, 290 MB).
     Device: CUDA when available, else CPU.
     """
-    depth = len(list(decoder_channels))
-    multiple = 2 ** max(depth, 1)
-    if int(train_size) < multiple or int(train_size) % multiple:
-        raise ConfigError(
-            f"model.train_size: {train_size} is not a positive multiple of {multiple} "
-            f"(2 ** number of decoder blocks); use e.g. 224."
-        )
-    for key, value, ok in (
-        ("epochs", epochs, int(epochs) >= 1),
-        ("batch_size", batch_size, int(batch_size) >= 1),
-        ("learning_rate", learning_rate, float(learning_rate) > 0),
-        ("val_fraction", val_fraction, 0 <= float(val_fraction) < 1),
-    ):
-        if not ok:
-            raise ConfigError(
-                f"model.{key}: got {value!r}; expected epochs >= 1, batch_size >= 1, "
-                "learning_rate > 0, 0 <= val_fraction < 1."
-            )
-    train_size, epochs, batch_size, seed = int(train_size), int(epochs), int(batch_size), int(seed)
-    augment = check_scan_augment(scan_augment)
-    load_size = (
-        2 * train_size if augment is not None and augment["zoom"] is not None else train_size
+    cfg = _check_settings(
+        encoder=encoder,
+        encoder_weights=encoder_weights,
+        decoder_channels=decoder_channels,
+        train_size=train_size,
+        epochs=epochs,
+        batch_size=batch_size,
+        learning_rate=learning_rate,
+        val_fraction=val_fraction,
+        seed=seed,
+        scan_augment=scan_augment,
     )
-
     old_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, int(threads)))
     try:
-        random.seed(seed)
-        np.random.seed(seed % 2**32)  # noqa: NPY002 - seeds code using the global RNG
-        torch.manual_seed(seed)
-        torch.backends.cudnn.benchmark = False
-        torch.backends.cudnn.deterministic = True
-        device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-        model = create_model(encoder, encoder_weights, decoder_channels)
-        t_load = time.perf_counter()
-        images, masks, rows = load_training_set(dataset_dir, load_size)
-        val_images, val_masks = images, masks
-        if load_size != train_size:
-            val_images = F.interpolate(images.float(), size=(train_size, train_size),
-                                       mode="area").round().to(torch.uint8)  # fmt: skip
-            val_masks = (F.interpolate(masks.float(), size=(train_size, train_size),
-                                       mode="area") >= 0.5).to(torch.uint8)  # fmt: skip
-        aug_rng = np.random.default_rng([seed, 7])
-        train_idx, val_idx, val_sources = _split(rows, float(val_fraction), seed)
-        log.info(
-            "training set %s: %d images (%d train, %d val from %d held-out photos), "
-            "loaded in %.1f s; device %s, %d thread(s)",
-            dataset_dir,
-            len(rows),
-            len(train_idx),
-            len(val_idx),
-            len(val_sources),
-            time.perf_counter() - t_load,
-            device,
-            torch.get_num_threads(),
-        )
-        model.to(device)
-        opt = torch.optim.Adam(model.parameters(), lr=float(learning_rate))
-        gen = torch.Generator().manual_seed(seed)
-        history: list[dict[str, float]] = []
-        best_state: dict[str, torch.Tensor] | None = None
-        best_epoch, best_iou = epochs, -1.0
-        t_all = time.perf_counter()
-        for epoch in range(1, epochs + 1):
-            t0 = time.perf_counter()
-            model.train()
-            perm = torch.randperm(len(train_idx), generator=gen).tolist()
-            batches = [
-                [train_idx[j] for j in perm[s : s + batch_size]]
-                for s in range(0, len(perm), batch_size)
-            ]
-            if len(batches) > 1 and len(batches[-1]) == 1:
-                batches.pop()  # a batch of one breaks BatchNorm at small sizes
-            running, seen = 0.0, 0
-            for b in batches:
-                if augment is not None:
-                    xa, ya = scan_like_batch(images[b], masks[b], aug_rng, augment, train_size)
-                    x, y = normalize(xa.to(device)), ya.to(device)
-                else:
-                    x = normalize(images[b].to(device).float() / 255.0)
-                    y = masks[b].to(device).float()
-                loss = dice_bce_loss(model(x), y)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                running += loss.item() * len(b)
-                seen += len(b)
-            val_loss, val_iou = _evaluate(model, val_images, val_masks, val_idx, batch_size, device)
-            rec = {
-                "epoch": epoch,
-                "train_loss": running / max(seen, 1),
-                "val_loss": val_loss,
-                "val_iou": val_iou,
-                "seconds": time.perf_counter() - t0,
-            }
-            history.append(rec)
-            if val_idx and val_iou > best_iou:
-                best_epoch, best_iou = epoch, val_iou
-                best_state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-            log.info(
-                "epoch %d/%d: train loss %.4f, val loss %.4f, val IoU %.3f, %.1f s",
-                epoch,
-                epochs,
-                rec["train_loss"],
-                val_loss,
-                val_iou,
-                rec["seconds"],
-            )
-        seconds = time.perf_counter() - t_all
+        device = _seed_everything(cfg.seed)
+        model = create_model(cfg.encoder, cfg.encoder_weights, cfg.decoder_channels)
+        data = _load_split(dataset_dir, cfg, device)
+        fit = _fit(model, data, cfg, device)
     finally:
         torch.set_num_threads(old_threads)
-
     dataset_name = Path(dataset_dir).name
-    settings: dict[str, Any] = {
-        "arch": "Unet",
-        "encoder": str(encoder),
-        "encoder_weights": "" if encoder_weights is None else str(encoder_weights),
-        "decoder_channels": [int(c) for c in decoder_channels],
-        "train_size": train_size,
-        "in_channels": 3,
-        "classes": 1,
-        "normalization": {
-            "input_range": [0.0, 1.0],
-            "mean": [float(v) for v in IMAGENET_MEAN],
-            "std": [float(v) for v in IMAGENET_STD],
-        },
-        "loss": "bce+dice",
-        "epochs": epochs,
-        "batch_size": batch_size,
-        "learning_rate": float(learning_rate),
-        "val_fraction": float(val_fraction),
-        "seed": seed,
-        "scan_augment": augment,
-        "dataset": dataset_name,
-        "n_train": len(train_idx),
-        "n_val": len(val_idx),
-        "val_photos": list(val_sources),
-        "final_train_loss": float(history[-1]["train_loss"]),
-        "final_val_iou": float(history[-1]["val_iou"]),
-        "best_epoch": int(best_epoch),
-        "best_val_iou": float(best_iou) if best_state is not None else math.nan,
-    }
-    if best_state is None:
-        best_state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     checkpoint = {
-        "state_dict": best_state,
-        "settings": settings,
+        "state_dict": fit.best_state,
+        "settings": _checkpoint_settings(cfg, data, fit, dataset_name),
         "cubeseg_version": str(cubeseg.__version__),
         "dataset": dataset_name,
     }
-    with atomic_output(out_path) as tmp:
-        torch.save(checkpoint, tmp)
-    if log_csv is not None:
-        with atomic_output(log_csv) as tmp, open(tmp, "w", newline="", encoding="utf-8") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(LOG_COLUMNS))
-            writer.writeheader()
-            for h in history:
-                writer.writerow({k: (h[k] if k == "epoch" else f"{h[k]:.6g}") for k in LOG_COLUMNS})
-    if curve_png is not None:
-        with atomic_output(curve_png) as tmp:
-            _write_curve(history, tmp, f"{dataset_name}: {encoder} U-Net at {train_size}")
+    title = f"{dataset_name}: {cfg.encoder} U-Net at {cfg.train_size}"
+    _write_outputs(checkpoint, fit.history, out_path, log_csv, curve_png, title)
     return {
-        "history": history,
-        "n_train": len(train_idx),
-        "n_val": len(val_idx),
-        "val_photos": list(val_sources),
+        "history": fit.history,
+        "n_train": len(data.train_idx),
+        "n_val": len(data.val_idx),
+        "val_photos": list(data.val_sources),
         "device": str(device),
-        "seconds": seconds,
-        "best_epoch": int(best_epoch),
+        "seconds": fit.seconds,
+        "best_epoch": int(fit.best_epoch),
         "out_path": str(out_path),
     }
 
