@@ -17,24 +17,17 @@ import pytest
 from laspy.vlrs.known import WktCoordinateSystemVlr
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.evaluation.evaluate import cluster_points
+from cubeseg.evaluation.clustering import cluster_points
+from cubeseg.inventory.fitting import VISIBLE_DEG, arc_coverage_deg, fit_circle, fit_cylinder
 from cubeseg.inventory.gpkg import crs_from_las_header, write_points_gpkg
-from cubeseg.inventory.inventory import (
-    INVENTORY_COLUMNS,
-    INVENTORY_DEFAULTS,
+from cubeseg.inventory.inventory import scanner_position, write_inventory
+from cubeseg.inventory.inventory_metrics import (
     METRICS_COLUMNS,
-    VISIBLE_DEG,
-    arc_coverage_deg,
-    fit_circle,
-    fit_cylinder,
-    measure_stem,
-    read_inventory,
-    scanner_position,
     score_inventory,
-    surface_centre,
-    write_inventory,
     write_inventory_metrics,
 )
+from cubeseg.inventory.stem import INVENTORY_DEFAULTS, measure_stem, surface_centre
+from cubeseg.inventory.table import INVENTORY_COLUMNS, read_inventory
 from cubeseg.io.lasout import write_labeled_las
 from cubeseg.pointcloud.ground import read_ground, write_ground
 from cubeseg.projection.spherical import write_spherical

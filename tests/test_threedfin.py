@@ -18,7 +18,7 @@ from evaluate_helpers import blank_images
 
 from cubeseg.errors import ConfigError
 from cubeseg.evaluation.evaluate import evaluate_all, make_entries
-from cubeseg.inventory.inventory import INVENTORY_COLUMNS
+from cubeseg.inventory.table import INVENTORY_COLUMNS
 from cubeseg.io.readers import quaternion_to_matrix
 from cubeseg.peers import threedfin_runner
 from cubeseg.peers.threedfin import (

@@ -156,7 +156,7 @@ def write_inventory_figures(
     circle at its breast-height position, drawn ``circle_scale`` times its diameter (truth
     green, the inventory orange; inventory stems without a DBH as grey crosses). The
     scatter plots the predicted against the true DBH of every matched tree
-    (:func:`cubeseg.inventory.inventory.score_inventory`) with the 1:1 line and the pooled figures;
+    (:func:`cubeseg.inventory.inventory_metrics.score_inventory`) with the 1:1 line and the pooled figures;
     without any truth table it is a histogram of the predicted DBHs.
 
     Returns the pooled ``dbh_rmse_cm``, ``dbh_bias_cm`` and ``dbh_share`` (NaN without truth).
@@ -168,7 +168,8 @@ def write_inventory_figures(
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle
 
-    from cubeseg.inventory.inventory import read_inventory, score_inventory
+    from cubeseg.inventory.inventory_metrics import score_inventory
+    from cubeseg.inventory.table import read_inventory
 
     n = len(scans)
     if not (len(inventories) == len(truths) == len(scanners) == n):

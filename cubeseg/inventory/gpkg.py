@@ -139,6 +139,66 @@ def _sql_value(v: Any) -> Any:
     return v
 
 
+def _insert_srs(cur: sqlite3.Cursor, crs: LasCrs | None, srs: tuple[int, str | None]) -> None:
+    """The three systems every GeoPackage defines, and the scan's own when it has one."""
+    cur.executemany(
+        "INSERT INTO gpkg_spatial_ref_sys VALUES (?, ?, ?, ?, ?, ?)",
+        [
+            (
+                "Undefined Cartesian SRS",
+                -1,
+                "NONE",
+                -1,
+                "undefined",
+                "undefined Cartesian coordinate reference system",
+            ),
+            (
+                "Undefined geographic SRS",
+                0,
+                "NONE",
+                0,
+                "undefined",
+                "undefined geographic coordinate reference system",
+            ),
+            (
+                "WGS 84 geodetic",
+                4326,
+                "EPSG",
+                4326,
+                _WGS84_WKT,
+                "longitude/latitude coordinates in decimal degrees on the WGS 84 spheroid",
+            ),
+        ],  # fmt: skip
+    )
+    if crs is not None and srs[0] != 4326:
+        cur.execute(
+            "INSERT INTO gpkg_spatial_ref_sys VALUES (?, ?, ?, ?, ?, ?)",
+            (crs.name, srs[0], srs[1], srs[0], crs.wkt or "undefined",
+             "the scan's coordinate system (LAS header)"),
+        )  # fmt: skip
+
+
+def _insert_features(
+    cur: sqlite3.Cursor,
+    layer: str,
+    table: pd.DataFrame,
+    columns: list[str],
+    xyz: tuple[np.ndarray, np.ndarray, np.ndarray],
+    srs_id: int,
+) -> None:
+    """One feature per row: its point geometry and the attribute columns."""
+    x, y, z = xyz
+    names = ", ".join(["geom"] + [f'"{c}"' for c in columns])
+    marks = ", ".join(["?"] * (len(columns) + 1))
+    values = [table[c].tolist() for c in columns]
+    rows = [
+        (_point_blob(float(x[i]), float(y[i]), float(z[i]), srs_id),
+         *(_sql_value(v[i]) for v in values))
+        for i in range(len(table))
+    ]  # fmt: skip
+    cur.executemany(f'INSERT INTO "{layer}" ({names}) VALUES ({marks})', rows)
+
+
 def write_points_gpkg(
     path: str | os.PathLike[str],
     table: pd.DataFrame,
@@ -203,41 +263,7 @@ def write_points_gpkg(
             cur.execute(f"PRAGMA application_id = {APPLICATION_ID}")
             cur.execute(f"PRAGMA user_version = {USER_VERSION}")
             cur.executescript(_CORE_TABLES)
-            cur.executemany(
-                "INSERT INTO gpkg_spatial_ref_sys VALUES (?, ?, ?, ?, ?, ?)",
-                [
-                    (
-                        "Undefined Cartesian SRS",
-                        -1,
-                        "NONE",
-                        -1,
-                        "undefined",
-                        "undefined Cartesian coordinate reference system",
-                    ),
-                    (
-                        "Undefined geographic SRS",
-                        0,
-                        "NONE",
-                        0,
-                        "undefined",
-                        "undefined geographic coordinate reference system",
-                    ),
-                    (
-                        "WGS 84 geodetic",
-                        4326,
-                        "EPSG",
-                        4326,
-                        _WGS84_WKT,
-                        "longitude/latitude coordinates in decimal degrees on the WGS 84 spheroid",
-                    ),
-                ],  # fmt: skip
-            )
-            if crs is not None and srs_id != 4326:
-                cur.execute(
-                    "INSERT INTO gpkg_spatial_ref_sys VALUES (?, ?, ?, ?, ?, ?)",
-                    (crs.name, srs_id, srs[1], srs_id, crs.wkt or "undefined",
-                     "the scan's coordinate system (LAS header)"),
-                )  # fmt: skip
+            _insert_srs(cur, crs, srs)
             cur.execute(
                 f'CREATE TABLE "{layer}" (fid INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, '
                 f"geom POINT{''.join(', ' + s for s in col_sql)})"
@@ -251,15 +277,7 @@ def write_points_gpkg(
                 "INSERT INTO gpkg_geometry_columns VALUES (?, 'geom', 'POINT', ?, 1, 0)",
                 (layer, srs_id),
             )
-            names = ", ".join(["geom"] + [f'"{c}"' for c in columns])
-            marks = ", ".join(["?"] * (len(columns) + 1))
-            values = [table[c].tolist() for c in columns]
-            rows = [
-                (_point_blob(float(x[i]), float(y[i]), float(z[i]), srs_id),
-                 *(_sql_value(v[i]) for v in values))
-                for i in range(len(table))
-            ]  # fmt: skip
-            cur.executemany(f'INSERT INTO "{layer}" ({names}) VALUES ({marks})', rows)
+            _insert_features(cur, layer, table, columns, (x, y, z), srs_id)
             con.commit()
         finally:
             con.close()

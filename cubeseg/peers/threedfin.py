@@ -15,7 +15,7 @@ module turns them into the outputs the evaluation and the inventory read:
   ``stem_prob`` (the label as 0/1: 3DFin gives no probability) and ``threedfin_z0``
   (3DFin's height above its own terrain model);
 * ``results/inventory/3dfin/{scan}.csv``: one row per tree, the columns of
-  :data:`cubeseg.inventory.inventory.INVENTORY_COLUMNS`.
+  :data:`cubeseg.inventory.table.INVENTORY_COLUMNS`.
 
 See ``docs/threedfin.md``.
 """
@@ -41,7 +41,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 from cubeseg.errors import ConfigError, CubesegError, FormatError
-from cubeseg.inventory.inventory import INVENTORY_COLUMNS
+from cubeseg.inventory.table import INVENTORY_COLUMNS
 from cubeseg.io.files import atomic_output
 from cubeseg.io.lasout import write_labeled_las
 from cubeseg.io.readers import quaternion_to_matrix
@@ -447,7 +447,7 @@ def threedfin_tree_table(
     yaw_deg: float = 0.0,
     pose: Mapping[str, Sequence[float]] | None = None,
 ) -> pd.DataFrame:
-    """One row per 3DFin tree, in the columns of :data:`cubeseg.inventory.inventory.INVENTORY_COLUMNS`.
+    """One row per 3DFin tree, in the columns of :data:`cubeseg.inventory.table.INVENTORY_COLUMNS`.
 
     Parameters
     ----------

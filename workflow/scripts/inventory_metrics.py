@@ -1,4 +1,4 @@
-"""Snakemake wrapper of cubeseg.inventory.inventory.write_inventory_metrics (rule inventory_metrics).
+"""Snakemake wrapper of cubeseg.inventory.inventory_metrics.write_inventory_metrics (rule inventory_metrics).
 
 input:  inventories (one CSV per (model, scan), peers' included), truth (the tree tables)
 params: models, scans, truths (tree table per item, None without), scanners (the scanner
@@ -6,7 +6,7 @@ params: models, scans, truths (tree table per item, None without), scanners (the
 output: metrics (results/inventory_metrics.csv)
 """
 
-from cubeseg.inventory.inventory import write_inventory_metrics
+from cubeseg.inventory.inventory_metrics import write_inventory_metrics
 from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])
