@@ -19,6 +19,7 @@ from cubeseg.errors import ConfigError
 
 __all__ = [
     "RESERVED_NAMES",
+    "InputEntry",
     "ScanEntry",
     "PhotoSetEntry",
     "ResolvedConfig",
@@ -40,13 +41,9 @@ SCAN_SUFFIXES = {".las": "las", ".laz": "las", ".e57": "e57", ".ptx": "ptx"}
 
 
 @dataclass(frozen=True)
-class ScanEntry:
-    """One scan of the DAG.
-
-    ``kind`` is ``"synthetic"`` (rendered by the workflow into ``results/scans/``) or
-    ``"file"`` (a user's scan file); ``settings`` holds the synthetic scene settings, or
-    ``origin``/``yaw_deg``/``color``/``scan_index`` for a file.
-    """
+class InputEntry:
+    """One input of the DAG: rendered by the workflow (``kind`` ``"synthetic"``, ``path``
+    None, ``settings`` its synthetic settings) or a user's file or folder at ``path``."""
 
     name: str
     kind: str
@@ -55,13 +52,19 @@ class ScanEntry:
 
 
 @dataclass(frozen=True)
-class PhotoSetEntry:
-    """One photo set: synthetic (rendered into ``results/photos/``) or a user's folder."""
+class ScanEntry(InputEntry):
+    """One scan of the DAG.
 
-    name: str
-    kind: str
-    dir: str | None
-    settings: Mapping[str, Any] = field(default_factory=dict)
+    ``kind`` is ``"synthetic"`` (rendered by the workflow into ``results/scans/``) or
+    ``"file"`` (a user's scan file at ``path``); ``settings`` holds the synthetic scene
+    settings, or ``origin``/``yaw_deg``/``color``/``scan_index`` for a file.
+    """
+
+
+@dataclass(frozen=True)
+class PhotoSetEntry(InputEntry):
+    """One photo set: ``"synthetic"`` (rendered into ``results/photos/``) or ``"dir"`` (a
+    user's folder at ``path``)."""
 
 
 @dataclass(frozen=True)

@@ -73,7 +73,7 @@ def photo_source(photoset):
     entry = PHOTOS[photoset]
     if entry.kind == "synthetic":
         return f"results/photos/{photoset}"
-    return entry.dir
+    return entry.path
 
 
 def dataset_photos(wildcards):
