@@ -75,7 +75,7 @@ class ResolvedConfig:
 
 
 def _count_scans_default(path: str) -> int:
-    from cubeseg.io.readers import count_scans
+    from cubeseg.io.source import count_scans
 
     return count_scans(path)
 
@@ -93,7 +93,7 @@ def resolve_config(
         The config after schema validation (defaults filled).
     count_scans
         Function giving the number of scans in an E57/PTX file; defaults to
-        :func:`cubeseg.io.readers.count_scans`. Only called for files with
+        :func:`cubeseg.io.source.count_scans`. Only called for files with
         ``scan_index: null``.
 
     Raises

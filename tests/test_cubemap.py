@@ -491,7 +491,9 @@ def test_write_faces_errors_leave_no_output(tmp_path):
     src = tmp_path / "s.parquet"
     _write_parquet(src, n_side=20, drop="range")
     out = tmp_path / "o.zarr"
-    with pytest.raises(FormatError, match=r"s\.parquet: missing column\(s\) \['range'\]"):
+    with pytest.raises(
+        FormatError, match=r"s\.parquet: column\(s\) range missing .*'spherical' rule"
+    ):
         write_faces(src, out, face_size=8)
     _write_parquet(src, n_side=20, all_invalid=True)
     with pytest.raises(EmptyScanError, match="none of the 800 points is valid"):

@@ -24,7 +24,6 @@ from cubeseg.errors import ConfigError, FormatError, ScanReadError
 from cubeseg.evaluation.evaluate import (
     IMAGE_IOU_COLUMNS,
     METRICS_COLUMNS,
-    all_background_row,
     cluster_points,
     evaluate_all,
     evaluate_scan,
@@ -161,11 +160,17 @@ def test_nothing_labelled_equals_all_background(tmp_path, images):
     prob = np.full((1, 1, 8, 8), 0.1, dtype=np.float32)
     write_predictions(pred, prob)
     row, _ = _eval(tmp_path, sc, (faces, pred))
-    expected = all_background_row(row)
-    for col in METRICS_COLUMNS[2:]:
-        a, b = row[col], expected[col]
-        assert (math.isnan(a) and math.isnan(b)) or a == b, col
-    assert row["f1"] == 0 and row["point_iou"] == 0 and row["image_iou_max"] == 0
+    trees = row["trees"]
+    assert trees > 0 and row["gt_points_in_range"] > 0
+    assert (row["tp"], row["fp"], row["fn"], row["partial"]) == (0, 0, trees, 0)
+    assert (row["strict_tp"], row["strict_fp"], row["strict_fn"], row["paper_fp"]) == (
+        0,
+        0,
+        trees,
+        0,
+    )
+    for col in ("precision", "recall", "f1", "strict_f1", "point_iou", "image_iou_max"):
+        assert row[col] == 0, col
 
 
 # ----------------------------------------------------------------- images
@@ -233,7 +238,10 @@ def test_shape_mismatch_is_a_format_error(tmp_path):
     faces, _ = blank_images(tmp_path / "f.zarr", tmp_path / "p.zarr")
     pred = write_predictions(tmp_path / "p2.zarr", np.zeros((1, 1, 4, 4)))
     laz = standard_scene().write(tmp_path / "s.laz")
-    with pytest.raises(FormatError, match="stale: rerun the infer rule"):
+    with pytest.raises(
+        FormatError,
+        match=r"p2\.zarr: it does not belong to the faces store .*f\.zarr: .prob. has shape \(1, 1, 4, 4\).*the .infer. rule",
+    ):
         evaluate_scan(laz, faces, pred, dataset="d", scan="s")
 
 
@@ -241,7 +249,10 @@ def test_faces_without_gt_mask_is_a_format_error(tmp_path):
     faces = write_faces(tmp_path / "f.zarr", np.zeros((1, 1, 4, 4), dtype=np.int64))
     pred = write_predictions(tmp_path / "p.zarr", np.zeros((1, 1, 4, 4)))
     laz = standard_scene().write(tmp_path / "s.laz")
-    with pytest.raises(FormatError, match="'gt_mask' is missing"):
+    with pytest.raises(
+        FormatError,
+        match=r"f\.zarr: array 'gt_mask' missing: the scan was projected without gt_label",
+    ):
         evaluate_scan(laz, faces, pred, dataset="d", scan="s")
 
 

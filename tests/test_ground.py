@@ -8,13 +8,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.pointcloud.ground import (
-    GROUND_SCHEMA,
-    classify_ground,
-    height_above_ground,
-    read_ground,
-    write_ground,
-)
+from cubeseg.io.stores import GROUND_SCHEMA, read_ground
+from cubeseg.pointcloud.ground import classify_ground, height_above_ground, write_ground
 from cubeseg.projection.spherical import write_spherical
 from cubeseg.synthetic import scan_synthetic, write_synthetic_scan
 
@@ -108,6 +103,8 @@ def test_write_ground_parquet_in_scan_order(tmp_path):
     np.testing.assert_array_equal(read_ground(out2, len(las.points))[0], true)
     with pytest.raises(FormatError, match="out of step"):
         read_ground(out, len(las.points) + 1)
-    with pytest.raises(FormatError, match="cannot read"):
+    with pytest.raises(
+        FormatError, match=r"missing\.parquet: cannot be read as Parquet .*the .spherical. rule"
+    ):
         write_ground(tmp_path / "missing.parquet", tmp_path / "g.parquet")
     assert not (tmp_path / "g.parquet").exists()

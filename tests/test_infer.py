@@ -90,7 +90,10 @@ def test_unknown_size_lists_valid_ones(model_path: Path, tmp_path: Path) -> None
 def test_faces_store_without_rgb_is_refused(model_path: Path, tmp_path: Path) -> None:
     g = zarr.open_group(str(tmp_path / "bad.zarr"), mode="w", zarr_format=3)
     g.create_array("point_index", data=np.zeros((1, 1, 8, 8), np.int64))
-    with pytest.raises(FormatError, match=r"bad\.zarr.*'rgb' and 'point_index'"):
+    with pytest.raises(
+        FormatError,
+        match=r"bad\.zarr: array\(s\) 'rgb' missing \(found point_index\); expected a faces store",
+    ):
         predict_faces(model_path, tmp_path / "bad.zarr", tmp_path / "p.zarr")
     assert not (tmp_path / "p.zarr").exists()
 

@@ -29,7 +29,8 @@ from cubeseg.inventory.inventory_metrics import (
 from cubeseg.inventory.stem import INVENTORY_DEFAULTS, measure_stem, surface_centre
 from cubeseg.inventory.table import INVENTORY_COLUMNS, read_inventory
 from cubeseg.io.lasout import write_labeled_las
-from cubeseg.pointcloud.ground import read_ground, write_ground
+from cubeseg.io.stores import read_ground
+from cubeseg.pointcloud.ground import write_ground
 from cubeseg.projection.spherical import write_spherical
 from cubeseg.synthetic import write_synthetic_scan
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from cubeseg import kernels
-from cubeseg.io.readers import _unpack_las as unpack_las
+from cubeseg.io.las import unpack_las
 from cubeseg.projection.cubemap import FACE_NAMES, FaceRaster, project_to_faces, write_faces
 from cubeseg.projection.spherical import cartesian_to_spherical, write_spherical
 

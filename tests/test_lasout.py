@@ -292,7 +292,7 @@ def _write_ptx(path: Path) -> None:
 
 
 def _reader_points(path: Path, color: str) -> dict[str, np.ndarray]:
-    from cubeseg.io.readers import open_scan
+    from cubeseg.io.source import open_scan
 
     chunks = list(open_scan(path, color=color).chunks())
     return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}

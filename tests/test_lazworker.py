@@ -16,7 +16,7 @@ from spherical_fixtures import sphere_points, write_las
 
 from cubeseg.errors import ScanReadError
 from cubeseg.io import lazworker as _lazworker
-from cubeseg.io.readers import open_scan
+from cubeseg.io.source import open_scan
 from cubeseg.projection.spherical import write_spherical
 
 pytestmark = pytest.mark.skipif(not _lazworker.available(), reason="the worker needs POSIX")
@@ -225,7 +225,7 @@ def test_worker_selection_skips_unused_layers(tmp_path):
     path = tmp_path / "g.laz"
     las.write(path, laz_backend=laspy.LazBackend.Lazrs)
     src = open_scan(path, chunk_size=1000, laz_worker=True)
-    records = list(src._backend._records(src, use_rgb=True))
+    records = list(src.reader._records(src.request(), use_rgb=True))
     assert len(records) == 3
     # a record is valid until the next one is requested: only the last one is still readable
     assert float(np.asarray(records[-1].gps_time).max()) == 0.0  # not decompressed

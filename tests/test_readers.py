@@ -1,4 +1,4 @@
-"""Tests of cubeseg.io.readers on real LAS/LAZ (laspy), E57 (pye57, incl. a real scan) and PTX."""
+"""cubeseg.io.source and its readers (las, e57, ptx) on real LAS/LAZ, E57 (incl. a real scan) and PTX."""
 
 from __future__ import annotations
 
@@ -19,7 +19,8 @@ from spherical_fixtures import (
 )
 
 from cubeseg.errors import ConfigError, EmptyScanError, MissingColorError, ScanReadError
-from cubeseg.io.readers import count_scans, matrix_to_quaternion, open_scan, quaternion_to_matrix
+from cubeseg.io.pose import matrix_to_quaternion, quaternion_to_matrix
+from cubeseg.io.source import count_scans, open_scan
 
 
 def _collect(source, **kw) -> dict[str, np.ndarray]:
@@ -360,7 +361,7 @@ def test_ptx_position_lines_disagreeing_with_matrix_warn(tmp_path, caplog):
     lines[2] = "0 0 0"  # scanner position differs from the matrix translation (a UCS)
     path = tmp_path / "ucs.ptx"
     path.write_text("\n".join(lines) + "\n")
-    with caplog.at_level("WARNING", logger="cubeseg.io.readers"):
+    with caplog.at_level("WARNING", logger="cubeseg.io.ptx"):
         src = open_scan(path, scan_index=0)
     assert "4x4 transform is used" in caplog.text
     np.testing.assert_allclose(src.pose["translation"], [10, -5, 1.5])

@@ -56,7 +56,7 @@ def test_overlays_without_ground_truth_have_two_panels(tmp_path: Path) -> None:
 
 def test_overlays_reject_mismatched_stores_and_leave_nothing(tmp_path: Path) -> None:
     faces, preds = _stores(tmp_path, pred_shape=(1, 3, 16, 16))
-    with pytest.raises(FormatError, match="rerun the infer rule"):
+    with pytest.raises(FormatError, match=r"does not belong to the faces store .*'infer' rule"):
         write_overlays(faces, preds, tmp_path / "ov")
     assert not (tmp_path / "ov").exists()
 

@@ -382,7 +382,10 @@ def test_point_count_mismatches(tiny, tmp_path):
     xyz = np.ones((7, 3))
     other = tmp_path / "other.parquet"
     _write_parquet(other, xyz, np.ones(7, bool))
-    with pytest.raises(FormatError, match=r"has 7 points.*expected both \(1, 7\)") as info:
+    with pytest.raises(
+        FormatError,
+        match=r"plot1\.zarr: its per-point arrays have shape \(1, 6\) but the spherical Parquet .*other\.parquet has 7 points",
+    ) as info:
         label_scan(other, paths["faces"], paths["pred"], paths["scan"], paths["out"], **kwargs)
     assert str(other) in str(info.value) and str(paths["faces"]) in str(info.value)
     # a source scan of another length than the Parquet
@@ -399,13 +402,19 @@ def test_missing_array_and_column(tiny, tmp_path):
     kwargs = dict(mode="depth", depth_tolerance=0.05, threshold=0.5, neighbours=8)
     g = zarr.open_group(str(paths["pred"]), mode="w", zarr_format=3)
     g.attrs.update({"faces": ["px"]})
-    with pytest.raises(FormatError, match=r"lacks array\(s\) prob"):
+    with pytest.raises(
+        FormatError,
+        match=r"array\(s\) 'prob' missing .*expected a predictions store \(Zarr v3\) written by the 'infer' rule",
+    ):
         label_scan(
             paths["parquet"], paths["faces"], paths["pred"], paths["scan"], paths["out"], **kwargs
         )
     bad = tmp_path / "bad.parquet"
     pq.write_table(pa.table({"x": pa.array([1.0])}), str(bad))
-    with pytest.raises(FormatError, match=r"lacks column\(s\) range, y, z, valid"):
+    with pytest.raises(
+        FormatError,
+        match=r"bad\.parquet: column\(s\) range, y, z, valid missing \(found x\); expected the spherical Parquet",
+    ):
         label_scan(bad, paths["faces"], paths["pred"], paths["scan"], paths["out"], **kwargs)
 
 
@@ -491,7 +500,7 @@ def test_ground_points_are_never_stem(tiny, tmp_path):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from cubeseg.pointcloud.ground import GROUND_SCHEMA
+    from cubeseg.io.stores import GROUND_SCHEMA
 
     paths, _, _ = tiny
     ground = tmp_path / "ground.parquet"

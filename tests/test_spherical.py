@@ -23,6 +23,7 @@ from spherical_fixtures import (
 
 import cubeseg
 from cubeseg.errors import ConfigError, EmptyScanError, MissingColorError, ScanReadError
+from cubeseg.io import stores
 from cubeseg.io.files import sha256_file
 from cubeseg.projection import spherical
 from cubeseg.projection.spherical import (
@@ -120,7 +121,7 @@ def test_property_undo_origin_yaw_then_spherical_round_trip(p, origin, yaw):
 
 
 def test_parquet_schema_dtypes_metadata_row_order(tmp_path, monkeypatch):
-    monkeypatch.setattr(spherical, "ROW_GROUP_SIZE", 1000)  # check row-group splitting cheaply
+    monkeypatch.setattr(stores, "ROW_GROUP_SIZE", 1000)  # check row-group splitting cheaply
     xyz = sphere_points(2500, seed=5, r_min=0.0, r_max=5.0)
     xyz[:10] = [0.01, 0.0, 0.0]  # closer than min_range
     rgb8 = np.random.default_rng(1).integers(0, 256, (2500, 3))

@@ -19,7 +19,7 @@ from evaluate_helpers import blank_images
 from cubeseg.errors import ConfigError
 from cubeseg.evaluation.evaluate import evaluate_all, make_entries
 from cubeseg.inventory.table import INVENTORY_COLUMNS
-from cubeseg.io.readers import quaternion_to_matrix
+from cubeseg.io.pose import quaternion_to_matrix
 from cubeseg.peers import threedfin_runner
 from cubeseg.peers.threedfin import (
     check_peer_python,

@@ -31,13 +31,13 @@ from typing import Any
 import laspy
 import numpy as np
 import pandas as pd
-import zarr
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
 from cubeseg.io.files import atomic_output
+from cubeseg.io.stores import invalid, open_faces, open_predictions
 
 __all__ = [
     "METRICS_COLUMNS",
@@ -48,7 +48,6 @@ __all__ = [
     "image_iou",
     "evaluate_scan",
     "summarize",
-    "all_background_row",
     "write_tables",
     "make_entries",
     "evaluate_all",
@@ -536,16 +535,6 @@ def image_iou(
     return _iou(inter, union), inter, union, int(np.count_nonzero(gt))
 
 
-def _open_group(path: str | os.PathLike[str], what: str) -> zarr.Group:
-    try:
-        return zarr.open_group(str(path), mode="r")
-    except (FileNotFoundError, zarr.errors.GroupNotFoundError, ValueError) as exc:
-        raise FormatError(
-            f"{path}: cannot open the {what} Zarr store ({exc}); expected a Zarr v3 group. "
-            "Delete it and rerun the rule that writes it."
-        ) from exc
-
-
 def _image_table(
     faces_zarr: str | os.PathLike[str],
     predictions_zarr: str | os.PathLike[str],
@@ -554,35 +543,17 @@ def _image_table(
     scan: str,
     threshold: float,
 ) -> pd.DataFrame:
-    faces = _open_group(faces_zarr, "faces")
-    preds = _open_group(predictions_zarr, "predictions")
-    for name, group, path in (
-        ("gt_mask", faces, faces_zarr),
-        ("point_index", faces, faces_zarr),
-        ("prob", preds, predictions_zarr),
-    ):
-        if name not in group:
-            hint = (
-                "the faces store has no ground-truth mask: the scan was projected without "
-                "gt_label; rerun the cubemap rule on a scan with ground truth"
-                if name == "gt_mask"
-                else "rerun the rule that writes it"
-            )
-            raise FormatError(f"{path}: array '{name}' is missing; {hint}.")
+    faces = open_faces(faces_zarr, ("point_index",))
+    if "gt_mask" not in faces:
+        raise invalid(
+            "faces", faces_zarr,
+            "array 'gt_mask' missing: the scan was projected without gt_label, so there is "
+            "no ground truth to score against",
+        )  # fmt: skip
+    preds = open_predictions(predictions_zarr, faces, faces_zarr, attributes=False)
     gt_mask, point_index, prob = faces["gt_mask"], faces["point_index"], preds["prob"]
-    if not (gt_mask.shape == point_index.shape == prob.shape) or len(prob.shape) != 4:
-        raise FormatError(
-            f"{predictions_zarr}: prob has shape {prob.shape} but {faces_zarr} has gt_mask "
-            f"{gt_mask.shape} and point_index {point_index.shape}; expected equal (V, F, S, S) "
-            "shapes. The predictions are stale: rerun the infer rule."
-        )
     n_views, n_faces = prob.shape[:2]
     names = list(faces.attrs.get("faces", [f"face{i}" for i in range(n_faces)]))
-    if len(names) != n_faces:
-        raise FormatError(
-            f"{faces_zarr}: attribute 'faces' lists {len(names)} faces but the arrays hold "
-            f"{n_faces}; rerun the cubemap rule."
-        )
     records = []
     for v in range(n_views):
         for f in range(n_faces):
@@ -804,37 +775,6 @@ def evaluate_scan(
         row["image_iou_mean"],
     )
     return row, images
-
-
-def all_background_row(row: Mapping[str, Any]) -> dict[str, Any]:
-    """Metrics an all-background prediction would score on the same ground truth.
-
-    Nothing is labelled stem: no TP, no FP, every in-range tree is a FN,
-    precision, recall and F1 are 0, the point IoU is 0 when any ground-truth
-    stem point lies in range (NaN otherwise), and every image with a stem
-    pixel in its ground truth has IoU 0 (images without are NaN and ignored).
-
-    Parameters
-    ----------
-    row
-        A row from :func:`evaluate_scan` (or an ``all`` row of the frame
-        :func:`write_tables` returns) giving ``trees``, ``gt_points_in_range``
-        and ``gt_stem_images``.
-
-    Returns
-    -------
-    dict
-        A row with the columns of :data:`METRICS_COLUMNS`; a CI check "beats
-        all-background" compares ``f1`` and ``point_iou`` against it.
-    """
-    trees = int(row["trees"])
-    gt_pts = int(row["gt_points_in_range"])
-    out: dict[str, Any] = {"dataset": "all_background", "scan": row.get("scan", _ALL)}
-    out.update(trees=trees, tp=0, fp=0, fn=trees, partial=0)
-    out.update(strict_tp=0, strict_fp=0, strict_fn=trees, paper_fp=0)
-    image_ious = [0.0] * int(row["gt_stem_images"])
-    out.update(summarize({**out, "point_intersection": 0, "point_union": gt_pts}, image_ious))
-    return {k: out[k] for k in METRICS_COLUMNS}
 
 
 def _tables(

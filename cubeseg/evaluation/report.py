@@ -8,12 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import zarr
 from PIL import Image
 
-from cubeseg.errors import FormatError
 from cubeseg.io.files import atomic_output
-from cubeseg.projection.cubemap import open_face_images
+from cubeseg.io.stores import open_face_images, open_predictions
 
 __all__ = ["overlay_image", "write_overlays", "collect_runtimes", "write_inventory_figures"]
 
@@ -49,15 +47,7 @@ def write_overlays(
     Returns the names of the written files.
     """
     faces, rgb_all, _ = open_face_images(faces_zarr)
-    preds = zarr.open_group(str(predictions_zarr), mode="r")
-    if "prob" not in preds:
-        raise FormatError(f"{predictions_zarr} must hold 'prob'; rerun the infer rule")
-    prob_all = preds["prob"]
-    if tuple(rgb_all.shape[:4]) != tuple(prob_all.shape):
-        raise FormatError(
-            f"faces {faces_zarr} have shape {rgb_all.shape[:4]} but predictions "
-            f"{predictions_zarr} have {prob_all.shape}; rerun the infer rule"
-        )
+    prob_all = open_predictions(predictions_zarr, faces, faces_zarr, attributes=False)["prob"]
     names: Sequence[str] = list(faces.attrs["faces"])
     has_gt = "gt_mask" in faces
     written = []
@@ -93,12 +83,18 @@ def collect_runtimes(
 ) -> pd.DataFrame:
     """Gather Snakemake ``benchmark:`` files into one table of runtimes per rule and job.
 
-    Columns: ``rule``, ``job`` (the wildcards part of the path), ``seconds``, ``max_rss_mb``,
-    ``cpu_time_s``. A bar chart of the total seconds per rule is written to ``out_png``.
+    ``benchmark_files`` are the files of the jobs to report (the workflow passes those of
+    its config's jobs); a listed file that does not exist (a job the DAG did not need) is
+    left out with a log line. Columns: ``rule``, ``job`` (the wildcards part of the path),
+    ``seconds``, ``max_rss_mb``, ``cpu_time_s``. A bar chart of the total seconds per rule
+    is written to ``out_png``.
     """
     rows = []
     root = Path(root)
     for path in map(Path, benchmark_files):
+        if not path.is_file():
+            log.info("%s: no benchmark file (its job was not part of this run)", path)
+            continue
         table = pd.read_csv(path, sep="\t")
         try:
             rel = path.relative_to(root)

@@ -139,7 +139,7 @@ def scanner_position(spherical_parquet: str | os.PathLike[str]) -> np.ndarray:
 
     import pyarrow.parquet as pq
 
-    from cubeseg.io.readers import quaternion_to_matrix
+    from cubeseg.io.pose import quaternion_to_matrix
 
     try:
         raw = pq.read_schema(str(spherical_parquet)).metadata or {}
@@ -358,7 +358,7 @@ def write_inventory(
     Memory: the stem points only (about 40 bytes each) plus the ground file's heights
     (4 bytes per point of the scan) and one 2 M point LAZ chunk.
     """
-    from cubeseg.pointcloud.ground import read_ground
+    from cubeseg.io.stores import read_ground
 
     t0 = time.perf_counter()
     s = check_settings(settings)

@@ -133,7 +133,7 @@ def write_labeled_las(
         ``"auto"`` (laspy), ``"laspy"`` or ``"pdal"`` (a PDAL pipeline, needs
         the ``pdal`` Python package; LAS/LAZ sources only).
     scan_index
-        Which scan of a multi-scan E57/PTX file (see ``cubeseg.io.readers.open_scan``).
+        Which scan of a multi-scan E57/PTX file (see ``cubeseg.io.source.open_scan``).
     intensity_limits
         E57/PTX only: the scan's (min, max) intensity for the uint16 LAS
         intensity (see :func:`intensity_to_u16`); None costs one extra pass
@@ -395,7 +395,7 @@ def _write_pdal(src: Path, out: Path, cols: Mapping[str, np.ndarray]) -> None:
 def _open_grid(src: Path, scan_index: int | None, chunk_size: int) -> tuple[Any, bool]:
     """Open an E57/PTX scan with its own colour when it has one; (source, has_colour)."""
     from cubeseg.errors import MissingColorError
-    from cubeseg.io.readers import open_scan
+    from cubeseg.io.source import open_scan
 
     try:
         return open_scan(src, color="rgb", scan_index=scan_index, chunk_size=chunk_size), True

@@ -44,7 +44,7 @@ from cubeseg.errors import ConfigError, CubesegError, FormatError
 from cubeseg.inventory.table import INVENTORY_COLUMNS
 from cubeseg.io.files import atomic_output
 from cubeseg.io.lasout import write_labeled_las
-from cubeseg.io.readers import quaternion_to_matrix
+from cubeseg.io.pose import quaternion_to_matrix
 from cubeseg.peers import threedfin_runner as runner
 
 __all__ = [

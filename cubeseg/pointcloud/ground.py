@@ -18,12 +18,11 @@ cells filled from the nearest filled cell, interpolated bilinearly.
 
 Output ``results/ground/{scan}.parquet``: one row per point of the spherical Parquet, in
 the same (scan) order, columns ``ground`` (bool) and ``height_m`` (float32), see
-``docs/ground.md``.
+``docs/ground.md``; the file itself is owned by :mod:`cubeseg.io.stores`.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import tempfile
@@ -32,19 +31,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 from scipy import ndimage
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.io.files import atomic_output
+from cubeseg.io.stores import open_spherical, write_ground_file
 
 __all__ = [
     "GROUND_METHODS",
-    "GROUND_SCHEMA",
     "classify_ground",
     "height_above_ground",
-    "read_ground",
     "write_ground",
 ]
 
@@ -53,10 +48,8 @@ log = logging.getLogger(__name__)
 #: Valid values of ``ground.method``.
 GROUND_METHODS: tuple[str, ...] = ("csf", "class2", "none")
 
-#: Columns of ``results/ground/{scan}.parquet``.
-GROUND_SCHEMA = pa.schema([("ground", pa.bool_()), ("height_m", pa.float32())])
-
-_FORMAT = "cubeseg-ground-1"
+#: The spherical Parquet's columns that the ground stage reads.
+_COLUMNS = ("x", "y", "z", "valid")
 
 
 def _csf(xyz: np.ndarray, *, cloth_resolution_m: float, class_threshold_m: float,
@@ -271,18 +264,10 @@ def write_ground(
     the valid points (about 24 bytes each) and its cloth.
     """
     t0 = time.perf_counter()
-    try:
-        table = pq.read_table(spherical_parquet, columns=["x", "y", "z", "valid"])
-    except (OSError, pa.ArrowInvalid, KeyError) as exc:
-        raise FormatError(
-            f"cannot read x, y, z, valid from {spherical_parquet}: {exc}; re-run the spherical rule"
-        ) from exc
-    n = table.num_rows
-    xyz = np.column_stack([table.column(c).to_numpy() for c in ("x", "y", "z")]).astype(
-        np.float64, copy=False
-    )
-    valid = table.column("valid").to_numpy(zero_copy_only=False).astype(bool)
-    del table
+    cols = open_spherical(spherical_parquet, columns=_COLUMNS).read(_COLUMNS)
+    n = len(cols["valid"])
+    xyz = np.column_stack([cols.pop(c) for c in ("x", "y", "z")]).astype(np.float64, copy=False)
+    valid = cols.pop("valid").astype(bool)
     classification = None
     if method == "class2":
         if scan_path is None:
@@ -290,18 +275,7 @@ def write_ground(
         classification = _read_classification(scan_path, n)
     ground = classify_ground(xyz, valid, method=method, classification=classification, **params)
     height = height_above_ground(xyz, valid, ground, cell_m=cell_m)
-    meta = {
-        "cubeseg.format": _FORMAT,
-        "cubeseg.ground_method": method,
-        "cubeseg.ground_params": json.dumps({"cell_m": cell_m, **params}, sort_keys=True),
-        "cubeseg.n_points": str(n),
-        "cubeseg.n_ground": str(int(ground.sum())),
-    }
-    out = pa.table(
-        {"ground": pa.array(ground), "height_m": pa.array(height)}, schema=GROUND_SCHEMA
-    ).replace_schema_metadata(meta)
-    with atomic_output(out_path) as tmp:
-        pq.write_table(out, tmp, compression="zstd")
+    write_ground_file(out_path, ground, height, method=method, params={"cell_m": cell_m, **params})
     summary = {
         "out": str(out_path),
         "method": method,
@@ -319,20 +293,3 @@ def write_ground(
         summary["seconds"],
     )
     return summary
-
-
-def read_ground(path: str | os.PathLike[str], n_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(ground, height_m)`` of a ground Parquet, checked to hold ``n_points`` rows."""
-    try:
-        table = pq.read_table(path, columns=["ground", "height_m"])
-    except (OSError, pa.ArrowInvalid, KeyError) as exc:
-        raise FormatError(f"cannot read ground, height_m from {path}: {exc}; re-run the ground "
-                          "rule") from exc  # fmt: skip
-    if table.num_rows != n_points:
-        raise FormatError(
-            f"ground file {path} has {table.num_rows} rows but the scan {n_points} points; the "
-            "two are out of step. Re-run the ground rule."
-        )
-    ground = table.column("ground").to_numpy(zero_copy_only=False).astype(bool)
-    height = table.column("height_m").to_numpy(zero_copy_only=False).astype(np.float32)
-    return ground, height

@@ -45,14 +45,16 @@ import sys
 import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from cubeseg import kernels
-from cubeseg.errors import ConfigError, EmptyScanError, FormatError
+from cubeseg.errors import ConfigError, EmptyScanError
 from cubeseg.io.files import atomic_output
+from cubeseg.io.stores import FacesWriter, SphericalFile, create_faces, invalid, open_spherical
 
 __all__ = [
     "FACE_NAMES",
@@ -64,8 +66,6 @@ __all__ = [
     "rasterize_nearest",
     "FaceRaster",
     "write_faces",
-    "open_face_images",
-    "create_prob_store",
 ]
 
 logger = logging.getLogger(__name__)
@@ -428,16 +428,6 @@ def rasterize_nearest(
 # --------------------------------------------------------------------------------------
 
 
-def _metadata(pf: Any) -> dict[str, str]:
-    raw = pf.schema_arrow.metadata or {}
-    out = {}
-    for k, v in raw.items():
-        key = k.decode("utf-8", "replace")
-        if key.startswith("cubeseg."):
-            out[key] = v.decode("utf-8", "replace")
-    return out
-
-
 def _batches(pf: Any, columns: list[str], chunk_size: int) -> Iterator[Any]:
     """Yield record batches / tables of about ``chunk_size`` rows, whole row groups if possible.
 
@@ -472,67 +462,9 @@ def _result(future: Any, path: Path) -> Any:
     try:
         return future.result()
     except (OSError, pa.ArrowException) as exc:
-        raise FormatError(
-            f"{path}: reading failed ({exc}); the file is corrupt or truncated - delete it "
-            "and rerun the 'spherical' rule"
+        raise invalid(
+            "spherical", path, f"reading failed ({exc}); it is corrupt or truncated"
         ) from exc
-
-
-def _open_store(path: Path, n_views: int, n: int, point_chunk: int) -> tuple[Any, Any, Any, Any]:
-    """Create the faces store with its per-point arrays: ``(root, face, pixel, codec)``.
-
-    Runs as the first job of ``write_faces``' writer thread, so that importing zarr (about
-    0.3 s) overlaps with the first batches' kernels, which leave the GIL free.
-    """
-    import zarr
-    from zarr.codecs import BloscCodec
-
-    comp = BloscCodec(cname="lz4", clevel=5, shuffle="shuffle")
-    root = zarr.open_group(str(path), mode="w", zarr_format=3)
-    arrays = [
-        root.create_array(
-            name,
-            shape=(n_views, n),
-            chunks=(1, point_chunk),
-            dtype=dtype,
-            fill_value=-1,
-            compressors=comp,
-            dimension_names=("view", "point"),
-        )
-        for name, dtype in (("face", "int8"), ("pixel", "int32"))
-    ]
-    return root, arrays[0], arrays[1], comp
-
-
-def _store(store: Any, sl: tuple[int, slice], fc: Any, px: Any) -> None:
-    _, face_arr, pixel_arr, _ = store.result()  # the writer's first job: done by now
-    face_arr[sl] = fc
-    pixel_arr[sl] = px
-
-
-_COLUMN_TYPES = {
-    "x": ("float64", "float32"),
-    "y": ("float64", "float32"),
-    "z": ("float64", "float32"),
-    "range": ("float32", "float64"),
-    "valid": ("bool",),
-    "red": ("uint8",),
-    "green": ("uint8",),
-    "blue": ("uint8",),
-    "gt_label": ("uint8",),
-}
-
-
-def _check_types(schema: Any, path: Path) -> None:
-    for name, allowed in _COLUMN_TYPES.items():
-        if name in schema.names:
-            found = str(schema.field(name).type)
-            found = {"double": "float64", "float": "float32"}.get(found, found)
-            if found not in allowed:
-                raise FormatError(
-                    f"{path}: column {name!r} has type {found}; expected {' or '.join(allowed)} "
-                    "(spherical Parquet contract) - rerun the 'spherical' rule"
-                )
 
 
 def _arrow_dtype(t: Any) -> np.dtype:
@@ -547,10 +479,11 @@ def _to_numpy(arr: Any, name: str, path: Path) -> np.ndarray:
             return parts[0]
         return np.concatenate(parts) if parts else np.empty(0, dtype=_arrow_dtype(arr.type))
     if arr.null_count:
-        raise FormatError(
-            f"{path}: column {name!r} has {arr.null_count} nulls; expected none (invalid points "
-            "carry valid=False, NaN coordinates) - rerun the 'spherical' rule"
-        )
+        raise invalid(
+            "spherical", path,
+            f"column {name!r} has {arr.null_count} nulls, where invalid points carry "
+            "valid=False and NaN coordinates",
+        )  # fmt: skip
     n, off = len(arr), arr.offset
     buf = arr.buffers()[1]
     if str(arr.type) == "bool":
@@ -609,77 +542,177 @@ def _overview(rows: list[list[Any]], faces: tuple[str, ...], yaws: list[float], 
     sheet.save(path, compress_level=1)
 
 
-def open_face_images(faces_zarr: str | os.PathLike[str]) -> tuple[Any, Any, Any]:
-    """Open a faces store for reading its images: ``(group, rgb, point_index)``.
+@dataclass(frozen=True)
+class FacesJob:
+    """The checked settings of one :func:`write_faces` call."""
 
-    ``rgb`` (V, F, S, S, 3) and ``point_index`` (V, F, S, S) are returned as lazy Zarr
-    arrays (read a face at a time). Raises :class:`~cubeseg.errors.FormatError` naming the
-    store when it cannot be opened, lacks one of the two arrays, or their shapes disagree.
-    """
-    import zarr
+    faces: tuple[str, ...]
+    size: int
+    yaws: list[float]
+    chunk_size: int
+    projection: str
 
-    where = f"faces store {str(faces_zarr)!r}"
-    hint = "expected a faces Zarr v3 store written by the cubemap rule; rerun it"
-    try:
-        group = zarr.open_group(str(faces_zarr), mode="r")
-    except (FileNotFoundError, ValueError, zarr.errors.GroupNotFoundError) as exc:
-        raise FormatError(
-            f"{where}: cannot open arrays 'rgb' and 'point_index' ({exc}); {hint}."
-        ) from exc
-    for name in ("rgb", "point_index"):
-        if name not in group:
-            raise FormatError(
-                f"{where}: cannot open arrays 'rgb' and 'point_index' ('{name}' is missing); {hint}."
-            )
-    rgb, point_index = group["rgb"], group["point_index"]
-    if rgb.ndim != 5 or rgb.shape[-1] != 3 or rgb.shape[2] != rgb.shape[3]:
-        raise FormatError(
-            f"{where}: 'rgb' has shape {rgb.shape}; expected (V, F, S, S, 3); {hint}."
+
+def _check_job(
+    face_size: int, faces: Sequence[str], yaw_offsets_deg: Sequence[float], chunk_size: int,
+    projection: str,
+) -> FacesJob:  # fmt: skip
+    if projection not in ("cube", "panorama"):
+        raise ConfigError(f"projection {projection!r}: expected 'cube' or 'panorama'")
+    names = PANORAMA_TILES if projection == "panorama" else _check_faces(faces)
+    size = _check_size(face_size)
+    yaws = [float(a) for a in np.atleast_1d(np.asarray(yaw_offsets_deg, dtype=np.float64))]
+    if not yaws or not all(math.isfinite(a) for a in yaws):
+        raise ConfigError(
+            f"projection.yaw_offsets_deg is {list(yaw_offsets_deg)}; expected a non-empty list "
+            "of finite angles in degrees, e.g. [0, 45]"
         )
-    if tuple(point_index.shape) != tuple(rgb.shape[:4]):
-        raise FormatError(
-            f"{where}: 'point_index' has shape {point_index.shape}; expected "
-            f"{tuple(rgb.shape[:4])} like 'rgb'; {hint}."
-        )
-    return group, rgb, point_index
+    if int(chunk_size) < 1:
+        raise ConfigError(f"chunk_size is {chunk_size}; expected a positive integer")
+    return FacesJob(names, size, yaws, int(chunk_size), projection)
 
 
-def create_prob_store(
-    out_path: str | os.PathLike[str],
-    faces: Any,
-    faces_zarr: str | os.PathLike[str],
-    **attrs: Any,
-) -> Any:
-    """Create a predictions store at ``out_path`` and return its empty ``prob`` array.
+@dataclass
+class _PointPass:
+    """What the pass over the points leaves: one raster per view and the counts."""
 
-    ``prob`` has the faces store's (V, F, S, S) shape, one chunk per face image, float32 and
-    NaN until written. The store's attributes repeat the faces store's geometry (``faces``,
-    ``yaw_offsets_deg``, ``face_size``, ``scan``, ``source_sha256``), so that reprojection
-    can check the two belong together, plus the given ``attrs`` (the model's description).
+    rasters: list[FaceRaster]
+    on_faces: list[int]
+    n_valid: int
+    n_read: int
+    clock: dict[str, float]
+
+
+def _point_pass(
+    job: FacesJob, sph: SphericalFile, has_gt: bool, store: Any, pools: tuple[Any, Any]
+) -> _PointPass:
+    """Project and rasterise every batch of points; queue their face and pixel for storing.
+
+    Pipeline on 2 threads besides the main one: the reader (``pools[0]``) prefetches the
+    next batch and the writer (``pools[1]``) compresses and stores the per-point arrays of
+    the previous one while the (GIL-free) compiled kernels project and rasterise the
+    current batch. ``store`` is the writer's first job, which creates the store.
     """
-    import zarr
+    reader_pool, writer_pool = pools
+    V, F, S = len(job.yaws), len(job.faces), job.size
+    columns = list(_REQUIRED_COLUMNS) + (["gt_label"] if has_gt else [])
+    n_attr = 4 if has_gt else 3
+    out = _PointPass([FaceRaster(F, S, n_attr) for _ in range(V)], [0] * V, 0, 0, {})
+    batches = _batches(sph.parquet, columns, job.chunk_size)
+    ahead = reader_pool.submit(next, batches, None)
+    writes: collections.deque[Any] = collections.deque()
+    clock = {"wait_read": 0.0, "project": 0.0, "raster": 0.0, "wait_write": 0.0}
+    start = 0
+    while True:
+        t = time.perf_counter()
+        batch = _result(ahead, sph.path)
+        clock["wait_read"] += time.perf_counter() - t
+        if batch is None:
+            break
+        ahead = reader_pool.submit(next, batches, None)
+        m = batch.num_rows
+        cols = {c: _to_numpy(batch.column(c), c, sph.path) for c in columns}
+        valid = cols["valid"]
+        out.n_valid += int(np.count_nonzero(valid))
+        attr = np.empty((m, n_attr), dtype=np.uint8)
+        attr[:, 0] = cols["red"]
+        attr[:, 1] = cols["green"]
+        attr[:, 2] = cols["blue"]
+        if has_gt:
+            attr[:, 3] = cols["gt_label"]
+        rng = np.asarray(cols["range"], dtype=np.float32)
+        for v, yaw in enumerate(job.yaws):
+            t = time.perf_counter()
+            if job.projection == "panorama":
+                fc, px = project_to_panorama(
+                    cols["x"], cols["y"], cols["z"], valid, face_size=S, yaw_deg=yaw
+                )
+            else:
+                fc, px = project_to_faces(
+                    cols["x"], cols["y"], cols["z"], valid, faces=job.faces, face_size=S,
+                    yaw_deg=yaw,
+                )  # fmt: skip
+            t1 = time.perf_counter()
+            out.rasters[v].add(fc, px, rng, start=start, attributes=attr)
+            out.on_faces[v] += int(np.count_nonzero(fc >= 0))
+            t2 = time.perf_counter()
+            sl = (v, slice(start, start + m))
+            writes.append(writer_pool.submit(_store_points, store, sl, fc, px))
+            while len(writes) > max(2 * V, 8):  # bound the memory of queued writes (5 B/point)
+                writes.popleft().result()
+            clock["project"] += t1 - t
+            clock["raster"] += t2 - t1
+            clock["wait_write"] += time.perf_counter() - t2
+        del cols, attr, rng, valid, batch
+        start += m
+    t = time.perf_counter()
+    for w in writes:
+        w.result()
+    store.result()  # raises what creating the store raised
+    clock["wait_write"] += time.perf_counter() - t
+    out.n_read, out.clock = start, clock
+    return out
 
-    n_views, n_faces, s = (int(v) for v in faces["point_index"].shape[:3])
-    src = dict(faces.attrs)
-    root = zarr.open_group(str(out_path), mode="w", zarr_format=3)
-    prob = root.create_array(
-        "prob",
-        shape=(n_views, n_faces, s, s),
-        chunks=(1, 1, s, s),
-        dtype="float32",
-        fill_value=math.nan,
-    )
-    root.attrs.update(
-        {
-            **attrs,
-            "faces": list(src.get("faces", [])),
-            "yaw_offsets_deg": list(src.get("yaw_offsets_deg", [])),
-            "face_size": int(src.get("face_size", s)),
-            "scan": str(src.get("scan", Path(faces_zarr).stem)),
-            "source_sha256": str(src.get("source_sha256", "")),
-        }
-    )
-    return prob
+
+def _store_points(store: Any, sl: tuple[int, slice], fc: Any, px: Any) -> None:
+    store.result().write_points(sl, fc, px)  # the writer's first job: done by now
+
+
+def _write_images(
+    job: FacesJob, passed: _PointPass, writer: FacesWriter, has_gt: bool,
+    previews: tuple[Path, Any, Any] | None,
+) -> list[list[float]]:  # fmt: skip
+    """Write every view's images (and PNG previews); return the filled share of each face.
+
+    ``previews`` is ``(folder, pool, PIL import future)`` or None.
+    """
+    arrays = writer.create_images(len(job.yaws), len(job.faces), job.size, gt=has_gt)
+    filled: list[list[float]] = []
+    tiles_of_views: list[list[Any]] = []
+    pending: list[Any] = []
+    if previews is not None:
+        previews[2].result()
+    for v, raster in enumerate(passed.rasters):
+        attrs = raster.attributes
+        idx, depth, count = raster.images()
+        empty = idx < 0
+        rgb = np.ascontiguousarray(attrs[..., :3])
+        rgb[empty] = 0
+        gt = None
+        if has_gt:
+            gt = (attrs[..., 3] == 1).astype(np.uint8)
+            gt[empty] = 0
+        if previews is not None:  # first, so that the PNGs encode while Zarr writes
+            tiles, jobs = _preview_images(rgb, gt, job.faces, v, previews[0], previews[1])
+            tiles_of_views.append(tiles)
+            pending.extend(jobs)
+        arrays["rgb"][v] = rgb
+        arrays["depth"][v] = depth
+        arrays["point_index"][v] = idx
+        arrays["count"][v] = count
+        if has_gt:
+            arrays["gt_mask"][v] = gt
+        filled.append([float(1.0 - e.mean()) for e in empty])
+    if previews is not None:
+        folder, pool, _ = previews
+        overview = folder / "overview.png"
+        pending.append(pool.submit(_overview, tiles_of_views, job.faces, job.yaws, overview))
+        for p in pending:
+            p.result()  # re-raises a failed PNG write
+    return filled
+
+
+def _check_points(sph: SphericalFile, passed: _PointPass) -> None:
+    if passed.n_read != sph.n_points:
+        raise invalid(
+            "spherical", sph.path,
+            f"read {passed.n_read} rows but the footer says {sph.n_points}; it is truncated",
+        )  # fmt: skip
+    if passed.n_valid == 0:
+        raise EmptyScanError(
+            f"{sph.path}: none of the {sph.n_points} points is valid (finite, range >= "
+            "min_range); expected at least one - check the scan and projection.min_range"
+        )
 
 
 def write_faces(
@@ -699,9 +732,10 @@ def write_faces(
     ----------
     spherical_path
         Spherical Parquet (columns ``x, y, z, range, valid, red, green, blue`` and
-        optionally ``gt_label``; see the BRIEF's contract).
+        optionally ``gt_label``; :func:`cubeseg.io.stores.open_spherical`).
     out_path
-        Zarr v3 store to write (``results/faces/{scan}.zarr``), written atomically.
+        Zarr v3 store to write (``results/faces/{scan}.zarr``, made by
+        :func:`cubeseg.io.stores.create_faces`), written atomically.
     preview_dir
         Folder for PNG previews (``v{view}_{face}.png``, ``v{view}_{face}_gt.png`` with
         ground truth, ``overview.png``), written atomically; None writes none.
@@ -746,221 +780,71 @@ def write_faces(
     memory-mapped Parquet it touches (benchmarks/bench_projection.py).
     """
     t_start = time.perf_counter()
-    import pyarrow.parquet as pq
-
     from cubeseg import __version__
 
-    if projection not in ("cube", "panorama"):
-        raise ConfigError(f"projection {projection!r}: expected 'cube' or 'panorama'")
-    faces = PANORAMA_TILES if projection == "panorama" else _check_faces(faces)
-    size = _check_size(face_size)
-    yaws = [float(a) for a in np.atleast_1d(np.asarray(yaw_offsets_deg, dtype=np.float64))]
-    if not yaws or not all(math.isfinite(a) for a in yaws):
-        raise ConfigError(
-            f"projection.yaw_offsets_deg is {list(yaw_offsets_deg)}; expected a non-empty list "
-            "of finite angles in degrees, e.g. [0, 45]"
-        )
-    if int(chunk_size) < 1:
-        raise ConfigError(f"chunk_size is {chunk_size}; expected a positive integer")
-    chunk_size = int(chunk_size)
-    spherical_path = Path(spherical_path)
-    try:
-        pf = pq.ParquetFile(spherical_path, memory_map=True)  # measured: a third of the CPU
-    except Exception as exc:  # pyarrow raises ArrowInvalid / OSError
-        raise FormatError(
-            f"{spherical_path}: cannot be read as Parquet ({exc}); expected the spherical "
-            "Parquet of the 'spherical' rule - delete it and rerun that rule"
-        ) from exc
-    names = set(pf.schema_arrow.names)
-    missing = [c for c in _REQUIRED_COLUMNS if c not in names]
-    if missing:
-        raise FormatError(
-            f"{spherical_path}: missing column(s) {missing}; found {sorted(names)}; expected "
-            f"the spherical Parquet contract ({', '.join(_REQUIRED_COLUMNS)}, ...) - rerun the "
-            "'spherical' rule"
-        )
-    _check_types(pf.schema_arrow, spherical_path)
-    has_gt = "gt_label" in names
-    meta = _metadata(pf)
-    scan = meta.get("cubeseg.scan", spherical_path.stem)
-    sha = meta.get("cubeseg.source_sha256", "")
-    n = int(pf.metadata.num_rows)
+    job = _check_job(face_size, faces, yaw_offsets_deg, chunk_size, projection)
+    # memory-mapped: measured a third of the CPU
+    sph = open_spherical(spherical_path, columns=_REQUIRED_COLUMNS, memory_map=True)
+    has_gt = "gt_label" in sph.names
+    scan = sph.metadata.get("cubeseg.scan", sph.path.stem)
+    n = sph.n_points
     if n == 0:
-        raise EmptyScanError(f"{spherical_path}: the scan has no points; expected at least one")
-    V, F, S = len(yaws), len(faces), size
-    columns = list(_REQUIRED_COLUMNS) + (["gt_label"] if has_gt else [])
-    n_attr = 4 if has_gt else 3
-    rasters = [FaceRaster(F, S, n_attr) for _ in range(V)]
-    on_faces = [0] * V
-    n_valid = 0
-    point_chunk = min(chunk_size, n)
-    logger.info("cubemap %s: %d points, faces %s, S=%d, views %s", scan, n, faces, S, yaws)
-
+        raise EmptyScanError(f"{sph.path}: the scan has no points; expected at least one")
+    logger.info(
+        "cubemap %s: %d points, faces %s, S=%d, views %s", scan, n, job.faces, job.size, job.yaws
+    )
     with contextlib.ExitStack() as stack:
         tmp = stack.enter_context(atomic_output(out_path, directory=True))
-        tmp_prev = None
+        pools = tuple(
+            stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix=name))
+            for name in ("read", "write")
+        )
+        store = pools[1].submit(create_faces, tmp, len(job.yaws), n, min(job.chunk_size, n))
+        previews = None
         if preview_dir is not None:
             tmp_prev = stack.enter_context(atomic_output(preview_dir, directory=True))
-        # Pipeline on 2 threads besides the main one: the reader prefetches the next batch
-        # and the writer compresses/stores the per-point arrays of the previous one while
-        # the (GIL-free) compiled kernels project and rasterise the current batch. The
-        # writer's first job creates the store.
-        reader_pool = stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix="read"))
-        writer_pool = stack.enter_context(ThreadPoolExecutor(1, thread_name_prefix="write"))
-        store = writer_pool.submit(_open_store, tmp, V, n, point_chunk)
-        # PNG previews at the end: two threads (zlib releases the GIL), which import PIL
-        # now, while the compiled kernels below leave the GIL free (measured 0.05 s).
-        pool = stack.enter_context(ThreadPoolExecutor(2, thread_name_prefix="preview"))
-        pil = pool.submit(importlib.import_module, "PIL.ImageDraw") if tmp_prev else None
-        batches = _batches(pf, columns, chunk_size)
-        ahead = reader_pool.submit(next, batches, None)
-        writes: collections.deque[Any] = collections.deque()
-        start = 0
-        clock = {"wait_read": 0.0, "project": 0.0, "raster": 0.0, "wait_write": 0.0}
+            # PNG previews at the end: two threads (zlib releases the GIL), which import PIL
+            # now, while the compiled kernels below leave the GIL free (measured 0.05 s).
+            pool = stack.enter_context(ThreadPoolExecutor(2, thread_name_prefix="preview"))
+            previews = (tmp_prev, pool, pool.submit(importlib.import_module, "PIL.ImageDraw"))
         t0 = time.perf_counter()
-        while True:
-            t = time.perf_counter()
-            batch = _result(ahead, spherical_path)
-            clock["wait_read"] += time.perf_counter() - t
-            if batch is None:
-                break
-            ahead = reader_pool.submit(next, batches, None)
-            m = batch.num_rows
-            cols = {c: _to_numpy(batch.column(c), c, spherical_path) for c in columns}
-            valid = cols["valid"]
-            n_valid += int(np.count_nonzero(valid))
-            attr = np.empty((m, n_attr), dtype=np.uint8)
-            attr[:, 0] = cols["red"]
-            attr[:, 1] = cols["green"]
-            attr[:, 2] = cols["blue"]
-            if has_gt:
-                attr[:, 3] = cols["gt_label"]
-            rng = np.asarray(cols["range"], dtype=np.float32)
-            for v, yaw in enumerate(yaws):
-                t = time.perf_counter()
-                if projection == "panorama":
-                    fc, px = project_to_panorama(
-                        cols["x"], cols["y"], cols["z"], valid, face_size=S, yaw_deg=yaw
-                    )
-                else:
-                    fc, px = project_to_faces(
-                        cols["x"], cols["y"], cols["z"], valid, faces=faces, face_size=S,
-                        yaw_deg=yaw,
-                    )  # fmt: skip
-                t1 = time.perf_counter()
-                rasters[v].add(fc, px, rng, start=start, attributes=attr)
-                on_faces[v] += int(np.count_nonzero(fc >= 0))
-                t2 = time.perf_counter()
-                sl = (v, slice(start, start + m))
-                writes.append(writer_pool.submit(_store, store, sl, fc, px))
-                while len(writes) > max(2 * V, 8):  # bound the memory of queued writes (5 B/point)
-                    writes.popleft().result()
-                clock["project"] += t1 - t
-                clock["raster"] += t2 - t1
-                clock["wait_write"] += time.perf_counter() - t2
-            del cols, attr, rng, valid, batch
-            start += m
-        t = time.perf_counter()
-        for w in writes:
-            w.result()
-        root, _, _, comp = store.result()  # raises what creating the store raised
-        clock["wait_write"] += time.perf_counter() - t
+        passed = _point_pass(job, sph, has_gt, store, pools)
+        clock = passed.clock
         clock["points_total"] = time.perf_counter() - t0
         clock["set_up"] = t0 - t_start
         logger.info(
             "cubemap %s: per-point pass %s", scan, {k: round(v, 3) for k, v in clock.items()}
         )
-        if start != n:
-            raise FormatError(
-                f"{spherical_path}: read {start} rows but the footer says {n}; the file is "
-                "truncated - rerun the 'spherical' rule"
-            )
-        if n_valid == 0:
-            raise EmptyScanError(
-                f"{spherical_path}: none of the {n} points is valid (finite, range >= "
-                "min_range); expected at least one - check the scan and projection.min_range"
-            )
-
-        img_chunks = (1, 1, S, S)
-        rgb_arr = root.create_array(
-            "rgb", shape=(V, F, S, S, 3), chunks=img_chunks + (3,), dtype="uint8", fill_value=0,
-            compressors=comp, dimension_names=("view", "face", "row", "col", "channel"),
-        )  # fmt: skip
-        dims = ("view", "face", "row", "col")
-        depth_arr = root.create_array(
-            "depth", shape=(V, F, S, S), chunks=img_chunks, dtype="float32",
-            fill_value=float("nan"), compressors=comp, dimension_names=dims,
-        )  # fmt: skip
-        idx_arr = root.create_array(
-            "point_index", shape=(V, F, S, S), chunks=img_chunks, dtype="int64", fill_value=-1,
-            compressors=comp, dimension_names=dims,
-        )  # fmt: skip
-        count_arr = root.create_array(
-            "count", shape=(V, F, S, S), chunks=img_chunks, dtype="uint32", fill_value=0,
-            compressors=comp, dimension_names=dims,
-        )  # fmt: skip
-        gt_arr = None
-        if has_gt:
-            gt_arr = root.create_array(
-                "gt_mask", shape=(V, F, S, S), chunks=img_chunks, dtype="uint8", fill_value=0,
-                compressors=comp, dimension_names=dims,
-            )  # fmt: skip
-
-        filled: list[list[float]] = []
-        previews: list[list[Any]] = []
-        pending: list[Any] = []
-        if pil is not None:
-            pil.result()
-        for v, raster in enumerate(rasters):
-            attrs = raster.attributes
-            idx, depth, count = raster.images()
-            empty = idx < 0
-            rgb = np.ascontiguousarray(attrs[..., :3])
-            rgb[empty] = 0
-            gt = None
-            if gt_arr is not None:
-                gt = (attrs[..., 3] == 1).astype(np.uint8)
-                gt[empty] = 0
-            if tmp_prev is not None:  # first, so that the PNGs encode while Zarr writes
-                tiles, jobs = _preview_images(rgb, gt, faces, v, tmp_prev, pool)
-                previews.append(tiles)
-                pending.extend(jobs)
-            rgb_arr[v] = rgb
-            depth_arr[v] = depth
-            idx_arr[v] = idx
-            count_arr[v] = count
-            if gt_arr is not None:
-                gt_arr[v] = gt
-            filled.append([float(1.0 - e.mean()) for e in empty])
-        if tmp_prev is not None:
-            pending.append(pool.submit(_overview, previews, faces, yaws, tmp_prev / "overview.png"))
-            for job in pending:
-                job.result()  # re-raises a failed PNG write
+        _check_points(sph, passed)
+        writer = store.result()
+        filled = _write_images(job, passed, writer, has_gt, previews)
         t_images = time.perf_counter()
-        root.attrs.update(
+        writer.root.attrs.update(
             {
-                "faces": list(faces),
-                "yaw_offsets_deg": yaws,
-                "face_size": S,
+                "faces": list(job.faces),
+                "yaw_offsets_deg": job.yaws,
+                "face_size": job.size,
                 "scan": scan,
-                "source_sha256": sha,
+                "source_sha256": sph.metadata.get("cubeseg.source_sha256", ""),
                 "cubeseg_version": __version__,
                 "n_points": n,
-                "n_valid": n_valid,
-                "projection": projection,
+                "n_valid": passed.n_valid,
+                "projection": job.projection,
             }
         )
-        if projection == "cube":
-            root.attrs["face_bases"] = {k: [list(b) for b in FACE_BASES[k]] for k in faces}
+        if job.projection == "cube":
+            writer.root.attrs["face_bases"] = {
+                k: [list(b) for b in FACE_BASES[k]] for k in job.faces
+            }
 
     summary = {
         "scan": scan,
         "n_points": n,
-        "n_valid": n_valid,
-        "faces": list(faces),
-        "yaw_offsets_deg": yaws,
-        "face_size": S,
-        "points_on_faces": on_faces,
+        "n_valid": passed.n_valid,
+        "faces": list(job.faces),
+        "yaw_offsets_deg": job.yaws,
+        "face_size": job.size,
+        "points_on_faces": passed.on_faces,
         "filled_fraction": filled,
         "has_gt": has_gt,
     }

@@ -31,12 +31,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
-import zarr
 from scipy.spatial import cKDTree
 
-from cubeseg.errors import ConfigError, FormatError
+from cubeseg.errors import ConfigError
+from cubeseg.io.formats import GRID_FORMATS, SCAN_SUFFIXES
 from cubeseg.io.lasout import write_labeled_las
+from cubeseg.io.stores import (
+    check_faces_match_spherical,
+    invalid,
+    open_faces,
+    open_predictions,
+    open_spherical,
+    read_ground,
+)
 
 __all__ = ["MODES", "reproject_probabilities", "label_scan"]
 
@@ -47,6 +54,8 @@ MODES: tuple[str, ...] = ("pixel", "depth")
 
 #: Hidden points queried against the KD-tree per block (bounds the query's memory).
 _QUERY_BLOCK = 1 << 20
+#: The spherical Parquet's columns that reprojection reads.
+_COLUMNS = ("range", "x", "y", "z", "valid")
 
 
 def _check_mode(mode: str) -> None:
@@ -271,126 +280,6 @@ def reproject_probabilities(
     return stem_prob, n_views
 
 
-def _open_group(path: str | os.PathLike[str], what: str) -> zarr.Group:
-    try:
-        group = zarr.open_group(str(path), mode="r")
-    except Exception as exc:  # zarr raises several types for a missing/corrupt store
-        raise FormatError(
-            f"{path}: cannot open the {what} Zarr store ({exc}); expected a Zarr v3 group "
-            "written by cubeseg. Re-run the rule that makes it."
-        ) from exc
-    return group
-
-
-def _require(group: zarr.Group, path: Any, names: tuple[str, ...], what: str) -> None:
-    have = set(group.array_keys())
-    missing = [n for n in names if n not in have]
-    if missing:
-        raise FormatError(
-            f"{path}: the {what} store lacks array(s) {', '.join(missing)} "
-            f"(found {', '.join(sorted(have)) or 'none'}); re-run the rule that makes it."
-        )
-
-
-def _attr(attrs: Mapping[str, Any], key: str) -> Any:
-    value = attrs.get(key)
-    if isinstance(value, tuple):
-        value = list(value)
-    return value
-
-
-def _check_stores(
-    faces_path: Any,
-    faces: zarr.Group,
-    pred_path: Any,
-    pred: zarr.Group,
-    parquet_path: Any,
-    pq_meta: Mapping[str, str],
-    n_rows: int,
-) -> None:
-    """Raise FormatError naming both files where the faces and predictions stores disagree."""
-    fa, pa = dict(faces.attrs), dict(pred.attrs)
-    problems = []
-    for key in ("scan", "face_size", "faces", "yaw_offsets_deg"):
-        a, b = _attr(fa, key), _attr(pa, key)
-        if a is None or b is None:
-            problems.append(f"attribute {key!r} missing (faces: {a!r}, predictions: {b!r})")
-        elif key == "yaw_offsets_deg":
-            if len(a) != len(b) or not np.allclose(
-                np.asarray(a, float), np.asarray(b, float), rtol=0, atol=1e-9
-            ):
-                problems.append(f"{key} differ (faces: {a!r}, predictions: {b!r})")
-        elif a != b:
-            problems.append(f"{key} differ (faces: {a!r}, predictions: {b!r})")
-    if tuple(faces["depth"].shape) != tuple(pred["prob"].shape):
-        problems.append(
-            f"depth shape {tuple(faces['depth'].shape)} != prob shape {tuple(pred['prob'].shape)}"
-        )
-    if problems:
-        raise FormatError(
-            f"faces store {faces_path} and predictions store {pred_path} do not belong together: "
-            + "; ".join(problems)
-            + ". Re-run inference on these faces (delete the predictions store and re-run)."
-        )
-    shape_f, shape_p = tuple(faces["face"].shape), tuple(faces["pixel"].shape)
-    v = int(faces["depth"].shape[0])
-    if shape_f != shape_p or shape_f != (v, n_rows):
-        raise FormatError(
-            f"faces store {faces_path} has face {shape_f} and pixel {shape_p} arrays but the "
-            f"spherical Parquet {parquet_path} has {n_rows} points and the store {v} views; "
-            f"expected both ({v}, {n_rows}). Re-run the cubemap rule on this Parquet."
-        )
-    scan_pq, scan_f = pq_meta.get("cubeseg.scan"), fa.get("scan")
-    if scan_pq is not None and scan_f is not None and scan_pq != scan_f:
-        raise FormatError(
-            f"spherical Parquet {parquet_path} is of scan {scan_pq!r} but faces store "
-            f"{faces_path} is of scan {scan_f!r}; pass the files of the same scan."
-        )
-    sha_pq, sha_f = pq_meta.get("cubeseg.source_sha256"), fa.get("source_sha256")
-    if sha_pq and sha_f and sha_pq != sha_f:
-        raise FormatError(
-            f"spherical Parquet {parquet_path} (source sha256 {sha_pq[:12]}...) and faces store "
-            f"{faces_path} (source sha256 {sha_f[:12]}...) come from different scan files; "
-            "re-run the cubemap rule."
-        )
-
-
-def _read_parquet(path: Any) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    try:
-        pf = pq.ParquetFile(str(path))
-    except Exception as exc:
-        raise FormatError(
-            f"{path}: cannot open the spherical Parquet ({exc}); re-run the spherical rule."
-        ) from exc
-    names = set(pf.schema_arrow.names)
-    need = ("range", "x", "y", "z", "valid")
-    missing = [c for c in need if c not in names]
-    if missing:
-        raise FormatError(
-            f"{path}: spherical Parquet lacks column(s) {', '.join(missing)} "
-            f"(found {', '.join(sorted(names))}); expected {', '.join(need)}. "
-            "Re-run the spherical rule."
-        )
-    raw = pf.schema_arrow.metadata or {}
-    meta = {k.decode(): v.decode() for k, v in raw.items() if not k.startswith(b"ARROW")}
-    table = pf.read(columns=list(need))
-    cols = {}
-    for c in need:
-        cols[c] = table.column(c).to_numpy()
-        table = table.drop_columns([c])
-    return cols, meta
-
-
-def _intensity_limits(path: Any) -> tuple[float, float] | None:
-    """Finite (min, max) of the Parquet's ``intensity`` column, None without one."""
-    pf = pq.ParquetFile(str(path))
-    if "intensity" not in pf.schema_arrow.names:
-        return None
-    v = pf.read(columns=["intensity"]).column(0).to_numpy().astype(np.float64)
-    v = v[np.isfinite(v)]
-    return (float(v.min()), float(v.max())) if v.size else None
-
-
 def label_scan(
     spherical_parquet: str | os.PathLike[str],
     faces_zarr: str | os.PathLike[str],
@@ -479,13 +368,12 @@ def label_scan(
         raise ConfigError(
             f"reprojection.threshold is {threshold!r}; expected a number in [0, 1] (e.g. 0.5)."
         )
-    cols, meta = _read_parquet(spherical_parquet)
+    sph = open_spherical(spherical_parquet, columns=_COLUMNS)
+    cols = sph.read(_COLUMNS)
     n = int(cols["range"].shape[0])
-    faces = _open_group(faces_zarr, "faces")
-    pred = _open_group(predictions_zarr, "predictions")
-    _require(faces, faces_zarr, ("face", "pixel", "depth"), "faces")
-    _require(pred, predictions_zarr, ("prob",), "predictions")
-    _check_stores(faces_zarr, faces, predictions_zarr, pred, spherical_parquet, meta, n)
+    faces = open_faces(faces_zarr, ("face", "pixel", "depth"))
+    pred = open_predictions(predictions_zarr, faces, faces_zarr)
+    check_faces_match_spherical(faces, faces_zarr, sph)
 
     valid = np.asarray(cols.pop("valid"), dtype=bool)
     xyz = np.empty((n, 3), dtype=np.float64)
@@ -508,10 +396,11 @@ def label_scan(
     del rng
     bad = int(np.count_nonzero(n_views[~valid]))
     if bad:
-        raise FormatError(
-            f"faces store {faces_zarr} puts {bad} points on a face that the spherical Parquet "
-            f"{spherical_parquet} marks invalid; the two are out of step. Re-run the cubemap rule."
-        )
+        raise invalid(
+            "faces", faces_zarr,
+            f"it puts {bad} points on a face that the spherical Parquet {spherical_parquet} "
+            "marks invalid (out of step)",
+        )  # fmt: skip
     with np.errstate(invalid="ignore"):
         stem_label = (stem_prob >= float(threshold)).astype(np.uint8)  # NaN -> 0
     stem_label[n_views == 0] = 0
@@ -519,8 +408,6 @@ def label_scan(
     height = None
     ground = None
     if ground_parquet is not None:
-        from cubeseg.pointcloud.ground import read_ground
-
         ground, height = read_ground(ground_parquet, n)
         if forbid_ground:
             counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
@@ -575,8 +462,8 @@ def label_scan(
         counts["n_ground_unlabelled"],
     )
     limits = None
-    if Path(scan_path).suffix.lower() in (".e57", ".ptx"):
-        limits = _intensity_limits(spherical_parquet)
+    if SCAN_SUFFIXES.get(Path(scan_path).suffix.lower()) in GRID_FORMATS:
+        limits = sph.intensity_limits()
     write_labeled_las(
         scan_path,
         out_path,

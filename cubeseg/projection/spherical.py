@@ -14,14 +14,11 @@ file described in docs/spherical.md (``results/spherical/{scan}.parquet``).
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
-import queue
-import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -33,47 +30,25 @@ import pyarrow.parquet as pq
 from cubeseg import kernels
 from cubeseg.errors import ConfigError, EmptyScanError
 from cubeseg.io.files import atomic_output, sha256_file
-from cubeseg.io.readers import COLOR_MODES, ScanSource, _ColorRuleChanged, open_scan
+from cubeseg.io.source import COLOR_MODES, ColorDepthChanged, ScanSource, open_scan
+from cubeseg.io.stores import (
+    PARQUET_COMPRESSION,
+    SphericalWriter,
+    spherical_metadata,
+    spherical_schema,
+    to_arrow,
+)
 
 __all__ = [
-    "ROW_GROUP_SIZE",
-    "PARQUET_COMPRESSION",
-    "COLUMN_TYPES",
     "to_scanner_frame",
     "cartesian_to_spherical",
     "spherical_to_cartesian",
-    "spherical_schema",
     "write_spherical",
 ]
 
 log = logging.getLogger(__name__)
 
-#: Rows per Parquet row group (the data contract).
-ROW_GROUP_SIZE = 1_000_000
-#: Parquet codec: measured fastest end to end (see docs/spherical.md).
-PARQUET_COMPRESSION = "none"
 _PI32 = np.float32(np.pi)
-
-#: Column name -> Arrow type, in file order; optional columns appear only when present.
-COLUMN_TYPES: dict[str, pa.DataType] = {
-    "point_id": pa.uint64(),
-    "x": pa.float64(),
-    "y": pa.float64(),
-    "z": pa.float64(),
-    "range": pa.float32(),
-    "azimuth": pa.float32(),
-    "polar": pa.float32(),
-    "red": pa.uint8(),
-    "green": pa.uint8(),
-    "blue": pa.uint8(),
-    "intensity": pa.float32(),
-    "valid": pa.bool_(),
-    "gt_label": pa.uint8(),
-    "tree_id": pa.int32(),
-    "row_index": pa.int32(),
-    "column_index": pa.int32(),
-}
-_OPTIONAL = ("intensity", "gt_label", "tree_id", "row_index", "column_index")
 
 
 def to_scanner_frame(
@@ -160,120 +135,6 @@ def spherical_to_cartesian(
     return r * st * np.cos(a), r * st * np.sin(a), r * np.cos(t)
 
 
-def spherical_schema(fields: Sequence[str]) -> pa.Schema:
-    """Arrow schema of the spherical Parquet for a source with the given chunk ``fields``."""
-    names = [c for c in COLUMN_TYPES if c not in _OPTIONAL or c in fields]
-    return pa.schema([pa.field(n, COLUMN_TYPES[n], nullable=False) for n in names])
-
-
-def _to_arrow(values: np.ndarray, type_: pa.DataType) -> pa.Array:
-    """Arrow array of a numpy array: a zero-copy view (numeric) or bit-packed (bool).
-
-    ``pa.array`` is avoided: it copies float64 here, and its first call imports pandas
-    (measured 0.15 s per process) to check whether the input is a pandas object.
-    """
-    if type_ == pa.bool_():
-        bits = np.packbits(np.asarray(values, dtype=np.bool_), bitorder="little")
-        return pa.Array.from_buffers(type_, len(values), [None, pa.py_buffer(bits)])
-    values = np.ascontiguousarray(values, dtype=type_.to_pandas_dtype())
-    return pa.Array.from_buffers(type_, len(values), [None, pa.py_buffer(values)])
-
-
-class _RowGroupWriter:
-    """Write record batches as row groups of exactly ROW_GROUP_SIZE rows, in a background thread.
-
-    Parquet encoding releases the GIL, so it overlaps with reading and computing
-    the next chunk; at most ``_QUEUE_DEPTH`` batches wait in memory.
-    """
-
-    _QUEUE_DEPTH = 2
-
-    def __init__(
-        self,
-        path: Path,
-        schema: pa.Schema,
-        compression: str,
-        to_batch: Callable[[Any], pa.RecordBatch],
-    ) -> None:
-        self.to_batch = to_batch
-        self.writer = pq.ParquetWriter(
-            path,
-            schema,
-            compression=compression,
-            use_dictionary=False,
-            write_batch_size=131_072,
-            # min/max only where row groups (scan-order blocks) can be told apart by them:
-            # point_id and azimuth (a row group is a sector of columns). On the other columns
-            # every row group spans the whole range, and their statistics cost a third of
-            # the writer's CPU (measured: 0.86 vs 0.57 s user for 20 M rows).
-            write_statistics=[c for c in ("point_id", "azimuth") if c in schema.names],
-            store_schema=False,  # every type is native Parquet; keeps key-value metadata visible
-        )
-        self.schema = schema
-        self.pending: list[pa.RecordBatch] = []
-        self.pending_rows = 0
-        self.row_groups = 0
-        self._queue: queue.Queue[Any] = queue.Queue(self._QUEUE_DEPTH)
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="parquet-writer", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            while (item := self._queue.get()) is not None:
-                self._add(self.to_batch(item))
-            if self.pending_rows:
-                table = pa.Table.from_batches(self.pending, schema=self.schema)
-                self.writer.write_table(table, row_group_size=ROW_GROUP_SIZE)
-                self.row_groups += 1
-            self.pending = []
-        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
-            self._error = exc
-            while self._queue.get() is not None:  # let the producer finish
-                pass
-
-    def _add(self, batch: pa.RecordBatch) -> None:
-        self.pending.append(batch)
-        self.pending_rows += batch.num_rows
-        if self.pending_rows >= ROW_GROUP_SIZE:
-            table = pa.Table.from_batches(self.pending, schema=self.schema)
-            full = (table.num_rows // ROW_GROUP_SIZE) * ROW_GROUP_SIZE
-            for start in range(0, full, ROW_GROUP_SIZE):
-                self.writer.write_table(
-                    table.slice(start, ROW_GROUP_SIZE), row_group_size=ROW_GROUP_SIZE
-                )
-                self.row_groups += 1
-            rest = table.slice(full)
-            self.pending = rest.to_batches()
-            self.pending_rows = rest.num_rows
-
-    def add(self, item: Any) -> None:
-        """Queue one item for ``to_batch`` and writing (blocks while the queue is full)."""
-        if self._error is not None:
-            raise self._error
-        self._queue.put(item)
-
-    def finish(self) -> None:
-        """Wait until every queued item is written; re-raise a failure of the thread."""
-        if self._thread.is_alive():
-            self._queue.put(None)
-            self._thread.join()
-        if self._error is not None:
-            raise self._error
-
-    def close(self, metadata: dict[str, str]) -> None:
-        self.finish()
-        self.writer.add_key_value_metadata(metadata)
-        self.writer.close()
-
-    def abort(self) -> None:
-        if self._thread.is_alive():
-            self.pending = []
-            self._queue.put(None)
-            self._thread.join()
-        self.writer.close()
-
-
 def _write_pass(
     source: ScanSource,
     tmp: Path,
@@ -309,15 +170,13 @@ def _write_pass(
             "polar": polar,
             "valid": valid,
         }
-        arrays = [
-            _to_arrow(cols[k] if k in cols else chunk[k], schema.field(k).type) for k in names
-        ]
+        arrays = [to_arrow(cols[k] if k in cols else chunk[k], schema.field(k).type) for k in names]
         return pa.RecordBatch.from_arrays(arrays, schema=schema)
 
-    writer = _RowGroupWriter(tmp, schema, compression, to_batch)
+    writer = SphericalWriter(tmp, schema, compression, to_batch)
     n_total = 0
     try:
-        for chunk in source._chunks(frame="scanner", optimistic=True):
+        for chunk in source.chunks(frame="scanner", guess_color_depth=True):
             writer.add((chunk, n_total))
             n_total += len(chunk["x"])
         writer.finish()
@@ -374,7 +233,7 @@ def write_spherical(
     yaw_deg
         Scanner heading in the scan's coordinates (degrees).
     color
-        ``"rgb"`` or ``"intensity"`` (see :func:`cubeseg.io.readers.open_scan`).
+        ``"rgb"`` or ``"intensity"`` (see :func:`cubeseg.io.source.open_scan`).
     scan_index
         Scan of a multi-scan E57/PTX file.
     min_range
@@ -445,18 +304,11 @@ def write_spherical(
     with ThreadPoolExecutor(max_workers=1) as pool:
         digest = pool.submit(sha256_file, source.path)
         with atomic_output(out_path) as tmp:
-            base = {
-                "cubeseg.scan": str(scan_name),
-                "cubeseg.source": str(source.path),
-                "cubeseg.origin": json.dumps(origin_f),
-                "cubeseg.yaw_deg": repr(float(yaw_deg)),
-                "cubeseg.pose": json.dumps(source.pose),
-                "cubeseg.color": color,
-                "cubeseg.version": __version__,
-                "cubeseg.format": source.format,
-                "cubeseg.scan_index": str(source.scan_index),
-                "cubeseg.min_range": repr(float(min_range)),
-            }
+            base = spherical_metadata(
+                scan=scan_name, source=source.path, origin=origin_f, yaw_deg=yaw_deg,
+                pose=source.pose, color=color, version=__version__, format=source.format,
+                scan_index=source.scan_index, min_range=min_range,
+            )  # fmt: skip
             kwargs: dict[str, Any] = {
                 "origin": origin_f,
                 "yaw_deg": float(yaw_deg),
@@ -465,7 +317,7 @@ def write_spherical(
             }
             try:
                 n_points, n_valid = _write_pass(source, tmp, metadata=base, sha256=digest, **kwargs)
-            except _ColorRuleChanged:
+            except ColorDepthChanged:
                 log.info(
                     "%s: colour values above 255 appeared after the first chunks: the file holds "
                     "16-bit colour; writing again with 16-to-8-bit conversion",

@@ -29,7 +29,7 @@ from cubeseg import __version__
 from cubeseg.errors import ConfigError, FormatError
 from cubeseg.evaluation.iou import iou
 from cubeseg.io.files import atomic_output
-from cubeseg.projection.cubemap import create_prob_store, open_face_images
+from cubeseg.io.stores import create_predictions, open_face_images
 from cubeseg.segmentation.photos import read_photo_pair, read_photo_set
 
 __all__ = [
@@ -225,7 +225,7 @@ def predict_color_baseline(
     n_views, n_faces, s, _ = point_index.shape
     pixels = stem_pixels = 0
     with atomic_output(out_zarr, directory=True) as tmp:
-        prob = create_prob_store(
+        prob = create_predictions(
             tmp,
             faces,
             faces_zarr,

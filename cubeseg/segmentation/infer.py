@@ -20,7 +20,7 @@ import torch.nn.functional as F
 
 from cubeseg.errors import ConfigError
 from cubeseg.io.files import atomic_output
-from cubeseg.projection.cubemap import create_prob_store, open_face_images
+from cubeseg.io.stores import create_predictions, open_face_images
 from cubeseg.segmentation.model import normalize
 from cubeseg.segmentation.train import load_model
 
@@ -84,7 +84,7 @@ def predict_images(
 
 def _ground_flags(ground_parquet: str | os.PathLike[str], faces: Any) -> np.ndarray:
     """The ground flag of every point of the faces store's scan, from the ground file."""
-    from cubeseg.pointcloud.ground import read_ground
+    from cubeseg.io.stores import read_ground
 
     n_points = faces.attrs.get("n_points")
     return read_ground(ground_parquet, int(n_points) if n_points is not None else -1)[0]
@@ -207,7 +207,7 @@ def predict_faces(
         model, settings = load_model(model_path, map_location=device)
         multiple = 2 ** len(settings["decoder_channels"])
         with atomic_output(out_zarr, directory=True) as tmp:
-            prob_arr = create_prob_store(
+            prob_arr = create_predictions(
                 tmp,
                 src,
                 faces_zarr,

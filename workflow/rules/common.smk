@@ -178,3 +178,24 @@ def inventory_scoring():
         "detection_range_m": config["evaluation"]["detection_range_m"],
         "match_distance_m": config["inventory"]["match_distance_m"],
     }
+
+
+def benchmark_files():
+    """The benchmark files of this config's jobs, for the runtimes table (rule runtimes).
+
+    Only these: files of other configs' jobs left under results/benchmarks/ are not
+    collected. A job this DAG did not need (a photo set no dataset uses) has no file."""
+    b = "results/benchmarks"
+    files = [f"{b}/synthetic_scan/{s}.tsv" for s in SCANS if SCANS[s].kind == "synthetic"]
+    files += [f"{b}/synthetic_photos/{p}.tsv" for p in PHOTOS if PHOTOS[p].kind == "synthetic"]
+    files += [f"{b}/{rule}/{s}.tsv" for rule in ("spherical", "cubemap", "ground") for s in SCANS]
+    files += [f"{b}/{rule}/{d}.tsv" for rule in ("dataset", "train") for d in DATASETS]
+    files += [f"{b}/infer/{d}/{s}.tsv" for d in DATASETS for s in SCANS]
+    if BASELINE in MODELS:
+        files += [f"{b}/color_baseline_train.tsv"]
+        files += [f"{b}/color_baseline_predict/{s}.tsv" for s in SCANS]
+    files += [f"{b}/reproject/{m}/{s}.tsv" for m in MODELS for s in SCANS]
+    files += [f"{b}/threedfin/{s}.tsv" for s in SCANS if THREEDFIN in PEERS]
+    files += [f"{b}/evaluate.tsv"]
+    files += [f"{b}/inventory/{m}/{s}.tsv" for m, s in INVENTORY_PAIRS]
+    return files

@@ -69,6 +69,7 @@ rule runtimes:
     input:
         metrics="results/metrics.csv",
         overlays=expand("results/overlays/{model}/{scan}", model=MODELS, scan=SCANS),
+        inventory="results/inventory_metrics.csv",
     output:
         table=report(
             "results/runtimes.csv",
@@ -85,5 +86,8 @@ rule runtimes:
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
+    params:
+        benchmarks=benchmark_files(),
+        root="results/benchmarks",
     script:
         "../scripts/runtimes.py"

@@ -8,6 +8,8 @@ rule dataset:
         dataset=directory("results/datasets/{dataset}"),
     log:
         "results/logs/dataset/{dataset}.log",
+    benchmark:
+        "results/benchmarks/dataset/{dataset}.tsv"
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
@@ -75,6 +77,8 @@ rule color_baseline_train:
         model="results/models/color_baseline.npz",
     log:
         "results/logs/color_baseline_train.log",
+    benchmark:
+        "results/benchmarks/color_baseline_train.tsv"
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
@@ -92,6 +96,8 @@ rule color_baseline_predict:
         predictions=directory("results/predictions/color_baseline/{scan}.zarr"),
     log:
         "results/logs/color_baseline_predict/{scan}.log",
+    benchmark:
+        "results/benchmarks/color_baseline_predict/{scan}.tsv"
     conda:
         "../envs/cubeseg.yaml"
     threads: 1

@@ -1,13 +1,13 @@
-"""Rule runtimes: the benchmark: files of every rule gathered into one table and chart."""
-
-from pathlib import Path
+"""Rule runtimes: the benchmark files of this config's jobs gathered into one table and chart."""
 
 from cubeseg.evaluation.report import collect_runtimes
 from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])
 
-root = Path("results/benchmarks")
 collect_runtimes(
-    sorted(root.rglob("*.tsv")), snakemake.output.table, snakemake.output.figure, root=root
+    snakemake.params.benchmarks,
+    snakemake.output.table,
+    snakemake.output.figure,
+    root=snakemake.params.root,
 )

@@ -1,0 +1,208 @@
+"""cubeseg.io.stores: every intermediate file has one opener, and every opener one wording.
+
+The wording of a bad file is ``{path}: {problem}; expected {what} written by the '{rule}'
+rule. Delete it and rerun that rule.``; these tests check it for each file kind and each
+kind of defect, on real files written by the stores' own writers.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import zarr
+from spherical_fixtures import sphere_points, write_las
+
+from cubeseg.errors import FormatError
+from cubeseg.io import stores
+from cubeseg.io.source import ColorDepthChanged, open_scan
+
+
+def wording(path: Path, problem: str, kind: str) -> str:
+    """The regex of the one wording, for ``problem`` (a regex) of a ``kind`` file."""
+    what, rule = stores.KINDS[kind]
+    return (
+        rf"(?s)^{re.escape(str(path))}: {problem}; expected {re.escape(what)} written by the "
+        rf"'{rule}' rule\. Delete it and rerun that rule\.$"
+    )
+
+
+def _spherical(path: Path, n: int = 10, **override: pa.Array) -> Path:
+    cols = {
+        name: pa.array(np.zeros(n, dtype=t.to_pandas_dtype()), type=t)
+        for name, t in stores.COLUMN_TYPES.items()
+        if name not in stores.OPTIONAL_COLUMNS
+    }
+    cols.update(override)
+    pq.write_table(pa.table(cols), path)
+    return path
+
+
+def _faces(path: Path, n_views=1, n_faces=2, size=4, n_points=10) -> zarr.Group:
+    writer = stores.create_faces(path, n_views, n_points, n_points)
+    writer.create_images(n_views, n_faces, size, gt=True)
+    writer.root.attrs.update(
+        {"faces": ["px", "py"][:n_faces], "yaw_offsets_deg": [0.0] * n_views,
+         "face_size": size, "scan": "s", "source_sha256": "ab" * 32}
+    )  # fmt: skip
+    return zarr.open_group(str(path), mode="r")
+
+
+# ----------------------------------------------------------------- spherical Parquet
+
+
+def test_spherical_opens_and_reads(tmp_path):
+    path = _spherical(tmp_path / "s.parquet")
+    sph = stores.open_spherical(path, columns=("x", "range", "valid"))
+    assert sph.n_points == 10 and sph.metadata == {}
+    cols = sph.read(("x", "valid"))
+    assert cols["x"].dtype == np.float64 and cols["valid"].dtype == bool
+
+
+@pytest.mark.parametrize(
+    "make,problem",
+    [
+        (lambda p: p.write_text("not parquet"), r"cannot be read as Parquet \(.*\)"),
+        (
+            lambda p: pq.write_table(pa.table({"x": pa.array([1.0])}), p),
+            r"column\(s\) y, z, range, valid missing \(found x\)",
+        ),
+        (
+            lambda p: _spherical(p, red=pa.array(np.zeros(10, np.int16))),
+            r"column 'red' has type int16; expected uint8",
+        ),
+    ],
+)
+def test_spherical_defects_have_the_one_wording(tmp_path, make, problem):
+    path = tmp_path / "bad.parquet"
+    make(path)
+    with pytest.raises(FormatError, match=wording(path, problem, "spherical")):
+        stores.open_spherical(path)
+
+
+def test_spherical_accepts_the_other_float_width(tmp_path):
+    path = _spherical(tmp_path / "f.parquet", x=pa.array(np.zeros(10, np.float32)))
+    assert stores.open_spherical(path).read(["x"])["x"].dtype == np.float32
+
+
+# ----------------------------------------------------------------- faces and predictions
+
+
+def test_faces_defects_have_the_one_wording(tmp_path):
+    missing = tmp_path / "none.zarr"
+    with pytest.raises(
+        FormatError, match=wording(missing, r"cannot be opened as a Zarr group \(.*\)", "faces")
+    ):
+        stores.open_faces(missing)
+    path = tmp_path / "f.zarr"
+    _faces(path)
+    with pytest.raises(
+        FormatError, match=wording(path, r"array\(s\) 'x' missing \(found .*\)", "faces")
+    ):
+        stores.open_faces(path, ("rgb", "x"))
+    g = zarr.open_group(str(path), mode="a")
+    g.attrs["faces"] = ["px"]
+    with pytest.raises(
+        FormatError,
+        match=wording(path, "attribute 'faces' lists 1 faces but the arrays hold 2", "faces"),
+    ):
+        stores.open_faces(path)
+    g.attrs["faces"] = ["px", "py"]
+    g.create_array("gt_mask", shape=(1, 2, 8, 8), dtype="uint8", overwrite=True)
+    with pytest.raises(
+        FormatError, match=wording(path, r"the image arrays disagree in shape \(.*\)", "faces")
+    ):
+        stores.open_faces(path)
+
+
+def test_predictions_belong_to_their_faces(tmp_path):
+    faces_path = tmp_path / "f.zarr"
+    faces = _faces(faces_path)
+    pred_path = tmp_path / "p.zarr"
+    prob = stores.create_predictions(pred_path, faces, faces_path, model="m")
+    assert prob.shape == (1, 2, 4, 4) and np.isnan(prob[...]).all()
+    group = stores.open_predictions(pred_path, faces, faces_path)
+    assert group.attrs["model"] == "m" and group.attrs["scan"] == "s"
+    zarr.open_group(str(pred_path), mode="a").attrs["face_size"] = 8
+    problem = (
+        rf"it does not belong to the faces store {re.escape(str(faces_path))}: face_size differ .*"
+    )
+    with pytest.raises(FormatError, match=wording(pred_path, problem, "predictions")):
+        stores.open_predictions(pred_path, faces, faces_path)
+    # shapes only (the report's and the evaluation's check): the attributes do not matter
+    stores.open_predictions(pred_path, faces, faces_path, attributes=False)
+    empty = tmp_path / "e.zarr"
+    zarr.open_group(str(empty), mode="w", zarr_format=3)
+    with pytest.raises(
+        FormatError,
+        match=wording(empty, r"array\(s\) 'prob' missing \(found none\)", "predictions"),
+    ):
+        stores.open_predictions(empty)
+
+
+def test_faces_must_match_their_spherical_parquet(tmp_path):
+    faces_path = tmp_path / "f.zarr"
+    faces = _faces(faces_path, n_points=10)
+    sph = stores.open_spherical(_spherical(tmp_path / "s.parquet", n=7))
+    problem = r"its per-point arrays have shape \(1, 10\) but the spherical Parquet .* has 7 points"
+    with pytest.raises(FormatError, match=wording(faces_path, problem, "faces")):
+        stores.check_faces_match_spherical(faces, faces_path, sph)
+
+
+# ----------------------------------------------------------------- ground Parquet
+
+
+def test_ground_round_trip_and_defects(tmp_path):
+    path = tmp_path / "g.parquet"
+    ground = np.array([True, False, True])
+    height = np.array([0.0, 1.5, np.nan], dtype=np.float32)
+    stores.write_ground_file(path, ground, height, method="csf", params={"cell_m": 0.5})
+    got_ground, got_height = stores.read_ground(path, 3)
+    np.testing.assert_array_equal(got_ground, ground)
+    np.testing.assert_array_equal(got_height, height)
+    meta = pq.read_schema(path).metadata
+    assert meta[b"cubeseg.format"] == stores.GROUND_FORMAT.encode()
+    assert meta[b"cubeseg.n_ground"] == b"2"
+    problem = r"it has 3 rows but the scan 4 points \(out of step\)"
+    with pytest.raises(FormatError, match=wording(path, problem, "ground")):
+        stores.read_ground(path, 4)
+    bad = tmp_path / "bad.parquet"
+    pq.write_table(pa.table({"x": [1.0]}), bad)
+    with pytest.raises(
+        FormatError,
+        match=wording(bad, r"cannot read the columns ground, height_m \(.*\)", "ground"),
+    ):
+        stores.read_ground(bad, 1)
+
+
+# ----------------------------------------------------------------- the reader protocol
+
+
+def test_guessing_the_colour_depth_is_public_and_restartable(tmp_path):
+    """8-bit-looking first chunks, 16-bit later: a guessing read raises ColorDepthChanged,
+    and the next read gives every chunk with the 16-bit rule, as a pre-pass would."""
+    n = 400
+    rgb = np.full((n, 3), 200, dtype=np.int64)
+    rgb[350:] = 60_000
+    path = write_las(tmp_path / "late16.las", sphere_points(n, seed=3), rgb=rgb)
+    src = open_scan(path, chunk_size=100)
+    with pytest.raises(ColorDepthChanged):
+        list(src.chunks(guess_color_depth=True))
+    again = np.concatenate([c["red"] for c in src.chunks(guess_color_depth=True)])
+    prepass = np.concatenate([c["red"] for c in open_scan(path, chunk_size=100).chunks()])
+    np.testing.assert_array_equal(again, prepass)
+    np.testing.assert_array_equal(prepass[:350], 0)  # 200 >> 8
+
+
+def test_formats_that_know_their_colour_never_guess(tmp_path):
+    from spherical_fixtures import PTX_FIXTURE
+
+    src = open_scan(PTX_FIXTURE, scan_index=0, chunk_size=5)
+    a = [c["red"] for c in src.chunks(guess_color_depth=True)]
+    b = [c["red"] for c in src.chunks()]
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
