@@ -6,7 +6,6 @@ import csv
 from pathlib import Path
 
 import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -14,7 +13,6 @@ from matplotlib.colors import hsv_to_rgb, rgb_to_hsv
 from PIL import Image
 from segmentation_helpers import write_photo_set
 
-from cubeseg.errors import PhotoSetError
 from cubeseg.segmentation.dataset import (
     GAMMA_RANGE,
     MANIFEST_COLUMNS,
@@ -142,41 +140,3 @@ def test_jpeg_photos_are_read(tmp_path: Path) -> None:
     info = build_dataset(photos, tmp_path / "ds")
     assert info["n_images"] == 2
     assert [r["source_image"] for r in _manifest(tmp_path / "ds")] == ["000.png", "001.jpg"]
-
-
-@pytest.mark.parametrize(
-    ("breakage", "match"),
-    [
-        ("no_mask", r"002\.png.* has no mask"),
-        ("no_photo", r"masks.*009\.png.* has no photo"),
-        ("size", r"masks.*001\.png.* is 32x48 pixels but its photo .* is 64x48"),
-        ("unreadable", r"cannot read image .*003\.png"),
-        ("unreadable_mask", r"cannot read mask .*003\.png"),
-        ("empty", r"holds no PNG/JPEG photo"),
-        ("no_masks_dir", r"masks.* is missing"),
-    ],
-)
-def test_bad_photo_sets_are_refused(tmp_path: Path, breakage: str, match: str) -> None:
-    photos = write_photo_set(tmp_path / "photos", n=5)
-    if breakage == "no_mask":
-        (photos / "masks" / "002.png").unlink()
-    elif breakage == "no_photo":
-        Image.new("L", (64, 48)).save(photos / "masks" / "009.png")
-    elif breakage == "size":
-        Image.new("L", (32, 48)).save(photos / "masks" / "001.png")
-    elif breakage == "unreadable":
-        (photos / "images" / "003.png").write_bytes(b"not a png at all")
-    elif breakage == "unreadable_mask":
-        (photos / "masks" / "003.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
-    elif breakage == "empty":
-        for p in [*(photos / "images").iterdir(), *(photos / "masks").iterdir()]:
-            p.unlink()
-    elif breakage == "no_masks_dir":
-        for p in (photos / "masks").iterdir():
-            p.unlink()
-        (photos / "masks").rmdir()
-    out = tmp_path / "out" / "ds"
-    with pytest.raises(PhotoSetError, match=match):
-        build_dataset(photos, out, augment=True)
-    assert not out.exists()
-    assert not (out.parent.exists() and any(out.parent.iterdir()))

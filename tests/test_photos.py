@@ -1,4 +1,5 @@
-"""The one photo-set reader: the U-Net's training sets and the colour baseline see the same set."""
+"""The one photo-set reader: the U-Net's training sets and the colour baseline see the same set
+(and refuse a broken one with the same error; build_dataset writes nothing then)."""
 
 from __future__ import annotations
 
@@ -39,6 +40,9 @@ def test_dotfiles_and_other_files_are_skipped_by_both(tmp_path: Path) -> None:
         ("photo_without_mask", r"photo '.*images/002\.png' has no mask .*add masks/<stem>\.png"),
         ("same_stem", r"001\.jpg.* and .*001\.png.* have the same stem"),
         ("size", r"mask .*001\.png.* is 32x48 pixels but its photo .* is 64x48"),
+        ("unreadable", r"cannot read image .*003\.png"),
+        ("unreadable_mask", r"cannot read mask .*003\.png"),
+        ("empty", r"holds no PNG/JPEG photo"),
         ("no_masks_dir", r"folder .*masks.* is missing"),
     ],
 )
@@ -55,20 +59,29 @@ def test_both_refuse_a_broken_set_with_the_same_error(
         Image.new("RGB", (64, 48)).save(photos / "images" / "001.jpg")
     elif breakage == "size":
         Image.new("L", (32, 48)).save(photos / "masks" / "001.png")
+    elif breakage == "unreadable":
+        (photos / "images" / "003.png").write_bytes(b"not a png at all")
+    elif breakage == "unreadable_mask":
+        (photos / "masks" / "003.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    elif breakage == "empty":
+        for p in [*(photos / "images").glob("0*"), *(photos / "masks").iterdir()]:
+            p.unlink()
     elif breakage == "no_masks_dir":
         for p in (photos / "masks").iterdir():
             p.unlink()
         (photos / "masks").rmdir()
     messages = []
     for build in (
-        lambda: build_dataset(photos, tmp_path / "ds"),
+        lambda: build_dataset(photos, tmp_path / "out" / "ds", augment=True),
         lambda: train_color_baseline(photos, tmp_path / "baseline.npz"),
     ):
         with pytest.raises(PhotoSetError, match=match) as info:
             build()
         messages.append(str(info.value))
     assert messages[0] == messages[1]
-    assert not (tmp_path / "ds").exists() and not (tmp_path / "baseline.npz").exists()
+    # nothing is left behind (both write atomically)
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+    assert not (tmp_path / "baseline.npz").exists()
 
 
 def test_rgb_masks_count_any_non_zero_channel_as_stem(tmp_path: Path) -> None:
