@@ -60,7 +60,8 @@ from typing import Any
 
 import pandas as pd
 
-from cubeseg.evaluation.evaluate import evaluate_scan, write_tables
+from cubeseg.evaluation.evaluate import evaluate_scan
+from cubeseg.evaluation.tables import write_tables
 from cubeseg.pointcloud.ground import write_ground
 from cubeseg.pointcloud.refine import COMPLETE_DEFAULTS, REFINE_DEFAULTS
 from cubeseg.projection.cubemap import write_faces

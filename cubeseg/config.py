@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from cubeseg.errors import ConfigError
+from cubeseg.io.formats import GRID_FORMATS, SCAN_SUFFIXES
 
 __all__ = [
     "RESERVED_NAMES",
@@ -37,7 +38,6 @@ RESERVED_NAMES: Mapping[str, str] = {
     "color_baseline": "the colour-only baseline's model, predictions and table rows",
     "3dfin": "the 3DFin peer's labelled scans, inventories and table rows",
 }
-SCAN_SUFFIXES = {".las": "las", ".laz": "las", ".e57": "e57", ".ptx": "ptx"}
 
 
 @dataclass(frozen=True)
@@ -153,7 +153,7 @@ def _resolve_scans(
             "color": entry.get("color", "rgb"),
             "scan_index": entry.get("scan_index"),
         }
-        multi = SCAN_SUFFIXES[suffix] in {"e57", "ptx"}
+        multi = SCAN_SUFFIXES[suffix] in GRID_FORMATS
         if not (multi and settings["scan_index"] is None):
             add(ScanEntry(name, "file", path, settings))
             continue

@@ -118,7 +118,7 @@ def test_resolve_rejects_reserved_scan_and_dataset_names(group: str, name: str) 
 
 
 def test_reserved_names_are_the_names_the_workflow_writes() -> None:
-    from cubeseg.evaluation.evaluate import _ALL
+    from cubeseg.evaluation.tables import ALL as _ALL
     from cubeseg.peers.threedfin import PEER_NAME
     from cubeseg.segmentation.baseline import BASELINE_DATASET
 

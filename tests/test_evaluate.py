@@ -1,4 +1,4 @@
-"""Tests of cubeseg.evaluation.evaluate on constructed scans with known answers."""
+"""Tests of cubeseg.evaluation (evaluate, metrics, clustering, tables) on constructed scans with known answers."""
 
 from __future__ import annotations
 
@@ -21,17 +21,11 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
-from cubeseg.evaluation.evaluate import (
-    IMAGE_IOU_COLUMNS,
-    METRICS_COLUMNS,
-    cluster_points,
-    evaluate_all,
-    evaluate_scan,
-    has_ground_truth,
-    image_iou,
-    make_entries,
-    write_tables,
-)
+from cubeseg.evaluation.clustering import cluster_points
+from cubeseg.evaluation.evaluate import evaluate_all, evaluate_scan, make_entries
+from cubeseg.evaluation.metrics import image_iou
+from cubeseg.evaluation.points import has_ground_truth
+from cubeseg.evaluation.tables import IMAGE_IOU_COLUMNS, METRICS_COLUMNS, write_tables
 
 SPEC_METRICS = (
     "dataset, scan, trees, tp, fp, fn, partial, precision, recall, f1, strict_tp, strict_fp, "
@@ -463,7 +457,10 @@ def test_unreadable_and_unlabelled_scans(tmp_path, images):
     las = laspy.LasData(header)
     las.x = las.y = las.z = np.zeros(3)
     las.write(str(tmp_path / "raw.laz"))
-    with pytest.raises(FormatError, match=r"lacks dimension\(s\) \['stem_label'\]"):
+    with pytest.raises(
+        FormatError,
+        match=r"dimension\(s\) stem_label missing .*expected a labelled LAS/LAZ written by the 'reproject' rule",
+    ):
         evaluate_scan(tmp_path / "raw.laz", *images, dataset="d", scan="s")
 
 
@@ -493,7 +490,8 @@ def test_fp_range_limits_false_positives(tmp_path, images):
 
 def test_fp_range_is_judged_at_the_instance_base() -> None:
     """A tree just beyond the range leaning into it is no FP; a pole inside the range is."""
-    from cubeseg.evaluation.evaluate import _count_trees, _ScanPoints
+    from cubeseg.evaluation.metrics import count_trees
+    from cubeseg.evaluation.points import ScanPoints
 
     z = np.linspace(0.0, 6.0, 300)
     lean = np.c_[15.4 - 0.15 * z, np.zeros(300), z]  # base at 15.4 m, top at 14.5 m
@@ -501,10 +499,10 @@ def test_fp_range_is_judged_at_the_instance_base() -> None:
     xyz = np.r_[lean, pole]
     gt = np.r_[np.ones(300, bool), np.zeros(300, bool)]
     tree_id = np.r_[np.full(300, 7, np.int64), np.zeros(300, np.int64)]
-    pts = _ScanPoints(xyz=xyz, gt=gt, pred=np.ones(600, bool), tree_id=tree_id, n_points=600,
+    pts = ScanPoints(xyz=xyz, gt=gt, pred=np.ones(600, bool), tree_id=tree_id, n_points=600,
                       point_intersection=0, point_union=0, gt_points_in_range=0,
                       pred_points_in_range=0)  # fmt: skip
-    counts = _count_trees(pts, detection_range_m=15.0, cluster_distance_m=0.3,
+    counts = count_trees(pts, detection_range_m=15.0, cluster_distance_m=0.3,
                           min_cluster_points=10, partial_fraction=0.6, fp_range_m=None)  # fmt: skip
     assert counts["trees"] == 0  # the tree's base is beyond 15 m: not scored
     assert counts["fp"] == counts["strict_fp"] == 1  # the pole only
@@ -523,7 +521,7 @@ def test_split_tree_gives_one_strict_fp(tmp_path, images):
 
 
 def test_drop_short_instances_keeps_vertical_stems_only() -> None:
-    from cubeseg.evaluation.evaluate import drop_short_instances
+    from cubeseg.evaluation.clustering import drop_short_instances
 
     inst = np.array([0, 0, 0, 1, 1, 2, 2, -1])
     z = np.array([0.0, 1.0, 2.5, 0.0, 0.4, 3.0, 4.1, 9.0])
@@ -535,7 +533,8 @@ def test_drop_short_instances_keeps_vertical_stems_only() -> None:
 
 def test_flat_false_detections_are_not_counted_as_trees(tmp_path) -> None:
     """A flat patch of stem labels on the ground is a FP at height 0 and nothing at 1 m."""
-    from cubeseg.evaluation.evaluate import _count_trees, _ScanPoints
+    from cubeseg.evaluation.metrics import count_trees
+    from cubeseg.evaluation.points import ScanPoints
 
     rng = np.random.default_rng(0)
     stem = np.c_[np.full(200, 5.0), np.zeros(200), np.linspace(0, 4, 200)]
@@ -543,13 +542,13 @@ def test_flat_false_detections_are_not_counted_as_trees(tmp_path) -> None:
     xyz = np.r_[stem, patch]
     gt = np.r_[np.ones(200, bool), np.zeros(200, bool)]
     tree_id = np.r_[np.ones(200, np.int64), np.zeros(200, np.int64)]
-    pts = _ScanPoints(xyz=xyz, gt=gt, pred=np.ones(400, bool), tree_id=tree_id, n_points=400,
+    pts = ScanPoints(xyz=xyz, gt=gt, pred=np.ones(400, bool), tree_id=tree_id, n_points=400,
                       point_intersection=0, point_union=0, gt_points_in_range=0,
                       pred_points_in_range=0)  # fmt: skip
     kw = dict(detection_range_m=15.0, cluster_distance_m=0.3, min_cluster_points=10,
               partial_fraction=0.6, fp_range_m=None)  # fmt: skip
-    assert _count_trees(pts, **kw, min_instance_height_m=0.0)["fp"] == 1
-    counts = _count_trees(pts, **kw, min_instance_height_m=1.0)
+    assert count_trees(pts, **kw, min_instance_height_m=0.0)["fp"] == 1
+    counts = count_trees(pts, **kw, min_instance_height_m=1.0)
     assert counts["fp"] == 0 and counts["tp"] == 1
 
 

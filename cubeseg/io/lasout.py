@@ -27,8 +27,17 @@ from laspy.vlrs.known import ExtraBytesVlr
 
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
 from cubeseg.io.files import atomic_output
+from cubeseg.io.formats import GRID_FORMATS, SCAN_SUFFIXES
 
-__all__ = ["ENGINES", "GRID_SCALE", "NEW_DIMENSIONS", "intensity_to_u16", "write_labeled_las"]
+__all__ = [
+    "ENGINES",
+    "GRID_SCALE",
+    "NEW_DIMENSIONS",
+    "intensity_to_u16",
+    "labeled_dimensions",
+    "require_dimensions",
+    "write_labeled_las",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -43,8 +52,6 @@ NEW_DIMENSIONS: dict[str, tuple[np.dtype, str]] = {
     "stem_instance": (np.dtype(np.uint32), "cubeseg stem instance, 0 none"),
 }
 
-_LAS_SUFFIXES = (".las", ".laz")
-_GRID_SUFFIXES = (".e57", ".ptx")
 _CHUNK = 1_000_000
 #: Coordinate scale (m) of LAS files made from E57/PTX sources.
 GRID_SCALE = 0.0001
@@ -165,12 +172,12 @@ def write_labeled_las(
     cols = _check_extra(extra)
     chosen = _engine(engine)
     suffix = src.suffix.lower()
-    if suffix in _LAS_SUFFIXES:
+    if SCAN_SUFFIXES.get(suffix) == "las":
         if chosen == "pdal":
             _write_pdal(src, Path(out_path), cols)
         else:
             _write_from_las(src, Path(out_path), cols, chunk_size)
-    elif suffix in _GRID_SUFFIXES:
+    elif SCAN_SUFFIXES.get(suffix) in GRID_FORMATS:
         if chosen == "pdal":
             raise ConfigError(
                 f"{src}: engine 'pdal' handles LAS/LAZ sources only; use engine 'auto' for "
@@ -179,8 +186,7 @@ def write_labeled_las(
         _write_from_grid(src, Path(out_path), cols, scan_index, intensity_limits, chunk_size)
     else:
         raise ScanReadError(
-            f"{src}: unknown scan type {suffix!r}; expected one of "
-            f"{', '.join(_LAS_SUFFIXES + _GRID_SUFFIXES)}."
+            f"{src}: unknown scan type {suffix!r}; expected one of {', '.join(SCAN_SUFFIXES)}."
         )
 
 
@@ -528,3 +534,38 @@ def _write_from_grid(
         writer.header.vlrs.get("ExtraBytesVlr")[0].extra_bytes_structs = _final_structs(hdr, cols)
         writer.close()
     logger.info("wrote %s from %s: %d points", out, src.name, done)
+
+
+# --------------------------------------------------------------------------- reading it back
+
+
+def labeled_dimensions(path: str | os.PathLike[str]) -> set[str]:
+    """The dimension names of a labelled LAS/LAZ (header only); ScanReadError if unreadable."""
+    try:
+        with laspy.open(path) as reader:
+            return set(reader.header.point_format.dimension_names)
+    except FileNotFoundError as exc:
+        raise ScanReadError(
+            f"{path}: labelled scan not found; expected the LAZ written by the reproject rule "
+            "(results/labeled/{dataset}/{scan}.laz). Run the workflow up to reproject first."
+        ) from exc
+    except (laspy.errors.LaspyException, ValueError) as exc:
+        raise ScanReadError(
+            f"{path}: cannot read the labelled scan ({exc}); expected a LAS/LAZ file. "
+            "Delete it and rerun the reproject rule."
+        ) from exc
+
+
+def require_dimensions(path: str | os.PathLike[str], names: tuple[str, ...]) -> set[str]:
+    """:func:`labeled_dimensions`, checked to include ``names``; FormatError otherwise."""
+    have = labeled_dimensions(path)
+    missing = [d for d in names if d not in have]
+    if missing:
+        from cubeseg.io.stores import invalid
+
+        raise invalid(
+            "labeled", path,
+            f"dimension(s) {', '.join(missing)} missing (gt_label is the ground truth, "
+            "stem_label the prediction; a scan without ground truth cannot be scored)",
+        )  # fmt: skip
+    return have

@@ -69,6 +69,7 @@ KINDS: dict[str, tuple[str, str]] = {
     "faces": ("a faces store (Zarr v3)", "cubemap"),
     "predictions": ("a predictions store (Zarr v3)", "infer"),
     "ground": ("the ground Parquet", "ground"),
+    "labeled": ("a labelled LAS/LAZ", "reproject"),
 }
 
 

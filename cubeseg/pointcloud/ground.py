@@ -34,6 +34,7 @@ import numpy as np
 from scipy import ndimage
 
 from cubeseg.errors import ConfigError, FormatError
+from cubeseg.io.formats import LAS_SUFFIXES
 from cubeseg.io.stores import open_spherical, write_ground_file
 
 __all__ = [
@@ -211,7 +212,7 @@ def _read_classification(scan_path: str | os.PathLike[str], n: int) -> np.ndarra
     import laspy
 
     path = Path(scan_path)
-    if path.suffix.lower() not in (".las", ".laz"):
+    if path.suffix.lower() not in LAS_SUFFIXES:
         raise ConfigError(
             f"ground.method is class2 but {path} is not a LAS/LAZ file (E57 and PTX carry no "
             "classification); use ground.method: csf"

@@ -2,7 +2,7 @@
 
 The network labels face pixels; after reprojection the stem-labelled points are cut into
 horizontal bands of ``band_m`` of height above ground, grouped into pieces within each
-band (voxel linking, :func:`cubeseg.evaluation.evaluate.cluster_points`), and each piece is checked
+band (voxel linking, :func:`cubeseg.evaluation.clustering.cluster_points`), and each piece is checked
 in 3D (cutting first means that a stem the network merged with a crown still gives
 stem-shaped pieces below the crown). A piece passes as part of a stem when
 
@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from cubeseg.errors import ConfigError
-from cubeseg.evaluation.evaluate import cluster_points
+from cubeseg.evaluation.clustering import cluster_points
 
 __all__ = ["COMPLETE_DEFAULTS", "REFINE_DEFAULTS", "complete_stems", "instance_features",
            "line_of_sight", "occluded_below", "open_above", "refine_stems"]  # fmt: skip
