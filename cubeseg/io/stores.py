@@ -26,7 +26,7 @@ import math
 import os
 import queue
 import threading
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -317,6 +317,54 @@ class SphericalFile:
             table = table.drop_columns([c])
         return cols
 
+    def batches(self, columns: Sequence[str], chunk_size: int) -> Iterator[Any]:
+        """Yield record batches / tables of about ``chunk_size`` rows, whole row groups if possible.
+
+        Consecutive small row groups are read together (``read_row_groups`` is faster than
+        ``iter_batches``); a row group larger than ``2 * chunk_size`` is sliced with
+        ``iter_batches`` so that memory stays bounded whatever the writer's row groups.
+        """
+        pf, columns = self.parquet, list(columns)
+        meta = pf.metadata
+        group: list[int] = []
+        rows = 0
+        for i in range(meta.num_row_groups):
+            r = meta.row_group(i).num_rows
+            if r > 2 * chunk_size:
+                if group:
+                    yield pf.read_row_groups(group, columns=columns)
+                    group, rows = [], 0
+                yield from pf.iter_batches(batch_size=chunk_size, row_groups=[i], columns=columns)
+                continue
+            if group and rows + r > chunk_size:
+                yield pf.read_row_groups(group, columns=columns)
+                group, rows = [], 0
+            group.append(i)
+            rows += r
+        if group:
+            yield pf.read_row_groups(group, columns=columns)
+
+    def to_numpy(self, arr: Any, name: str) -> np.ndarray:
+        """Arrow (chunked) array -> numpy without pandas (``to_numpy`` imports pandas: ~1 s)."""
+        if hasattr(arr, "chunks"):  # ChunkedArray (from read_row_groups)
+            parts = [self.to_numpy(c, name) for c in arr.chunks]
+            if len(parts) == 1:
+                return parts[0]
+            return np.concatenate(parts) if parts else np.empty(0, dtype=_numpy_dtype(arr.type))
+        if arr.null_count:
+            raise invalid(
+                "spherical", self.path,
+                f"column {name!r} has {arr.null_count} nulls, where invalid points carry "
+                "valid=False and NaN coordinates",
+            )  # fmt: skip
+        n, off = len(arr), arr.offset
+        buf = arr.buffers()[1]
+        if str(arr.type) == "bool":
+            bits = np.frombuffer(buf, dtype=np.uint8, count=(off + n + 7) // 8)
+            return np.unpackbits(bits, bitorder="little")[off : off + n].view(np.bool_)
+        dtype = _numpy_dtype(arr.type)
+        return np.frombuffer(buf, dtype=dtype, count=n, offset=off * dtype.itemsize)
+
     def intensity_limits(self) -> tuple[float, float] | None:
         """Finite (min, max) of the ``intensity`` column, None without one."""
         if "intensity" not in self.names:
@@ -365,6 +413,10 @@ def open_spherical(
         if key.startswith("cubeseg."):
             meta[key] = v.decode("utf-8", "replace")
     return SphericalFile(path=path, parquet=pf, metadata=meta, n_points=int(pf.metadata.num_rows))
+
+
+def _numpy_dtype(t: Any) -> np.dtype:
+    return np.dtype({"double": "float64", "float": "float32"}.get(str(t), str(t)))
 
 
 def _dtype_name(t: pa.DataType) -> str:

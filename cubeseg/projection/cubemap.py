@@ -43,7 +43,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -428,33 +428,6 @@ def rasterize_nearest(
 # --------------------------------------------------------------------------------------
 
 
-def _batches(pf: Any, columns: list[str], chunk_size: int) -> Iterator[Any]:
-    """Yield record batches / tables of about ``chunk_size`` rows, whole row groups if possible.
-
-    Consecutive small row groups are read together (``read_row_groups`` is faster than
-    ``iter_batches``); a row group larger than ``2 * chunk_size`` is sliced with
-    ``iter_batches`` so that memory stays bounded whatever the writer's row groups.
-    """
-    meta = pf.metadata
-    group: list[int] = []
-    rows = 0
-    for i in range(meta.num_row_groups):
-        r = meta.row_group(i).num_rows
-        if r > 2 * chunk_size:
-            if group:
-                yield pf.read_row_groups(group, columns=columns)
-                group, rows = [], 0
-            yield from pf.iter_batches(batch_size=chunk_size, row_groups=[i], columns=columns)
-            continue
-        if group and rows + r > chunk_size:
-            yield pf.read_row_groups(group, columns=columns)
-            group, rows = [], 0
-        group.append(i)
-        rows += r
-    if group:
-        yield pf.read_row_groups(group, columns=columns)
-
-
 def _result(future: Any, path: Path) -> Any:
     """The next batch from the reader thread; read errors become :class:`FormatError`."""
     import pyarrow as pa
@@ -465,32 +438,6 @@ def _result(future: Any, path: Path) -> Any:
         raise invalid(
             "spherical", path, f"reading failed ({exc}); it is corrupt or truncated"
         ) from exc
-
-
-def _arrow_dtype(t: Any) -> np.dtype:
-    return np.dtype({"double": "float64", "float": "float32"}.get(str(t), str(t)))
-
-
-def _to_numpy(arr: Any, name: str, path: Path) -> np.ndarray:
-    """Arrow (chunked) array -> numpy without pandas (``to_numpy`` imports pandas: ~1 s)."""
-    if hasattr(arr, "chunks"):  # ChunkedArray (from read_row_groups)
-        parts = [_to_numpy(c, name, path) for c in arr.chunks]
-        if len(parts) == 1:
-            return parts[0]
-        return np.concatenate(parts) if parts else np.empty(0, dtype=_arrow_dtype(arr.type))
-    if arr.null_count:
-        raise invalid(
-            "spherical", path,
-            f"column {name!r} has {arr.null_count} nulls, where invalid points carry "
-            "valid=False and NaN coordinates",
-        )  # fmt: skip
-    n, off = len(arr), arr.offset
-    buf = arr.buffers()[1]
-    if str(arr.type) == "bool":
-        bits = np.frombuffer(buf, dtype=np.uint8, count=(off + n + 7) // 8)
-        return np.unpackbits(bits, bitorder="little")[off : off + n].view(np.bool_)
-    dtype = _arrow_dtype(arr.type)
-    return np.frombuffer(buf, dtype=dtype, count=n, offset=off * dtype.itemsize)
 
 
 def _preview_images(
@@ -598,7 +545,7 @@ def _point_pass(
     columns = list(_REQUIRED_COLUMNS) + (["gt_label"] if has_gt else [])
     n_attr = 4 if has_gt else 3
     out = _PointPass([FaceRaster(F, S, n_attr) for _ in range(V)], [0] * V, 0, 0, {})
-    batches = _batches(sph.parquet, columns, job.chunk_size)
+    batches = sph.batches(columns, job.chunk_size)
     ahead = reader_pool.submit(next, batches, None)
     writes: collections.deque[Any] = collections.deque()
     clock = {"wait_read": 0.0, "project": 0.0, "raster": 0.0, "wait_write": 0.0}
@@ -611,7 +558,7 @@ def _point_pass(
             break
         ahead = reader_pool.submit(next, batches, None)
         m = batch.num_rows
-        cols = {c: _to_numpy(batch.column(c), c, sph.path) for c in columns}
+        cols = {c: sph.to_numpy(batch.column(c), c) for c in columns}
         valid = cols["valid"]
         out.n_valid += int(np.count_nonzero(valid))
         attr = np.empty((m, n_attr), dtype=np.uint8)
