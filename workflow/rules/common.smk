@@ -186,9 +186,17 @@ def benchmark_files():
     Only these: files of other configs' jobs left under results/benchmarks/ are not
     collected. A job this DAG did not need (a photo set no dataset uses) has no file."""
     b = "results/benchmarks"
-    files = [f"{b}/synthetic_scan/{s}.tsv" for s in SCANS if SCANS[s].kind == "synthetic"]
-    files += [f"{b}/synthetic_photos/{p}.tsv" for p in PHOTOS if PHOTOS[p].kind == "synthetic"]
-    files += [f"{b}/{rule}/{s}.tsv" for rule in ("spherical", "cubemap", "ground") for s in SCANS]
+    files = [
+        f"{b}/synthetic_scan/{s}.tsv" for s in SCANS if SCANS[s].kind == "synthetic"
+    ]
+    files += [
+        f"{b}/synthetic_photos/{p}.tsv" for p in PHOTOS if PHOTOS[p].kind == "synthetic"
+    ]
+    files += [
+        f"{b}/{rule}/{s}.tsv"
+        for rule in ("spherical", "cubemap", "ground")
+        for s in SCANS
+    ]
     files += [f"{b}/{rule}/{d}.tsv" for rule in ("dataset", "train") for d in DATASETS]
     files += [f"{b}/infer/{d}/{s}.tsv" for d in DATASETS for s in SCANS]
     if BASELINE in MODELS:
