@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -133,6 +135,116 @@ def collect_runtimes(
     return frame
 
 
+@dataclass(frozen=True)
+class _MapPanel:
+    """What one panel of the plot map shows: a model's inventory of a scan, around its scanner."""
+
+    model: str
+    scan: str
+    scanner_xy: np.ndarray
+    detection_range_m: float
+
+
+def _map_panel(
+    ax: Any, panel: _MapPanel, inv: pd.DataFrame, truth: pd.DataFrame | None, *,
+    match_distance_m: float, circle_scale: float,
+) -> tuple[dict[str, Any], pd.DataFrame] | None:  # fmt: skip
+    """Draw one scan's panel; return the inventory's score against the truth (None without)."""
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Circle
+
+    from cubeseg.inventory.inventory_metrics import score_inventory
+
+    sxy, detection_range_m = panel.scanner_xy, panel.detection_range_m
+    half = detection_range_m + 2.0  # the detection range and a margin
+    title = f"{panel.model} / {panel.scan}"
+    scored = None
+    if truth is not None:
+        t = truth[truth["n_stem_points"] > 0] if "n_stem_points" in truth else truth
+        ax.add_collection(
+            PatchCollection(
+                [Circle((x, y), d / 2 * circle_scale) for x, y, d in
+                 zip(t["x"], t["y"], t["dbh_m"], strict=True)],
+                facecolor="none", edgecolor="#2ca02c", linewidth=1.4, zorder=3,
+            )
+        )  # fmt: skip
+        figs, pairs = score_inventory(
+            inv,
+            truth,
+            scanner_xy=sxy,
+            detection_range_m=detection_range_m,
+            match_distance_m=match_distance_m,
+        )
+        scored = (figs, pairs)
+        title += (
+            f"\n{figs['with_dbh']}/{figs['trees']} trees with a DBH, "
+            f"RMSE {figs['dbh_rmse_cm']:.2f} cm"
+        )
+    has = np.isfinite(inv["dbh_m"].to_numpy(np.float64))
+    d = inv[has]
+    ax.add_collection(
+        PatchCollection(
+            [Circle((x, y), dd / 2 * circle_scale) for x, y, dd in
+             zip(d["x"], d["y"], d["dbh_m"], strict=True)],
+            facecolor="#ff7f0e", alpha=0.45, edgecolor="#d62728", linewidth=0.8,
+        )
+    )  # fmt: skip
+    ax.plot(inv["x"][~has], inv["y"][~has], "x", color="0.45", markersize=5)
+    ax.plot(*sxy, marker="*", color="k", markersize=12)
+    ax.add_patch(Circle(tuple(sxy), detection_range_m, fill=False, linestyle="--", color="0.5"))
+    ax.set_xlim(sxy[0] - half, sxy[0] + half)
+    ax.set_ylim(sxy[1] - half, sxy[1] + half)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=10)
+    return scored
+
+
+def _dbh_scatter(
+    ax: Any, model: str, pairs: pd.DataFrame, trees: int, with_dbh: int, detection_range_m: float
+) -> dict[str, float]:
+    """Predicted against true DBH of the matched trees; return the pooled figures."""
+    ok = np.isfinite(pairs["dbh_m"].to_numpy(np.float64))
+    p = pairs[ok]
+    err = 100 * (p["dbh_m"] - p["true_dbh_m"])
+    out = {
+        "dbh_rmse_cm": float(np.sqrt(np.mean(err**2))) if len(p) else np.nan,
+        "dbh_bias_cm": float(np.mean(err)) if len(p) else np.nan,
+        "dbh_share": with_dbh / trees if trees else 0.0,
+    }
+    for scan, g in p.groupby("scan", sort=False):
+        ax.plot(100 * g["true_dbh_m"], 100 * g["dbh_m"], "o", alpha=0.75, label=scan)
+    hi = 100 * float(np.nanmax(pairs[["true_dbh_m", "dbh_m"]].to_numpy())) * 1.05
+    ax.plot([0, hi], [0, hi], "k-", linewidth=0.8)
+    ax.set_xlim(0, hi)
+    ax.set_ylim(0, hi)
+    ax.set_aspect("equal")
+    ax.set_xlabel("true DBH (cm)")
+    ax.set_ylabel("inventory DBH (cm)")
+    ax.legend(loc="upper left")
+    ax.set_title(
+        f"{model}: DBH of matched trees within {detection_range_m:g} m\n"
+        f"{with_dbh}/{trees} with a DBH, RMSE {out['dbh_rmse_cm']:.2f} cm, "
+        f"bias {out['dbh_bias_cm']:+.2f} cm",
+        fontsize=10,
+    )
+    return out
+
+
+def _dbh_histogram(ax: Any, model: str, inventories: Sequence[pd.DataFrame]) -> None:
+    """Without any truth: a histogram of the predicted DBHs."""
+    dbh = []
+    for inv in inventories:
+        v = inv["dbh_m"].to_numpy(np.float64)
+        dbh.append(100 * v[np.isfinite(v)])
+    values = np.concatenate(dbh) if dbh else np.empty(0)
+    ax.hist(values, bins=30, color="#ff7f0e")
+    ax.set_xlabel("inventory DBH (cm)")
+    ax.set_ylabel("trees")
+    ax.set_title(f"{model}: DBH of {len(values)} stems (no truth)", fontsize=10)
+
+
 def write_inventory_figures(
     model: str,
     scans: Sequence[str],
@@ -161,10 +273,7 @@ def write_inventory_figures(
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.collections import PatchCollection
-    from matplotlib.patches import Circle
 
-    from cubeseg.inventory.inventory_metrics import score_inventory
     from cubeseg.inventory.table import read_inventory
 
     n = len(scans)
@@ -178,53 +287,17 @@ def write_inventory_figures(
     for k, (scan, inv_path, truth_path, sc) in enumerate(
         zip(scans, inventories, truths, scanners, strict=True)
     ):
-        ax = axes[k // cols, k % cols]
-        inv = read_inventory(inv_path)
-        sxy = np.asarray(sc, dtype=np.float64)[:2]
         truth = pd.read_csv(truth_path) if truth_path else None
-        half = detection_range_m + 2.0  # the detection range and a margin
-        title = f"{model} / {scan}"
-        if truth is not None:
-            t = truth[truth["n_stem_points"] > 0] if "n_stem_points" in truth else truth
-            ax.add_collection(
-                PatchCollection(
-                    [Circle((x, y), d / 2 * circle_scale) for x, y, d in
-                     zip(t["x"], t["y"], t["dbh_m"], strict=True)],
-                    facecolor="none", edgecolor="#2ca02c", linewidth=1.4, zorder=3,
-                )
-            )  # fmt: skip
-            figs, pairs = score_inventory(
-                inv,
-                truth,
-                scanner_xy=sxy,
-                detection_range_m=detection_range_m,
-                match_distance_m=match_distance_m,
-            )
+        panel = _MapPanel(model, scan, np.asarray(sc, dtype=np.float64)[:2], detection_range_m)
+        scored = _map_panel(
+            axes[k // cols, k % cols], panel, read_inventory(inv_path), truth,
+            match_distance_m=match_distance_m, circle_scale=circle_scale,
+        )  # fmt: skip
+        if scored is not None:
+            figs, pairs = scored
             all_pairs.append(pairs.assign(scan=scan))
             trees += figs["trees"]
             with_dbh += figs["with_dbh"]
-            title += (
-                f"\n{figs['with_dbh']}/{figs['trees']} trees with a DBH, "
-                f"RMSE {figs['dbh_rmse_cm']:.2f} cm"
-            )
-        has = np.isfinite(inv["dbh_m"].to_numpy(np.float64))
-        d = inv[has]
-        ax.add_collection(
-            PatchCollection(
-                [Circle((x, y), dd / 2 * circle_scale) for x, y, dd in
-                 zip(d["x"], d["y"], d["dbh_m"], strict=True)],
-                facecolor="#ff7f0e", alpha=0.45, edgecolor="#d62728", linewidth=0.8,
-            )
-        )  # fmt: skip
-        ax.plot(inv["x"][~has], inv["y"][~has], "x", color="0.45", markersize=5)
-        ax.plot(*sxy, marker="*", color="k", markersize=12)
-        ax.add_patch(Circle(tuple(sxy), detection_range_m, fill=False, linestyle="--", color="0.5"))
-        ax.set_xlim(sxy[0] - half, sxy[0] + half)
-        ax.set_ylim(sxy[1] - half, sxy[1] + half)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_title(title, fontsize=10)
     for k in range(n, rows * cols):
         axes[k // cols, k % cols].axis("off")
     fig.suptitle(
@@ -238,43 +311,12 @@ def write_inventory_figures(
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(5.5, 5.5))
-    out = {"dbh_rmse_cm": np.nan, "dbh_bias_cm": np.nan, "dbh_share": np.nan}
     pairs = pd.concat(all_pairs, ignore_index=True) if all_pairs else pd.DataFrame()
     if len(pairs):
-        ok = np.isfinite(pairs["dbh_m"].to_numpy(np.float64))
-        p = pairs[ok]
-        err = 100 * (p["dbh_m"] - p["true_dbh_m"])
-        out = {
-            "dbh_rmse_cm": float(np.sqrt(np.mean(err**2))) if len(p) else np.nan,
-            "dbh_bias_cm": float(np.mean(err)) if len(p) else np.nan,
-            "dbh_share": with_dbh / trees if trees else 0.0,
-        }
-        for scan, g in p.groupby("scan", sort=False):
-            ax.plot(100 * g["true_dbh_m"], 100 * g["dbh_m"], "o", alpha=0.75, label=scan)
-        hi = 100 * float(np.nanmax(pairs[["true_dbh_m", "dbh_m"]].to_numpy())) * 1.05
-        ax.plot([0, hi], [0, hi], "k-", linewidth=0.8)
-        ax.set_xlim(0, hi)
-        ax.set_ylim(0, hi)
-        ax.set_aspect("equal")
-        ax.set_xlabel("true DBH (cm)")
-        ax.set_ylabel("inventory DBH (cm)")
-        ax.legend(loc="upper left")
-        ax.set_title(
-            f"{model}: DBH of matched trees within {detection_range_m:g} m\n"
-            f"{with_dbh}/{trees} with a DBH, RMSE {out['dbh_rmse_cm']:.2f} cm, "
-            f"bias {out['dbh_bias_cm']:+.2f} cm",
-            fontsize=10,
-        )
+        out = _dbh_scatter(ax, model, pairs, trees, with_dbh, detection_range_m)
     else:
-        dbh = []
-        for inv_path in inventories:
-            v = read_inventory(inv_path)["dbh_m"].to_numpy(np.float64)
-            dbh.append(100 * v[np.isfinite(v)])
-        values = np.concatenate(dbh) if dbh else np.empty(0)
-        ax.hist(values, bins=30, color="#ff7f0e")
-        ax.set_xlabel("inventory DBH (cm)")
-        ax.set_ylabel("trees")
-        ax.set_title(f"{model}: DBH of {len(values)} stems (no truth)", fontsize=10)
+        out = {"dbh_rmse_cm": np.nan, "dbh_bias_cm": np.nan, "dbh_share": np.nan}
+        _dbh_histogram(ax, model, [read_inventory(path) for path in inventories])
     fig.tight_layout()
     with atomic_output(out_dbh) as tmp:
         fig.savefig(tmp, format="png", dpi=110)

@@ -280,6 +280,60 @@ def reproject_probabilities(
     return stem_prob, n_views
 
 
+def _points(cols: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz, range, valid) of the spherical Parquet's columns; invalid points' xyz are NaN."""
+    valid = np.asarray(cols.pop("valid"), dtype=bool)
+    xyz = np.empty((n, 3), dtype=np.float64)
+    for j, c in enumerate(("x", "y", "z")):
+        xyz[:, j] = cols.pop(c)
+    rng = np.asarray(cols.pop("range"), dtype=np.float32)
+    xyz[~valid] = np.nan  # invalid points never donate to hidden points
+    return xyz, rng, valid
+
+
+def _refine(
+    xyz: np.ndarray,
+    stem_label: np.ndarray,
+    height: np.ndarray | None,
+    ground: np.ndarray | None,
+    refinement: Mapping[str, Any] | None,
+) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """The 3D refinement and, when configured, the completion (:mod:`cubeseg.pointcloud.refine`).
+
+    ``refinement`` None: no shape tests, every cluster of stem points is an instance and
+    nothing is completed. ``ground`` (or None) are the points the completion must not label.
+    """
+    from cubeseg.pointcloud.refine import (
+        COMPLETE_DEFAULTS,
+        REFINE_DEFAULTS,
+        complete_stems,
+        refine_stems,
+    )
+
+    if refinement is None:
+        settings = {"min_points": 1, "min_height_m": 0.0, "max_tilt_deg": 90.0,
+                    "min_elongation": 1.0, "max_base_height_m": None,
+                    "join_distance_m": None, "band_m": None, "occluded_base": False,
+                    "open_top_share": None}  # fmt: skip
+    else:
+        settings = dict(refinement)
+    complete = bool(settings.pop("complete", refinement is not None))
+    completion = {k: settings.pop(k, v) for k, v in COMPLETE_DEFAULTS.items()}
+    stem_label, stem_instance, counts = refine_stems(xyz, stem_label, height_m=height, **settings)
+    counts["completed"] = 0
+    if complete:
+        stem_label, stem_instance, counts["completed"] = complete_stems(
+            xyz,
+            stem_label,
+            stem_instance,
+            ground=ground,
+            height_m=height,
+            band_m=settings.get("band_m", REFINE_DEFAULTS["band_m"]),
+            **completion,
+        )
+    return stem_label, stem_instance, counts
+
+
 def label_scan(
     spherical_parquet: str | os.PathLike[str],
     faces_zarr: str | os.PathLike[str],
@@ -375,12 +429,7 @@ def label_scan(
     pred = open_predictions(predictions_zarr, faces, faces_zarr)
     check_faces_match_spherical(faces, faces_zarr, sph)
 
-    valid = np.asarray(cols.pop("valid"), dtype=bool)
-    xyz = np.empty((n, 3), dtype=np.float64)
-    for j, c in enumerate(("x", "y", "z")):
-        xyz[:, j] = cols.pop(c)
-    rng = np.asarray(cols.pop("range"), dtype=np.float32)
-    xyz[~valid] = np.nan  # invalid points never donate to hidden points
+    xyz, rng, valid = _points(cols, n)
 
     stem_prob, n_views, counts = _reproject(
         faces["face"],
@@ -412,37 +461,10 @@ def label_scan(
         if forbid_ground:
             counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
             stem_label[ground] = 0
-    from cubeseg.pointcloud.refine import (
-        COMPLETE_DEFAULTS,
-        REFINE_DEFAULTS,
-        complete_stems,
-        refine_stems,
+    keep_off = ground if (ground_parquet is not None and forbid_ground) else None
+    stem_label, stem_instance, refine_counts = _refine(
+        xyz, stem_label, height, keep_off, refinement
     )
-
-    if refinement is None:
-        # No shape tests: every cluster of stem points is an instance.
-        settings = {"min_points": 1, "min_height_m": 0.0, "max_tilt_deg": 90.0,
-                    "min_elongation": 1.0, "max_base_height_m": None,
-                    "join_distance_m": None, "band_m": None, "occluded_base": False,
-                    "open_top_share": None}  # fmt: skip
-    else:
-        settings = dict(refinement)
-    complete = bool(settings.pop("complete", refinement is not None))
-    completion = {k: settings.pop(k, v) for k, v in COMPLETE_DEFAULTS.items()}
-    stem_label, stem_instance, refine_counts = refine_stems(
-        xyz, stem_label, height_m=height, **settings
-    )
-    refine_counts["completed"] = 0
-    if complete:
-        stem_label, stem_instance, refine_counts["completed"] = complete_stems(
-            xyz,
-            stem_label,
-            stem_instance,
-            ground=ground if (ground_parquet is not None and forbid_ground) else None,
-            height_m=height,
-            band_m=settings.get("band_m", REFINE_DEFAULTS["band_m"]),
-            **completion,
-        )
     del xyz, height
     counts.update({f"refine_{k}": v for k, v in refine_counts.items()})
     counts["n_instances"] = refine_counts["kept"]
