@@ -15,6 +15,7 @@ Usage::
     .venv/bin/python benchmarks/bench_projection.py            # 20 M points
     .venv/bin/python benchmarks/bench_projection.py --quick    # 2 M points
     .venv/bin/python benchmarks/bench_projection.py --skip-laz # (a) only
+    .venv/bin/python benchmarks/bench_projection.py --startup  # per-job start-up only
 
 Timings are the best of ``--repeat`` runs; the machine is shared, expect noise.
 """
@@ -365,6 +366,55 @@ def laz_rows(r: dict, repeat: int) -> tuple[list, list[str]]:
     return rows, extra
 
 
+# a whole job process of each stage, interpreter start to exit, as the rule's script runs it
+_JOBS = {
+    "spherical": "from cubeseg.io.files import keep_freed_memory\n"
+    "from cubeseg.projection.spherical import write_spherical\n"
+    "keep_freed_memory()\n"
+    "write_spherical('scan.laz', 's.parquet', scan_name='s')\n",
+    "cubemap": "from cubeseg import kernels\n"
+    "from cubeseg.io.files import keep_freed_memory\n"
+    "from cubeseg.projection.cubemap import write_faces\n"
+    "keep_freed_memory()\n"
+    "kernels.set_num_threads(2)\n"
+    "write_faces('s.parquet', 'f.zarr', preview_dir='prev')\n",
+}
+
+
+def bench_startup(work: Path, repeat: int) -> None:
+    """Per-job start-up: each stage's job on a 20 k-point LAZ, numba's cache empty and filled.
+
+    ``cold``: a fresh ``NUMBA_CACHE_DIR``, so the job compiles the kernels it calls (the
+    first job of a fresh install, or after the kernels' source changed); ``warm``: the cache
+    filled by an earlier job, as in every later job. Wall and CPU time of the whole process:
+    on a machine loaded by other jobs the wall time grows with the load, the CPU time less.
+    """
+    write_laz(make_scan(20_000), work / "scan.laz")
+    times: dict[str, list[float]] = {}
+    for r in range(repeat):
+        for stage, code in _JOBS.items():
+            for state in ("cold", "warm"):
+                for name in ("f.zarr", "prev") + (("s.parquet",) if stage == "spherical" else ()):
+                    path = work / name
+                    if path.is_dir():
+                        shutil.rmtree(path)
+                    else:
+                        path.unlink(missing_ok=True)
+                cache = work / f"cache_{state}_{r if state == 'cold' else 0}"
+                env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+                t, c = time.perf_counter(), os.times()
+                subprocess.run([sys.executable, "-c", code], cwd=work, env=env, check=True)
+                c2 = os.times()
+                cpu = c2.children_user + c2.children_system - c.children_user - c.children_system
+                times.setdefault(f"{stage} {state}", []).append((time.perf_counter() - t, cpu))
+    # each stage's first "warm" job filled the shared cache: it was cold, so it is dropped
+    print(f"per-job start-up, 20 k points, {repeat} rounds: wall s (interpreter start to "
+          "exit) / CPU s (the job and its children)")  # fmt: skip
+    for key, ts in times.items():
+        ts = ts[1:] if key.endswith("warm") and len(ts) > 1 else ts
+        print(f"  {key:16s} {', '.join(f'{t:.2f} / {c:.2f}' for t, c in ts)}")
+
+
 def print_rows(rows: list, extra: list[str]) -> None:
     print()
     print("ratio: (a) baseline / ours (speed-up); (b), (c) ours / baseline")
@@ -388,7 +438,16 @@ def main() -> None:
         action="store_true",
         help="(b): write and delete a 1.4 GB file before each measured process (see bench_laz)",
     )
+    ap.add_argument(
+        "--startup",
+        action="store_true",
+        help="only the per-job start-up of each stage, numba's cache cold and warm",
+    )
     args = ap.parse_args()
+    if args.startup:
+        with tempfile.TemporaryDirectory(prefix="bench_projection_") as tmp:
+            bench_startup(Path(tmp), args.repeat)
+        return
     if args.laz is not None:
         with tempfile.TemporaryDirectory(prefix="bench_projection_") as tmp:
             r = bench_laz(args.laz, Path(tmp), args.repeat, args.previews, args.recycle_page_cache)
