@@ -12,7 +12,6 @@ dependencies:
   - laspy >=2.5
   - lazrs-python
   - numba >=0.60
-  - c-compiler  # builds cubeseg's C kernels at `pip install -e ../..` (without: numba kernels)
   - scipy >=1.11
   - pillow >=10
   - matplotlib-base >=3.8
