@@ -30,8 +30,8 @@ __all__ = [
 
 NAME_PATTERN = r"[A-Za-z0-9][A-Za-z0-9_-]*"
 #: Names the workflow uses for its own outputs, so no scan or dataset may take them: the
-#: value says what uses the name. ``color_baseline`` is
-#: :data:`cubeseg.segmentation.baseline.BASELINE_DATASET`, ``3dfin`` is
+#: value says what uses the name. ``all`` is :data:`cubeseg.evaluation.tables.ALL`,
+#: ``color_baseline`` :data:`cubeseg.segmentation.baseline.BASELINE_DATASET`, ``3dfin``
 #: :data:`cubeseg.peers.threedfin.PEER_NAME` (reserved whether or not the peer is enabled).
 RESERVED_NAMES: Mapping[str, str] = {
     "all": "the per-dataset summary rows of results/metrics.csv and inventory_metrics.csv",
