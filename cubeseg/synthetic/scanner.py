@@ -262,13 +262,8 @@ class _Station:
 
     def cast(self, c0: int, c1: int, images: ShotImages | None) -> dict[str, np.ndarray]:
         """The points of columns ``c0 .. c1 - 1`` (:data:`SCAN_FIELDS`), in scan order."""
-        s, az_deg, el_deg, heading, origin = (
-            self.settings,
-            self.az_deg,
-            self.el_deg,
-            self.heading_deg,
-            self.origin,
-        )
+        s, az_deg, el_deg = self.settings, self.az_deg, self.el_deg
+        heading, origin = self.heading_deg, self.origin
         el = np.radians(el_deg)
         rays = raycast.ColumnRays(
             az=np.ascontiguousarray(np.radians(az_deg[c0:c1] + heading)),
