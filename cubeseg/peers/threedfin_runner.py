@@ -218,6 +218,50 @@ def run(xyz: np.ndarray, params: dict[str, dict[str, Any]] | None = None) -> dic
     n = len(xyz)
     info: dict[str, Any] = {"versions": versions(), "params": p, "n_points": n}
     t = time.perf_counter()
+    coords, z0_out = _normalised(dm, xyz, b, info)
+    del xyz
+    t = lap("dtm_and_normalisation", t)
+    try:
+        stems, stem_index, tree_vector, tree_heights = _stem_points(dm, coords, p, lap)
+    except ValueError as exc:
+        if not _is_no_stem(exc):
+            raise
+        info.update(status="no_trees", reason=str(exc), timings=timings)
+        info["seconds"] = round(time.perf_counter() - t_all, 3)
+        return _empty(n, z0_out, info)
+    del coords
+    t = time.perf_counter()
+    out = _sections_and_dbh(dm, stems, tree_vector, a, e)
+    t = lap("sections_and_dbh", t)
+    info.update(
+        status="ok",
+        reason="",
+        timings=timings,
+        n_trees_axes=int(len(tree_vector)),
+        n_trees_stems=int(len(out["section_tree"])),
+        n_stem_points=int(len(stem_index)),
+        n_dbh=int(np.count_nonzero(out["dbh"] > 0)),
+    )
+    info["seconds"] = round(time.perf_counter() - t_all, 3)
+    return {
+        "z0": z0_out,
+        "stem_index": stem_index,
+        "stem_tree": stems[:, 4].astype(np.int64),
+        "tree_vector": tree_vector,
+        **out,
+        "tree_heights": tree_heights,
+        "info": info,
+    }
+
+
+def _normalised(
+    dm: Any, xyz: np.ndarray, b: dict[str, Any], info: dict[str, Any]
+) -> tuple[np.ndarray, np.ndarray]:
+    """The DTM (cloth simulation) and the normalised heights: ``(x, y, z, z0)`` and z0.
+
+    Adds 3DFin's terrain check to ``info`` (``area_warning``, ``area_discrepancy_pct``,
+    ``area_m2``).
+    """
     _, _, vox_ground = dm.voxelate(xyz, 1, 2000, _N_DIGITS, with_n_points=False)
     cloud_shape = int(vox_ground.shape[0])
     del vox_ground
@@ -228,76 +272,66 @@ def run(xyz: np.ndarray, params: dict[str, dict[str, Any]] | None = None) -> dic
     warn, discrepancy = dm.check_normalization_discrepancy(coords[:, [0, 1, 3]], cloud_shape)
     info.update(area_warning=bool(warn), area_discrepancy_pct=float(discrepancy))
     info["area_m2"] = cloud_shape
-    z0_out = z0.astype(np.float32)
-    del xyz, z0, cloth_nodes, dtm
-    t = lap("dtm_and_normalisation", t)
+    return coords, z0.astype(np.float32)
 
-    try:
-        in_stripe = (coords[:, 3] > b["lower_limit"]) & (coords[:, 3] < b["upper_limit"])
-        stripe = _nonempty(coords[in_stripe, 0:4], "lies in the stripe")
-        clust_stripe = dm.verticality_clustering(
-            stripe,
-            e["verticality_scale_stripe"],
-            e["verticality_thresh_stripe"],
-            e["number_of_points"],
-            b["number_of_iterations"],
-            e["res_xy_stripe"],
-            e["res_z_stripe"],
-            _N_DIGITS,
-        )
-        del stripe
-        t = lap("stripe", t)
-        assigned_cloud, tree_vector, tree_heights = dm.individualize_trees(
-            coords,
-            clust_stripe,
-            resolution_z=e["res_z"],
-            resolution_xy=e["res_xy"],
-            stripe_lower_limit=b["lower_limit"],
-            stripe_upper_limit=b["upper_limit"],
-            h_range=e["height_range"],
-            d_max=e["maximum_d"],
-            min_points=e["minimum_points"],
-            d=e["distance_to_axis"],
-            max_dev=e["maximum_dev"],
-            resolution_heights=e["res_heights"],
-            n_digits=_N_DIGITS,
-            X_field=0,
-            Y_field=1,
-            Z_field=2,
-            tree_id_field=-1,
-        )
-        del coords, clust_stripe
-        t = lap("individualisation", t)
-        near = (
-            (assigned_cloud[:, 5] < a["stem_search_diameter"] / 2.0)
-            & (assigned_cloud[:, 3] > a["minimum_height"])
-            & (assigned_cloud[:, 3] < a["maximum_height"] + a["section_wid"])
-        )
-        index = np.flatnonzero(near).astype(np.float64)
-        candidates = _nonempty(np.column_stack([assigned_cloud[near], index]), "is near an axis")
-        del assigned_cloud, index
-        clustered = dm.verticality_clustering(
-            candidates,
-            e["verticality_scale_stripe"],
-            e["verticality_thresh_stripe"],
-            e["number_of_points"],
-            b["number_of_iterations"],
-            e["res_xy_stripe"],
-            e["res_z_stripe"],
-            _N_DIGITS,
-        )
-        del candidates
-    except ValueError as exc:
-        if not _is_no_stem(exc):
-            raise
-        info.update(status="no_trees", reason=str(exc), timings=timings)
-        info["seconds"] = round(time.perf_counter() - t_all, 3)
-        return _empty(n, z0_out, info)
+
+def _stem_points(
+    dm: Any, coords: np.ndarray, p: dict[str, dict[str, Any]], lap: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Stripe, individualisation and the stem points: ``(stems, stem_index, tree_vector,
+    tree_heights)``; raises dendromatics' ValueError when no stem is found."""
+    b, a, e = p["basic"], p["advanced"], p["expert"]
+    vertical = (
+        e["verticality_scale_stripe"], e["verticality_thresh_stripe"], e["number_of_points"],
+        b["number_of_iterations"], e["res_xy_stripe"], e["res_z_stripe"], _N_DIGITS,
+    )  # fmt: skip
+    t = time.perf_counter()
+    in_stripe = (coords[:, 3] > b["lower_limit"]) & (coords[:, 3] < b["upper_limit"])
+    stripe = _nonempty(coords[in_stripe, 0:4], "lies in the stripe")
+    clust_stripe = dm.verticality_clustering(stripe, *vertical)
+    del stripe
+    t = lap("stripe", t)
+    assigned_cloud, tree_vector, tree_heights = dm.individualize_trees(
+        coords,
+        clust_stripe,
+        resolution_z=e["res_z"],
+        resolution_xy=e["res_xy"],
+        stripe_lower_limit=b["lower_limit"],
+        stripe_upper_limit=b["upper_limit"],
+        h_range=e["height_range"],
+        d_max=e["maximum_d"],
+        min_points=e["minimum_points"],
+        d=e["distance_to_axis"],
+        max_dev=e["maximum_dev"],
+        resolution_heights=e["res_heights"],
+        n_digits=_N_DIGITS,
+        X_field=0,
+        Y_field=1,
+        Z_field=2,
+        tree_id_field=-1,
+    )
+    del clust_stripe
+    t = lap("individualisation", t)
+    near = (
+        (assigned_cloud[:, 5] < a["stem_search_diameter"] / 2.0)
+        & (assigned_cloud[:, 3] > a["minimum_height"])
+        & (assigned_cloud[:, 3] < a["maximum_height"] + a["section_wid"])
+    )
+    index = np.flatnonzero(near).astype(np.float64)
+    candidates = _nonempty(np.column_stack([assigned_cloud[near], index]), "is near an axis")
+    del assigned_cloud, index
+    clustered = dm.verticality_clustering(candidates, *vertical)
+    del candidates
     stems = clustered[:, 0:6]
     stem_index = clustered[:, 6].astype(np.int64)
-    del clustered
-    t = lap("stem_points", t)
+    lap("stem_points", t)
+    return stems, stem_index, tree_vector, tree_heights
 
+
+def _sections_and_dbh(
+    dm: Any, stems: np.ndarray, tree_vector: np.ndarray, a: dict[str, Any], e: dict[str, Any]
+) -> dict[str, Any]:
+    """Circle fits at sections, tilt outliers, and DBH and location at breast height."""
     sections = np.arange(a["minimum_height"], a["maximum_height"], a["section_len"])
     X_c, Y_c, R, check_circle, _, sector_perct, n_points_in = dm.compute_sections(
         stems,
@@ -325,22 +359,7 @@ def run(xyz: np.ndarray, params: dict[str, dict[str, Any]] | None = None) -> dic
     in_bh = (stems[:, 3] >= sections[bh]) & (stems[:, 3] < sections[bh] + a["section_wid"])
     pos = np.searchsorted(section_tree, stems[in_bh, 4])
     bh_points = np.bincount(pos, minlength=len(section_tree)).astype(np.int64)
-    t = lap("sections_and_dbh", t)
-    info.update(
-        status="ok",
-        reason="",
-        timings=timings,
-        n_trees_axes=int(len(tree_vector)),
-        n_trees_stems=int(len(section_tree)),
-        n_stem_points=int(len(stem_index)),
-        n_dbh=int(np.count_nonzero(dbh[:, 0] > 0)),
-    )
-    info["seconds"] = round(time.perf_counter() - t_all, 3)
     return {
-        "z0": z0_out,
-        "stem_index": stem_index,
-        "stem_tree": stems[:, 4].astype(np.int64),
-        "tree_vector": tree_vector,
         "section_tree": section_tree.astype(np.int64),
         "sections": sections,
         "bh_section": np.int64(bh),
@@ -354,8 +373,6 @@ def run(xyz: np.ndarray, params: dict[str, dict[str, Any]] | None = None) -> dic
         "bh_points": bh_points,
         "dbh": dbh[:, 0].astype(np.float64),
         "tree_locations": tree_locations,
-        "tree_heights": tree_heights,
-        "info": info,
     }
 
 
