@@ -100,6 +100,17 @@ def _conflicts(source: Any, existing: list[str], names: list[str]) -> None:
         )
 
 
+def _check_lengths(src: Path, n: int, cols: Mapping[str, np.ndarray]) -> None:
+    """FormatError unless every new column has one value per point of the source scan."""
+    for name, arr in cols.items():
+        if len(arr) != n:
+            raise FormatError(
+                f"{src} has {n} points but {len(arr)} values of {name!r} were given; "
+                "the spherical Parquet and faces store must come from this scan "
+                "(re-run the spherical and cubemap rules)."
+            )
+
+
 def _engine(engine: str) -> str:
     if engine not in ENGINES:
         raise ConfigError(f"engine is {engine!r}; expected one of {', '.join(ENGINES)}.")
@@ -266,13 +277,7 @@ def _write_from_las(src: Path, out: Path, cols: Mapping[str, np.ndarray], chunk_
         hdr = reader.header
         n = int(hdr.point_count)
         _conflicts(src, list(hdr.point_format.dimension_names), list(cols))
-        for name, arr in cols.items():
-            if len(arr) != n:
-                raise FormatError(
-                    f"{src} has {n} points but {len(arr)} values of {name!r} were given; "
-                    "the spherical Parquet and faces store must come from this scan "
-                    "(re-run the spherical and cubemap rules)."
-                )
+        _check_lengths(src, n, cols)
         evlrs = hdr.evlrs if hdr.evlrs is not None else []
         if len(evlrs) and hdr.version.minor < 4:
             raise ScanReadError(
@@ -456,13 +461,7 @@ def _write_from_grid(
     has_int = "intensity" in fields
     own = [*grid, "valid"] + (["source_intensity"] if has_int else [])
     _conflicts(src, own, list(cols))
-    for name, arr in cols.items():
-        if len(arr) != n_src:
-            raise FormatError(
-                f"{src} has {n_src} points but {len(arr)} values of {name!r} were given; "
-                "the spherical Parquet and faces store must come from this scan "
-                "(re-run the spherical and cubemap rules)."
-            )
+    _check_lengths(src, n_src, cols)
     if has_int and intensity_limits is None:
         intensity_limits = _intensity_limits(src, scan_index, chunk_size)
     params = [
