@@ -265,3 +265,19 @@ def test_a_stem_beyond_the_field_of_view_is_not_open_at_the_top():
     label2 = np.r_[np.ones(3000), np.zeros(40000)].astype(np.uint8)
     out2, _, counts2 = refine_stems(xyz2, label2, height_m=(xyz2[:, 2] + 1.5).astype(np.float32))
     assert not out2[:3000].any() and counts2["rejected_open_top"] == 1
+
+
+def test_the_open_top_line_of_sight_covers_a_stem_beside_its_axis():
+    """Where a nearer stem hides part of a stem, the piece's axis lies to one side of the
+    stem: a line of sight 0.12 m beside a stem that goes on upward still meets it (the
+    default width, 0.15 m), while one of 0.1 m passes beside it to the wall behind."""
+    from cubeseg.pointcloud.refine import open_above
+
+    rng = np.random.default_rng(12)
+    stem = _cylinder(rng, 10, 0, 0.0, 10.0, r=0.1, n=6000)
+    behind = _wall(rng, 20, 21, -3, 3, 0, 12, 40000)
+    xyz = np.vstack([stem, behind])
+    beside = dict(centroid=np.array([[10.0, 0.22, 1.0]]), axis=np.array([[0.0, 0.0, 1.0]]),
+                  z_max=np.array([2.0]))  # fmt: skip
+    assert open_above(xyz, **beside)[0] == 0.0
+    assert open_above(xyz, **beside, half_width_m=0.1)[0] == 1.0

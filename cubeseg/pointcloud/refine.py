@@ -278,13 +278,18 @@ def open_above(
     origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
     step_m: float = 0.5,
     reach_m: float = 2.0,
+    half_width_m: float = 0.15,
 ) -> np.ndarray:
     """Share of each piece's axis above its top that the scanner saw through.
 
     A tree's stem goes on above what the network labelled (its upper stem, its crown);
     a pole, a post or a stump ends in free space. Every ``step_m`` along the axis, from
     ``step_m`` to ``reach_m`` above ``z_max``, the line of sight is tested
-    (:func:`line_of_sight`); a sample neither hidden nor on a surface was seen through.
+    (:func:`line_of_sight`, points within ``half_width_m`` of it); a sample neither
+    hidden nor on a surface was seen through. The width covers a stem's cross-section
+    around an axis that is off by up to a stem radius: where a nearer stem hides part of
+    a stem, its visible part, and so its axis, lies to one side, and a narrower line of
+    sight passes beside both stems (docs/refinement.md).
     Samples above the scan's highest return (beyond the scanner's field of view, less
     1 degree) are not counted. Returns ``(K,)`` shares in [0, 1], NaN where fewer than
     two samples, or fewer than half of them, are within the field of view (such a stem
@@ -292,7 +297,7 @@ def open_above(
     """
     index = xyz if isinstance(xyz, _SightIndex) else _SightIndex.build(xyz, origin)
     samples, who = _axis_samples(centroid, axis, z_max + step_m, z_max + reach_m, step_m)
-    hidden, surface = line_of_sight(index, samples)
+    hidden, surface = line_of_sight(index, samples, half_width_m=half_width_m)
     # Above the scan's highest return no ray was sent (the scanner's field of view ends):
     # there nothing was seen through, nothing is known.
     s = samples - index.origin
