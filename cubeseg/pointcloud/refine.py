@@ -402,22 +402,8 @@ def refine_stems(
         ``(N,)`` uint8 refined labels, ``(N,)`` uint32 instance ids (0 = not stem), and
         ``instances``, ``kept``, ``rejected_*`` counts per failed test, ``points_removed``.
     """
-    if not cluster_distance_m > 0:
-        raise ConfigError(f"refinement.cluster_distance_m={cluster_distance_m!r}: expected > 0")
-    if int(min_points) < 1:
-        raise ConfigError(f"refinement.min_points={min_points!r}: expected >= 1")
-    if not 0 < max_tilt_deg <= 90:
-        raise ConfigError(f"refinement.max_tilt_deg={max_tilt_deg!r}: expected 0 < tilt <= 90")
-    if not min_elongation >= 1:
-        raise ConfigError(f"refinement.min_elongation={min_elongation!r}: expected >= 1")
-    if not min_height_m >= 0:
-        raise ConfigError(f"refinement.min_height_m={min_height_m!r}: expected >= 0")
-    if not 0 <= occluded_share <= 1:
-        raise ConfigError(f"refinement.occluded_share={occluded_share!r}: expected 0..1")
-    if open_top_share is not None and not 0 < open_top_share <= 1:
-        raise ConfigError(
-            f"refinement.open_top_share={open_top_share!r}: expected 0 < share <= 1, or null"
-        )
+    _check_settings(cluster_distance_m, min_points, min_height_m, max_tilt_deg,
+                    min_elongation, occluded_share, open_top_share, band_m)  # fmt: skip
     n = stem_label.shape[0]
     label = np.asarray(stem_label, dtype=np.uint8).copy()
     label[~np.all(np.isfinite(xyz), axis=1)] = 0
@@ -428,31 +414,15 @@ def refine_stems(
               "kept_occluded": 0, "rejected_open_top": 0, "points_removed": 0}  # fmt: skip
     if sel.size == 0:
         return label, instance, counts
-    pts = xyz[sel]
-    if band_m is not None:
-        # Cut the stem points into horizontal bands (of height above ground where known):
-        # a stem merged with a crown then gives stem-shaped pieces below and blobs above,
-        # tested one by one and joined again along their axis.
-        if not band_m > 0:
-            raise ConfigError(f"refinement.band_m={band_m!r}: expected > 0, or null")
-        base = pts[:, 2] - np.nanmin(pts[:, 2])
-        if height_m is not None:
-            hs = height_m[sel].astype(np.float64)
-            base = np.where(np.isfinite(hs), hs, base)
-        band = np.floor(np.maximum(base, 0.0) / band_m)
-        pts = pts.copy()
-        pts[:, 2] += band * (10.0 * band_m + 10.0 * cluster_distance_m)  # bands never touch
+    hs = None if height_m is None else height_m[sel]
+    pts = _banded(xyz[sel], hs, band_m, cluster_distance_m)
     inst = cluster_points(pts, cluster_distance_m, int(min_points))
-    feats = instance_features(xyz[sel], inst, None if height_m is None else height_m[sel])
+    feats = instance_features(xyz[sel], inst, hs)
     k = feats["n"].size
-    # A bound at its loosest value (0 m, 90 deg, 1) switches its test off.
-    too_low = feats["z_extent"] < min_height_m
-    tilted = feats["tilt_deg"] > max_tilt_deg if max_tilt_deg < 90 else np.zeros(k, bool)
-    flat = feats["elongation"] < min_elongation if min_elongation > 1 else np.zeros(k, bool)
-    high = np.zeros(k, dtype=bool)
-    if max_base_height_m is not None and height_m is not None:
-        with np.errstate(invalid="ignore"):
-            high = feats["base_height_m"] > max_base_height_m  # NaN (unknown) passes
+    too_low, tilted, flat, high = _shape_tests(
+        feats, min_height_m, max_tilt_deg, min_elongation,
+        max_base_height_m if height_m is not None else None,
+    )  # fmt: skip
     shaped = ~(too_low | tilted | flat)
     group = np.arange(k)
     n_joined = 0
@@ -461,55 +431,20 @@ def refine_stems(
     # A group of pieces is a stem when one of its pieces reaches the ground.
     grounded = np.zeros(k, dtype=bool)
     np.logical_or.at(grounded, group[shaped & ~high], True)
-    sight: _SightIndex | None = None  # built once, for both line-of-sight tests
+    sight = _LazySight(xyz, origin)  # built once, for both line-of-sight tests
     n_occluded = 0
     if occluded_base and high.any() and height_m is not None:
-        # Ungrounded stems: is the line of sight to their foot hidden by nearer points?
-        lost = np.flatnonzero(shaped & ~grounded[group])
-        lowest: dict[int, int] = {}
-        for i in lost:
-            g = int(group[i])
-            if g not in lowest or feats["z_min"][i] < feats["z_min"][lowest[g]]:
-                lowest[g] = int(i)
-        if lowest:
-            piece = np.fromiter(lowest.values(), dtype=np.int64)
-            sight = _SightIndex.build(xyz, origin)
-            share = occluded_below(
-                sight,
-                feats["centroid"][piece],
-                feats["axis"][piece],
-                feats["z_min"][piece],
-                feats["base_height_m"][piece],
-                origin=origin,
-            )
-            hidden = piece[np.nan_to_num(share, nan=0.0) >= occluded_share]
-            grounded[group[hidden]] = True
-            n_occluded = int(hidden.size)
+        hidden = _hidden_feet(sight, feats, group, shaped & ~grounded[group], occluded_share)
+        grounded[group[hidden]] = True
+        n_occluded = int(hidden.size)
     ok = shaped & grounded[group]
     n_open = 0
     if open_top_share is not None and ok.any():
-        # Kept stems that end in free space (poles, posts): the top of each stem's
-        # highest piece, seen through from the scanner, rejects the whole stem.
-        highest: dict[int, int] = {}
-        for i in np.flatnonzero(ok):
-            g = int(group[i])
-            if g not in highest or feats["z_max"][i] > feats["z_max"][highest[g]]:
-                highest[g] = int(i)
-        piece = np.fromiter(highest.values(), dtype=np.int64)
-        if sight is None:
-            sight = _SightIndex.build(xyz, origin)
-        share = open_above(
-            sight, feats["centroid"][piece], feats["axis"][piece], feats["z_max"][piece]
-        )
-        ended = group[piece[share >= open_top_share]]
+        ended = _open_tops(sight, feats, group, ok, open_top_share)
         n_open = int(ended.size)
         ok &= ~np.isin(group, ended)
-    new_id = np.zeros(k, dtype=np.uint32)
     kept_groups = np.unique(group[ok])
-    gid = np.zeros(k, dtype=np.uint32)
-    gid[kept_groups] = np.arange(1, kept_groups.size + 1, dtype=np.uint32)
-    new_id[ok] = gid[group[ok]]
-    ids = np.where(inst >= 0, new_id[np.maximum(inst, 0)], 0).astype(np.uint32)
+    ids = _instance_ids(inst, group, ok, kept_groups)
     instance[sel] = ids
     removed = sel[ids == 0]
     label[removed] = 0
@@ -534,6 +469,157 @@ def refine_stems(
         counts["rejected_small"], int(min_points),
     )  # fmt: skip
     return label, instance, counts
+
+
+def _shape_tests(
+    feats: dict[str, np.ndarray],
+    min_height_m: float,
+    max_tilt_deg: float,
+    min_elongation: float,
+    max_base_height_m: float | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per piece: too low, tilted, not elongated, and based too high above the ground.
+
+    A bound at its loosest value (0 m, 90 deg, 1, ``None``) switches its test off; an
+    unknown base height (NaN) passes."""
+    k = feats["n"].size
+    too_low = feats["z_extent"] < min_height_m
+    tilted = feats["tilt_deg"] > max_tilt_deg if max_tilt_deg < 90 else np.zeros(k, bool)
+    flat = feats["elongation"] < min_elongation if min_elongation > 1 else np.zeros(k, bool)
+    high = np.zeros(k, dtype=bool)
+    if max_base_height_m is not None:
+        with np.errstate(invalid="ignore"):
+            high = feats["base_height_m"] > max_base_height_m
+    return too_low, tilted, flat, high
+
+
+def _instance_ids(
+    inst: np.ndarray, group: np.ndarray, ok: np.ndarray, kept_groups: np.ndarray
+) -> np.ndarray:
+    """Instance id (1.., 0 = none) of each stem point from its piece (``inst``, -1 = a
+    speck): the kept pieces' groups numbered in order."""
+    gid = np.zeros(group.size, dtype=np.uint32)
+    gid[kept_groups] = np.arange(1, kept_groups.size + 1, dtype=np.uint32)
+    new_id = np.zeros(group.size, dtype=np.uint32)
+    new_id[ok] = gid[group[ok]]
+    return np.where(inst >= 0, new_id[np.maximum(inst, 0)], 0).astype(np.uint32)
+
+
+def _check_settings(
+    cluster_distance_m: float,
+    min_points: int,
+    min_height_m: float,
+    max_tilt_deg: float,
+    min_elongation: float,
+    occluded_share: float,
+    open_top_share: float | None,
+    band_m: float | None,
+) -> None:
+    """Raise :class:`ConfigError` for a refinement setting out of its range."""
+    if not cluster_distance_m > 0:
+        raise ConfigError(f"refinement.cluster_distance_m={cluster_distance_m!r}: expected > 0")
+    if int(min_points) < 1:
+        raise ConfigError(f"refinement.min_points={min_points!r}: expected >= 1")
+    if not 0 < max_tilt_deg <= 90:
+        raise ConfigError(f"refinement.max_tilt_deg={max_tilt_deg!r}: expected 0 < tilt <= 90")
+    if not min_elongation >= 1:
+        raise ConfigError(f"refinement.min_elongation={min_elongation!r}: expected >= 1")
+    if not min_height_m >= 0:
+        raise ConfigError(f"refinement.min_height_m={min_height_m!r}: expected >= 0")
+    if not 0 <= occluded_share <= 1:
+        raise ConfigError(f"refinement.occluded_share={occluded_share!r}: expected 0..1")
+    if open_top_share is not None and not 0 < open_top_share <= 1:
+        raise ConfigError(
+            f"refinement.open_top_share={open_top_share!r}: expected 0 < share <= 1, or null"
+        )
+    if band_m is not None and not band_m > 0:
+        raise ConfigError(f"refinement.band_m={band_m!r}: expected > 0, or null")
+
+
+def _banded(
+    pts: np.ndarray, height_m: np.ndarray | None, band_m: float | None, cluster_distance_m: float
+) -> np.ndarray:
+    """The stem points, each horizontal band of ``band_m`` lifted apart from the next.
+
+    Bands are of height above ground where known (else above the lowest stem point): a
+    stem merged with a crown then gives stem-shaped pieces below and blobs above, tested
+    one by one and joined again along their axis. ``band_m: None`` returns ``pts``."""
+    if band_m is None:
+        return pts
+    base = pts[:, 2] - np.nanmin(pts[:, 2])
+    if height_m is not None:
+        hs = height_m.astype(np.float64)
+        base = np.where(np.isfinite(hs), hs, base)
+    band = np.floor(np.maximum(base, 0.0) / band_m)
+    out = pts.copy()
+    out[:, 2] += band * (10.0 * band_m + 10.0 * cluster_distance_m)  # bands never touch
+    return out
+
+
+class _LazySight:
+    """The scan's :class:`_SightIndex`, built on first use (by either line-of-sight test)."""
+
+    def __init__(self, xyz: np.ndarray, origin: Any) -> None:
+        self._xyz, self._origin, self._index = xyz, origin, None
+
+    @property
+    def index(self) -> _SightIndex:
+        if self._index is None:
+            self._index = _SightIndex.build(self._xyz, self._origin)
+        return self._index
+
+
+def _extreme_piece(
+    pieces: np.ndarray, group: np.ndarray, value: np.ndarray, *, lowest: bool
+) -> np.ndarray:
+    """Per group among ``pieces``: the piece of the lowest (or highest) ``value``, the first
+    one on ties, in the order the groups are first met."""
+    best: dict[int, int] = {}
+    for i in pieces:
+        g = int(group[i])
+        if g not in best or (value[i] < value[best[g]] if lowest else value[i] > value[best[g]]):
+            best[g] = int(i)
+    return np.fromiter(best.values(), dtype=np.int64, count=len(best))
+
+
+def _hidden_feet(
+    sight: _LazySight,
+    feats: dict[str, np.ndarray],
+    group: np.ndarray,
+    lost: np.ndarray,
+    occluded_share: float,
+) -> np.ndarray:
+    """The lowest pieces of the ungrounded stems (``lost``, a mask of pieces) whose line
+    of sight below is hidden by nearer points (:func:`occluded_below`)."""
+    piece = _extreme_piece(np.flatnonzero(lost), group, feats["z_min"], lowest=True)
+    if piece.size == 0:
+        return piece
+    share = occluded_below(
+        sight.index,
+        feats["centroid"][piece],
+        feats["axis"][piece],
+        feats["z_min"][piece],
+        feats["base_height_m"][piece],
+        origin=sight.index.origin,
+    )
+    return piece[np.nan_to_num(share, nan=0.0) >= occluded_share]
+
+
+def _open_tops(
+    sight: _LazySight,
+    feats: dict[str, np.ndarray],
+    group: np.ndarray,
+    ok: np.ndarray,
+    open_top_share: float,
+) -> np.ndarray:
+    """The groups among the kept stems (``ok``, a mask of pieces) that end in free space
+    (poles, posts): the top of each one's highest piece was seen through
+    (:func:`open_above`)."""
+    piece = _extreme_piece(np.flatnonzero(ok), group, feats["z_max"], lowest=False)
+    share = open_above(
+        sight.index, feats["centroid"][piece], feats["axis"][piece], feats["z_max"][piece]
+    )
+    return group[piece[share >= open_top_share]]
 
 
 def complete_stems(
