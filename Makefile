@@ -3,7 +3,8 @@
 #               (results/metrics.csv and the report's figures) and writes results/report.html
 #   make test   creates .venv (and .venv-3dfin) if missing, then runs the linters and the tests
 #   make env-3dfin   the 3DFin peer's own environment (docs/threedfin.md); make run and make test need it
-#   (the install step runs again when pyproject.toml changes)
+#   (the install step compiles the C kernels, cubeseg/kernels/_points.c, and runs again when
+#   pyproject.toml, setup.py or the C source change)
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -27,7 +28,7 @@ $(STAMP_3DFIN):
 	$(VENV_3DFIN)/bin/python -m pip install --quiet '$(REQ_3DFIN)'
 	touch $(STAMP_3DFIN)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py cubeseg/kernels/_points.c
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'

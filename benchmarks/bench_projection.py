@@ -264,9 +264,8 @@ def bench_laz(
 ) -> dict:
     """(b) and (c): best of ``repeat`` rounds, each round laspy.read, spherical, cubemap.
 
-    A fresh process first runs both stages on a small LAZ, so that numba's cache holds every
-    specialisation of the kernels (also for the read-only arrays of a memory-mapped Parquet):
-    the measured processes load the kernels, as every job after the first does.
+    A fresh process first runs both stages on a small LAZ (a warm-up: the interpreter's and
+    the libraries' files are in the page cache, as for every job after a DAG's first).
 
     Before each stage its outputs of the previous round are deleted, as Snakemake deletes a
     job's existing outputs before it runs the job (``Job.prepare``).
@@ -382,37 +381,30 @@ _JOBS = {
 
 
 def bench_startup(work: Path, repeat: int) -> None:
-    """Per-job start-up: each stage's job on a 20 k-point LAZ, numba's cache empty and filled.
+    """Per-job start-up: each stage's whole job process on a 20 k-point LAZ.
 
-    ``cold``: a fresh ``NUMBA_CACHE_DIR``, so the job compiles the kernels it calls (the
-    first job of a fresh install, or after the kernels' source changed); ``warm``: the cache
-    filled by an earlier job, as in every later job. Wall and CPU time of the whole process:
-    on a machine loaded by other jobs the wall time grows with the load, the CPU time less.
+    Wall and CPU time of the whole process (interpreter start to exit): on a machine loaded
+    by other jobs the wall time grows with the load, the CPU time less.
     """
     write_laz(make_scan(20_000), work / "scan.laz")
-    times: dict[str, list[float]] = {}
-    for r in range(repeat):
+    times: dict[str, list[tuple[float, float]]] = {}
+    for _ in range(repeat):
         for stage, code in _JOBS.items():
-            for state in ("cold", "warm"):
-                for name in ("f.zarr", "prev") + (("s.parquet",) if stage == "spherical" else ()):
-                    path = work / name
-                    if path.is_dir():
-                        shutil.rmtree(path)
-                    else:
-                        path.unlink(missing_ok=True)
-                cache = work / f"cache_{state}_{r if state == 'cold' else 0}"
-                env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
-                t, c = time.perf_counter(), os.times()
-                subprocess.run([sys.executable, "-c", code], cwd=work, env=env, check=True)
-                c2 = os.times()
-                cpu = c2.children_user + c2.children_system - c.children_user - c.children_system
-                times.setdefault(f"{stage} {state}", []).append((time.perf_counter() - t, cpu))
-    # each stage's first "warm" job filled the shared cache: it was cold, so it is dropped
-    print(f"per-job start-up, 20 k points, {repeat} rounds: wall s (interpreter start to "
-          "exit) / CPU s (the job and its children)")  # fmt: skip
+            for name in ("f.zarr", "prev") + (("s.parquet",) if stage == "spherical" else ()):
+                path = work / name
+                if path.is_dir():
+                    shutil.rmtree(path)
+                else:
+                    path.unlink(missing_ok=True)
+            t, c = time.perf_counter(), os.times()
+            subprocess.run([sys.executable, "-c", code], cwd=work, check=True)
+            c2 = os.times()
+            cpu = c2.children_user + c2.children_system - c.children_user - c.children_system
+            times.setdefault(stage, []).append((time.perf_counter() - t, cpu))
+    print(f"per-job start-up, 20 k points, {repeat} rounds: wall s / CPU s (the job and its "
+          "children)")  # fmt: skip
     for key, ts in times.items():
-        ts = ts[1:] if key.endswith("warm") and len(ts) > 1 else ts
-        print(f"  {key:16s} {', '.join(f'{t:.2f} / {c:.2f}' for t, c in ts)}")
+        print(f"  {key:10s} {', '.join(f'{t:.2f} / {c:.2f}' for t, c in ts)}")
 
 
 def print_rows(rows: list, extra: list[str]) -> None:
@@ -441,7 +433,7 @@ def main() -> None:
     ap.add_argument(
         "--startup",
         action="store_true",
-        help="only the per-job start-up of each stage, numba's cache cold and warm",
+        help="only the per-job start-up of each stage",
     )
     args = ap.parse_args()
     if args.startup:
@@ -464,7 +456,7 @@ def main() -> None:
     scan = make_scan(n)
     print(f"scan built in {time.perf_counter() - t:.1f} s; ranges "
           f"{scan['range'].min():.1f}-{scan['range'].max():.1f} m")  # fmt: skip
-    ours({k: v[:1000] for k, v in scan.items()})  # compile the kernels / load numba's cache
+    ours({k: v[:1000] for k, v in scan.items()})  # warm-up: first touch of the kernels' pages
     rows = []
     t_ours, c_ours, (idx, cnt) = best_of(ours, scan, args.repeat)
     t_np, c_np, (idx_np, cnt_np) = best_of(numpy_baseline, scan, max(1, args.repeat - 1))

@@ -270,14 +270,14 @@ def test_both_stages_independent_of_the_thread_count(threads, tmp_path):
         np.testing.assert_array_equal(stores[0][key][...], stores[1][key][...])
 
 
-def test_numba_is_imported_on_first_use_with_the_thread_count_set_before():
+def test_the_thread_count_is_the_one_set_and_a_new_count_takes_effect():
     code = (
-        "import numpy as np, sys\n"
+        "import numpy as np\n"
         "from cubeseg import kernels\n"
         "from cubeseg.projection.cubemap import project_to_faces\n"
-        "assert 'numba' not in sys.modules, 'imported with the package'\n"
         "kernels.set_num_threads(1)\n"
         "project_to_faces(np.ones(4), np.ones(4), np.ones(4), np.ones(4, bool))\n"
+        "kernels.set_num_threads(0)\n"  # at least 1
         "print(kernels.get_num_threads())\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -285,6 +285,12 @@ def test_numba_is_imported_on_first_use_with_the_thread_count_set_before():
     assert out.stdout.split() == ["1"]
 
 
-def test_unknown_attribute_is_an_attribute_error():
-    with pytest.raises(AttributeError, match="has no attribute 'fortran'"):
-        kernels.fortran  # noqa: B018
+def test_a_buffer_of_the_wrong_size_raises_instead_of_writing_out_of_bounds():
+    x = np.ones(10)
+    with pytest.raises(ValueError, match="r32: expected 40 bytes"):
+        kernels.range_cos(x, x, x, np.empty(9, np.float32), np.empty(10))
+    key = np.full(4 * 16, np.iinfo(np.uint64).max, np.uint64)
+    count = np.zeros(4 * 16, np.uint32)
+    with pytest.raises(ValueError, match="key: expected"):
+        kernels.finish(key[:-1], count, 4, 4, np.empty((4, 4, 4), np.int64),
+                       np.empty((4, 4, 4), np.float32), np.empty((4, 4, 4), np.uint32))  # fmt: skip

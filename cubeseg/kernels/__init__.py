@@ -1,26 +1,35 @@
-"""The per-point kernels of the spherical and cubemap stages (numba, one implementation).
+"""The per-point kernels of the spherical and cubemap stages (C, one implementation).
 
-Five loops over the points of a chunk, each one pass with no temporaries, compiled by numba
-(:mod:`cubeseg.kernels.points`) and cached on disk (``cache=True``):
+Five loops over the points of a chunk, each one pass with no temporaries, written in C
+(``cubeseg/kernels/_points.c``, the extension :mod:`cubeseg.kernels._points`, built by
+``pip install``; see setup.py):
 
-- ``unpack``: LAS point records -> contiguous x, y, z, colour bytes, intensity and ground
-  truth (:mod:`cubeseg.io.readers`);
-- ``range_cos``: range and ``z / range`` (:func:`cubeseg.projection.spherical.cartesian_to_spherical`);
-- ``assign``: cube face and pixel of every point, parallel over points
+- :func:`unpack`: LAS point records -> contiguous x, y, z, colour bytes, intensity and
+  ground truth (:mod:`cubeseg.io.las`);
+- :func:`range_cos`: range and ``z / range``
+  (:func:`cubeseg.projection.spherical.cartesian_to_spherical`);
+- :func:`assign`: cube face and pixel of every point, parallel over points
   (:func:`cubeseg.projection.cubemap.project_to_faces`);
-- ``raster``: nearest point per pixel, parallel over faces, and ``finish``: its keys to
-  row-major images (:class:`cubeseg.projection.cubemap.FaceRaster`).
+- :func:`raster`: nearest point per pixel, parallel over faces, and :func:`finish`: its keys
+  to row-major images (:class:`cubeseg.projection.cubemap.FaceRaster`).
 
-The callers check the arguments. numba is imported on the first use of a kernel, not when
-this package is imported, so that the stages that import ``cubemap`` only for its stores
-(``infer``, the report) do not pay numba's start-up. The first call in a fresh environment
-compiles (about 10-30 s for all five); later processes load numba's cache.
+The callers check the arguments' dtypes and shapes; the C functions check buffer sizes
+again and raise ``ValueError`` rather than read or write out of bounds. The C functions
+release the GIL; the two parallel kernels are split here into index or face ranges run on a
+thread pool of :func:`get_num_threads` threads (default: the CPUs this process may use).
+Results are bit for bit those of the numpy expressions they replace (built without FMA
+contraction; tests/test_kernels.py).
 """
 
 from __future__ import annotations
 
-import importlib
+import os
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from types import ModuleType
 from typing import Any
+
+import numpy as np
 
 __all__ = [
     "unpack",
@@ -32,29 +41,164 @@ __all__ = [
     "get_num_threads",
 ]
 
-_KERNELS = ("unpack", "range_cos", "assign", "raster", "finish")
+try:
+    from cubeseg.kernels import _points
+except ImportError as exc:  # pragma: no cover - an install whose build step failed
+    _points = None
+    _IMPORT_ERROR: ImportError | None = exc
+else:
+    _IMPORT_ERROR = None
+
+_MIN_SPLIT = 1 << 16  # points below which splitting over threads costs more than it gains
 
 
-def __getattr__(name: str) -> Any:
-    if name in _KERNELS:  # first use: numba is imported now
-        kernel = getattr(importlib.import_module("cubeseg.kernels.points"), name)
-        globals()[name] = kernel
-        return kernel
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+def _cpus() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+_state: dict[str, Any] = {"threads": _cpus(), "pool": None}
+
+
+def _forget_pool() -> None:
+    # a forked child has none of the parent's threads: it starts its own pool when needed
+    _state["pool"] = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
+
+
+def _c() -> ModuleType:
+    if _points is None:  # pragma: no cover - an install whose build step failed
+        raise ImportError(
+            "cubeseg's C kernels (cubeseg.kernels._points, from cubeseg/kernels/_points.c) "
+            "are not built in this installation; reinstall with a C compiler present "
+            "(`pip install -e .` in the checkout, or `make env`; on Debian/Ubuntu "
+            "`apt-get install gcc python3-dev`, in conda the `c-compiler` package) and read "
+            f"the build's output for why it failed ({_IMPORT_ERROR})"
+        )
+    return _points
 
 
 def set_num_threads(n: int) -> None:
-    """Threads of the parallel kernels (``assign``, ``raster``) called from this thread.
-
-    At least 1 and at most numba's ``NUMBA_NUM_THREADS`` (default: the CPUs).
-    """
-    import numba
-
-    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    """Threads of the parallel kernels (:func:`assign`, :func:`raster`); at least 1."""
+    n = max(1, int(n))
+    if n != _state["threads"] and _state["pool"] is not None:
+        _state["pool"].shutdown(wait=True)
+        _state["pool"] = None
+    _state["threads"] = n
 
 
 def get_num_threads() -> int:
-    """Threads of the parallel kernels called from this thread."""
-    import numba
+    """Threads of the parallel kernels."""
+    return int(_state["threads"])
 
-    return int(numba.get_num_threads())
+
+def _run_parts(fn: Callable[[int, int], Any], parts: list[tuple[int, int]]) -> list[Any]:
+    """``fn(lo, hi)`` for every part: on the pool when there are several."""
+    if len(parts) == 1:
+        return [fn(*parts[0])]
+    pool = _state["pool"]
+    if pool is None:
+        pool = _state["pool"] = ThreadPoolExecutor(
+            _state["threads"], thread_name_prefix="cubeseg-kernel"
+        )
+    return list(pool.map(lambda p: fn(*p), parts))
+
+
+def _split(n: int, parts: int) -> list[tuple[int, int]]:
+    parts = max(1, min(parts, n))
+    edges = [n * k // parts for k in range(parts + 1)]
+    return [(edges[k], edges[k + 1]) for k in range(parts)]
+
+
+def unpack(*args: np.ndarray) -> int:
+    """LAS point records (strided field views) -> contiguous arrays, in one pass.
+
+    ``unpack(X, Y, Z, scale, offset, R, G, B, inten_in, e1_in, e2_in, x, y, z, rgb, inten,
+    e1, e2)``: optional inputs are given as empty arrays; ``rgb`` (2, 3, n) uint8 receives
+    the high (``rgb[0]``) and low (``rgb[1]``) bytes of the 16-bit colour. Returns the
+    largest colour value seen.
+    """
+    return int(_c().unpack(*args))
+
+
+def range_cos(
+    x: np.ndarray, y: np.ndarray, z: np.ndarray, r32: np.ndarray, cos_polar: np.ndarray
+) -> None:
+    """range (float32) and ``z / range`` clipped to [-1, 1] (float64, NaN kept)."""
+    _c().range_cos(x, y, z, r32, cos_polar)
+
+
+def assign(
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    valid: np.ndarray,
+    cos_a: float,
+    sin_a: float,
+    face_map: np.ndarray,
+    size: int,
+    out_face: np.ndarray,
+    out_pixel: np.ndarray,
+) -> None:
+    """Face (int8) and pixel (int32) of every point; see ``cubemap.project_to_faces``."""
+    c = _c()
+    n = x.shape[0]
+    parts = _split(n, _state["threads"] if n >= _MIN_SPLIT else 1)
+    valid_u8 = valid.view(np.uint8)
+    _run_parts(
+        lambda lo, hi: c.assign(
+            x, y, z, valid_u8, cos_a, sin_a, face_map, size, out_face, out_pixel, lo, hi
+        ),
+        parts,
+    )
+
+
+def raster(
+    face: np.ndarray,
+    pixel: np.ndarray,
+    rbits: np.ndarray,
+    start: int,
+    n_faces: int,
+    size: int,
+    key: np.ndarray,
+    count: np.ndarray,
+    src: np.ndarray,
+    dst: np.ndarray,
+) -> int:
+    """Nearest point per pixel of one chunk into ``key`` / ``count`` (F*S*S each).
+
+    ``key[k] = (float32 bits of the range) << 32 | point index``, so the smallest key is
+    the nearest point and, among exact range ties, the lowest index; the raster is stored
+    column-major per face. ``src`` (n, c) uint8 attributes of a point are copied to ``dst``
+    (F*S*S, c) when it becomes its pixel's winner (c may be 0). Returns the number of
+    points with a face in range but a pixel outside [0, S*S).
+    """
+    c = _c()
+    nc = src.shape[1]
+    # one thread per range of faces: a face's pixels are written by one thread only
+    parts = _split(n_faces, _state["threads"] if face.shape[0] >= _MIN_SPLIT else 1)
+    bad = _run_parts(
+        lambda lo, hi: c.raster(
+            face, pixel, rbits, start, n_faces, size, key, count, src, nc, dst, lo, hi
+        ),
+        parts,
+    )
+    return int(sum(bad))
+
+
+def finish(
+    key: np.ndarray,
+    count: np.ndarray,
+    n_faces: int,
+    size: int,
+    out_index: np.ndarray,
+    out_depth: np.ndarray,
+    out_count: np.ndarray,
+) -> None:
+    """Column-major raster keys -> row-major (F, S, S) point index, depth and count."""
+    _c().finish(key, count, n_faces, size, out_index, out_depth, out_count)

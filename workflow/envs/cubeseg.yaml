@@ -5,6 +5,7 @@ channels:
   - nodefaults
 dependencies:
   - python =3.11
+  - c-compiler  # builds cubeseg's C kernels (cubeseg/kernels/_points.c) at `pip install -e ../..`
   - numpy >=1.26
   - pandas >=2.1
   - pyarrow >=15

@@ -1,0 +1,600 @@
+/*
+ * cubeseg.kernels._points: the per-point kernels of the spherical and cubemap stages, in C
+ * (a CPython extension, built by `pip install`; see setup.py and cubeseg/kernels/__init__.py).
+ *
+ * Why C: the kernels start in microseconds, and every stage of the DAG is a new process.
+ * The same kernels compiled by numba were as fast per point but cost about 0.6 s CPU of
+ * start-up in each job (numba's import and loading its cache), which missed the projection
+ * goal (docs/projection.md, "Implementation").
+ *
+ * Every function releases the GIL while it loops: the Python wrappers in
+ * cubeseg/kernels/__init__.py split the two parallel kernels into index or face ranges and
+ * run them on a thread pool.
+ * Floating point: built with -ffp-contract=off, so no FMA changes a rounding; the results
+ * are bit for bit those of the numpy expressions they replace (tests/test_kernels.py).
+ *
+ * Inputs are any buffer (numpy arrays); the Python wrappers check dtypes and shapes, and
+ * these functions check buffer sizes again so that a wrong call raises instead of
+ * reading or writing out of bounds.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define BLOCK 512 /* records per block of the unpack pass: 512 x 41 B stays in L1/L2 */
+
+#if defined(_MSC_VER) && !defined(__clang__)
+#define restrict __restrict /* MSVC's C mode knows restrict only with /std:c11 */
+#endif
+
+/* ---------------------------------------------------------------------------------- */
+/* buffer helpers                                                                      */
+/* ---------------------------------------------------------------------------------- */
+
+typedef struct {
+    Py_buffer view;
+    int held;
+} buf_t;
+
+static void release(buf_t *b) {
+    if (b->held) {
+        PyBuffer_Release(&b->view);
+        b->held = 0;
+    }
+}
+
+/* A C-contiguous buffer of exactly n items of itemsize bytes (writable if asked). */
+static int get_contig(PyObject *obj, buf_t *b, Py_ssize_t n, Py_ssize_t itemsize, int writable,
+                      const char *name) {
+    int flags = PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &b->view, flags) < 0) {
+        return -1;
+    }
+    b->held = 1;
+    if (b->view.len != n * itemsize) {
+        PyErr_Format(PyExc_ValueError, "%s: expected %zd bytes (%zd items of %zd), got %zd", name,
+                     n * itemsize, n, itemsize, b->view.len);
+        release(b);
+        return -1;
+    }
+    return 0;
+}
+
+/* A 1-D strided integer buffer of n items (n == 0 allowed: "absent").
+ * *kind is 1 for signed, 0 for unsigned; *size the item size in bytes. */
+static int get_strided_int(PyObject *obj, buf_t *b, Py_ssize_t n, int *kind, int *size,
+                           const char *name) {
+    if (PyObject_GetBuffer(obj, &b->view, PyBUF_STRIDED_RO | PyBUF_FORMAT) < 0) {
+        return -1;
+    }
+    b->held = 1;
+    if (b->view.ndim != 1 || b->view.shape[0] != n) {
+        PyErr_Format(PyExc_ValueError, "%s: expected a 1-D buffer of %zd items", name, n);
+        release(b);
+        return -1;
+    }
+    const char *f = b->view.format ? b->view.format : "B";
+    if (*f == '@' || *f == '=' || *f == '<' || *f == '>' || *f == '!') {
+#if PY_LITTLE_ENDIAN
+        int ok = (*f != '>' && *f != '!');
+#else
+        int ok = (*f != '<');
+#endif
+        if (!ok) {
+            PyErr_Format(PyExc_ValueError, "%s: non-native byte order (%s)", name,
+                         b->view.format);
+            release(b);
+            return -1;
+        }
+        f++;
+    }
+    if (f[0] == '\0' || f[1] != '\0' || strchr("bBhHiIlLqQ", f[0]) == NULL) {
+        PyErr_Format(PyExc_ValueError, "%s: expected an integer buffer, got format %s", name,
+                     b->view.format);
+        release(b);
+        return -1;
+    }
+    *kind = (f[0] >= 'a' && f[0] <= 'z');
+    *size = (int)b->view.itemsize;
+    if (!(*size == 1 || *size == 2 || *size == 4 || *size == 8)) {
+        PyErr_Format(PyExc_ValueError, "%s: unsupported item size %d", name, *size);
+        release(b);
+        return -1;
+    }
+    return 0;
+}
+
+/* m items of a strided integer field, from item j0 on, into tmp (as int64). */
+static void read_block(const buf_t *b, int kind, int size, Py_ssize_t j0, Py_ssize_t m,
+                       int64_t *tmp) {
+    const char *p = (const char *)b->view.buf + j0 * b->view.strides[0];
+    Py_ssize_t s = b->view.strides[0];
+    Py_ssize_t j;
+#define READ_AS(T)                          \
+    for (j = 0; j < m; j++) {               \
+        T v;                                \
+        memcpy(&v, p + j * s, sizeof(T));   \
+        tmp[j] = (int64_t)v;                \
+    }
+    switch (size * 2 + kind) {
+        case 2: READ_AS(uint8_t); break;
+        case 3: READ_AS(int8_t); break;
+        case 4: READ_AS(uint16_t); break;
+        case 5: READ_AS(int16_t); break;
+        case 8: READ_AS(uint32_t); break;
+        case 9: READ_AS(int32_t); break;
+        case 16: READ_AS(uint64_t); break;
+        default: READ_AS(int64_t); break;
+    }
+#undef READ_AS
+}
+
+/* ---------------------------------------------------------------------------------- */
+/* unpack: LAS point records (strided field views) -> contiguous arrays, one pass      */
+/* ---------------------------------------------------------------------------------- */
+
+PyDoc_STRVAR(unpack_doc,
+             "unpack(X, Y, Z, scale, offset, R, G, B, inten_in, e1_in, e2_in,\n"
+             "       x, y, z, rgb, inten, e1, e2) -> peak colour value\n\n"
+             "X, Y, Z: int32 field views (n,); scale, offset: 3 float64; R, G, B, inten_in:\n"
+             "uint16 views of n or 0 items (absent); e1_in, e2_in: integer views (n or 0).\n"
+             "x, y, z: float64 (n,) out (X * scale + offset); rgb: uint8 (2, 3, n) or empty, the\n"
+             "high (rgb[0]) and low (rgb[1]) bytes of the colour;\n"
+             "inten: float32 (n or 0); e1: uint8 (n or 0); e2: int32 (n or 0).");
+
+static PyObject *unpack(PyObject *self, PyObject *args) {
+    PyObject *o[18];
+    if (!PyArg_ParseTuple(args, "OOOOOOOOOOOOOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5],
+                          &o[6], &o[7], &o[8], &o[9], &o[10], &o[11], &o[12], &o[13], &o[14],
+                          &o[15], &o[16], &o[17])) {
+        return NULL;
+    }
+    buf_t in[9]; /* X Y Z R G B inten e1 e2 */
+    memset(in, 0, sizeof in);
+    int kind[9], size[9];
+    buf_t sc = {0}, off = {0}, x = {0}, y = {0}, z = {0}, rgb = {0}, it = {0}, e1 = {0},
+          e2 = {0};
+    PyObject *result = NULL;
+    static const char *names[9] = {"X", "Y", "Z", "R", "G", "B", "inten_in", "e1_in", "e2_in"};
+    Py_ssize_t n = PyObject_Length(o[0]); /* X; its shape is checked below */
+    if (n < 0) {
+        return NULL;
+    }
+    int has[9];
+    for (int k = 0; k < 9; k++) {
+        PyObject *obj = o[k < 3 ? k : k + 2];
+        Py_ssize_t len = PyObject_Length(obj);
+        if (len < 0) {
+            goto done;
+        }
+        has[k] = (len == n);
+        if (k < 3 && !has[k]) {
+            PyErr_Format(PyExc_ValueError, "%s: expected %zd items", names[k], n);
+            goto done;
+        }
+        if (get_strided_int(obj, &in[k], has[k] ? n : 0, &kind[k], &size[k], names[k]) < 0) {
+            goto done;
+        }
+        if (k < 3 && !(size[k] == 4 && kind[k] == 1)) {
+            PyErr_Format(PyExc_ValueError, "%s: expected int32", names[k]);
+            goto done;
+        }
+        if (k >= 3 && k < 7 && has[k] && !(size[k] == 2 && kind[k] == 0)) {
+            PyErr_Format(PyExc_ValueError, "%s: expected uint16", names[k]);
+            goto done;
+        }
+    }
+    if (has[3] != has[4] || has[3] != has[5]) {
+        PyErr_SetString(PyExc_ValueError, "R, G, B: all present or all absent");
+        goto done;
+    }
+    if (get_contig(o[3], &sc, 3, 8, 0, "scale") < 0 || get_contig(o[4], &off, 3, 8, 0, "offset") < 0 ||
+        get_contig(o[11], &x, n, 8, 1, "x") < 0 || get_contig(o[12], &y, n, 8, 1, "y") < 0 ||
+        get_contig(o[13], &z, n, 8, 1, "z") < 0 ||
+        get_contig(o[14], &rgb, has[3] ? 6 * n : 0, 1, 1, "rgb") < 0 ||
+        get_contig(o[15], &it, has[6] ? n : 0, 4, 1, "inten") < 0 ||
+        get_contig(o[16], &e1, has[7] ? n : 0, 1, 1, "e1") < 0 ||
+        get_contig(o[17], &e2, has[8] ? n : 0, 4, 1, "e2") < 0) {
+        goto done;
+    }
+    uint16_t cmax = 0; /* the largest colour value */
+    {
+        double scale[3], add[3];
+        memcpy(scale, sc.view.buf, sizeof scale);
+        memcpy(add, off.view.buf, sizeof add);
+        double *out[3] = {(double *)x.view.buf, (double *)y.view.buf, (double *)z.view.buf};
+        uint8_t *c = (uint8_t *)rgb.view.buf;
+        float *fi = (float *)it.view.buf;
+        uint8_t *u1 = (uint8_t *)e1.view.buf;
+        int32_t *i2 = (int32_t *)e2.view.buf;
+        int64_t tmp[BLOCK];
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t j0 = 0; j0 < n; j0 += BLOCK) {
+            Py_ssize_t m = n - j0 < BLOCK ? n - j0 : BLOCK;
+            for (int k = 0; k < 3; k++) { /* int32 -> float64, laspy's X * scale + offset */
+                const char *p = (const char *)in[k].view.buf + j0 * in[k].view.strides[0];
+                const Py_ssize_t st = in[k].view.strides[0];
+                const double sk = scale[k], ak = add[k];
+                double *restrict d = out[k] + j0;
+                for (Py_ssize_t j = 0; j < m; j++) {
+                    int32_t v;
+                    memcpy(&v, p + j * st, 4);
+                    d[j] = (double)v * sk + ak;
+                }
+            }
+            for (int k = 3; k < 7; k++) { /* uint16 colour (peak tracked) and intensity */
+                if (!has[k]) {
+                    continue;
+                }
+                const char *p = (const char *)in[k].view.buf + j0 * in[k].view.strides[0];
+                const Py_ssize_t st = in[k].view.strides[0];
+                if (k < 6) { /* high bytes to rgb[0, k - 3], low bytes to rgb[1, k - 3] */
+                    uint8_t *restrict hi = c + (k - 3) * n + j0;
+                    uint8_t *restrict lo = c + (k - 3 + 3) * n + j0;
+                    uint16_t mx = cmax;
+                    for (Py_ssize_t j = 0; j < m; j++) {
+                        uint16_t v;
+                        memcpy(&v, p + j * st, 2);
+                        hi[j] = (uint8_t)(v >> 8);
+                        lo[j] = (uint8_t)(v & 0xFF);
+                        mx = v > mx ? v : mx;
+                    }
+                    cmax = mx;
+                } else {
+                    float *restrict d = fi + j0;
+                    for (Py_ssize_t j = 0; j < m; j++) {
+                        uint16_t v;
+                        memcpy(&v, p + j * st, 2);
+                        d[j] = (float)v;
+                    }
+                }
+            }
+            if (has[7]) { /* ground truth: any integer type, cast as numpy's astype does */
+                read_block(&in[7], kind[7], size[7], j0, m, tmp);
+                for (Py_ssize_t j = 0; j < m; j++) {
+                    u1[j0 + j] = (uint8_t)tmp[j];
+                }
+            }
+            if (has[8]) {
+                read_block(&in[8], kind[8], size[8], j0, m, tmp);
+                for (Py_ssize_t j = 0; j < m; j++) {
+                    i2[j0 + j] = (int32_t)(uint32_t)(uint64_t)tmp[j];
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = PyLong_FromLong(cmax);
+done:
+    for (int k = 0; k < 9; k++) {
+        release(&in[k]);
+    }
+    release(&sc); release(&off); release(&x); release(&y); release(&z);
+    release(&rgb); release(&it); release(&e1); release(&e2);
+    return result;
+}
+
+/* ---------------------------------------------------------------------------------- */
+/* range_cos: range (float32) and z / range clipped to [-1, 1] (float64)               */
+/* ---------------------------------------------------------------------------------- */
+
+static PyObject *range_cos(PyObject *self, PyObject *args) {
+    PyObject *ox, *oy, *oz, *orr, *oc;
+    if (!PyArg_ParseTuple(args, "OOOOO", &ox, &oy, &oz, &orr, &oc)) {
+        return NULL;
+    }
+    Py_ssize_t n = PyObject_Length(ox);
+    if (n < 0) {
+        return NULL;
+    }
+    buf_t x = {0}, y = {0}, z = {0}, r = {0}, c = {0};
+    PyObject *result = NULL;
+    if (get_contig(ox, &x, n, 8, 0, "x") < 0 || get_contig(oy, &y, n, 8, 0, "y") < 0 ||
+        get_contig(oz, &z, n, 8, 0, "z") < 0 || get_contig(orr, &r, n, 4, 1, "r32") < 0 ||
+        get_contig(oc, &c, n, 8, 1, "cos_polar") < 0) {
+        goto done;
+    }
+    {
+        const double *X = x.view.buf, *Y = y.view.buf, *Z = z.view.buf;
+        float *R = r.view.buf;
+        double *C = c.view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++) {
+            double rr = sqrt(X[i] * X[i] + Y[i] * Y[i] + Z[i] * Z[i]); /* numpy's order */
+            R[i] = (float)rr;
+            double v = Z[i] / rr;
+            if (v > 1.0) {
+                v = 1.0;
+            } else if (v < -1.0) {
+                v = -1.0;
+            }
+            C[i] = v;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = Py_NewRef(Py_None);
+done:
+    release(&x); release(&y); release(&z); release(&r); release(&c);
+    return result;
+}
+
+/* ---------------------------------------------------------------------------------- */
+/* assign: cube face and pixel of points lo..hi (the rules: cubemap.project_to_faces)   */
+/* ---------------------------------------------------------------------------------- */
+
+static PyObject *assign(PyObject *self, PyObject *args) {
+    PyObject *ox, *oy, *oz, *ov, *om, *of, *op;
+    double ca, sa;
+    Py_ssize_t size, lo, hi;
+    if (!PyArg_ParseTuple(args, "OOOOddOnOOnn", &ox, &oy, &oz, &ov, &ca, &sa, &om, &size, &of,
+                          &op, &lo, &hi)) {
+        return NULL;
+    }
+    Py_ssize_t n = PyObject_Length(ox);
+    if (n < 0) {
+        return NULL;
+    }
+    if (lo < 0 || hi > n || lo > hi || size < 1) {
+        PyErr_SetString(PyExc_ValueError, "assign: bad range or size");
+        return NULL;
+    }
+    buf_t x = {0}, y = {0}, z = {0}, v = {0}, fm = {0}, f = {0}, p = {0};
+    PyObject *result = NULL;
+    if (get_contig(ox, &x, n, 8, 0, "x") < 0 || get_contig(oy, &y, n, 8, 0, "y") < 0 ||
+        get_contig(oz, &z, n, 8, 0, "z") < 0 || get_contig(ov, &v, n, 1, 0, "valid") < 0 ||
+        get_contig(om, &fm, 6, 1, 0, "face_map") < 0 ||
+        get_contig(of, &f, n, 1, 1, "out_face") < 0 ||
+        get_contig(op, &p, n, 4, 1, "out_pixel") < 0) {
+        goto done;
+    }
+    {
+        const double *X = x.view.buf, *Y = y.view.buf, *Z = z.view.buf;
+        const uint8_t *V = v.view.buf;
+        const int8_t *M = fm.view.buf;
+        int8_t *F = f.view.buf;
+        int32_t *P = p.view.buf;
+        const double S = (double)size;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = lo; i < hi; i++) {
+            F[i] = -1;
+            P[i] = -1;
+            if (!V[i]) {
+                continue;
+            }
+            double xi = X[i], yi = Y[i];
+            double xr = xi * ca + yi * sa;
+            double yr = yi * ca - xi * sa;
+            double zr = Z[i];
+            double ax = fabs(xr), ay = fabs(yr), az = fabs(zr);
+            double m;
+            int full;
+            /* first maximum: x before y before z; NaN fails every comparison */
+            if (ax >= ay && ax >= az) {
+                m = ax;
+                full = xr > 0 ? 0 : 1;
+            } else if (ay >= az) {
+                m = ay;
+                full = yr > 0 ? 2 : 3;
+            } else {
+                m = az;
+                full = zr > 0 ? 4 : 5;
+            }
+            if (!(m > 0.0) || !(m < INFINITY)) {
+                continue;
+            }
+            int fi = M[full];
+            if (fi < 0) {
+                continue;
+            }
+            double inv = 1.0 / m, u, w;
+            switch (full) {
+                case 0: u = -yr * inv; w = zr * inv; break; /* px: right -y, up +z */
+                case 1: u = yr * inv; w = zr * inv; break;  /* nx: right +y, up +z */
+                case 2: u = xr * inv; w = zr * inv; break;  /* py: right +x, up +z */
+                case 3: u = -xr * inv; w = zr * inv; break; /* ny: right -x, up +z */
+                case 4: u = yr * inv; w = xr * inv; break;  /* pz: right +y, up +x */
+                default: u = -yr * inv; w = xr * inv; break; /* nz: right -y, up +x */
+            }
+            int64_t col = (int64_t)floor((u + 1.0) * 0.5 * S);
+            int64_t row = (int64_t)floor((1.0 - w) * 0.5 * S);
+            if (col < 0) {
+                col = 0;
+            } else if (col >= size) {
+                col = size - 1;
+            }
+            if (row < 0) {
+                row = 0;
+            } else if (row >= size) {
+                row = size - 1;
+            }
+            F[i] = (int8_t)fi;
+            P[i] = (int32_t)(row * size + col);
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = Py_NewRef(Py_None);
+done:
+    release(&x); release(&y); release(&z); release(&v); release(&fm); release(&f); release(&p);
+    return result;
+}
+
+/* ---------------------------------------------------------------------------------- */
+/* raster: nearest point per pixel for the faces f_lo..f_hi of one chunk               */
+/* ---------------------------------------------------------------------------------- */
+
+static PyObject *raster(PyObject *self, PyObject *args) {
+    PyObject *oface, *opix, *obits, *okey, *ocount, *osrc, *odst;
+    Py_ssize_t start, n_faces, size, f_lo, f_hi, nc;
+    if (!PyArg_ParseTuple(args, "OOOnnnOOOnOnn", &oface, &opix, &obits, &start, &n_faces, &size,
+                          &okey, &ocount, &osrc, &nc, &odst, &f_lo, &f_hi)) {
+        return NULL;
+    }
+    Py_ssize_t n = PyObject_Length(oface);
+    if (n < 0) {
+        return NULL;
+    }
+    if (size < 1 || n_faces < 0 || nc < 0 || f_lo < 0 || f_hi > n_faces || f_lo > f_hi ||
+        start < 0) {
+        PyErr_SetString(PyExc_ValueError, "raster: bad faces, size or start");
+        return NULL;
+    }
+    Py_ssize_t npix = size * size;
+    buf_t fa = {0}, pa = {0}, ba = {0}, ka = {0}, ca = {0}, sa = {0}, da = {0};
+    PyObject *result = NULL;
+    if (get_contig(oface, &fa, n, 1, 0, "face") < 0 || get_contig(opix, &pa, n, 4, 0, "pixel") < 0 ||
+        get_contig(obits, &ba, n, 4, 0, "rbits") < 0 ||
+        get_contig(okey, &ka, n_faces * npix, 8, 1, "key") < 0 ||
+        get_contig(ocount, &ca, n_faces * npix, 4, 1, "count") < 0 ||
+        get_contig(osrc, &sa, n * nc, 1, 0, "src") < 0 ||
+        get_contig(odst, &da, n_faces * npix * nc, 1, 1, "dst") < 0) {
+        goto done;
+    }
+    Py_ssize_t bad = 0;
+    {
+        const int8_t *F = fa.view.buf;
+        const int32_t *P = pa.view.buf;
+        const uint32_t *B = ba.view.buf;
+        uint64_t *K = ka.view.buf;
+        uint32_t *C = ca.view.buf;
+        const uint8_t *src = sa.view.buf;
+        uint8_t *dst = da.view.buf;
+        const double inv = 1.0 / (double)size;
+        Py_BEGIN_ALLOW_THREADS
+        /* The raster is stored column-major per face (k = face * S * S + col * S + row): a
+         * TLS sweeps vertical lines, so consecutive points fall in neighbouring rows of one
+         * column and hit neighbouring memory instead of one cache line / page per point.
+         * key[k] = (float32 bits of the range) << 32 | point index: for non-negative finite
+         * floats the bit pattern orders like the value, so the smallest key is the nearest
+         * point and, among exact range ties, the lowest index. */
+        for (Py_ssize_t f = f_lo; f < f_hi; f++) {
+            Py_ssize_t base = f * npix;
+            for (Py_ssize_t i = 0; i < n; i++) {
+                if (F[i] != f) {
+                    continue;
+                }
+                uint32_t b = B[i];
+                if (b >= 0x7F800000u) { /* negative, inf or NaN range */
+                    continue;
+                }
+                int64_t p = P[i];
+                if (p < 0 || p >= npix) {
+                    bad++;
+                    continue;
+                }
+                int64_t row = (int64_t)((double)p * inv);
+                if (row * size > p) {
+                    row -= 1;
+                } else if ((row + 1) * size <= p) {
+                    row += 1;
+                }
+                Py_ssize_t k = base + (p - row * size) * size + row;
+                C[k] += 1;
+                uint64_t kk = ((uint64_t)b << 32) | (uint64_t)(start + i);
+                if (kk < K[k]) {
+                    K[k] = kk;
+                    for (Py_ssize_t c = 0; c < nc; c++) {
+                        dst[k * nc + c] = src[i * nc + c];
+                    }
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = PyLong_FromSsize_t(bad);
+done:
+    release(&fa); release(&pa); release(&ba); release(&ka); release(&ca); release(&sa);
+    release(&da);
+    return result;
+}
+
+/* ---------------------------------------------------------------------------------- */
+/* finish: column-major keys -> row-major point index / depth / count                  */
+/* ---------------------------------------------------------------------------------- */
+
+static PyObject *finish(PyObject *self, PyObject *args) {
+    PyObject *okey, *ocount, *oidx, *odep, *ocnt;
+    Py_ssize_t n_faces, size;
+    if (!PyArg_ParseTuple(args, "OOnnOOO", &okey, &ocount, &n_faces, &size, &oidx, &odep, &ocnt)) {
+        return NULL;
+    }
+    if (size < 1 || n_faces < 0) {
+        PyErr_SetString(PyExc_ValueError, "finish: bad faces or size");
+        return NULL;
+    }
+    Py_ssize_t total = n_faces * size * size;
+    buf_t ka = {0}, ca = {0}, ia = {0}, da = {0}, oa = {0};
+    PyObject *result = NULL;
+    if (get_contig(okey, &ka, total, 8, 0, "key") < 0 ||
+        get_contig(ocount, &ca, total, 4, 0, "count") < 0 ||
+        get_contig(oidx, &ia, total, 8, 1, "out_index") < 0 ||
+        get_contig(odep, &da, total, 4, 1, "out_depth") < 0 ||
+        get_contig(ocnt, &oa, total, 4, 1, "out_count") < 0) {
+        goto done;
+    }
+    {
+        const uint64_t *K = ka.view.buf;
+        const uint32_t *C = ca.view.buf;
+        int64_t *I = ia.view.buf;
+        float *D = da.view.buf;
+        uint32_t *O = oa.view.buf;
+        const Py_ssize_t tile = 32, npix = size * size;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t f = 0; f < n_faces; f++) {
+            Py_ssize_t base = f * npix;
+            for (Py_ssize_t r0 = 0; r0 < size; r0 += tile) {
+                Py_ssize_t r1 = r0 + tile < size ? r0 + tile : size;
+                for (Py_ssize_t c0 = 0; c0 < size; c0 += tile) {
+                    Py_ssize_t c1 = c0 + tile < size ? c0 + tile : size;
+                    for (Py_ssize_t col = c0; col < c1; col++) {
+                        for (Py_ssize_t row = r0; row < r1; row++) {
+                            Py_ssize_t k = base + col * size + row;
+                            Py_ssize_t o = base + row * size + col;
+                            uint64_t kk = K[k];
+                            O[o] = C[k];
+                            if (kk == UINT64_MAX) {
+                                I[o] = -1;
+                                D[o] = NAN;
+                            } else {
+                                uint32_t hi = (uint32_t)(kk >> 32);
+                                float d;
+                                memcpy(&d, &hi, 4);
+                                I[o] = (int64_t)(kk & 0xFFFFFFFFu);
+                                D[o] = d;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = Py_NewRef(Py_None);
+done:
+    release(&ka); release(&ca); release(&ia); release(&da); release(&oa);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"unpack", unpack, METH_VARARGS, unpack_doc},
+    {"range_cos", range_cos, METH_VARARGS,
+     "range_cos(x, y, z, r32, cos_polar): float64 (n,) in; float32 range and float64\n"
+     "z / range clipped to [-1, 1] (NaN kept) out."},
+    {"assign", assign, METH_VARARGS,
+     "assign(x, y, z, valid, cos_a, sin_a, face_map, size, out_face, out_pixel, lo, hi)"},
+    {"raster", raster, METH_VARARGS,
+     "raster(face, pixel, rbits, start, n_faces, size, key, count, src, nc, dst, f_lo, f_hi)\n"
+     "-> number of points whose pixel is outside [0, size * size)"},
+    {"finish", finish, METH_VARARGS,
+     "finish(key, count, n_faces, size, out_index, out_depth, out_count)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "cubeseg.kernels._points",
+    "Per-point kernels of the spherical and cubemap stages (C; see cubeseg/kernels/__init__.py).", -1,
+    methods, NULL, NULL, NULL, NULL,
+};
+
+PyMODINIT_FUNC PyInit__points(void) { return PyModule_Create(&module); }
