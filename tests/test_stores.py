@@ -177,6 +177,33 @@ def test_ground_round_trip_and_defects(tmp_path):
         match=wording(bad, r"cannot read the columns ground, height_m \(.*\)", "ground"),
     ):
         stores.read_ground(bad, 1)
+    nulls = tmp_path / "nulls.parquet"
+    pq.write_table(
+        pa.table(
+            {"ground": pa.array([True, None]), "height_m": pa.array([0.0, 1.0], pa.float32())}
+        ),
+        nulls,
+    )
+    problem = r"column 'ground' has 1 nulls; cubeseg's files hold none .*"
+    with pytest.raises(FormatError, match=wording(nulls, problem, "ground")):
+        stores.read_ground(nulls, 2)
+
+
+def test_reading_the_stores_does_not_import_pandas(tmp_path):
+    # pandas' import costs about a second per job; Array.to_numpy would pay it
+    import subprocess
+    import sys
+
+    path = tmp_path / "g.parquet"
+    stores.write_ground_file(path, np.ones(3, bool), np.zeros(3, np.float32), method="csf",
+                             params={})  # fmt: skip
+    code = (
+        "import sys\nfrom cubeseg.io import stores\n"
+        f"stores.read_ground({str(path)!r}, 3)\n"
+        "assert 'pandas' not in sys.modules, 'pandas was imported'\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
 
 
 # ----------------------------------------------------------------- the reader protocol

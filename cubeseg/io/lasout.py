@@ -268,6 +268,19 @@ def _drop_copc(src: Path, hdr: laspy.LasHeader, evlrs: Any) -> Any:
     return type(evlrs)([v for v in evlrs if getattr(v, "user_id", "") != "copc"])
 
 
+def _record_prefix(old: np.dtype, new: np.dtype) -> int:
+    """The size of ``old`` when its records are the first bytes of ``new``'s (every field at
+    the same offset with the same type, no gap), else 0 (copy field by field)."""
+    fields = old.fields or {}
+    new_fields = new.fields or {}
+    end = 0
+    for name, (dt, off, *_) in sorted(fields.items(), key=lambda f: f[1][1]):
+        if off != end or name not in new_fields or new_fields[name][:2] != (dt, off):
+            return 0
+        end = off + dt.itemsize
+    return int(end) if fields and end == old.itemsize <= new.itemsize else 0
+
+
 def _write_from_las(src: Path, out: Path, cols: Mapping[str, np.ndarray], chunk_size: int) -> None:
     try:
         reader = laspy.open(str(src))
@@ -298,11 +311,16 @@ def _write_from_las(src: Path, out: Path, cols: Mapping[str, np.ndarray], chunk_
                     closefd=False,
                 )
                 done = 0
+                prefix = _record_prefix(hdr.point_format.dtype(), new_hdr.point_format.dtype())
                 for chunk in reader.chunk_iterator(int(chunk_size)):
                     m = len(chunk)
                     rec = laspy.PackedPointRecord.zeros(m, new_hdr.point_format)
-                    for name in old_names:
-                        rec.array[name] = chunk.array[name]
+                    if prefix:  # the source record is the new one's first bytes: one copy
+                        out_bytes = rec.array.view(np.uint8).reshape(m, -1)
+                        out_bytes[:, :prefix] = chunk.array.view(np.uint8).reshape(m, -1)
+                    else:
+                        for name in old_names:
+                            rec.array[name] = chunk.array[name]
                     for name, arr in cols.items():
                         rec.array[name] = arr[done : done + m]
                     writer.write_points(rec)

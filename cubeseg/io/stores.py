@@ -306,14 +306,17 @@ class SphericalFile:
         return list(self.parquet.schema_arrow.names)
 
     def read(self, columns: Sequence[str]) -> dict[str, np.ndarray]:
-        """Read whole columns as numpy arrays (one column's Arrow copy alive at a time)."""
+        """Read whole columns as numpy arrays (one column's Arrow copy alive at a time).
+
+        Read-only views of Arrow's buffers where a column is one chunk (without pandas,
+        whose import ``ChunkedArray.to_numpy`` would pay: about 1 s)."""
         try:
             table = self.parquet.read(columns=list(columns))
         except (OSError, pa.ArrowException) as exc:
             raise invalid("spherical", self.path, f"reading failed ({exc})") from exc
         cols = {}
         for c in columns:
-            cols[c] = table.column(c).to_numpy()
+            cols[c] = self.to_numpy(table.column(c), c)
             table = table.drop_columns([c])
         return cols
 
@@ -345,25 +348,8 @@ class SphericalFile:
             yield pf.read_row_groups(group, columns=columns)
 
     def to_numpy(self, arr: Any, name: str) -> np.ndarray:
-        """Arrow (chunked) array -> numpy without pandas (``to_numpy`` imports pandas: ~1 s)."""
-        if hasattr(arr, "chunks"):  # ChunkedArray (from read_row_groups)
-            parts = [self.to_numpy(c, name) for c in arr.chunks]
-            if len(parts) == 1:
-                return parts[0]
-            return np.concatenate(parts) if parts else np.empty(0, dtype=_numpy_dtype(arr.type))
-        if arr.null_count:
-            raise invalid(
-                "spherical", self.path,
-                f"column {name!r} has {arr.null_count} nulls, where invalid points carry "
-                "valid=False and NaN coordinates",
-            )  # fmt: skip
-        n, off = len(arr), arr.offset
-        buf = arr.buffers()[1]
-        if str(arr.type) == "bool":
-            bits = np.frombuffer(buf, dtype=np.uint8, count=(off + n + 7) // 8)
-            return np.unpackbits(bits, bitorder="little")[off : off + n].view(np.bool_)
-        dtype = _numpy_dtype(arr.type)
-        return np.frombuffer(buf, dtype=dtype, count=n, offset=off * dtype.itemsize)
+        """Arrow (chunked) array -> numpy without pandas (:func:`arrow_to_numpy`)."""
+        return arrow_to_numpy(arr, "spherical", self.path, name)
 
     def intensity_limits(self) -> tuple[float, float] | None:
         """Finite (min, max) of the ``intensity`` column, None without one."""
@@ -715,10 +701,40 @@ def write_ground_file(
         pq.write_table(out, tmp, compression="zstd")
 
 
+def arrow_to_numpy(arr: Any, kind: str, path: str | os.PathLike[str], name: str) -> np.ndarray:
+    """Arrow (chunked) array -> numpy, without pandas (``Array.to_numpy`` imports it: ~1 s).
+
+    A one-chunk array becomes a read-only view of Arrow's buffer; several chunks are
+    concatenated. A column with nulls is refused (:func:`invalid` with ``kind`` and ``path``):
+    the stores mark missing values with NaN or flags, never with nulls.
+    """
+    if hasattr(arr, "chunks"):  # ChunkedArray
+        parts = [arrow_to_numpy(c, kind, path, name) for c in arr.chunks]
+        if len(parts) == 1:
+            return parts[0]
+        return np.concatenate(parts) if parts else np.empty(0, dtype=_numpy_dtype(arr.type))
+    if arr.null_count:
+        raise invalid(
+            kind, path,
+            f"column {name!r} has {arr.null_count} nulls; cubeseg's files hold none (missing "
+            "values are NaN or flags): rewrite it with the rule that makes it",
+        )  # fmt: skip
+    n, off = len(arr), arr.offset
+    buf = arr.buffers()[1]
+    if str(arr.type) == "bool":
+        bits = np.frombuffer(buf, dtype=np.uint8, count=(off + n + 7) // 8)
+        return np.unpackbits(bits, bitorder="little")[off : off + n].view(np.bool_)
+    dtype = _numpy_dtype(arr.type)
+    return np.frombuffer(buf, dtype=dtype, count=n, offset=off * dtype.itemsize)
+
+
 def read_ground(path: str | os.PathLike[str], n_points: int) -> tuple[np.ndarray, np.ndarray]:
     """``(ground, height_m)`` of a ground Parquet, checked to hold ``n_points`` rows."""
     try:
-        table = pq.read_table(path, columns=["ground", "height_m"])
+        table = pq.ParquetFile(path).read(columns=["ground", "height_m"])
+        missing = [c for c in ("ground", "height_m") if c not in table.column_names]
+        if missing:
+            raise KeyError(f"no column {', '.join(missing)}")
     except (OSError, pa.ArrowInvalid, KeyError) as exc:
         raise invalid("ground", path, f"cannot read the columns ground, height_m ({exc})") from exc
     if table.num_rows != n_points:
@@ -726,6 +742,7 @@ def read_ground(path: str | os.PathLike[str], n_points: int) -> tuple[np.ndarray
             "ground", path,
             f"it has {table.num_rows} rows but the scan {n_points} points (out of step)",
         )  # fmt: skip
-    ground = table.column("ground").to_numpy(zero_copy_only=False).astype(bool)
-    height = table.column("height_m").to_numpy(zero_copy_only=False).astype(np.float32)
+    ground = arrow_to_numpy(table.column("ground"), "ground", path, "ground").astype(bool)
+    height = arrow_to_numpy(table.column("height_m"), "ground", path, "height_m")
+    height = height.astype(np.float32)
     return ground, height
