@@ -63,6 +63,27 @@ def test_spherical_opens_and_reads(tmp_path):
     assert cols["x"].dtype == np.float64 and cols["valid"].dtype == bool
 
 
+def test_spherical_reads_in_batches_into_one_xyz_array(tmp_path):
+    # several row groups, read a few rows at a time: the same values as whole columns
+    path = tmp_path / "s.parquet"
+    rng = np.random.default_rng(0)
+    table = pa.table(
+        {c: pa.array(rng.normal(size=10).astype(np.float32)) for c in ("x", "y", "z", "range")}
+        | {"valid": pa.array(rng.random(10) > 0.3)}
+    )
+    pq.write_table(table, path, row_group_size=3)
+    sph = stores.open_spherical(path, columns=("x", "y", "z", "range", "valid"))
+    got = sph.read(("range", "x", "y", "z", "valid"), xyz=True, chunk_size=2)
+    assert sorted(got) == ["range", "valid", "xyz"]
+    assert got["xyz"].dtype == np.float64 and got["xyz"].flags.c_contiguous
+    for j, c in enumerate("xyz"):
+        np.testing.assert_array_equal(got["xyz"][:, j], table.column(c).to_numpy())
+    np.testing.assert_array_equal(got["valid"], table.column("valid").to_numpy())
+    np.testing.assert_array_equal(got["range"], table.column("range").to_numpy())
+    with pytest.raises(ValueError, match="needs x, y and z"):
+        sph.read(("x", "valid"), xyz=True)
+
+
 @pytest.mark.parametrize(
     "make,problem",
     [

@@ -305,20 +305,53 @@ class SphericalFile:
     def names(self) -> list[str]:
         return list(self.parquet.schema_arrow.names)
 
-    def read(self, columns: Sequence[str]) -> dict[str, np.ndarray]:
-        """Read whole columns as numpy arrays (one column's Arrow copy alive at a time).
+    def read(
+        self, columns: Sequence[str], *, xyz: bool = False, chunk_size: int = 1 << 21
+    ) -> dict[str, np.ndarray]:
+        """Read whole columns as numpy arrays, filled a batch of row groups at a time.
 
-        Read-only views of Arrow's buffers where a column is one chunk (without pandas,
-        whose import ``ChunkedArray.to_numpy`` would pay: about 1 s)."""
+        Arrow holds one batch of about ``chunk_size`` rows at a time (its memory pool keeps
+        what it once held, so reading whole columns would keep their size in the process),
+        and pandas is never imported (``Array.to_numpy`` would: about 1 s). With ``xyz``
+        the columns ``x``, ``y``, ``z`` (among ``columns``) come as one ``(N, 3)`` float64
+        array ``"xyz"`` (C order) instead, the layout the point-cloud stages use.
+        """
+        columns = list(columns)
+        schema = self.parquet.schema_arrow
+        n = self.n_points
+        packed = ("x", "y", "z") if xyz else ()
+        if xyz and not set(packed) <= set(columns):
+            raise ValueError(f"xyz=True needs x, y and z among the columns, got {columns}")
+        out: dict[str, np.ndarray] = {
+            c: np.empty(n, dtype=_numpy_dtype(schema.field(c).type))
+            for c in columns
+            if c not in packed
+        }
+        if xyz:
+            out["xyz"] = np.empty((n, 3), dtype=np.float64)
+        done = 0
         try:
-            table = self.parquet.read(columns=list(columns))
+            for batch in self.batches(columns, chunk_size):
+                m = batch.num_rows
+                if done + m > n:
+                    done += m
+                    break
+                for c in columns:
+                    values = self.to_numpy(batch.column(c), c)
+                    if c in packed:
+                        out["xyz"][done : done + m, packed.index(c)] = values
+                    else:
+                        out[c][done : done + m] = values
+                done += m
         except (OSError, pa.ArrowException) as exc:
             raise invalid("spherical", self.path, f"reading failed ({exc})") from exc
-        cols = {}
-        for c in columns:
-            cols[c] = self.to_numpy(table.column(c), c)
-            table = table.drop_columns([c])
-        return cols
+        if done != n:
+            raise invalid(
+                "spherical", self.path,
+                f"its row groups hold {'more' if done > n else 'fewer'} rows than its "
+                f"metadata's {n}",
+            )  # fmt: skip
+        return out
 
     def batches(self, columns: Sequence[str], chunk_size: int) -> Iterator[Any]:
         """Yield record batches / tables of about ``chunk_size`` rows, whole row groups if possible.

@@ -51,10 +51,14 @@ GROUND_METHODS: tuple[str, ...] = ("csf", "class2", "none")
 
 #: The spherical Parquet's columns that the ground stage reads.
 _COLUMNS = ("x", "y", "z", "valid")
+#: Points per block of the terrain interpolation (bounds its temporaries: ~100 B per point).
+_CHUNK = 1 << 20
 
 
-def _csf(xyz: np.ndarray, *, cloth_resolution_m: float, class_threshold_m: float,
-         rigidness: int, slope_smooth: bool, iterations: int) -> np.ndarray:  # fmt: skip
+def _csf(xyz: np.ndarray, idx: np.ndarray, *, cloth_resolution_m: float,
+         class_threshold_m: float, rigidness: int, slope_smooth: bool,
+         iterations: int) -> np.ndarray:  # fmt: skip
+    """CSF's ground flags of the points ``xyz[idx]`` (``(len(idx),)`` bool)."""
     try:
         import CSF  # the cloth-simulation-filter package
     except ImportError:  # pragma: no cover - a dependency of cubeseg
@@ -68,7 +72,9 @@ def _csf(xyz: np.ndarray, *, cloth_resolution_m: float, class_threshold_m: float
     csf.params.class_threshold = float(class_threshold_m)
     csf.params.rigidness = int(rigidness)
     csf.params.interations = int(iterations)
-    csf.setPointCloud(np.ascontiguousarray(xyz, dtype=np.float64))
+    points = np.ascontiguousarray(xyz[idx], dtype=np.float64)
+    csf.setPointCloud(points)  # CSF keeps a copy of its own: ours is freed before filtering
+    del points
     ground_idx, other_idx = CSF.VecInt(), CSF.VecInt()
     # CSF prints its progress on the C stdout: keep it out of the job's output, into the log.
     with tempfile.TemporaryFile(mode="w+b") as sink:
@@ -82,7 +88,7 @@ def _csf(xyz: np.ndarray, *, cloth_resolution_m: float, class_threshold_m: float
         sink.seek(0)
         for line in sink.read().decode(errors="replace").splitlines():
             log.debug("CSF: %s", line.strip())
-    out = np.zeros(xyz.shape[0], dtype=bool)
+    out = np.zeros(idx.shape[0], dtype=bool)
     out[np.asarray(ground_idx, dtype=np.int64)] = True
     return out
 
@@ -148,7 +154,8 @@ def classify_ground(
         raise ConfigError(f"ground.rigidness={rigidness!r}: expected 1, 2 or 3")
     idx = np.flatnonzero(valid)
     flags = _csf(
-        xyz[idx],
+        xyz,
+        idx,
         cloth_resolution_m=cloth_resolution_m,
         class_threshold_m=class_threshold_m,
         rigidness=rigidness,
@@ -194,17 +201,19 @@ def height_above_ground(
     if empty.any():
         _, (ny, nx) = ndimage.distance_transform_edt(empty, return_indices=True)
         dem = dem[ny, nx]
-    v = np.flatnonzero(valid)
-    fx = np.clip((xyz[v, 0] - lo[0]) / cell_m - 0.5, 0.0, shape[1] - 1.0)
-    fy = np.clip((xyz[v, 1] - lo[1]) / cell_m - 0.5, 0.0, shape[0] - 1.0)
-    x0 = np.minimum(np.floor(fx).astype(np.int64), max(shape[1] - 2, 0))
-    y0 = np.minimum(np.floor(fy).astype(np.int64), max(shape[0] - 2, 0))
-    x1 = np.minimum(x0 + 1, shape[1] - 1)
-    y1 = np.minimum(y0 + 1, shape[0] - 1)
-    ax, ay = fx - x0, fy - y0
-    top = dem[y0, x0] * (1 - ax) + dem[y0, x1] * ax
-    bot = dem[y1, x0] * (1 - ax) + dem[y1, x1] * ax
-    out[v] = (xyz[v, 2] - (top * (1 - ay) + bot * ay)).astype(np.float32)
+    valid_idx = np.flatnonzero(valid)
+    for start in range(0, valid_idx.size, _CHUNK):  # bounded temporaries, same values
+        v = valid_idx[start : start + _CHUNK]
+        fx = np.clip((xyz[v, 0] - lo[0]) / cell_m - 0.5, 0.0, shape[1] - 1.0)
+        fy = np.clip((xyz[v, 1] - lo[1]) / cell_m - 0.5, 0.0, shape[0] - 1.0)
+        x0 = np.minimum(np.floor(fx).astype(np.int64), max(shape[1] - 2, 0))
+        y0 = np.minimum(np.floor(fy).astype(np.int64), max(shape[0] - 2, 0))
+        x1 = np.minimum(x0 + 1, shape[1] - 1)
+        y1 = np.minimum(y0 + 1, shape[0] - 1)
+        ax, ay = fx - x0, fy - y0
+        top = dem[y0, x0] * (1 - ax) + dem[y0, x1] * ax
+        bot = dem[y1, x0] * (1 - ax) + dem[y1, x1] * ax
+        out[v] = (xyz[v, 2] - (top * (1 - ay) + bot * ay)).astype(np.float32)
     return out
 
 
@@ -265,9 +274,9 @@ def write_ground(
     the valid points (about 24 bytes each) and its cloth.
     """
     t0 = time.perf_counter()
-    cols = open_spherical(spherical_parquet, columns=_COLUMNS).read(_COLUMNS)
+    cols = open_spherical(spherical_parquet, columns=_COLUMNS).read(_COLUMNS, xyz=True)
     n = len(cols["valid"])
-    xyz = np.column_stack([cols.pop(c) for c in ("x", "y", "z")]).astype(np.float64, copy=False)
+    xyz = cols.pop("xyz")
     valid = cols.pop("valid").astype(bool)
     classification = None
     if method == "class2":

@@ -280,12 +280,11 @@ def reproject_probabilities(
     return stem_prob, n_views
 
 
-def _points(cols: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(xyz, range, valid) of the spherical Parquet's columns; invalid points' xyz are NaN."""
+def _points(cols: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(xyz, range, valid) of the spherical Parquet's columns (read with ``xyz=True``);
+    invalid points' xyz are NaN."""
     valid = np.asarray(cols.pop("valid"), dtype=bool)
-    xyz = np.empty((n, 3), dtype=np.float64)
-    for j, c in enumerate(("x", "y", "z")):
-        xyz[:, j] = cols.pop(c)
+    xyz = cols.pop("xyz")
     rng = np.asarray(cols.pop("range"), dtype=np.float32)
     xyz[~valid] = np.nan  # invalid points never donate to hidden points
     return xyz, rng, valid
@@ -423,13 +422,12 @@ def label_scan(
             f"reprojection.threshold is {threshold!r}; expected a number in [0, 1] (e.g. 0.5)."
         )
     sph = open_spherical(spherical_parquet, columns=_COLUMNS)
-    cols = sph.read(_COLUMNS)
-    n = int(cols["range"].shape[0])
+    cols = sph.read(_COLUMNS, xyz=True)
     faces = open_faces(faces_zarr, ("face", "pixel", "depth"))
     pred = open_predictions(predictions_zarr, faces, faces_zarr)
     check_faces_match_spherical(faces, faces_zarr, sph)
 
-    xyz, rng, valid = _points(cols, n)
+    xyz, rng, valid = _points(cols)
 
     stem_prob, n_views, counts = _reproject(
         faces["face"],
@@ -457,7 +455,7 @@ def label_scan(
     height = None
     ground = None
     if ground_parquet is not None:
-        ground, height = read_ground(ground_parquet, n)
+        ground, height = read_ground(ground_parquet, sph.n_points)
         if forbid_ground:
             counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
             stem_label[ground] = 0
