@@ -32,6 +32,7 @@ The tests and their thresholds are described, with the measurements that chose t
 
 from __future__ import annotations
 
+import itertools
 import logging
 from dataclasses import dataclass
 from typing import Any
@@ -45,6 +46,11 @@ __all__ = ["COMPLETE_DEFAULTS", "REFINE_DEFAULTS", "complete_stems", "instance_f
            "line_of_sight", "occluded_below", "open_above", "refine_stems"]  # fmt: skip
 
 log = logging.getLogger(__name__)
+
+#: Points per block where a whole-scan pass needs temporaries (bounds their memory).
+_BLOCK = 1 << 20
+#: Azimuth shifts of a line-of-sight window: itself and its copies across +-pi.
+_SHIFTS = (0.0, 2 * np.pi, -2 * np.pi)
 
 #: Settings of the refinement (config ``refinement``) and their defaults.
 REFINE_DEFAULTS: dict[str, Any] = {
@@ -161,15 +167,17 @@ class _SightIndex:
     @classmethod
     def build(cls, xyz: np.ndarray, origin: Any) -> _SightIndex:
         o = np.asarray(origin, dtype=np.float64)
-        rel = xyz[np.all(np.isfinite(xyz), axis=1)] - o
+        rel = xyz[np.all(np.isfinite(xyz), axis=1)]
+        if np.any(o != 0):  # x - 0.0 is x (also -0.0): the scanner-centred case copies once
+            rel -= o
         az = np.arctan2(rel[:, 1], rel[:, 0])
         order = np.argsort(az, kind="stable")
-        top = (
-            float(np.max(np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))))
-            if len(rel)
-            else 0.0
-        )
-        return cls(o, rel, order, az[order], top)
+        az = az[order]
+        top = 0.0 if len(rel) == 0 else -np.inf
+        for s in range(0, len(rel), _BLOCK):  # the highest elevation, in bounded blocks
+            r = rel[s : s + _BLOCK]
+            top = max(top, float(np.max(np.arctan2(r[:, 2], np.hypot(r[:, 0], r[:, 1])))))
+        return cls(o, rel, order, az, float(top))
 
 
 def line_of_sight(
@@ -210,26 +218,27 @@ def line_of_sight(
     window = np.minimum(2.0 * theta / np.maximum(cos_el, 1e-3), np.pi)
     # Points within the samples' azimuth windows only (sorted azimuths, one search each).
     order, az_sorted = index.order, index.az_sorted
-    # Sorted positions covered by some window: +1 at each window's start, -1 after its end.
-    edges = np.zeros(az_sorted.size + 1, dtype=np.int32)
-    for a0, w in zip(az_s, window, strict=True):
-        for shift in (0.0, 2 * np.pi, -2 * np.pi):
-            i0, i1 = np.searchsorted(az_sorted, [a0 - w + shift, a0 + w + shift])
-            if i1 > i0:
-                edges[i0] += 1
-                edges[i1] -= 1
+    # Sorted positions covered by some window: +1 at each window's start, -1 after its end
+    # (each window also shifted by +-2 pi, for the ones that wrap around).
+    i0 = np.concatenate([np.searchsorted(az_sorted, az_s - window + sh) for sh in _SHIFTS])
+    i1 = np.concatenate([np.searchsorted(az_sorted, az_s + window + sh) for sh in _SHIFTS])
+    some = i1 > i0
+    m = az_sorted.size + 1
+    edges = np.bincount(i0[some], minlength=m) - np.bincount(i1[some], minlength=m)
     covered = np.cumsum(edges[:-1]) > 0
+    del edges
     if not covered.any():
         return hidden, surface
     rel = index.rel[np.sort(order[covered])]
     prange = np.linalg.norm(rel, axis=1)
     tree = cKDTree(rel / np.maximum(prange, 1e-9)[:, None])
     unit = s / np.maximum(rng, 1e-9)[:, None]
-    for j, hits in enumerate(tree.query_ball_point(unit, 2 * np.sin(theta / 2))):
-        if hits:
-            r = prange[np.asarray(hits)]
-            hidden[j] = bool(np.any(r < rng[j] - margin_m))
-            surface[j] = bool(np.any(np.abs(r - rng[j]) <= margin_m))
+    hits = tree.query_ball_point(unit, 2 * np.sin(theta / 2))
+    counts = np.fromiter(map(len, hits), dtype=np.int64, count=len(hits))
+    who = np.repeat(np.arange(len(hits)), counts)  # the sample of each hit
+    r = prange[np.fromiter(itertools.chain.from_iterable(hits), np.int64, int(counts.sum()))]
+    hidden = np.bincount(who[r < rng[who] - margin_m], minlength=len(hits)) > 0
+    surface = np.bincount(who[np.abs(r - rng[who]) <= margin_m], minlength=len(hits)) > 0
     return hidden, surface
 
 
