@@ -172,6 +172,28 @@ def test_laws(case):
             assert pd[i] == pp[i]
 
 
+@settings(max_examples=30, deadline=None)
+@given(_stores(), st.integers(1, 7))
+def test_points_in_blocks_give_the_same_labels(case, block):
+    # each view is walked in blocks of points (bounded memory): any block size, same result
+    import cubeseg.projection.reproject as rp
+
+    face, pixel, rng, depth, prob, xyz = case
+    whole = {m: reproject_probabilities(face, pixel, rng, depth, prob, xyz=xyz, mode=m)
+             for m in ("pixel", "depth")}  # fmt: skip
+    saved = rp._VIEW_BLOCK
+    rp._VIEW_BLOCK = block
+    try:
+        for m, (p_whole, n_whole) in whole.items():
+            p_blocks, n_blocks = reproject_probabilities(
+                face, pixel, rng, depth, prob, xyz=xyz, mode=m
+            )
+            assert p_blocks.tobytes() == p_whole.tobytes()
+            np.testing.assert_array_equal(n_blocks, n_whole)
+    finally:
+        rp._VIEW_BLOCK = saved
+
+
 # --------------------------------------------------------------------------- files
 
 

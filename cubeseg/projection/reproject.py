@@ -54,6 +54,9 @@ MODES: tuple[str, ...] = ("pixel", "depth")
 
 #: Hidden points queried against the KD-tree per block (bounds the query's memory).
 _QUERY_BLOCK = 1 << 20
+#: Points per block of a view's face/pixel arrays (bounds the per-view temporaries); a
+#: multiple of the faces store's chunks of 1 M points.
+_VIEW_BLOCK = 4_000_000
 #: The spherical Parquet's columns that reprojection reads.
 _COLUMNS = ("range", "x", "y", "z", "valid")
 
@@ -118,32 +121,38 @@ def _reproject(
     n_direct = np.zeros(n, dtype=np.uint8)
     n_views = np.zeros(n, dtype=np.uint8)
     for v in range(n_v):
-        f_v = np.asarray(face[v])
-        idx = np.flatnonzero(f_v >= 0)
-        if idx.size == 0:
-            continue
-        flat = f_v[idx].astype(np.int64)
-        del f_v
-        p_v = np.asarray(pixel[v])[idx]
-        if flat.max() >= n_f or p_v.min() < 0 or p_v.max() >= face_pixels:
-            raise ValueError(
-                f"view {v}: face/pixel indices out of range for {n_f} faces of {s}x{s2} pixels"
-            )
-        flat *= face_pixels
-        flat += p_v
-        del p_v
-        pv = np.asarray(prob[v], dtype=np.float32).reshape(-1)[flat]
-        ok = np.isfinite(pv)
-        if mode == "depth":
-            dv = np.asarray(depth[v], dtype=np.float32).reshape(-1)[flat].astype(np.float64)
-            dv *= factor
-            ok &= rng[idx].astype(np.float64) <= dv
-            del dv
-        n_views[idx] += 1
-        sel = idx[ok]
-        prob_sum[sel] += pv[ok]
-        n_direct[sel] += 1
-        del idx, flat, pv, ok, sel
+        prob_v = np.asarray(prob[v], dtype=np.float32).reshape(-1)
+        depth_v = np.asarray(depth[v], dtype=np.float32).reshape(-1) if mode == "depth" else None
+        # points in blocks: the temporaries (~40 B per point on a face) stay bounded
+        for start in range(0, n, _VIEW_BLOCK):
+            stop = min(start + _VIEW_BLOCK, n)
+            f_b = np.asarray(face[v, start:stop])
+            idx = np.flatnonzero(f_b >= 0)
+            if idx.size == 0:
+                continue
+            flat = f_b[idx].astype(np.int64)
+            del f_b
+            p_b = np.asarray(pixel[v, start:stop])[idx]
+            if flat.max() >= n_f or p_b.min() < 0 or p_b.max() >= face_pixels:
+                raise ValueError(
+                    f"view {v}: face/pixel indices out of range for {n_f} faces of {s}x{s2} pixels"
+                )
+            flat *= face_pixels
+            flat += p_b
+            del p_b
+            idx += start
+            pv = prob_v[flat]
+            ok = np.isfinite(pv)
+            if depth_v is not None:
+                dv = depth_v[flat].astype(np.float64)
+                dv *= factor
+                ok &= rng[idx].astype(np.float64) <= dv
+                del dv
+            n_views[idx] += 1
+            sel = idx[ok]
+            prob_sum[sel] += pv[ok]
+            n_direct[sel] += 1
+            del idx, flat, pv, ok, sel
 
     stem_prob = np.full(n, np.nan, dtype=np.float32)
     direct = n_direct > 0
@@ -256,14 +265,14 @@ def reproject_probabilities(
 
     Memory, for N points (views are processed one at a time, so V does not
     multiply it): ``14 N`` bytes of result/accumulator arrays (float64 sum,
-    float32 result, two uint8 counts), up to ``~40 N`` bytes of temporaries
-    while a view is processed (int64 point and pixel indices, gathered
-    probabilities/depths), then in ``depth`` mode a KD-tree over the M directly
+    float32 result, two uint8 counts), about 40 bytes per point of a block of
+    4 M points while a view is processed (int64 point and pixel indices, gathered
+    probabilities/depths: 160 MB), then in ``depth`` mode a KD-tree over the M directly
     labelled points (``~40 M`` bytes incl. its copy of their coordinates, plus
     ``16 M`` for their indices and probabilities) and the neighbour query of
     the H hidden points in blocks of 2**20 points (``16 k`` bytes per queried
-    point per block). For 20 M points with M = 15 M: about 1.1 GB peak on top
-    of the inputs (``xyz`` alone is 480 MB). Time is dominated by the tree
+    point per block). For 20 M points with M = 17 M: about 1 GB on top of the
+    inputs (``xyz`` alone is 480 MB). Time is dominated by the tree
     build (O(M log M)) and the H queries (O(H k log M)), both on all cores.
     """
     stem_prob, n_views, _ = _reproject(
