@@ -49,6 +49,7 @@ __all__ = [
     "ScanReader",
     "ScanSource",
     "check_scan_index",
+    "count_points",
     "count_scans",
     "open_scan",
 ]
@@ -288,6 +289,22 @@ def count_scans(path: str | os.PathLike[str]) -> int:
     """
     p, fmt = _check_path(path)
     return _format_module(fmt).count_scans(p)
+
+
+def count_points(path: str | os.PathLike[str], scan_index: int | None = None) -> int:
+    """Return the number of points of one scan of a scan file, reading headers only.
+
+    The count :func:`open_scan` would stream (``ScanSource.n_points``): LAS/LAZ and E57 from
+    their headers, PTX from its scan's grid (the file is scanned for newlines once). The
+    workflow sizes a job's memory and runtime with it (docs/cluster.md).
+
+    Raises
+    ------
+    ScanReadError
+        Unknown extension, missing, corrupt or truncated file, scan_index out of range.
+    """
+    p, fmt = _check_path(path)
+    return int(_format_module(fmt).open_reader(p, scan_index).n_points)
 
 
 def open_scan(

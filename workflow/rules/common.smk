@@ -1,5 +1,9 @@
 # Helpers shared by every stage: the resolved config, wildcard constraints, input functions.
+import errno
+import math
+import os
 import re
+from collections import namedtuple
 from pathlib import Path
 
 from cubeseg.config import resolve_config
@@ -207,3 +211,170 @@ def benchmark_files():
     files += [f"{b}/evaluate.tsv"]
     files += [f"{b}/inventory/{m}/{s}.tsv" for m, s in INVENTORY_PAIRS]
     return files
+
+
+# --- Resources (docs/cluster.md) ---------------------------------------------------------
+# Each rule declares threads, mem_mb and runtime in minutes, the standard names that a
+# cluster executor maps (SLURM: --cpus-per-task, --mem, -t). A job's figures follow the
+# size of its input in the rule's unit (million points, million face pixels, images): the
+# peak memory and wall time measured for that size (COSTS), with a margin and a floor,
+# times the attempt (a retry asks twice, then three times as much). Locally only threads
+# limit the jobs running at once, unless --resources mem_mb=N gives a memory budget.
+
+#: What a job costs: peak memory (MB) and wall time (s), each a fixed part plus a part per
+#: unit of the job's size.
+Cost = namedtuple("Cost", "mem_mb mem_mb_per_unit seconds seconds_per_unit")
+
+#: Per rule, from the benchmarks of the default and tiny configs and of a 20 M-point scan
+#: (docs/cluster.md); the unit is named in the comment.
+COSTS = {
+    "synthetic_scan": Cost(250, 35, 2, 6),  # million rays of the scanner
+    "synthetic_photos": Cost(300, 0, 5, 2.5),  # million photo pixels
+    "spherical": Cost(550, 15, 2, 1.5),  # million points
+    "cubemap": Cost(320, 60, 2, 1.5),  # million points
+    "ground": Cost(450, 90, 3, 6),  # million points
+    "dataset": Cost(100, 0, 2, 0.4),  # photos
+    "train": Cost(4000, 0, 60, 0.1),  # training images x epochs, at 128 px
+    "infer": Cost(1200, 100, 5, 10),  # million face pixels
+    "color_baseline_train": Cost(150, 0, 5, 0.05),  # photos
+    "color_baseline_predict": Cost(150, 50, 2, 2),  # million face pixels
+    "reproject": Cost(400, 170, 3, 6),  # million points
+    "threedfin": Cost(700, 200, 10, 15),  # million points
+    # million points: of the largest labelled scan (memory), of all of them (time)
+    "evaluate": Cost(300, 60, 2, 1),
+    "overlays": Cost(200, 50, 2, 5),  # million face pixels
+    "runtimes": Cost(200, 0, 30, 0),  # none
+    "inventory": Cost(300, 70, 5, 6),  # million points
+    "inventory_metrics": Cost(200, 0, 30, 0),  # none
+    "inventory_figures": Cost(200, 0, 30, 0),  # none
+}
+#: Asked over the measured figures: memory (a cluster kills a job that exceeds its mem_mb)
+#: and time (nodes slower or busier than the 2-core machine that measured them).
+MEM_MARGIN = 1.5
+TIME_MARGIN = 4.0
+#: The least a job asks for.
+MIN_MEM_MB = 1000
+MIN_RUNTIME_MIN = 30
+
+
+def mem_mb_for(rule, size=None):
+    """The rule's mem_mb as a resource callable: COSTS[rule] for ``size(wildcards, input)``
+    units (none: the fixed part) with MEM_MARGIN, at least MIN_MEM_MB, rounded up to 100
+    MB, times the attempt."""
+    cost = COSTS[rule]
+
+    def mem_mb(wildcards, input, attempt):
+        units = size(wildcards, input) if size else 0
+        mb = max(MIN_MEM_MB, MEM_MARGIN * (cost.mem_mb + cost.mem_mb_per_unit * units))
+        return math.ceil(mb / 100) * 100 * attempt
+
+    return mem_mb
+
+
+def runtime_for(rule, size=None):
+    """The rule's runtime (minutes) as a resource callable: COSTS[rule] for
+    ``size(wildcards, input)`` units with TIME_MARGIN, at least MIN_RUNTIME_MIN, times the
+    attempt."""
+    cost = COSTS[rule]
+
+    def runtime(wildcards, input, attempt):
+        units = size(wildcards, input) if size else 0
+        minutes = TIME_MARGIN * (cost.seconds + cost.seconds_per_unit * units) / 60
+        return max(MIN_RUNTIME_MIN, math.ceil(minutes)) * attempt
+
+    return runtime
+
+
+def _present(path):
+    """``path``, or FileNotFoundError naming it while the file is not there yet: Snakemake
+    then shows the resource as <TBD> (dry runs) and evaluates it again once the job's
+    input exists, before the job starts."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(errno.ENOENT, "input not there yet", str(path))
+    return path
+
+
+def scan_points(wildcards, input):
+    """Million points of the job's scan file (input.scan), from its header."""
+    from cubeseg.io.source import count_points
+
+    scan_index = scan_read_settings(wildcards)["scan_index"]
+    return count_points(_present(input.scan), scan_index) / 1e6
+
+
+def spherical_points(wildcards, input):
+    """Million points of the scan, from the footer of its spherical Parquet (an input of
+    every per-scan rule after spherical)."""
+    from cubeseg.io.stores import open_spherical
+
+    path = f"results/spherical/{wildcards.scan}.parquet"
+    return open_spherical(_present(path), columns=()).n_points / 1e6
+
+
+def labeled_points(wildcards, input):
+    """Million points of each labelled LAZ of the job (input.labeled), from its header."""
+    from cubeseg.io.source import count_points
+
+    return [count_points(_present(p)) / 1e6 for p in input.labeled]
+
+
+def largest_labeled_points(wildcards, input):
+    """Million points of the job's largest labelled scan (evaluate holds one at a time)."""
+    return max(labeled_points(wildcards, input), default=0)
+
+
+def all_labeled_points(wildcards, input):
+    """Million points of all the job's labelled scans (evaluate reads each once)."""
+    return sum(labeled_points(wildcards, input))
+
+
+def synthetic_rays(wildcards, input):
+    """Million rays of a synthetic scan, from its settings (every hit is a point; the
+    default plots hit with 92 % of them)."""
+    from cubeseg.synthetic.scanner import ScanSettings, scan_geometry
+
+    settings = SCANS[wildcards.scan].settings
+    step = settings.get("angular_step_deg", ScanSettings.angular_step_deg)
+    fov = settings.get("vertical_fov_deg", ScanSettings.vertical_fov_deg)
+    az, el = scan_geometry(step, fov)
+    return len(az) * len(el) / 1e6
+
+
+def synthetic_photo_pixels(wildcards, input):
+    """Million pixels of a synthetic photo set, from its settings."""
+    from cubeseg.synthetic.camera import PhotoSettings
+
+    settings = PHOTOS[wildcards.photoset].settings
+    n = settings.get("count", PhotoSettings.count)
+    width = settings.get("width", PhotoSettings.width)
+    height = settings.get("height", PhotoSettings.height)
+    return n * width * height / 1e6
+
+
+def face_pixels(wildcards, input):
+    """Million pixels of a scan's faces (views x faces x face_size^2), from the config."""
+    p = config["projection"]
+    return len(p["yaw_offsets_deg"]) * len(p["faces"]) * p["face_size"] ** 2 / 1e6
+
+
+def photo_count(wildcards, input):
+    """Photos of the job's photo set (input.photos)."""
+    from cubeseg.segmentation.photos import read_photo_set
+
+    return len(read_photo_set(_present(input.photos)))
+
+
+#: Training time per pixel of an encoder against resnet18's (measured: vgg16 6.7x, the
+#: paper's; unmeasured encoders take 3x).
+ENCODER_COST = {"resnet18": 1.0, "vgg16": 7.0}
+
+
+def training_work(wildcards, input):
+    """Training images x epochs of the job's training set (input.dataset), counted at
+    128 px with resnet18's cost per pixel."""
+    from cubeseg.segmentation.photos import read_photo_set
+
+    m = config["model"]
+    images = len(read_photo_set(_present(input.dataset)))
+    per_image = (m["train_size"] / 128) ** 2 * ENCODER_COST.get(m["encoder"], 3.0)
+    return images * m["epochs"] * per_image

@@ -23,7 +23,8 @@ rule evaluate:
         "../envs/cubeseg.yaml"
     threads: 1
     resources:
-        mem_mb=4000,
+        mem_mb=mem_mb_for("evaluate", largest_labeled_points),
+        runtime=runtime_for("evaluate", all_labeled_points),
     params:
         datasets=[m for m, s in EVAL_PAIRS],
         scans=[s for m, s in EVAL_PAIRS],
@@ -59,6 +60,9 @@ rule overlays:
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
+    resources:
+        mem_mb=mem_mb_for("overlays", face_pixels),
+        runtime=runtime_for("overlays", face_pixels),
     params:
         threshold=config["reprojection"]["threshold"],
     script:
@@ -86,6 +90,9 @@ rule runtimes:
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
+    resources:
+        mem_mb=mem_mb_for("runtimes"),
+        runtime=runtime_for("runtimes"),
     params:
         benchmarks=benchmark_files(),
         root="results/benchmarks",

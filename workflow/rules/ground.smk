@@ -15,7 +15,8 @@ rule ground:
         "../envs/cubeseg.yaml"
     threads: 1
     resources:
-        mem_mb=4000,
+        mem_mb=mem_mb_for("ground", spherical_points),
+        runtime=runtime_for("ground", spherical_points),
     params:
         settings={
             k: v

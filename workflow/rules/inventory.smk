@@ -18,7 +18,8 @@ rule inventory:
         "../envs/cubeseg.yaml"
     threads: 1
     resources:
-        mem_mb=4000,
+        mem_mb=mem_mb_for("inventory", spherical_points),
+        runtime=runtime_for("inventory", spherical_points),
     params:
         settings=inventory_settings(),
     script:
@@ -41,7 +42,8 @@ rule inventory_metrics:
         "../envs/cubeseg.yaml"
     threads: 1
     resources:
-        mem_mb=1000,
+        mem_mb=mem_mb_for("inventory_metrics"),
+        runtime=runtime_for("inventory_metrics"),
     params:
         models=[m for m, s in INVENTORY_PAIRS],
         scans=[s for m, s in INVENTORY_PAIRS],
@@ -76,6 +78,9 @@ rule inventory_figures:
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
+    resources:
+        mem_mb=mem_mb_for("inventory_figures"),
+        runtime=runtime_for("inventory_figures"),
     params:
         scans=list(SCANS),
         truths=[scan_truth(s) for s in SCANS],

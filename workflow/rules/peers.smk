@@ -20,7 +20,8 @@ rule threedfin:
         "../envs/cubeseg.yaml"
     threads: 2
     resources:
-        mem_mb=6000,
+        mem_mb=mem_mb_for("threedfin", spherical_points),
+        runtime=runtime_for("threedfin", spherical_points),
     params:
         python=lambda wildcards: threedfin_python(),
         read=scan_read_settings,

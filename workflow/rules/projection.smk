@@ -14,7 +14,8 @@ rule spherical:
         "../envs/cubeseg.yaml"
     threads: 2
     resources:
-        mem_mb=3000,
+        mem_mb=mem_mb_for("spherical", scan_points),
+        runtime=runtime_for("spherical", scan_points),
     params:
         settings=lambda wildcards: {
             **scan_read_settings(wildcards),
@@ -38,7 +39,8 @@ rule cubemap:
         "../envs/cubeseg.yaml"
     threads: 2
     resources:
-        mem_mb=3000,
+        mem_mb=mem_mb_for("cubemap", spherical_points),
+        runtime=runtime_for("cubemap", spherical_points),
     params:
         face_size=config["projection"]["face_size"],
         faces=config["projection"]["faces"],

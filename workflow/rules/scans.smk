@@ -13,7 +13,8 @@ rule synthetic_scan:
         "../envs/cubeseg.yaml"
     threads: 2
     resources:
-        mem_mb=2000,
+        mem_mb=mem_mb_for("synthetic_scan", synthetic_rays),
+        runtime=runtime_for("synthetic_scan", synthetic_rays),
     params:
         settings=lambda wildcards: dict(SCANS[wildcards.scan].settings),
     script:
@@ -31,7 +32,8 @@ rule synthetic_photos:
         "../envs/cubeseg.yaml"
     threads: 2
     resources:
-        mem_mb=2000,
+        mem_mb=mem_mb_for("synthetic_photos", synthetic_photo_pixels),
+        runtime=runtime_for("synthetic_photos", synthetic_photo_pixels),
     params:
         settings=lambda wildcards: dict(PHOTOS[wildcards.photoset].settings),
     script:

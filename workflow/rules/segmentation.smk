@@ -13,6 +13,9 @@ rule dataset:
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
+    resources:
+        mem_mb=mem_mb_for("dataset", photo_count),
+        runtime=runtime_for("dataset", photo_count),
     params:
         augment=lambda wildcards: DATASETS[wildcards.dataset]["augment"],
         seed=lambda wildcards: DATASETS[wildcards.dataset]["seed"],
@@ -41,7 +44,8 @@ rule train:
         "../envs/cubeseg.yaml"
     threads: 2
     resources:
-        mem_mb=6000,
+        mem_mb=mem_mb_for("train"),
+        runtime=runtime_for("train", training_work),
     params:
         settings=config["model"],
     script:
@@ -63,7 +67,8 @@ rule infer:
         "../envs/cubeseg.yaml"
     threads: 2
     resources:
-        mem_mb=4000,
+        mem_mb=mem_mb_for("infer", face_pixels),
+        runtime=runtime_for("infer", face_pixels),
     params:
         settings=config["inference"],
     script:
@@ -82,6 +87,9 @@ rule color_baseline_train:
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
+    resources:
+        mem_mb=mem_mb_for("color_baseline_train", photo_count),
+        runtime=runtime_for("color_baseline_train", photo_count),
     params:
         settings={"bins": config["evaluation"]["color_baseline_bins"]},
     script:
@@ -101,6 +109,9 @@ rule color_baseline_predict:
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
+    resources:
+        mem_mb=mem_mb_for("color_baseline_predict", face_pixels),
+        runtime=runtime_for("color_baseline_predict", face_pixels),
     script:
         "../scripts/color_baseline_predict.py"
 
@@ -122,7 +133,8 @@ rule reproject:
         "../envs/pdal.yaml"
     threads: 2
     resources:
-        mem_mb=4000,
+        mem_mb=mem_mb_for("reproject", spherical_points),
+        runtime=runtime_for("reproject", spherical_points),
     params:
         settings=config["reprojection"],
         read=scan_read_settings,
