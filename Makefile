@@ -3,6 +3,7 @@
 #               (results/metrics.csv and the report's figures) and writes results/report.html
 #   make test   creates .venv (and .venv-3dfin) if missing, then runs the linters and the tests
 #   make env-3dfin   the 3DFin peer's own environment (docs/threedfin.md); make run and make test need it
+#   make test-slurm  (root) the tiny DAG through a one-node SLURM cluster set up here, against a local run (docs/cluster.md)
 #   (the install step compiles the C kernels, cubeseg/kernels/_points.c, and runs again when
 #   pyproject.toml, setup.py or the C source change)
 PYTHON ?= python3
@@ -16,7 +17,7 @@ VENV_3DFIN ?= .venv-3dfin
 REQ_3DFIN := dendromatics[dendroptimized]==0.7.0
 STAMP_3DFIN := $(VENV_3DFIN)/.cubeseg-installed
 
-.PHONY: run test lint env env-3dfin clean-results
+.PHONY: run test lint env env-3dfin clean-results test-slurm
 
 env: $(STAMP)
 
@@ -49,3 +50,7 @@ test: lint $(STAMP_3DFIN)
 
 clean-results:
 	rm -rf results .snakemake
+
+# Installs slurm-wlm and munge with apt-get when missing; stops its daemons on exit.
+test-slurm: $(STAMP)
+	PYTHON=$(BIN)/python bash tests/slurm/run.sh
