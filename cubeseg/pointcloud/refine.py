@@ -155,29 +155,40 @@ def _axis_samples(
 
 @dataclass(frozen=True)
 class _SightIndex:
-    """A scan's valid points relative to the scanner, sorted by azimuth (built once per
-    scan for the line-of-sight tests), and the elevation of its highest return."""
+    """A scan's valid points sorted by azimuth from the scanner (built once per scan for the
+    line-of-sight tests), and the elevation of its highest return. The points themselves
+    are not copied: ``order`` indexes the scan's ``xyz``."""
 
     origin: np.ndarray
-    rel: np.ndarray  # (M, 3) valid points minus origin
-    order: np.ndarray  # (M,) argsort of their azimuths
+    xyz: np.ndarray  # (N, 3) the scan's points (not a copy)
+    order: np.ndarray  # (M,) indices into xyz of its M valid points, by azimuth (stable)
     az_sorted: np.ndarray  # (M,) their azimuths, sorted
     top_elevation: float  # radians; 0 for an empty scan
 
     @classmethod
     def build(cls, xyz: np.ndarray, origin: Any) -> _SightIndex:
         o = np.asarray(origin, dtype=np.float64)
-        rel = xyz[np.all(np.isfinite(xyz), axis=1)]
-        if np.any(o != 0):  # x - 0.0 is x (also -0.0): the scanner-centred case copies once
-            rel -= o
-        az = np.arctan2(rel[:, 1], rel[:, 0])
+        finite = np.flatnonzero(np.all(np.isfinite(xyz), axis=1))
+        az = np.empty(finite.size)
+        top = 0.0 if finite.size == 0 else -np.inf
+        for s in range(0, finite.size, _BLOCK):  # azimuths and the highest elevation, in blocks
+            rel = cls._relative(xyz, finite[s : s + _BLOCK], o)
+            az[s : s + _BLOCK] = np.arctan2(rel[:, 1], rel[:, 0])
+            elevation = np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))
+            top = max(top, float(np.max(elevation)))
         order = np.argsort(az, kind="stable")
-        az = az[order]
-        top = 0.0 if len(rel) == 0 else -np.inf
-        for s in range(0, len(rel), _BLOCK):  # the highest elevation, in bounded blocks
-            r = rel[s : s + _BLOCK]
-            top = max(top, float(np.max(np.arctan2(r[:, 2], np.hypot(r[:, 0], r[:, 1])))))
-        return cls(o, rel, order, az, float(top))
+        return cls(o, xyz, finite[order], az[order], float(top))
+
+    @staticmethod
+    def _relative(xyz: np.ndarray, idx: np.ndarray, origin: np.ndarray) -> np.ndarray:
+        rel = xyz[idx]
+        if np.any(origin != 0):  # x - 0.0 is x (also -0.0): skip the subtraction then
+            rel -= origin
+        return rel
+
+    def points(self, positions: np.ndarray) -> np.ndarray:
+        """The points at sorted ``positions`` of ``order``, relative to the origin, in scan order."""
+        return self._relative(self.xyz, np.sort(self.order[positions]), self.origin)
 
 
 def line_of_sight(
@@ -217,19 +228,20 @@ def line_of_sight(
     cos_el = np.hypot(s[:, 0], s[:, 1]) / np.maximum(rng, 1e-9)
     window = np.minimum(2.0 * theta / np.maximum(cos_el, 1e-3), np.pi)
     # Points within the samples' azimuth windows only (sorted azimuths, one search each).
-    order, az_sorted = index.order, index.az_sorted
+    az_sorted = index.az_sorted
     # Sorted positions covered by some window: +1 at each window's start, -1 after its end
     # (each window also shifted by +-2 pi, for the ones that wrap around).
     i0 = np.concatenate([np.searchsorted(az_sorted, az_s - window + sh) for sh in _SHIFTS])
     i1 = np.concatenate([np.searchsorted(az_sorted, az_s + window + sh) for sh in _SHIFTS])
     some = i1 > i0
-    m = az_sorted.size + 1
-    edges = np.bincount(i0[some], minlength=m) - np.bincount(i1[some], minlength=m)
-    covered = np.cumsum(edges[:-1]) > 0
+    edges = np.zeros(az_sorted.size + 1, dtype=np.int32)  # 4 bytes per point, no more
+    np.add.at(edges, i0[some], 1)
+    np.add.at(edges, i1[some], -1)
+    covered = np.cumsum(edges[:-1], dtype=np.int32) > 0
     del edges
     if not covered.any():
         return hidden, surface
-    rel = index.rel[np.sort(order[covered])]
+    rel = index.points(covered)
     prange = np.linalg.norm(rel, axis=1)
     tree = cKDTree(rel / np.maximum(prange, 1e-9)[:, None])
     unit = s / np.maximum(rng, 1e-9)[:, None]
