@@ -53,4 +53,4 @@ clean-results:
 
 # Installs slurm-wlm and munge with apt-get when missing; stops its daemons on exit.
 test-slurm: $(STAMP)
-	PYTHON=$(BIN)/python bash tests/slurm/run.sh
+	PYTHON=$(abspath $(BIN)/python) bash tests/slurm/run.sh

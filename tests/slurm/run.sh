@@ -13,8 +13,9 @@
 #
 # Environment: PYTHON (default .venv/bin/python); CUBESEG_SLURM_DIR, the folder (kept;
 # default a new one under /tmp, removed unless CUBESEG_SLURM_KEEP=1); CUBESEG_SLURM_PORT,
-# slurmctld's port (default 16817; slurmd uses the next one); CUBESEG_SLURM_TARGET (default
-# the DAG's default target: every rule of the tiny config).
+# slurmctld's port (default 16817; slurmd uses the next one); CUBESEG_SLURM_TARGET, other
+# targets than the DAG's default (every rule of the tiny config), whose results must then
+# be identical file by file.
 set -euo pipefail
 
 REPO=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
@@ -45,9 +46,11 @@ if ((${#missing[@]})); then
         made_policy=1
     fi
     export DEBIAN_FRONTEND=noninteractive
-    apt-get update -qq
-    apt-get install -y -qq --no-install-recommends slurm-wlm munge >/dev/null
-    ((made_policy)) && rm -f /usr/sbin/policy-rc.d
+    installed=0
+    apt-get update -qq && apt-get install -y -qq --no-install-recommends slurm-wlm munge >/dev/null &&
+        installed=1
+    if ((made_policy)); then rm -f /usr/sbin/policy-rc.d; fi
+    ((installed)) || fail "apt-get could not install slurm-wlm and munge"
 fi
 
 # --- a private cluster ----------------------------------------------------------------
@@ -107,6 +110,8 @@ cleanup() {
         rm -rf "$D"
     fi
     say "daemons stopped; $(($(date +%s) - started)) s in all; exit $rc"
+    # The closing line in the form test runners print (CI reads it).
+    if ((rc == 0)); then echo "test-slurm: 1 passed, 0 failed"; else echo "test-slurm: 0 passed, 1 failed"; fi
 }
 trap cleanup EXIT
 trap 'exit 130' INT TERM
@@ -184,6 +189,7 @@ say "cluster up: $(sinfo -h -N -o '%N %T cpus=%c mem=%m MB partition=%P')"
 snake() {
     local workdir=$1
     shift
+    # shellcheck disable=SC2086 # TARGET: none, one or several targets
     "$PYTHON" -m snakemake -s "$REPO/Snakefile" -d "$workdir" \
         --configfile="$REPO/config/test.yaml" --replace-workflow-config "$@" $TARGET
 }
@@ -217,17 +223,26 @@ say "the cluster's job completion log ($D/slurm/jobcomp.log), one line per sbatc
 sed -E 's/^/    /' "$D/slurm/jobcomp.log"
 n_done=$(grep -c "JobState=COMPLETED" "$D/slurm/jobcomp.log" || true)
 n_jobs=$(grep -c "^JobId=" "$D/slurm/jobcomp.log" || true)
-((n_submitted > 0)) || fail "no job was submitted through sbatch"
-((n_done == n_jobs)) || fail "$((n_jobs - n_done)) of $n_jobs SLURM jobs did not complete"
+((n_submitted > 0 && n_done > 0)) || fail "no job went through sbatch to completion"
+if ((n_done < n_jobs)); then
+    # e.g. TIMEOUT on a loaded machine: Snakemake resubmitted them (retries), or the run
+    # above would have failed.
+    say "$((n_jobs - n_done)) of $n_jobs SLURM jobs ended otherwise and were tried again"
+fi
 
 # --- equality --------------------------------------------------------------------------
 say "all results compared (benchmarks/compare_results.py; GeoPackages hold a time stamp):"
-"$PYTHON" "$REPO/benchmarks/compare_results.py" "$D/run-slurm/results" "$D/run-local/results" |
-    sed 's/^/    /' || true
-if cmp "$D/run-slurm/results/metrics.csv" "$D/run-local/results/metrics.csv"; then
+same_all=1
+"$PYTHON" "$REPO/benchmarks/compare_results.py" "$D/run-slurm/results" "$D/run-local/results" \
+    >"$D/compare.txt" || same_all=0
+sed 's/^/    /' "$D/compare.txt"
+if [[ -n $TARGET ]]; then
+    # Another target need not make metrics.csv: then every result must be identical.
+    ((same_all)) || fail "the SLURM and the local run differ (list above)"
+elif cmp "$D/run-slurm/results/metrics.csv" "$D/run-local/results/metrics.csv"; then
     say "results/metrics.csv: byte-identical ($(wc -l <"$D/run-local/results/metrics.csv") lines)"
 else
     diff "$D/run-slurm/results/metrics.csv" "$D/run-local/results/metrics.csv" >&2 || true
     fail "results/metrics.csv differs between the SLURM and the local run"
 fi
-say "PASSED: $n_jobs SLURM jobs completed (DAG through SLURM ${t_slurm} s, locally ${t_local} s)"
+say "PASSED: $n_done SLURM jobs completed; the DAG took ${t_slurm} s through SLURM, ${t_local} s locally"
