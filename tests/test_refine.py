@@ -281,3 +281,26 @@ def test_the_open_top_line_of_sight_covers_a_stem_beside_its_axis():
                   z_max=np.array([2.0]))  # fmt: skip
     assert open_above(xyz, **beside)[0] == 0.0
     assert open_above(xyz, **beside, half_width_m=0.1)[0] == 1.0
+
+
+@pytest.mark.parametrize("budget", [1, 50, 10**9])
+def test_line_of_sight_does_not_depend_on_how_samples_are_grouped(monkeypatch, budget):
+    # one KD-tree per group of samples (bounded memory): any group size, the same answers,
+    # also for windows across the -pi/pi seam
+    import cubeseg.pointcloud.refine as rf
+
+    rng = np.random.default_rng(3)
+    az = rng.uniform(-np.pi, np.pi, 20_000)
+    el = rng.uniform(-0.6, 1.2, az.size)
+    r = rng.uniform(1.0, 30.0, az.size)
+    xyz = np.c_[r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)]
+    sa = np.r_[rng.uniform(-np.pi, np.pi, 200), np.pi - 1e-4, -np.pi + 1e-4]
+    se = rng.uniform(-0.5, 1.1, sa.size)
+    sr = rng.uniform(2.0, 25.0, sa.size)
+    samples = np.c_[sr * np.cos(se) * np.cos(sa), sr * np.cos(se) * np.sin(sa), sr * np.sin(se)]
+    whole = rf.line_of_sight(xyz, samples, half_width_m=0.3)
+    monkeypatch.setattr(rf, "_SIGHT_POINTS", budget)
+    grouped = rf.line_of_sight(xyz, samples, half_width_m=0.3)
+    np.testing.assert_array_equal(grouped[0], whole[0])
+    np.testing.assert_array_equal(grouped[1], whole[1])
+    assert whole[0].any() and whole[1].any() and not (whole[0] & whole[1]).all()

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import itertools
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +52,8 @@ log = logging.getLogger(__name__)
 _BLOCK = 1 << 20
 #: Azimuth shifts of a line-of-sight window: itself and its copies across +-pi.
 _SHIFTS = (0.0, 2 * np.pi, -2 * np.pi)
+#: Candidate points per KD-tree of the line-of-sight test (bounds its memory: ~100 B each).
+_SIGHT_POINTS = 1 << 21
 
 #: Settings of the refinement (config ``refinement``) and their defaults.
 REFINE_DEFAULTS: dict[str, Any] = {
@@ -227,31 +230,61 @@ def line_of_sight(
     # the zenith): the window of candidate points must be as wide.
     cos_el = np.hypot(s[:, 0], s[:, 1]) / np.maximum(rng, 1e-9)
     window = np.minimum(2.0 * theta / np.maximum(cos_el, 1e-3), np.pi)
-    # Points within the samples' azimuth windows only (sorted azimuths, one search each).
+    # Each sample's candidates: the points within its azimuth window, found in the sorted
+    # azimuths (the window also shifted by +-2 pi, for the ones that wrap around).
     az_sorted = index.az_sorted
-    # Sorted positions covered by some window: +1 at each window's start, -1 after its end
-    # (each window also shifted by +-2 pi, for the ones that wrap around).
-    i0 = np.concatenate([np.searchsorted(az_sorted, az_s - window + sh) for sh in _SHIFTS])
-    i1 = np.concatenate([np.searchsorted(az_sorted, az_s + window + sh) for sh in _SHIFTS])
-    some = i1 > i0
-    edges = np.zeros(az_sorted.size + 1, dtype=np.int32)  # 4 bytes per point, no more
-    np.add.at(edges, i0[some], 1)
-    np.add.at(edges, i1[some], -1)
-    covered = np.cumsum(edges[:-1], dtype=np.int32) > 0
-    del edges
-    if not covered.any():
-        return hidden, surface
-    rel = index.points(covered)
-    prange = np.linalg.norm(rel, axis=1)
-    tree = cKDTree(rel / np.maximum(prange, 1e-9)[:, None])
+    lo = np.stack([np.searchsorted(az_sorted, az_s - window + sh) for sh in _SHIFTS], axis=1)
+    hi = np.stack([np.searchsorted(az_sorted, az_s + window + sh) for sh in _SHIFTS], axis=1)
+    size = np.maximum(hi - lo, 0).sum(axis=1)
     unit = s / np.maximum(rng, 1e-9)[:, None]
-    hits = tree.query_ball_point(unit, 2 * np.sin(theta / 2))
-    counts = np.fromiter(map(len, hits), dtype=np.int64, count=len(hits))
-    who = np.repeat(np.arange(len(hits)), counts)  # the sample of each hit
-    r = prange[np.fromiter(itertools.chain.from_iterable(hits), np.int64, int(counts.sum()))]
-    hidden = np.bincount(who[r < rng[who] - margin_m], minlength=len(hits)) > 0
-    surface = np.bincount(who[np.abs(r - rng[who]) <= margin_m], minlength=len(hits)) > 0
+    radius = 2 * np.sin(theta / 2)
+    # Samples in azimuth order, in groups whose windows hold at most _SIGHT_POINTS points:
+    # one KD-tree of directions per group over the union of its windows. A sample's hits
+    # lie within its own window (twice as wide as its cone), so they do not depend on
+    # the grouping; memory stays bounded whatever the scan's size.
+    for group in _sample_groups(np.argsort(az_s, kind="stable"), size, _SIGHT_POINTS):
+        pos = _union_of_ranges(lo[group].ravel(), hi[group].ravel())
+        if pos.size == 0:
+            continue
+        rel = index.points(pos)
+        prange = np.linalg.norm(rel, axis=1)
+        tree = cKDTree(rel / np.maximum(prange, 1e-9)[:, None])
+        del rel
+        hits = tree.query_ball_point(unit[group], radius[group])
+        del tree
+        counts = np.fromiter(map(len, hits), dtype=np.int64, count=len(hits))
+        who = np.repeat(np.arange(len(hits)), counts)  # the sample (in group) of each hit
+        r = prange[np.fromiter(itertools.chain.from_iterable(hits), np.int64, int(counts.sum()))]
+        rg = rng[group][who]
+        hidden[group] = np.bincount(who[r < rg - margin_m], minlength=len(hits)) > 0
+        surface[group] = np.bincount(who[np.abs(r - rg) <= margin_m], minlength=len(hits)) > 0
     return hidden, surface
+
+
+def _sample_groups(by_az: np.ndarray, size: np.ndarray, budget: int) -> Iterator[np.ndarray]:
+    """Consecutive runs of ``by_az`` whose ``size`` sums to at most ``budget`` (one at least)."""
+    total = np.cumsum(size[by_az])
+    start = 0
+    while start < by_az.size:
+        base = int(total[start - 1]) if start else 0
+        stop = max(int(np.searchsorted(total, base + budget, side="right")), start + 1)
+        yield by_az[start:stop]
+        start = stop
+
+
+def _union_of_ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """The sorted positions in the union of the half-open ranges ``[lo, hi)``."""
+    keep = hi > lo
+    lo, hi = lo[keep], hi[keep]
+    if lo.size == 0:
+        return np.empty(0, dtype=np.int64)
+    o = np.argsort(lo, kind="stable")
+    lo, hi = lo[o], np.maximum.accumulate(hi[o])
+    first = np.ones(lo.size, dtype=bool)
+    first[1:] = lo[1:] > hi[:-1]  # a range that starts after all earlier ones end
+    starts = lo[first]
+    ends = hi[np.append(np.flatnonzero(first)[1:] - 1, lo.size - 1)]
+    return np.concatenate([np.arange(a, b) for a, b in zip(starts, ends, strict=True)])
 
 
 def occluded_below(
