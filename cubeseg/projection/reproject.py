@@ -181,12 +181,12 @@ def _reproject(
         else:
             k = min(neighbours, donors.size)
             tree = cKDTree(xyz[donors], balanced_tree=False, compact_nodes=False)
-            donor_prob = stem_prob[donors].astype(np.float64)
+            donor_prob = stem_prob[donors]  # float32; each block's gather is made float64
             for start in range(0, takers.size, _QUERY_BLOCK):
                 block = takers[start : start + _QUERY_BLOCK]
                 _, nn = tree.query(xyz[block], k=k, workers=-1)
                 nn = np.asarray(nn).reshape(block.size, k)
-                stem_prob[block] = donor_prob[nn].mean(axis=1).astype(np.float32)
+                stem_prob[block] = donor_prob[nn].astype(np.float64).mean(axis=1).astype(np.float32)
             counts["n_filled"] = int(takers.size)
             del tree, donor_prob
     return stem_prob, n_views, counts
