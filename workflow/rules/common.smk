@@ -239,12 +239,12 @@ COSTS = {
     "color_baseline_train": Cost(150, 0, 5, 0.05),  # photos
     "color_baseline_predict": Cost(150, 50, 2, 2),  # million face pixels
     "reproject": Cost(400, 170, 3, 6),  # million points
-    "threedfin": Cost(700, 200, 10, 15),  # million points
+    "threedfin": Cost(400, 260, 10, 20),  # million points
     # million points: of the largest labelled scan (memory), of all of them (time)
-    "evaluate": Cost(300, 60, 2, 1),
+    "evaluate": Cost(300, 100, 2, 1),
     "overlays": Cost(200, 50, 2, 5),  # million face pixels
     "runtimes": Cost(200, 0, 30, 0),  # none
-    "inventory": Cost(300, 70, 5, 6),  # million points
+    "inventory": Cost(300, 100, 5, 6),  # million points
     "inventory_metrics": Cost(200, 0, 30, 0),  # none
     "inventory_figures": Cost(200, 0, 30, 0),  # none
 }
