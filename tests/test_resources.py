@@ -85,7 +85,8 @@ def test_dry_run_reads_the_default_profile_and_every_job_has_its_resources(
     tmp_path: Path,
 ) -> None:
     out, jobs = dry_run(tmp_path)
-    assert "Using workflow specific profile profiles/default" in out
+    # relative to the working directory, or beside the Snakefile from elsewhere
+    assert re.search(r"Using workflow specific profile \S*profiles/default ", out), out
     rules = {rule for rule, _ in jobs}
     assert {"synthetic_scan", "spherical", "train", "reproject", "evaluate"} <= rules
     for rule, resources in jobs:
