@@ -210,10 +210,11 @@ def line_of_sight(
     within ``margin_m`` of the sample's range: there is a surface there). A sample that
     is neither was seen through: the ray passed it (or returned nothing).
 
-    Memory: only the points within the samples' azimuth windows are indexed (a KD-tree
-    of their directions), so a few samples cost little even on a 20 M point scan; the
-    azimuth sort of the whole scan is done once when ``xyz`` is a prebuilt index (then
-    ``origin`` is the index's).
+    Memory: only the points within the samples' azimuth windows are indexed (KD-trees of
+    their directions, one per group of samples in azimuth order, each over at most
+    ``_SIGHT_POINTS`` candidates), so the test's memory is bounded whatever the scan's
+    size; the azimuth sort of the whole scan (16 bytes per point) is done once when ``xyz``
+    is a prebuilt index (then ``origin`` is the index's).
     """
     from scipy.spatial import cKDTree
 
