@@ -86,8 +86,13 @@ def rule_arguments(run: Path, configfiles: list[Path], scan: str, model: str) ->
         config = _merge(config, yaml.safe_load(f.read_text()))
     validate(config, str(ROOT / "workflow/schemas/config.schema.yaml"))
     res = run / "results"
+    if scan not in config["scans"]:
+        raise SystemExit(f"no scan {scan!r} in the config; it has {', '.join(config['scans'])}")
     entry = config["scans"][scan]
-    source = res / "scans" / f"{scan}.laz" if "synthetic" in entry else Path(entry["path"])
+    # the workflow reads a scan's path relative to its working directory (snakemake -d RUN)
+    source = res / "scans" / f"{scan}.laz" if "synthetic" in entry else run / entry["path"]
+    if source.suffix.lower() not in (".las", ".laz"):
+        raise SystemExit(f"{source}: the baseline is laspy, so the scan must be LAS/LAZ")
     g, r = config["ground"], config["refinement"]
     use_ground = g["method"] != "none" and (g["forbid_stem"] or r["enabled"])
     return {

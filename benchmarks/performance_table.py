@@ -40,10 +40,9 @@ def scan_points(run: Path) -> dict[str, int]:
 
 def _number(value: str) -> float:
     try:
-        x = float(value)
-    except ValueError:
+        return float(value)
+    except ValueError:  # Snakemake writes "NA" when it sampled nothing
         return math.nan
-    return x
 
 
 def read_jobs(run: Path) -> list[dict]:
