@@ -11,10 +11,13 @@ faces store, ground Parquet, a tiny trained U-Net, its predictions and labelled 
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import os
+import re
 import shutil
+import signal
 import subprocess
 import sys
 import textwrap
@@ -570,20 +573,88 @@ def test_a_damaged_scan_fails_only_its_own_jobs(tmp_path: Path) -> None:
 
 # ------------------------------------------------------------------ kill -9 of Snakemake
 
+#: The tiny DAG of the kill tests: config/test.yaml's stages at a size where each long rule's
+#: job runs for seconds (the scan at 0.4 degrees: 3 s to render, 6 s of CSF), with one
+#: dataset and no colour baseline so that each kill's rerun stays short. The whole run takes
+#: about 35 s on 2 cores; the eight kills below about 3 minutes together.
+_KILL_CONFIG = {
+    "scans": {"tiny": {"synthetic": {"seed": 7, "angular_step_deg": 0.4, "plot_radius_m": 25.0}}},
+    "photos": {"p": {"synthetic": {"seed": 500, "count": 8, "width": 96, "height": 64}}},
+    "datasets": {"d": {"photos": "p", "augment": False}},
+    "projection": {"face_size": 64, "faces": ["px", "py"], "yaw_offsets_deg": [0]},
+    "model": {"encoder": "resnet18", "encoder_weights": None, "decoder_channels": [16, 16, 8, 8, 8],
+              "train_size": 64, "epochs": 2, "batch_size": 4},
+    "evaluation": {"color_baseline": False},
+}  # fmt: skip
+_KILL_TARGETS = ["results/metrics.csv", "results/inventory_metrics.csv"]
 
-def _job_processes(workdir: Path, rule: str) -> list[int]:
-    """Process ids of the running job scripts of ``rule`` under ``workdir``."""
-    found = []
+#: rule -> whether its job is frozen at the kill. A job that runs for less than about a
+#: second after its watcher starts (reproject, inventory, evaluate at this size) is stopped
+#: (SIGSTOP) at the moment Snakemake is killed, so that it is still mid-way when its
+#: watcher looks (every 0.5 s) instead of finishing in between; the watcher's SIGKILL ends
+#: a stopped process as well. The others run on freely. Left out: spherical, cubemap and
+#: dataset (under 0.5 s here, and a kill there reruns nearly the whole DAG),
+#: inventory_metrics (a small table), and the rules outside this DAG: overlays, runtimes,
+#: inventory_figures (report only), color_baseline_* (off) and threedfin (a peer, off in
+#: config/test.yaml).
+_KILLED_RULES = {
+    "synthetic_scan": False, "synthetic_photos": False, "ground": False, "train": False,
+    "infer": False, "reproject": True, "inventory": True, "evaluate": True,
+}  # fmt: skip
+
+
+def _from_rule_on(workdir: Path, rule: str) -> tuple[list[str], list[str], Path]:
+    """The outputs of ``rule`` and of every job after it, ``rule``'s own, and its log."""
+    summary = _snakemake(workdir, workdir / "cfg.yaml", "--forcerun", rule, "--summary",
+                         *_KILL_TARGETS)  # fmt: skip
+    assert summary.returncode == 0, summary.stderr[-3000:]
+    rows = [line.split("\t") for line in summary.stdout.splitlines()[1:] if "\t" in line]
+    after = [r[0] for r in rows if r[5] == "update pending"]
+    own = [r for r in rows if r[2] == rule]
+    assert own and {r[0] for r in own} <= set(after), summary.stdout
+    return after, [r[0] for r in own], workdir / own[0][3]
+
+
+def _procs() -> dict[int, tuple[int, list[str]]]:
+    """Every process: id -> (parent id, argv)."""
+    found = {}
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
             continue
         try:
-            cmd = (proc / "cmdline").read_bytes().decode("utf-8", "replace")
-        except OSError:
+            argv = (proc / "cmdline").read_bytes().decode("utf-8", "replace")
+            argv = argv.removesuffix("\0").split("\0")
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[-1].split()[1])
+        except (OSError, ValueError, IndexError):
             continue
-        if f"{workdir}/.snakemake/scripts/" in cmd and f".{rule}.py" in cmd:
-            found.append(int(proc.name))
+        found[int(proc.name)] = (ppid, argv)
     return found
+
+
+def _job_processes(workdir: Path, rule: str) -> list[int]:
+    """Process ids of the running job scripts of ``rule`` under ``workdir``."""
+    return [pid for pid, (_, argv) in _procs().items()
+            if any(f"{workdir}/.snakemake/scripts/" in a and f".{rule}.py" in a for a in argv)]  # fmt: skip
+
+
+def _descendants(pid: int) -> list[int]:
+    procs = _procs()
+    found, todo = [], [pid]
+    while todo:
+        parent = todo.pop()
+        kids = [c for c, (pp, _) in procs.items() if pp == parent]
+        found += kids
+        todo += kids
+    return found
+
+
+def _watcher_of(job: int, workdir: Path, log: Path) -> int | None:
+    """The watcher process of :func:`cubeseg.io.files.exit_with_snakemake` (argv ends in
+    ``JOB LOG INTERVAL``, the log as the rule names it), once the job has started it."""
+    for pid, (ppid, argv) in _procs().items():
+        if ppid == job and len(argv) > 3 and argv[-3] == str(job) and workdir / argv[-2] == log:
+            return pid
+    return None
 
 
 def _alive(pid: int) -> bool:
@@ -594,56 +665,105 @@ def _alive(pid: int) -> bool:
     return stat.rsplit(")", 1)[-1].split()[0] != "Z"
 
 
+_TIME_STAMP = re.compile(rb"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z")
+
+
+def _stable_bytes(path: Path) -> bytes:
+    """What two runs of the same config have in common, byte for byte (README, "The default
+    run"): every file but a training log's wall times, a GeoPackage's ``last_change`` time
+    stamp and, in an inventory table, the diagnostics ``arc_deg``/``dbh_reason`` of a tree
+    with no DBH (SciPy's least_squares moves those nearly singular fits between runs)."""
+    data = path.read_bytes()
+    if path.name.endswith(".log.csv"):
+        rows = [line.split(",") for line in data.decode().splitlines()]
+        j = rows[0].index("seconds")
+        return "\n".join(",".join(r[:j] + r[j + 1 :]) for r in rows).encode()
+    if path.suffix == ".gpkg":
+        return _TIME_STAMP.sub(b"T", data)
+    if path.suffix == ".csv" and path.parent.parent.name == "inventory":
+        rows = [line.split(",") for line in data.decode().splitlines()]
+        dbh, reason, arc = (rows[0].index(c) for c in ("dbh_m", "dbh_reason", "arc_deg"))
+        for r in rows[1:]:
+            if r[dbh] == "":
+                r[reason] = r[arc] = ""
+        return "\n".join(",".join(r) for r in rows).encode()
+    return data
+
+
+def _results(workdir: Path) -> dict[str, bytes]:
+    root = workdir / "results"
+    return {p.relative_to(root).as_posix(): _stable_bytes(p) for p in sorted(root.rglob("*"))
+            if p.is_file() and not {"logs", "benchmarks"} & set(p.relative_to(root).parts)}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def whole_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The kill tests' tiny DAG, run once without interruption."""
+    whole = tmp_path_factory.mktemp("whole")
+    (whole / "cfg.yaml").write_text(json.dumps(_KILL_CONFIG))
+    done = _snakemake(whole, whole / "cfg.yaml", *_KILL_TARGETS)
+    assert done.returncode == 0, done.stderr[-3000:]
+    return whole
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="watches /proc")
+@pytest.mark.parametrize("rule", list(_KILLED_RULES))
 def test_kill_9_of_snakemake_stops_its_job_and_the_documented_rerun_gives_the_same(
-    tmp_path: Path,
+    whole_run: Path, tmp_path: Path, rule: str
 ) -> None:
-    import hashlib
     import time
 
-    cfg = {**_KEY_ORDER_CONFIG, "scans": {"tiny": {"synthetic": {"seed": 7, "angular_step_deg": 0.4,
-                                                                 "plot_radius_m": 25.0}}}}  # fmt: skip
-    targets = ["results/spherical/tiny.parquet"]
-    outputs = ["results/scans/tiny.laz", "results/scans/tiny.trees.csv", *targets]
-    whole, killed = tmp_path / "whole", tmp_path / "killed"
-    for d in (whole, killed):
-        d.mkdir()
-        (d / "cfg.yaml").write_text(json.dumps(cfg))
-    done = _snakemake(whole, whole / "cfg.yaml", *targets)
-    assert done.returncode == 0, done.stderr[-3000:]
-
+    freeze = _KILLED_RULES[rule]
+    killed = tmp_path / "killed"
+    # the finished run with its .snakemake metadata and times, less the outputs of `rule`
+    # and of everything after it: as a first run that got as far as `rule`
+    shutil.copytree(whole_run, killed, symlinks=True)
+    after, outputs, log = _from_rule_on(killed, rule)
+    for out in after:
+        (shutil.rmtree if (killed / out).is_dir() else os.unlink)(killed / out)
+    log.unlink()
     cmd = [sys.executable, "-m", "snakemake", "-s", str(TESTS.parent / "Snakefile"),
            "-d", str(killed), "--configfile", str(killed / "cfg.yaml"),
-           "--replace-workflow-config", "-c1", *targets]  # fmt: skip
+           "--replace-workflow-config", "-c1", *_KILL_TARGETS]  # fmt: skip
     main = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 120
-        while not (jobs := _job_processes(killed, "synthetic_scan")):
+        while not (jobs := _job_processes(killed, rule)):
             assert main.poll() is None and time.monotonic() < deadline, "the job never started"
-            time.sleep(0.05)
-        log = killed / "results/logs/synthetic_scan/tiny.log"
-        while not log.exists():  # the job's log_to_file has run (its watcher started)
-            assert time.monotonic() < deadline, "the job never opened its log"
-            time.sleep(0.05)
-        time.sleep(0.3)  # the job is under way (it takes seconds)
+            time.sleep(0.02)
+        (job,) = jobs
+        while (watcher := _watcher_of(job, killed, log)) is None:
+            assert _alive(job) and time.monotonic() < deadline, "the job started no watcher"
+            time.sleep(0.02)
+        if freeze:
+            os.kill(job, signal.SIGSTOP)
+        else:
+            time.sleep(0.3)  # under way
+        gone = [job, watcher, *_descendants(job)]
+        assert _alive(job), f"{rule}'s job ended before the kill: the test's run is too small"
         main.kill()  # SIGKILL: Snakemake cannot stop its job
         main.wait()
         deadline = time.monotonic() + 10
-        while any(map(_alive, jobs)):
-            assert time.monotonic() < deadline, f"job {jobs} still running after its Snakemake died"
+        while alive := [p for p in gone if _alive(p)]:
+            assert time.monotonic() < deadline, f"{alive} still running after Snakemake died"
             time.sleep(0.1)
     finally:
         if main.poll() is None:
             main.kill()
+        for pid in _job_processes(killed, rule):  # a failed test leaves no job behind
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
     time.sleep(1.0)
-    assert not (killed / "results/scans/tiny.laz").exists(), "the orphaned job wrote its output"
+    left = [out for out in outputs if (killed / out).exists()]
+    assert not left, f"the orphaned job wrote {left}"
     assert "the job was stopped without writing its outputs" in log.read_text()
     # the README's recovery: unlock, then rerun (with --rerun-incomplete)
-    unlock = _snakemake(killed, killed / "cfg.yaml", "--unlock", *targets)
+    unlock = _snakemake(killed, killed / "cfg.yaml", "--unlock", *_KILL_TARGETS)
     assert unlock.returncode == 0, unlock.stderr[-3000:]
-    rerun = _snakemake(killed, killed / "cfg.yaml", "--rerun-incomplete", *targets)
+    rerun = _snakemake(killed, killed / "cfg.yaml", "--rerun-incomplete", *_KILL_TARGETS)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
-    for out in outputs:
-        a, b = ((d / out).read_bytes() for d in (whole, killed))
-        assert hashlib.sha256(a).digest() == hashlib.sha256(b).digest(), out
-    assert not list((killed / "results/scans").glob(".*.tmp")), "temporary files left"
+    assert f"rule {rule}:" in rerun.stdout + rerun.stderr  # it did run again
+    a, b = _results(whole_run), _results(killed)
+    assert sorted(a) == sorted(b)
+    assert [f for f in a if a[f] != b[f]] == []
+    assert not [p for p in (killed / "results").rglob(".*.tmp")], "temporary files left"
