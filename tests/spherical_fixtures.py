@@ -149,14 +149,24 @@ def write_ptx(path: Path, scans: list[dict]) -> Path:
 
 
 def write_e57(path: Path, scans: list[dict]) -> Path:
-    """Write an E57 with pye57; each scan dict holds pye57 field arrays and optional pose."""
+    """Write an E57 with pye57; each scan dict holds pye57 field arrays, an optional pose
+    and optional ``box`` (lo, hi): the cartesianBounds as written (pye57 writes its own,
+    the pose applied to the points' min and max corners, otherwise)."""
+    from types import SimpleNamespace
+
     import pye57
 
     with pye57.E57(str(path), mode="w") as e:
         for s in scans:
+            header = None
+            if "box" in s:
+                (x0, y0, z0), (x1, y1, z1) = s["box"]
+                header = SimpleNamespace(xMinimum=x0, yMinimum=y0, zMinimum=z0,
+                                         xMaximum=x1, yMaximum=y1, zMaximum=z1)  # fmt: skip
             e.write_scan_raw(
-                s["data"], rotation=s.get("rotation"), translation=s.get("translation")
-            )
+                s["data"], rotation=s.get("rotation"), translation=s.get("translation"),
+                scan_header=header,
+            )  # fmt: skip
     return path
 
 
@@ -166,10 +176,17 @@ if __name__ == "__main__":
     print(f"wrote {PTX_FIXTURE}")
 
 
-def write_e57_spherical(path: Path, rae: np.ndarray, rgb16: np.ndarray, state: np.ndarray) -> Path:
+def write_e57_spherical(
+    path: Path,
+    rae: np.ndarray,
+    rgb16: np.ndarray,
+    state: np.ndarray,
+    range_max: float | None = None,
+) -> Path:
     """Write an E57 scan with spherical coordinates only (range, azimuth, elevation),
     16-bit colour (colorLimits 0..65535) and sphericalInvalidState, with libE57 directly
-    (pye57's writer only writes cartesian scans with 8-bit colour)."""
+    (pye57's writer only writes cartesian scans with 8-bit colour); with ``range_max``,
+    sphericalBounds holding it as rangeMaximum (and rangeMinimum 0)."""
     import uuid
 
     import pye57
@@ -186,6 +203,11 @@ def write_e57_spherical(path: Path, rae: np.ndarray, rgb16: np.ndarray, state: n
             limits.set(f"color{c}Minimum", libe57.IntegerNode(imf, 0))
             limits.set(f"color{c}Maximum", libe57.IntegerNode(imf, 65535))
         scan.set("colorLimits", limits)
+        if range_max is not None:
+            bounds = libe57.StructureNode(imf)
+            bounds.set("rangeMinimum", libe57.FloatNode(imf, 0.0))
+            bounds.set("rangeMaximum", libe57.FloatNode(imf, float(range_max)))
+            scan.set("sphericalBounds", bounds)
         proto = libe57.StructureNode(imf)
         names = ["sphericalRange", "sphericalAzimuth", "sphericalElevation"]
         for name in names:

@@ -429,6 +429,131 @@ def test_a_point_half_a_scale_step_off_the_box_is_accepted(tmp_path: Path) -> No
     assert summary["n_valid"] == 200 and sum(summary["n_damaged"].values()) == 0
 
 
+def _e57_data(xyz: np.ndarray) -> dict[str, np.ndarray]:
+    data = {"cartesianX": xyz[:, 0], "cartesianY": xyz[:, 1], "cartesianZ": xyz[:, 2]}
+    rgb = _rgb(len(xyz)) >> 8
+    for i, c in enumerate(("colorRed", "colorGreen", "colorBlue")):
+        data[c] = rgb[:, i].astype(np.uint8)
+    return data
+
+
+def test_e57_points_outside_the_cartesian_bounds_are_refused_or_marked_invalid(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from spherical_fixtures import sphere_points, write_e57
+
+    from cubeseg.errors import ScanReadError
+    from cubeseg.projection.spherical import write_spherical
+
+    xyz = sphere_points(5000)
+    xyz = xyz[np.abs(xyz[:, 2] - 20.0) > 0.01]  # none within the slack of the box's top
+    n, n_out = len(xyz), int(np.count_nonzero(xyz[:, 2] > 20.0))
+    box = (xyz.min(axis=0), [*xyz.max(axis=0)[:2], 20.0])  # a damaged header's z maximum
+    path = write_e57(tmp_path / "s.e57", [{"data": _e57_data(xyz), "box": box}])
+    out = tmp_path / "s.parquet"
+    with pytest.raises(ScanReadError, match=rf"{path}: scan 0: {n_out} of {n} points are damaged: "
+                       rf"{n_out} outside the scan's cartesianBounds .*z -?[0-9.]+\.\.20\) by more "
+                       r"than half a scale step or 1e-06 of the box's largest coordinate.*"
+                       "set `bad_points: invalid`"):  # fmt: skip
+        write_spherical(path, out, scan_name="s")
+    assert not out.exists()
+    caplog.set_level("WARNING")
+    summary = write_spherical(path, out, scan_name="s", bad_points="invalid")
+    assert summary["n_points"] == n and summary["n_valid"] == n - n_out
+    assert summary["n_damaged"]["outside_bounds"] == n_out
+    assert f"{n_out} of {n} points are damaged" in caplog.text and "marked invalid" in caplog.text
+
+
+def _posed(n: int = 2000) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Scanner coordinates of a scan, its pose (40 degrees about z, then moved) and its
+    points in file coordinates."""
+    from spherical_fixtures import sphere_points
+
+    from cubeseg.io.pose import quaternion_to_matrix
+
+    xyz = sphere_points(n, seed=4, r_max=10.0)
+    q = np.array([np.cos(0.35), 0.0, 0.0, np.sin(0.35)])
+    t = np.array([100.0, -20.0, 3.0])
+    return xyz, q, t, xyz @ quaternion_to_matrix(q).T + t
+
+
+@pytest.mark.parametrize("reading", ["standard", "file", "pye57", "pye57 default"])
+def test_e57_bounds_of_a_posed_scan_in_each_writers_reading(tmp_path: Path, reading: str) -> None:
+    """The standard's box is in scanner coordinates; CloudCompare before 2.11 wrote the box
+    of the posed points, pye57 writes its corners posed (cubeseg.io.e57._read_bounds): the
+    good points of each are accepted, in both frames, and a point gone wild is not."""
+    from spherical_fixtures import write_e57
+
+    from cubeseg.errors import ScanReadError
+    from cubeseg.io.pose import quaternion_to_matrix
+    from cubeseg.io.source import open_scan
+
+    xyz, q, t, world = _posed()
+    r = quaternion_to_matrix(q)
+    box = {
+        "standard": (xyz.min(axis=0), xyz.max(axis=0)),
+        "file": (world.min(axis=0), world.max(axis=0)),
+        "pye57": (r @ xyz.min(axis=0) + t, r @ xyz.max(axis=0) + t),
+        "pye57 default": None,
+    }[reading]
+    scan = {"data": _e57_data(xyz), "rotation": q, "translation": t}
+    good = write_e57(tmp_path / "good.e57", [scan | ({"box": box} if box else {})])
+    for frame in ("scanner", "file"):
+        src = open_scan(good)
+        assert len(src.reader.bounds) == 3
+        assert sum(len(c["x"]) for c in src.chunks(frame=frame)) == len(xyz)
+        assert sum(src.damaged.values()) == 0
+    if box is None:
+        return  # pye57's own box holds every point written, the wild one too
+    wild = xyz.copy()
+    wild[7] = [500.0, 0.0, 0.0]  # 500 m from the scanner: within range, outside every box
+    bad = write_e57(tmp_path / "bad.e57", [scan | {"data": _e57_data(wild), "box": box}])
+    for frame in ("scanner", "file"):
+        with pytest.raises(ScanReadError, match=rf"{bad}: scan 0: 1 of 2000 points are damaged: "
+                           r"1 outside the scan's cartesianBounds \(in scanner or file "
+                           r"coordinates, or its corners posed\)"):  # fmt: skip
+            list(open_scan(bad).chunks(frame=frame))
+
+
+def test_the_real_e57_scan_lies_within_its_cartesian_bounds() -> None:
+    from spherical_fixtures import PUMP_E57
+
+    from cubeseg.io.source import open_scan
+
+    src = open_scan(PUMP_E57)
+    (box,) = src.reader.bounds  # no pose: one reading, the scanner's coordinates
+    assert box.frame == "scanner" and box.hi[2] == pytest.approx(1.843003)
+    assert np.all(box.tol < 1e-5)  # half its 1e-6 m scale step, 1e-6 of its 5.3 m
+    for frame in ("scanner", "file"):
+        assert sum(len(c["x"]) for c in src.chunks(frame=frame)) == 155_201
+        assert sum(src.damaged.values()) == 0
+
+
+def test_e57_spherical_bounds_limit_the_range(tmp_path: Path) -> None:
+    from spherical_fixtures import write_e57_spherical
+
+    from cubeseg.errors import ScanReadError
+    from cubeseg.io.source import open_scan
+
+    rng = np.random.default_rng(8)
+    n = 400
+    rae = np.stack([rng.uniform(1, 20, n), rng.uniform(-np.pi, np.pi, n),
+                    rng.uniform(-1, 1, n)], axis=1)  # fmt: skip
+    rgb16, state = rng.integers(0, 65536, (n, 3)), np.zeros(n, dtype=np.int8)
+    fine = write_e57_spherical(tmp_path / "fine.e57", rae, rgb16, state, range_max=20.0)
+    assert sum(len(c["x"]) for c in open_scan(fine).chunks()) == n
+    rae[[5, 9], 0] = [800.0, 5000.0]  # ranges beyond the header's, within any scanner's
+    state[9] = 1  # no return: not checked
+    bad = write_e57_spherical(tmp_path / "bad.e57", rae, rgb16, state, range_max=20.0)
+    with pytest.raises(ScanReadError, match=rf"{bad}: scan 0: 1 of {n} points are damaged: 1 "
+                       "outside the cube of the scan's sphericalBounds rangeMaximum"):  # fmt: skip
+        list(open_scan(bad).chunks(frame="scanner"))
+    unbounded = write_e57_spherical(tmp_path / "none.e57", rae, rgb16, state)
+    src = open_scan(unbounded)
+    assert src.reader.bounds == ()  # no bounds in the header: not checked
+    assert sum(len(c["x"]) for c in src.chunks()) == n
+
+
 def test_far_points_are_refused_or_marked_invalid_and_kept(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:

@@ -2,11 +2,14 @@
 
 An E57 file holds one or more scans (``/data3D``), each with its own pose, cartesian or
 spherical coordinates, optional colour (scaled to 8 bits by the header's colour limits),
-intensity, invalid-state flags and row/column grid.
+intensity, invalid-state flags and row/column grid, and, where the writer filled them, the
+bounds of its points (``cartesianBounds``, ``sphericalBounds``), which every point read is
+checked against (:attr:`E57Reader.bounds`).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,9 +20,17 @@ import numpy as np
 from cubeseg.errors import ScanReadError
 from cubeseg.io.colour import PercentileSampler, grey, scale_to_u8
 from cubeseg.io.pose import apply_pose, quaternion_to_matrix
-from cubeseg.io.source import Chunk, ReadRequest, check_scan_index
+from cubeseg.io.source import Chunk, HeaderBox, ReadRequest, check_scan_index
 
-__all__ = ["E57Reader", "count_scans", "open_reader"]
+__all__ = ["BOUNDS_REL_TOL", "E57Reader", "count_scans", "open_reader"]
+
+log = logging.getLogger(__name__)
+
+#: Slack of the E57 bounds check beyond half a scale step (scaled-integer coordinates),
+#: relative to the box's largest coordinate: a float32 coordinate (pye57 writes them so)
+#: is rounded by up to 6e-8 of its value, and a writer may take the bounds from the
+#: values before that rounding. Plus 1 nm.
+BOUNDS_REL_TOL = 1e-6
 
 
 def brief(exc: BaseException) -> str:
@@ -81,6 +92,7 @@ class E57Reader:
             self.n_points = int(header.point_count)
             self.proto = libe57.StructureNode(header.points.prototype())
             self.pose = self._read_pose(header)
+            self.bounds = self._read_bounds()
         except ScanReadError:
             raise
         except Exception as exc:  # noqa: BLE001
@@ -127,6 +139,77 @@ class E57Reader:
         if norm == 0:
             raise ScanReadError(f"header pose rotation is the zero quaternion {rot}")
         return {"rotation": [v / norm for v in rot], "translation": trans}
+
+    #: Text of the damaged-points message (:class:`cubeseg.io.source.ScanReader`)
+    bounds_slack = f"half a scale step or {BOUNDS_REL_TOL:g} of the box's largest coordinate"
+    bounds_label = "the scan's cartesianBounds"
+
+    def _read_bounds(self) -> tuple[HeaderBox, ...]:
+        """The readings of this scan's bounds (:attr:`ScanReader.bounds`), () when unset.
+
+        The standard (ASTM E2807; libE57's ``CartesianBounds``: "an axis-aligned box in
+        local cartesian coordinates") puts ``cartesianBounds`` in the scan's own
+        coordinates, before the pose. Some writers apply the pose: CloudCompare before
+        2.11 wrote the box in file coordinates (its issue 1027), and pye57 (0.4) writes
+        the pose applied to the box's two corners. A scan without a pose has one reading;
+        one with a pose all three (a point is outside only when outside each), so that no
+        writer's good points are refused while a coordinate gone wild still is. Without
+        ``cartesianBounds``, ``sphericalBounds``' ``rangeMaximum`` bounds the scanner's
+        coordinates to a cube of twice its side. A box with a non-finite value, all zeros
+        (unset) or a minimum above its maximum (and no pose) is not checked.
+        """
+        node = self.header.node
+        if node.isDefined("cartesianBounds"):
+            cb = node["cartesianBounds"]
+            names = [f"{a}{m}" for a in "xyz" for m in ("Minimum", "Maximum")]
+            if not all(cb.isDefined(n) for n in names):
+                return ()
+            v = np.array([self._node_value(cb[n]) for n in names])
+            lo, hi = v[0::2], v[1::2]
+            fields = ("cartesianX", "cartesianY", "cartesianZ")
+        elif node.isDefined("sphericalBounds") and node["sphericalBounds"].isDefined(
+            "rangeMaximum"
+        ):
+            r = self._node_value(node["sphericalBounds"]["rangeMaximum"])
+            lo, hi = np.full(3, -r), np.full(3, r)
+            fields = ("sphericalRange",) * 3
+            self.bounds_label = "the cube of the scan's sphericalBounds rangeMaximum"
+        else:
+            return ()
+        unset = not (np.any(lo != 0) or np.any(hi != 0))
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or unset:
+            log.info("%s: scan %d: the header's bounds are unset or not finite; not checked",
+                     self.path, self.index)  # fmt: skip
+            return ()
+        half_step = np.array([self._half_step(f) for f in fields])
+
+        def box(lo: np.ndarray, hi: np.ndarray, frame: str) -> HeaderBox:
+            big = np.maximum(np.abs(lo), np.abs(hi)).max()
+            return HeaderBox(lo, hi, half_step + BOUNDS_REL_TOL * big + 1e-9, frame)
+
+        if self.pose is None or fields[0] != "cartesianX":
+            if np.any(lo > hi):
+                log.info("%s: scan %d: the header's bounds have a minimum above their "
+                         "maximum; not checked", self.path, self.index)  # fmt: skip
+                return ()
+            return (box(lo, hi, "scanner"),)
+        rot = quaternion_to_matrix(self.pose["rotation"])
+        t = np.asarray(self.pose["translation"], dtype=np.float64)
+        a, b = rot.T @ (lo - t), rot.T @ (hi - t)  # pye57's corners, the pose undone
+        self.bounds_label = ("the scan's cartesianBounds (in scanner or file coordinates, "
+                             "or its corners posed)")  # fmt: skip
+        return (
+            box(lo, hi, "scanner"),
+            box(lo, hi, "file"),
+            box(np.minimum(a, b), np.maximum(a, b), "scanner"),
+        )
+
+    def _half_step(self, name: str) -> float:
+        """Half the scale of a scaled-integer point field, 0 for a float one."""
+        if name not in self.point_fields:
+            return 0.0
+        node = self.proto[name]
+        return 0.5 * abs(float(node.scale())) if hasattr(node, "scale") else 0.0
 
     def _node_value(self, node: Any) -> float:
         if hasattr(node, "scaledValue"):

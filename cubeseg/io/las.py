@@ -21,7 +21,7 @@ from cubeseg import kernels
 from cubeseg.errors import ScanReadError
 from cubeseg.io import lazworker
 from cubeseg.io.colour import grey, percentiles_from_histogram
-from cubeseg.io.source import Chunk, ColorDepthChanged, ReadRequest
+from cubeseg.io.source import Chunk, ColorDepthChanged, HeaderBox, ReadRequest
 
 __all__ = ["LasReader", "count_scans", "open_reader", "unpack_las"]
 
@@ -133,14 +133,16 @@ class LasReader:
                     f"({d.num_bits} bits, scales {d.scales}); cubeseg reads {name} as ground truth "
                     "and needs one unscaled integer per point. Rename or drop that dimension."
                 )
-        #: (mins, maxs, tolerance) of the header's bounding box, checked for every point by
-        #: :class:`cubeseg.io.source.ScanSource`: half a scale step (a coordinate rounded to
-        #: the file's integers) and a tiny epsilon; None where the header's box is unset
-        #: (all zeros: some writers leave it so)
-        self.bounds: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        #: the header's bounding box, checked for every point by
+        #: :class:`cubeseg.io.source.ScanSource` with a slack of half a scale step (a
+        #: coordinate rounded to the file's integers) and a tiny epsilon; empty where the
+        #: header's box is unset (all zeros: some writers leave it so)
+        self.bounds: tuple[HeaderBox, ...] = ()
+        self.bounds_label = "the header's bounding box"
+        self.bounds_slack = "half a scale step"
         if self.n_points and (np.any(lo != 0) or np.any(hi != 0)):
             tol = 0.5 * np.abs(self.scales) + 1e-9 + 1e-12 * np.maximum(np.abs(lo), np.abs(hi))
-            self.bounds = (lo, hi, tol)
+            self.bounds = (HeaderBox(lo, hi, tol, "file"),)  # LAS has no pose
         elif self.n_points:
             log.info("%s: the header's bounding box is all zeros; not checked", path)
         self.color_shift: int | None = None  # 0: 8-bit values as they are, 8: >> 8

@@ -21,7 +21,7 @@ import numpy as np
 from cubeseg.errors import ScanReadError
 from cubeseg.io.colour import PercentileSampler, grey
 from cubeseg.io.pose import apply_pose, matrix_to_quaternion
-from cubeseg.io.source import Chunk, ReadRequest, check_scan_index
+from cubeseg.io.source import Chunk, HeaderBox, ReadRequest, check_scan_index
 
 __all__ = ["PtxReader", "count_scans", "open_reader"]
 
@@ -162,6 +162,9 @@ class PtxReader:
     """One scan of a PTX file, its header read (see :class:`cubeseg.io.source.ScanReader`)."""
 
     has_ground_truth = False
+    #: PTX headers give no bounding box
+    bounds: tuple[HeaderBox, ...] = ()
+    bounds_label = bounds_slack = ""
 
     def __init__(self, path: Path, scan_index: int | None) -> None:
         self.path = path

@@ -35,7 +35,7 @@ import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "BAD_POINTS",
     "COLOR_MODES",
+    "HeaderBox",
     "MAX_RANGE_M",
     "Chunk",
     "ColorDepthChanged",
@@ -73,6 +74,22 @@ MAX_RANGE_M = 10_000.0
 
 #: One chunk of points: one array per field, all of the chunk's length.
 Chunk = dict[str, np.ndarray]
+
+
+class HeaderBox(NamedTuple):
+    """One reading of the bounding box a scan file's header gives for its points.
+
+    ``lo``/``hi`` per axis (x, y, z), the slack ``tol`` per axis a point may lie beyond
+    them (rounding), and the ``frame`` the box is in: ``"file"`` or ``"scanner"`` (see
+    :meth:`ScanSource.chunks`). A reader may give several readings of one header box
+    where writers disagree on its meaning (E57: :mod:`cubeseg.io.e57`); a point is
+    outside only when it lies outside every one.
+    """
+
+    lo: np.ndarray
+    hi: np.ndarray
+    tol: np.ndarray
+    frame: str
 
 
 class ColorDepthChanged(Exception):
@@ -133,6 +150,14 @@ class ScanReader(Protocol):
     has_color: bool
     has_intensity: bool
     has_ground_truth: bool
+    #: The header's bounding box of the points, as one or more :class:`HeaderBox`
+    #: readings (empty where the file gives none): a point with a return outside all of
+    #: them is damaged.
+    bounds: tuple[HeaderBox, ...]
+    #: What the box is and what slack it allows, for the damaged-points message
+    #: (``"the header's bounding box"``, ``"half a scale step"``).
+    bounds_label: str
+    bounds_slack: str
 
     def fields(self) -> tuple[str, ...]:
         """Names of the arrays every chunk holds."""
@@ -267,7 +292,9 @@ class _Screen:
 
     A point that claims a return (``valid``) is damaged when a coordinate is not finite,
     when it lies farther than :data:`MAX_RANGE_M` from the scanner, or when it lies outside
-    the bounding box the file's header gives (LAS/LAZ) by more than half a scale step.
+    the bounding box the file's header gives (the reader's :attr:`ScanReader.bounds`: LAS/LAZ
+    by more than half a scale step, E57's ``cartesianBounds`` or ``sphericalBounds``), in
+    the box's own frame (an E57 box holds the scanner's coordinates, before the pose).
     ``"error"``: after the pass, a :class:`ScanReadError` with the counts. ``"invalid"``:
     such points get ``valid=False`` at once (a coordinate that is not finite or out of
     range becomes NaN: it holds no measurement), and the counts are logged.
@@ -278,17 +305,41 @@ class _Screen:
         self.counts = {"non_finite": 0, "out_of_range": 0, "outside_bounds": 0}
         self.n = 0
         self.farthest = 0.0
-        origin = np.asarray(source.origin, dtype=np.float64)
-        pose = source.pose
-        if frame == "file" and pose is not None:
+        self.frame = frame
+        #: the pose (scanner to file coordinates) where the two frames differ
+        self.rot = self.trans = None
+        if source.pose is not None:
             from cubeseg.io.pose import quaternion_to_matrix
 
-            rot = quaternion_to_matrix(pose["rotation"])
-            origin = rot @ origin + np.asarray(pose["translation"], dtype=np.float64)
+            self.rot = quaternion_to_matrix(source.pose["rotation"])
+            self.trans = np.asarray(source.pose["translation"], dtype=np.float64)
+        origin = np.asarray(source.origin, dtype=np.float64)
+        if frame == "file" and self.rot is not None:
+            origin = self.rot @ origin + self.trans
         self.scanner = origin
-        # the header's bounds hold in the file's frame (LAS: also its scanner frame)
-        bounds = getattr(source.reader, "bounds", None)
-        self.bounds = bounds if (frame == "file" or pose is None) else None
+        reader = source.reader
+        self.bounds: tuple[HeaderBox, ...] = tuple(getattr(reader, "bounds", ()) or ())
+        self.bounds_label = getattr(reader, "bounds_label", "the header's bounding box")
+        self.bounds_slack = getattr(reader, "bounds_slack", "half a scale step")
+
+    def _to(self, frame: str, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> tuple:
+        """The points ``x, y, z`` (in this pass's frame) in ``frame``."""
+        if frame == self.frame or self.rot is None:
+            return x, y, z
+        r, t = self.rot, self.trans
+        if frame == "file":  # scanner -> file: R p + t
+            return tuple(r[i, 0] * x + r[i, 1] * y + r[i, 2] * z + t[i] for i in range(3))
+        dx, dy, dz = x - t[0], y - t[1], z - t[2]  # file -> scanner: R^T (p - t)
+        return tuple(r[0, i] * dx + r[1, i] * dy + r[2, i] * dz for i in range(3))
+
+    def _box_holds(self, box: HeaderBox, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """True when every point of the axis-aligned box ``lo``..``hi`` (this pass's frame)
+        lies within ``box``: in another frame, the box of its eight corners there."""
+        if box.frame != self.frame and self.rot is not None:
+            corners = np.array([[(lo, hi)[k >> i & 1][i] for i in range(3)] for k in range(8)])
+            moved = np.stack(self._to(box.frame, *corners.T), axis=1)
+            lo, hi = moved.min(axis=0), moved.max(axis=0)
+        return bool(np.all(lo >= box.lo - box.tol) and np.all(hi <= box.hi + box.tol))
 
     def _clean(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> bool:
         """True when the chunk's box alone shows every point fine (6 reductions, no temporaries)."""
@@ -301,10 +352,7 @@ class _Screen:
         reach = np.maximum(np.abs(lo - self.scanner), np.abs(hi - self.scanner))
         if float(np.sum(np.square(reach))) > MAX_RANGE_M**2:
             return False
-        if self.bounds is not None:
-            b_lo, b_hi, tol = self.bounds
-            return bool(np.all(lo >= b_lo - tol) and np.all(hi <= b_hi + tol))
-        return True
+        return not self.bounds or any(self._box_holds(b, lo, hi) for b in self.bounds)
 
     def check(self, chunk: Chunk) -> None:
         x, y, z = chunk["x"], chunk["y"], chunk["z"]
@@ -327,15 +375,17 @@ class _Screen:
         self.counts["out_of_range"] += n_far
         if n_far:
             self.farthest = max(self.farthest, float(np.sqrt(np.max(d2[valid & far]))))
-        if self.bounds is not None:
-            lo, hi, tol = self.bounds
-            with np.errstate(invalid="ignore"):
-                outside = (
-                    (x < lo[0] - tol[0]) | (x > hi[0] + tol[0])
-                    | (y < lo[1] - tol[1]) | (y > hi[1] + tol[1])
-                    | (z < lo[2] - tol[2]) | (z > hi[2] + tol[2])
-                )  # fmt: skip
-            outside &= valid & ~bad_value
+        if self.bounds:
+            outside = valid & ~bad_value
+            for box in self.bounds:  # outside every reading of the header's box
+                bx, by, bz = self._to(box.frame, x, y, z)
+                lo, hi, tol = box.lo, box.hi, box.tol
+                with np.errstate(invalid="ignore"):
+                    outside &= (
+                        (bx < lo[0] - tol[0]) | (bx > hi[0] + tol[0])
+                        | (by < lo[1] - tol[1]) | (by > hi[1] + tol[1])
+                        | (bz < lo[2] - tol[2]) | (bz > hi[2] + tol[2])
+                    )  # fmt: skip
             self.counts["outside_bounds"] += int(np.count_nonzero(outside))
             bad |= outside
         if self.source.bad_points == "invalid" and bad.any():
@@ -349,11 +399,11 @@ class _Screen:
         parts = []
         c = self.counts
         if c["outside_bounds"]:
-            lo, hi, _ = self.bounds
+            lo, hi = self.bounds[0].lo, self.bounds[0].hi
             box = ", ".join(f"{a} {lo[i]:.6g}..{hi[i]:.6g}" for i, a in enumerate("xyz"))
             parts.append(
-                f"{c['outside_bounds']} outside the header's bounding box ({box}) by more than "
-                "half a scale step"
+                f"{c['outside_bounds']} outside {self.bounds_label} ({box}) by more than "
+                f"{self.bounds_slack}"
             )
         if c["non_finite"]:
             parts.append(f"{c['non_finite']} with a coordinate that is not a finite number")
@@ -483,7 +533,8 @@ def open_scan(
         always does when decompressing in this process).
     bad_points
         Damaged points (a coordinate that is not finite, farther than :data:`MAX_RANGE_M`
-        from the scanner, outside the LAS header's bounding box): ``"error"`` (a
+        from the scanner, outside the LAS header's bounding box or the E57 scan's bounds):
+        ``"error"`` (a
         :class:`ScanReadError` at the end of the pass, with the counts) or ``"invalid"``
         (marked ``valid=False``, counted in the log; :data:`BAD_POINTS`).
     origin

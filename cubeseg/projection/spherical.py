@@ -317,7 +317,7 @@ def write_spherical(
     bad_points
         ``"error"``: damaged points (a coordinate not finite, farther than
         :data:`cubeseg.io.source.MAX_RANGE_M` from the scanner, outside a LAS header's
-        bounding box) stop the stage; ``"invalid"``: they are marked ``valid=False`` and
+        bounding box or an E57 scan's bounds) stop the stage; ``"invalid"``: they are marked ``valid=False`` and
         counted (``n_damaged``, and a warning in the log). See docs/spherical.md.
 
     Returns

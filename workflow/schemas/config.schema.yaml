@@ -70,7 +70,7 @@ $defs:
       yaw_deg: {type: number, default: 0.0, description: scanner heading in the file's coordinates (registered scans)}
       color: {type: string, enum: [rgb, intensity], default: rgb, description: rgb uses the scan's colour; intensity makes grey images from intensity}
       scan_index: {type: [integer, "null"], minimum: 0, default: null, description: "E57/PTX only: which scan of a multi-scan file; null expands every scan into NAME_INDEX"}
-      bad_points: {type: string, enum: [error, invalid], default: error, description: "damaged points (a coordinate not finite, farther than 10 km from the scanner, outside the LAS header's bounding box): error stops the spherical stage with their count; invalid marks them valid=false (kept in the labelled LAZ, never stem) and logs the count (docs/spherical.md)"}
+      bad_points: {type: string, enum: [error, invalid], default: error, description: "damaged points (a coordinate not finite, farther than 10 km from the scanner, outside the LAS header's bounding box or the E57 scan's bounds): error stops the spherical stage with their count; invalid marks them valid=false (kept in the labelled LAZ, never stem) and logs the count (docs/spherical.md)"}
   photoset:
     type: object
     additionalProperties: false
