@@ -479,7 +479,7 @@ def _posed(n: int = 2000) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 
 @pytest.mark.parametrize("reading", ["standard", "file", "pye57", "pye57 default"])
 def test_e57_bounds_of_a_posed_scan_in_each_writers_reading(tmp_path: Path, reading: str) -> None:
-    """The standard's box is in scanner coordinates; CloudCompare before 2.11 wrote the box
+    """The standard's box is in scanner coordinates; CloudCompare (until 2020) wrote the box
     of the posed points, pye57 writes its corners posed (cubeseg.io.e57._read_bounds): the
     good points of each are accepted, in both frames, and a point gone wild is not."""
     from spherical_fixtures import write_e57

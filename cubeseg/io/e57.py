@@ -149,13 +149,13 @@ class E57Reader:
 
         The standard (ASTM E2807; libE57's ``CartesianBounds``: "an axis-aligned box in
         local cartesian coordinates") puts ``cartesianBounds`` in the scan's own
-        coordinates, before the pose. Some writers apply the pose: CloudCompare before
-        2.11 wrote the box in file coordinates (its issue 1027), and pye57 (0.4) writes
-        the pose applied to the box's two corners. A scan without a pose has one reading;
-        one with a pose all three (a point is outside only when outside each), so that no
-        writer's good points are refused while a coordinate gone wild still is. Without
-        ``cartesianBounds``, ``sphericalBounds``' ``rangeMaximum`` bounds the scanner's
-        coordinates to a cube of twice its side. A box with a non-finite value, all zeros
+        coordinates, before the pose. Some writers apply the pose: CloudCompare, until
+        its 2020 fix (its issue 1027), wrote the box in file coordinates, and pye57
+        (0.4.19) writes the pose applied to the box's two corners. A scan without a pose
+        has one reading; one with a pose all three (a point is outside only when outside
+        each), so that no writer's good points are refused while a coordinate gone wild
+        still is. Without ``cartesianBounds``, ``sphericalBounds``' ``rangeMaximum`` R
+        bounds the scanner's coordinates to the cube -R..R on each axis. A box with a non-finite value, all zeros
         (unset) or a minimum above its maximum (and no pose) is not checked.
         """
         node = self.header.node
