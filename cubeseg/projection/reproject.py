@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
+from pykdtree.kdtree import KDTree
 
 from cubeseg import kernels
 from cubeseg.errors import ConfigError
@@ -58,8 +58,8 @@ MODES: tuple[str, ...] = ("pixel", "depth")
 #: Hidden points queried against the KD-tree per block (bounds the query's memory).
 _QUERY_BLOCK = 1 << 20
 #: Donors (directly labelled points) per slab of the hidden points' neighbour search (bounds
-#: the memory of its KD-tree: about 60 bytes per donor).
-_SLAB_DONORS = 4_000_000
+#: the memory of its KD-tree: about 31 bytes per donor, 0.6 GB for a slab).
+_SLAB_DONORS = 20_000_000
 #: Margin (m) of a slab's donors around it.
 _BORROW_MARGIN = 0.5
 #: Points per block of a view's face/pixel arrays (bounds the per-view temporaries); a
@@ -211,7 +211,9 @@ def _borrow(
     answer does not depend on how a KD-tree orders ties). Returns float32, one per taker,
     and the number of takers with such a tie.
 
-    The scan is cut into slabs of x holding at most ``_SLAB_DONORS`` donors each; a slab's
+    With at most ``_SLAB_DONORS`` donors, one KD-tree (pykdtree: exact, its queries on all
+    cores) over all of them answers every taker. Beyond, the scan is cut into slabs of x
+    holding at most ``_SLAB_DONORS`` donors each; a slab's
     takers are answered from a KD-tree of the donors within ``_BORROW_MARGIN`` of the slab.
     A taker whose k-th distance there is not below its distance to the margin's edge (a
     nearer donor could lie beyond) has its k nearest donors within that distance: all the
@@ -223,6 +225,11 @@ def _borrow(
     tied = np.zeros(takers.size, dtype=bool)
     n_donors = int(np.count_nonzero(is_donor))
     k = min(k, n_donors)
+    if n_donors <= _SLAB_DONORS:  # one tree over every donor
+        donors = np.flatnonzero(is_donor)
+        everyone = np.arange(takers.size)
+        _borrow_from(xyz, donors, stem_prob[donors], takers, everyone, k, out, tied, None)
+        return out, int(np.count_nonzero(tied))
     step = max(1, n // 400_000)
     sample = np.flatnonzero(is_donor[::step]) * step
     n_slabs = max(1, -(-n_donors // _SLAB_DONORS))
@@ -307,12 +314,12 @@ def _borrow_from(
     if donors.size < k:
         reach[:] = np.inf
         return reach
-    tree = cKDTree(xyz[donors], balanced_tree=False, compact_nodes=False)
+    tree = KDTree(np.ascontiguousarray(xyz[donors]), leafsize=16)
     kq = min(k + 1, donors.size)  # one more, to see a tie at the k-th distance
     for start in range(0, which.size, _QUERY_BLOCK):
         block = which[start : start + _QUERY_BLOCK]
-        p = xyz[takers[block]]
-        dist, nn = tree.query(p, k=kq, workers=-1)
+        p = np.ascontiguousarray(xyz[takers[block]])
+        dist, nn = tree.query(p, k=kq)
         dist, nn = dist.reshape(p.shape[0], kq), nn.reshape(p.shape[0], kq)
         if slab is None:
             good = np.ones(p.shape[0], dtype=bool)
@@ -323,8 +330,7 @@ def _borrow_from(
         if kq > k:  # ties at the k-th distance: the mean over every donor at that distance
             tie = np.flatnonzero(good & (dist[:, k] == dist[:, k - 1]))
             tied[block[tie]] = True
-            for i in tie:
-                prob[i] = _tied_mean(tree, xyz, donors, donor_prob, p[i], dist[i, k - 1])
+            prob[tie] = _tied_means(tree, donors.size, donor_prob, p[tie], dist[tie, k - 1], kq)
         out[block[good]] = prob[good].astype(np.float32)
     return reach
 
@@ -355,18 +361,26 @@ def _in_cubes(
     return donors[keep]
 
 
-def _tied_mean(
-    tree: Any, xyz: np.ndarray, donors: np.ndarray, donor_prob: np.ndarray, p: np.ndarray, dk: float
-) -> float:
-    """The mean ``donor_prob`` of every donor at distance ``<= dk`` of ``p`` (``dk`` the k-th
-    distance a query gave), distances computed as the KD-tree computes them (sum of squares
-    in axis order, then the square root), so the k nearest and every donor tied with the
-    k-th are taken, however many."""
-    near = np.asarray(tree.query_ball_point(p, dk * (1 + 1e-9) + 1e-12), dtype=np.int64)
-    q = xyz[donors[near]] - p
-    q *= q
-    near = near[np.sqrt((q[:, 0] + q[:, 1]) + q[:, 2]) <= dk]
-    return float(_mean_of(donor_prob[near][None, :], np.ones((1, near.size), dtype=bool))[0])
+def _tied_means(
+    tree: KDTree, n_donors: int, donor_prob: np.ndarray, p: np.ndarray, dk: np.ndarray, k: int
+) -> np.ndarray:
+    """Per point ``p[i]``, the mean ``donor_prob`` of every donor at distance ``<= dk[i]``
+    (``dk`` the k-th distance a query gave), so the k nearest and every donor tied with the
+    k-th are taken, however many: queries for 4 times more neighbours until the farthest
+    returned lies beyond ``dk`` (or every donor was returned)."""
+    means = np.empty(p.shape[0], dtype=np.float64)
+    todo = np.arange(p.shape[0])
+    while todo.size:
+        k = min(4 * k, n_donors)
+        dist, nn = tree.query(p[todo], k=k)
+        dist, nn = dist.reshape(todo.size, k), nn.reshape(todo.size, k)
+        use = dist <= dk[todo, None]
+        done = ~use[:, -1] | (k == n_donors)
+        means[todo[done]] = _mean_of(
+            np.where(use[done], donor_prob[np.minimum(nn[done], n_donors - 1)], 0.0), use[done]
+        )
+        todo = todo[~done]
+    return means
 
 
 def _mean_of(values: np.ndarray, use: np.ndarray) -> np.ndarray:
@@ -444,18 +458,21 @@ def reproject_probabilities(
     but is directly labelled in none (hidden behind the pixel's winner every
     time) takes the unweighted mean ``stem_prob`` of its ``min(neighbours, M)``
     nearest neighbours (Euclidean, in ``xyz``) among the M directly labelled
-    points (ties broken by the KD-tree). In ``pixel`` mode there are no hidden
+    points; where several are at the k-th distance, the mean of all the points at
+    that distance or nearer (the answer never depends on the order in which a search
+    meets equally distant points). In ``pixel`` mode there are no hidden
     points (a NaN pixel probability leaves its points NaN).
 
     Memory, for N points (views are processed one at a time, so V does not
     multiply it): ``14 N`` bytes of result/accumulator arrays (float64 sum,
     float32 result, two uint8 counts), 13 bytes per point of a block of 4 M points
     while a view goes through :func:`cubeseg.kernels.gather`, then in ``depth`` mode
-    4 bytes per directly labelled point (their indices by slab) and one KD-tree at a
-    time: over a slab of at most 4 M of them and its margin, and once over those in the
-    cubes around the hidden points that need more (see ``_borrow``; this second tree
-    grows with the scan's isolated hidden points: 16.4 M of them for a 99 M-point scan).
-    Time is dominated by the trees' builds and the hidden points' queries, on all cores.
+    4 bytes per directly labelled point (their indices) and one KD-tree at a time (about
+    31 bytes per donor it holds): over all of them up to 20 M, else over a slab of at most
+    20 M and its margin, and once over those in the cubes around the hidden points that
+    need more (see ``_borrow``; this second tree grows with the scan's isolated hidden
+    points). Time is dominated by the trees' builds (one core) and the hidden points'
+    queries (all cores).
     """
     stem_prob, n_views, _ = _reproject(
         face,
