@@ -385,13 +385,22 @@ def _final_structs(hdr: laspy.LasHeader, cols: Mapping[str, np.ndarray]) -> list
 def _set_stats(struct: Any, arr: np.ndarray) -> None:
     """Write exact min/max of ``arr`` into an Extra Bytes struct (cleared when all NaN/empty)."""
     mask = struct.MIN_BIT_MASK | struct.MAX_BIT_MASK
-    finite = arr[np.isfinite(arr)] if arr.dtype.kind == "f" else arr
-    if finite.size == 0:
+    if arr.size == 0:
         struct.options &= ~mask
         return
+    if arr.dtype.kind == "f":  # fmin/fmax skip NaN without a copy; infinities need one
+        lo, hi = np.fmin.reduce(arr), np.fmax.reduce(arr)
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            finite = arr[np.isfinite(arr)]
+            if finite.size == 0:
+                struct.options &= ~mask
+                return
+            lo, hi = finite.min(), finite.max()
+    else:
+        lo, hi = arr.min(), arr.max()
     long_type = struct._long_type()
-    np.frombuffer(struct._min, dtype=long_type)[:1] = np.asarray(finite.min()).astype(long_type)
-    np.frombuffer(struct._max, dtype=long_type)[:1] = np.asarray(finite.max()).astype(long_type)
+    np.frombuffer(struct._min, dtype=long_type)[:1] = np.asarray(lo).astype(long_type)
+    np.frombuffer(struct._max, dtype=long_type)[:1] = np.asarray(hi).astype(long_type)
     struct.options |= mask
 
 
@@ -475,9 +484,13 @@ def _write_from_las(
                 )
                 done = 0
                 prefix = _record_prefix(hdr.point_format.dtype(), new_hdr.point_format.dtype())
+                # one record buffer for every chunk (every field is set anew in each)
+                buffer = laspy.PackedPointRecord.zeros(
+                    min(int(chunk_size), n), new_hdr.point_format
+                )
                 for chunk in reader.chunk_iterator(int(chunk_size)):
                     m = len(chunk)
-                    rec = laspy.PackedPointRecord.zeros(m, new_hdr.point_format)
+                    rec = laspy.PackedPointRecord(buffer.array[:m], new_hdr.point_format)
                     if prefix:  # the source record is the new one's first bytes: one copy
                         out_bytes = rec.array.view(np.uint8).reshape(m, -1)
                         out_bytes[:, :prefix] = chunk.array.view(np.uint8).reshape(m, -1)
@@ -521,7 +534,9 @@ def _write_from_las(
 
 
 def _log_classes(out: Path, codes: np.ndarray) -> None:
-    values, counts = np.unique(codes, return_counts=True)
+    counts = np.bincount(codes, minlength=256)
+    values = np.flatnonzero(counts)
+    counts = counts[values]
     logger.info(
         "%s: LAS classes %s",
         out,
