@@ -82,9 +82,16 @@ COMPLETE_DEFAULTS: dict[str, Any] = {
 
 
 def instance_features(
-    xyz: np.ndarray, inst: np.ndarray, height_m: np.ndarray | None = None
+    xyz: np.ndarray,
+    inst: np.ndarray,
+    height_m: np.ndarray | None = None,
+    *,
+    rows: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Per-instance shape figures of points ``xyz`` grouped by ``inst`` (0..K-1, -1 none).
+
+    ``rows``: the point of ``inst[i]`` (and ``height_m[i]``) is ``xyz[rows[i]]`` (no copy of
+    those rows is made); ``None``: ``xyz[i]``.
 
     Returns ``centroid`` ``(K, 3)``, ``axis`` ``(K, 3)`` (unit principal axis, pointing
     up), and ``n``, ``z_extent``, ``tilt_deg`` (principal axis from vertical),
@@ -92,34 +99,56 @@ def instance_features(
     ``base_height_m``
     (lowest height above ground, NaN without heights), ``range_m`` (horizontal distance
     of the centroid to the origin), each ``(K,)``.
+
+    The sums run over the points in blocks, each added in point order (``np.add.at``): the
+    same figures, bit for bit, as whole-array ``np.bincount`` sums, in memory of one block.
     """
-    keep = inst >= 0
-    k = int(inst[keep].max()) + 1 if keep.any() else 0
-    idx = inst[keep]
-    p = np.asarray(xyz, dtype=np.float64)[keep]
-    n = np.bincount(idx, minlength=k).astype(np.float64)
+    inst = np.asarray(inst)
+    k = int(inst.max()) + 1 if inst.size and inst.max() >= 0 else 0
+    xyz = np.asarray(xyz, dtype=np.float64)
+
+    def blocks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(instance ids, points) of the instance points, a block at a time."""
+        for s in range(0, inst.size, _BLOCK):
+            ids = inst[s : s + _BLOCK]
+            keep = np.flatnonzero(ids >= 0)
+            where = keep + s if rows is None else rows[s : s + _BLOCK][keep]
+            yield ids[keep].astype(np.int64), xyz[where]
+
+    n = np.zeros(k)
+    sums = np.zeros((3, k))
+    zmin = np.full(k, np.inf)
+    zmax = np.full(k, -np.inf)
+    for idx, p in blocks():
+        np.add.at(n, idx, 1.0)
+        for j in range(3):
+            np.add.at(sums[j], idx, p[:, j])
+        np.minimum.at(zmin, idx, p[:, 2])
+        np.maximum.at(zmax, idx, p[:, 2])
     safe = np.maximum(n, 1)
-    mean = np.stack([np.bincount(idx, weights=p[:, j], minlength=k) / safe for j in range(3)], 1)
-    q = p - mean[idx]
+    mean = np.stack([sums[j] / safe for j in range(3)], 1)
+    prod = np.zeros((3, 3, k))
+    for idx, p in blocks():
+        q = p - mean[idx]
+        for a in range(3):
+            for b in range(a, 3):
+                np.add.at(prod[a, b], idx, q[:, a] * q[:, b])
     cov = np.empty((k, 3, 3))
     for a in range(3):
         for b in range(a, 3):
-            c = np.bincount(idx, weights=q[:, a] * q[:, b], minlength=k) / safe
-            cov[:, a, b] = cov[:, b, a] = c
+            cov[:, a, b] = cov[:, b, a] = prod[a, b] / safe
     w, v = np.linalg.eigh(cov)  # ascending eigenvalues
     axis = v[:, :, 2]
     tilt = np.degrees(np.arccos(np.clip(np.abs(axis[:, 2]), 0.0, 1.0)))
     elong = np.sqrt(np.maximum(w[:, 2], 0) / np.maximum(w[:, 1], 1e-12))
-    zmin = np.full(k, np.inf)
-    zmax = np.full(k, -np.inf)
-    np.minimum.at(zmin, idx, p[:, 2])
-    np.maximum.at(zmax, idx, p[:, 2])
     base = np.full(k, np.nan)
     if height_m is not None:
-        h = np.asarray(height_m, dtype=np.float64)[keep]
         hb = np.full(k, np.inf)
-        ok = np.isfinite(h)
-        np.minimum.at(hb, idx[ok], h[ok])
+        for s in range(0, inst.size, _BLOCK):
+            ids = inst[s : s + _BLOCK]
+            h = np.asarray(height_m[s : s + _BLOCK], dtype=np.float64)
+            ok = (ids >= 0) & np.isfinite(h)
+            np.minimum.at(hb, ids[ok].astype(np.int64), h[ok])
         base = np.where(np.isfinite(hb), hb, np.nan)
     axis = axis * np.where(axis[:, 2:3] < 0, -1.0, 1.0)  # pointing up
     return {
@@ -521,9 +550,9 @@ def refine_stems(
     if sel.size == 0:
         return label, instance, counts
     hs = None if height_m is None else height_m[sel]
-    pts = _banded(xyz[sel], hs, band_m, cluster_distance_m)
+    pts = _banded(xyz, sel, hs, band_m, cluster_distance_m)
     inst = cluster_points(pts, cluster_distance_m, int(min_points))
-    feats = instance_features(xyz[sel], inst, hs)
+    feats = instance_features(xyz, inst, hs, rows=sel)
     k = feats["n"].size
     too_low, tilted, flat, high = _shape_tests(
         feats, min_height_m, max_tilt_deg, min_elongation,
@@ -643,22 +672,31 @@ def _check_settings(
 
 
 def _banded(
-    pts: np.ndarray, height_m: np.ndarray | None, band_m: float | None, cluster_distance_m: float
+    xyz: np.ndarray,
+    sel: np.ndarray,
+    height_m: np.ndarray | None,
+    band_m: float | None,
+    cluster_distance_m: float,
 ) -> np.ndarray:
-    """The stem points, each horizontal band of ``band_m`` lifted apart from the next.
+    """The stem points ``xyz[sel]`` (a copy), each horizontal band of ``band_m`` lifted apart
+    from the next.
 
     Bands are of height above ground where known (else above the lowest stem point): a
     stem merged with a crown then gives stem-shaped pieces below and blobs above, tested
-    one by one and joined again along their axis. ``band_m: None`` returns ``pts``."""
+    one by one and joined again along their axis. ``band_m: None`` leaves the points as they
+    are. The bands are computed in blocks (temporaries of one block)."""
+    out = xyz[sel]
     if band_m is None:
-        return pts
-    base = pts[:, 2] - np.nanmin(pts[:, 2])
-    if height_m is not None:
-        hs = height_m.astype(np.float64)
-        base = np.where(np.isfinite(hs), hs, base)
-    band = np.floor(np.maximum(base, 0.0) / band_m)
-    out = pts.copy()
-    out[:, 2] += band * (10.0 * band_m + 10.0 * cluster_distance_m)  # bands never touch
+        return out
+    z0 = np.nanmin(out[:, 2])
+    lift = 10.0 * band_m + 10.0 * cluster_distance_m  # bands never touch
+    for s in range(0, sel.size, _BLOCK):
+        z = out[s : s + _BLOCK, 2]
+        base = z - z0
+        if height_m is not None:
+            hs = np.asarray(height_m[s : s + _BLOCK], dtype=np.float64)
+            base = np.where(np.isfinite(hs), hs, base)
+        z += np.floor(np.maximum(base, 0.0) / band_m) * lift
     return out
 
 
@@ -788,7 +826,7 @@ def complete_stems(
             base = np.where(np.isfinite(hs), hs, base)
         key = key * 100_000 + np.floor(np.maximum(base, 0.0) / band_m).astype(np.int64)
     _, piece = np.unique(key, return_inverse=True)
-    feats = instance_features(xyz[sel], piece.astype(np.int64))
+    feats = instance_features(xyz, piece, rows=sel)
     order = np.argsort(piece, kind="stable")
     bounds = np.searchsorted(piece[order], np.arange(feats["n"].size + 1))
     cyl = []  # per piece: its members, axis point and direction, radius, z range, reach
