@@ -41,6 +41,7 @@ import numpy as np
 
 from cubeseg.errors import ConfigError
 from cubeseg.evaluation.clustering import cluster_points
+from cubeseg.memory import trim
 from cubeseg.pointcloud.arrays import finite_rows
 
 __all__ = ["COMPLETE_DEFAULTS", "REFINE_DEFAULTS", "complete_stems", "instance_features",
@@ -217,34 +218,38 @@ class _SightIndex:
         n_az = int(round(2 * np.pi / _SIGHT_CELL))
         n_el = n_az // 2 + 1
         cell = 2 * np.pi / n_az
-        finite = finite_rows(xyz)
-        key = np.empty(int(np.count_nonzero(finite)), dtype=np.int32)
-        top = 0.0 if key.size == 0 else -np.inf
-        done = 0
-        for s in range(0, n, _BLOCK):  # cells and the highest elevation, in blocks
-            idx = s + np.flatnonzero(finite[s : s + _BLOCK])
-            if idx.size == 0:
-                continue
-            a, e = _directions(cls._relative(xyz, idx, o))
-            key[done : done + idx.size] = _cell_of(a, e, cell, n_az, n_el)
-            done += idx.size
-            top = max(top, float(np.max(e)))
+        # a counting sort in two passes over blocks (the cells computed in each, not kept):
+        # cell by cell, scan order within a cell; 4 bytes per point
+        counts = np.zeros(n_az * n_el, dtype=np.int64)
+        top, m = -np.inf, 0
+        for idx, key, el in cls._cells(xyz, o, cell, n_az, n_el):
+            counts += np.bincount(key, minlength=counts.size)
+            top = max(top, float(np.max(el)))
+            m += idx.size
         start = np.zeros(n_az * n_el + 1, dtype=np.int64)
-        np.cumsum(np.bincount(key, minlength=n_az * n_el), out=start[1:])
-        # a counting sort, in blocks: cell by cell, scan order within a cell (4 B per point)
-        order = np.empty(key.size, dtype=np.int32 if n < 2**31 else np.int64)
+        np.cumsum(counts, out=start[1:])
+        order = np.empty(m, dtype=np.int32 if n < 2**31 else np.int64)
         free = start[:-1].copy()
-        done = 0
-        for s in range(0, n, _BLOCK):
-            idx = s + np.flatnonzero(finite[s : s + _BLOCK])
-            k = key[done : done + idx.size]
-            done += idx.size
-            by = np.argsort(k, kind="stable")
-            ks = k[by]
+        for idx, key, _ in cls._cells(xyz, o, cell, n_az, n_el):
+            by = np.argsort(key, kind="stable")
+            ks = key[by]
             first = np.searchsorted(ks, ks, side="left")  # first of its cell in this block
             order[free[ks] + (np.arange(ks.size) - first)] = idx[by]
             free += np.bincount(ks, minlength=free.size)
-        return cls(o, xyz, order, start, n_az, n_el, float(top))
+        return cls(o, xyz, order, start, n_az, n_el, float(top) if m else 0.0)
+
+    @classmethod
+    def _cells(
+        cls, xyz: np.ndarray, origin: np.ndarray, cell: float, n_az: int, n_el: int
+    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per block of the scan: its points with finite coordinates (indices), their
+        direction cells and their elevations."""
+        for s in range(0, xyz.shape[0], _BLOCK):
+            idx = s + np.flatnonzero(finite_rows(xyz[s : s + _BLOCK]))
+            if idx.size == 0:
+                continue
+            a, e = _directions(cls._relative(xyz, idx, origin))
+            yield idx, _cell_of(a, e, cell, n_az, n_el), e
 
     @staticmethod
     def _relative(xyz: np.ndarray, idx: np.ndarray, origin: np.ndarray) -> np.ndarray:
@@ -709,6 +714,7 @@ class _LazySight:
     @property
     def index(self) -> _SightIndex:
         if self._index is None:
+            trim()  # the clustering's freed temporaries, before 9 bytes per point more
             self._index = _SightIndex.build(self._xyz, self._origin)
         return self._index
 
@@ -777,6 +783,7 @@ def complete_stems(
     radius_tolerance_m: float = COMPLETE_DEFAULTS["radius_tolerance_m"],
     extend_m: float = COMPLETE_DEFAULTS["extend_m"],
     foot_min_height_m: float | None = COMPLETE_DEFAULTS["foot_min_height_m"],
+    in_place: bool = False,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Label the points of each kept stem that the network missed.
 
@@ -787,15 +794,22 @@ def complete_stems(
     that are not stem and fall inside become stem points of that stem, unless they are
     ground points lower than ``foot_min_height_m`` above the ground (``None``: no ground
     point joins; without heights no ground point joins either).
-    Returns the new labels, the new instance ids and the number of points added.
+    Returns the new labels, the new instance ids and the number of points added; with
+    ``in_place`` those are ``stem_label`` and ``stem_instance`` themselves (uint8 and uint32
+    arrays), written in place instead of copied (5 bytes per point less).
     """
     if not radius_tolerance_m >= 0 or not extend_m >= 0:
         raise ConfigError(
             f"refinement.radius_tolerance_m={radius_tolerance_m!r} and "
             f"refinement.extend_m={extend_m!r}: expected numbers >= 0"
         )
-    label = np.asarray(stem_label, dtype=np.uint8).copy()
-    inst = np.asarray(stem_instance, dtype=np.uint32).copy()
+    if in_place:
+        if stem_label.dtype != np.uint8 or stem_instance.dtype != np.uint32:
+            raise ValueError("in_place needs stem_label uint8 and stem_instance uint32")
+        label, inst = stem_label, stem_instance
+    else:
+        label = np.asarray(stem_label, dtype=np.uint8).copy()
+        inst = np.asarray(stem_instance, dtype=np.uint32).copy()
     sel = np.flatnonzero(inst > 0)
     if sel.size == 0:
         return label, inst, 0
@@ -873,8 +887,8 @@ class _DiskGrid:
     """The candidate points within a horizontal distance of each of K centres, by a grid.
 
     Only the cells that some disk's bounding box overlaps are indexed: the candidates'
-    cells are computed once (two floors per point), those in a needed cell are sorted by
-    cell, and each disk reads its cells' runs and keeps the points within its radius
+    cells are computed (two floors per point, in each of two passes), those in a needed
+    cell are sorted by cell, and each disk reads its cells' runs and keeps the points within its radius
     (``dx*dx + dy*dy <= r*r``, the same set a KD-tree's ball query gives)."""
 
     _MAX_CELLS = 1 << 22
@@ -899,22 +913,36 @@ class _DiskGrid:
         need = np.zeros(nx * ny, dtype=bool)
         for ix0, ix1, iy0, iy1 in self.box:
             need.reshape(nx, ny)[ix0 : ix1 + 1, iy0 : iy1 + 1] = True
-        kept: list[np.ndarray] = []
-        keys: list[np.ndarray] = []
-        for s in range(0, cand.size, _BLOCK):  # only the candidates in a needed cell
+        # the candidates in a needed cell, sorted by cell (candidate order within a cell): a
+        # counting sort in two passes over blocks, the cells computed in each (4 bytes per
+        # point kept)
+        counts = np.zeros(nx * ny, dtype=np.int64)
+        for _, k in self._needed(xyz, cand, need, nx, ny):
+            np.add.at(counts, k, 1)  # no per-block array of every cell
+        self.start = np.zeros(nx * ny + 1, dtype=np.int64)
+        np.cumsum(counts, out=self.start[1:])
+        self.sub = np.empty(int(self.start[-1]), dtype=cand.dtype)
+        free = self.start[:-1].copy()
+        for c, k in self._needed(xyz, cand, need, nx, ny):
+            by = np.argsort(k, kind="stable")
+            ks = k[by]
+            first = np.searchsorted(ks, ks, side="left")  # first of its cell in this block
+            self.sub[free[ks] + (np.arange(ks.size) - first)] = c[by]
+            np.add.at(free, ks, 1)
+
+    def _needed(
+        self, xyz: np.ndarray, cand: np.ndarray, need: np.ndarray, nx: int, ny: int
+    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """Per block of ``cand``: the candidates in a needed cell and their cells."""
+        lo, g = self.lo, self.g
+        for s in range(0, cand.size, _BLOCK):
             c = cand[s : s + _BLOCK]
             ix = np.floor((xyz[c, 0] - lo[0]) / g)
             iy = np.floor((xyz[c, 1] - lo[1]) / g)
             inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
             k = np.where(inside, ix * ny + iy, 0).astype(np.int32)  # at most 4 M cells
             keep = inside & need[k]
-            kept.append(c[keep])
-            keys.append(k[keep])
-        key = np.concatenate(keys)
-        by_cell = np.argsort(key, kind="stable")
-        self.sub = np.concatenate(kept)[by_cell]
-        self.start = np.zeros(nx * ny + 1, dtype=np.int64)
-        np.cumsum(np.bincount(key, minlength=nx * ny), out=self.start[1:])
+            yield c[keep], k[keep]
 
     def within(self, k: int) -> np.ndarray:
         """The candidates within ``reach[k]`` of ``centre[k]`` (indices into ``xyz``)."""

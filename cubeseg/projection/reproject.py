@@ -45,6 +45,7 @@ from cubeseg.io.stores import (
     open_spherical,
     read_ground,
 )
+from cubeseg.memory import trim
 from cubeseg.pointcloud.arrays import finite_rows
 from cubeseg.progress import Progress
 
@@ -529,6 +530,7 @@ def _refine(
     stem_label, stem_instance, counts = refine_stems(xyz, stem_label, height_m=height, **settings)
     counts["completed"] = 0
     if complete:
+        trim()  # the refinement's freed temporaries
         stem_label, stem_instance, counts["completed"] = complete_stems(
             xyz,
             stem_label,
@@ -536,6 +538,7 @@ def _refine(
             ground=ground,
             height_m=height,
             band_m=settings.get("band_m", REFINE_DEFAULTS["band_m"]),
+            in_place=True,  # refine_stems' own arrays: no copies
             **completion,
         )
     return stem_label, stem_instance, counts
@@ -658,6 +661,7 @@ def label_scan(
         neighbours=neighbours,
     )
     del rng
+    trim()  # the views' and the neighbour search's freed temporaries
     bad = int(np.count_nonzero(n_views[~valid]))
     if bad:
         raise invalid(
