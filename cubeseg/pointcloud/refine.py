@@ -547,16 +547,16 @@ def refine_stems(
     n = stem_label.shape[0]
     label = np.asarray(stem_label, dtype=np.uint8).copy()
     label[~finite_rows(xyz)] = 0
-    sel = np.flatnonzero(label)
-    instance = np.zeros(n, dtype=np.uint32)
+    sel = _positions(label != 0)
     counts = {"instances": 0, "kept": 0, "joined": 0, "rejected_small": 0, "rejected_height": 0,
               "rejected_tilt": 0, "rejected_elongation": 0, "rejected_base": 0,
               "kept_occluded": 0, "rejected_open_top": 0, "points_removed": 0}  # fmt: skip
     if sel.size == 0:
-        return label, instance, counts
+        return label, np.zeros(n, dtype=np.uint32), counts
     hs = None if height_m is None else height_m[sel]
     pts = _banded(xyz, sel, hs, band_m, cluster_distance_m)
     inst = cluster_points(pts, cluster_distance_m, int(min_points))
+    del pts  # 24 bytes per stem point, not needed by the tests below
     feats = instance_features(xyz, inst, hs, rows=sel)
     k = feats["n"].size
     too_low, tilted, flat, high = _shape_tests(
@@ -585,6 +585,7 @@ def refine_stems(
         ok &= ~np.isin(group, ended)
     kept_groups = np.unique(group[ok])
     ids = _instance_ids(inst, group, ok, kept_groups)
+    instance = np.zeros(n, dtype=np.uint32)  # made here: not held during the clustering
     instance[sel] = ids
     removed = sel[ids == 0]
     label[removed] = 0

@@ -677,6 +677,7 @@ def label_scan(
     ground = None
     if ground_parquet is not None:
         ground, height = read_ground(ground_parquet, sph.n_points)
+        trim()  # what the Parquet read left in Arrow's pool and the heap
         if forbid_ground:
             counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
             stem_label[ground] = 0
