@@ -630,8 +630,10 @@ def label_scan(
     float64 x/y/z, bool valid), the per-point face/pixel of one view at a time
     (``5 N``), the working arrays of :func:`reproject_probabilities` and its
     KD-trees (see there) and the output columns (``10 N``). The LAZ is then streamed in
-    chunks of 1 M points. Measured: 2.0-2.1 GB for a 21.7 M-point scan, 7.7 GB for a
-    99.4 M-point one, the peak in the 3D refinement and completion (docs/performance.md).
+    chunks of 1 M points. Freed heap and Arrow pool pages are given back between the
+    steps (:func:`cubeseg.memory.trim`). Measured (``ru_maxrss``): 2.3 GB for a 21.7 M-point
+    scan, 5.6 GB for a 99.4 M-point one, the peaks in the neighbour search and in the 3D
+    refinement and completion (docs/performance.md).
     """
     _check_mode(mode)
     if not 0.0 <= float(threshold) <= 1.0:
