@@ -5,7 +5,9 @@ output: predictions (results/predictions/color_baseline/{scan}.zarr)
 """
 
 from cubeseg.io.files import log_to_file
-from cubeseg.segmentation.baseline import predict_color_baseline
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.segmentation.baseline import predict_color_baseline  # noqa: E402
+
 predict_color_baseline(snakemake.input.model, snakemake.input.faces, snakemake.output.predictions)

@@ -6,9 +6,11 @@ output: model (results/models/color_baseline.npz)
 """
 
 from cubeseg.io.files import log_to_file
-from cubeseg.segmentation.baseline import train_color_baseline
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.segmentation.baseline import train_color_baseline  # noqa: E402
+
 train_color_baseline(
     snakemake.input.photos, snakemake.output.model, **dict(snakemake.params.settings)
 )

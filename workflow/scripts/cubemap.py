@@ -5,11 +5,13 @@ Expects ``input.parquet``, ``output.zarr`` and ``output.previews`` (PNG folder),
 ``projection`` section of the config); calls :func:`cubeseg.projection.cubemap.write_faces`.
 """
 
-from cubeseg import kernels
 from cubeseg.io.files import keep_freed_memory, log_to_file
-from cubeseg.projection.cubemap import write_faces
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg import kernels  # noqa: E402
+from cubeseg.projection.cubemap import write_faces  # noqa: E402
+
 keep_freed_memory()  # a job process of its own: fewer fresh pages per batch (see _io)
 kernels.set_num_threads(int(snakemake.threads))
 write_faces(

@@ -10,10 +10,12 @@ params: datasets, scans: parallel lists naming the labeled items; origins (optio
 output: metrics (results/metrics.csv), image_iou (results/image_iou.csv)
 """
 
-from cubeseg.evaluation.evaluate import evaluate_all, make_entries
 from cubeseg.io.files import log_to_file
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.evaluation.evaluate import evaluate_all, make_entries  # noqa: E402
+
 entries = make_entries(
     list(snakemake.params.datasets),
     list(snakemake.params.scans),

@@ -6,9 +6,11 @@ params: settings (config ground, without forbid_stem and mask_faces)
 """
 
 from cubeseg.io.files import log_to_file
-from cubeseg.pointcloud.ground import write_ground
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.pointcloud.ground import write_ground  # noqa: E402
+
 write_ground(
     snakemake.input.parquet,
     snakemake.output.ground,

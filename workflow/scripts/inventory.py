@@ -6,10 +6,12 @@ output: csv (results/inventory/{model}/{scan}.csv), gpkg (results/inventory/{mod
 params: settings (config inventory, without the scoring keys)
 """
 
-from cubeseg.inventory.inventory import write_inventory
 from cubeseg.io.files import log_to_file
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.inventory.inventory import write_inventory  # noqa: E402
+
 write_inventory(
     snakemake.input.labeled,
     snakemake.input.ground,

@@ -6,10 +6,12 @@ params: scans, truths (tree table per scan, None without), scanners, settings
 output: plot_map, dbh (PNG figures)
 """
 
-from cubeseg.evaluation.report import write_inventory_figures
 from cubeseg.io.files import log_to_file
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.evaluation.report import write_inventory_figures  # noqa: E402
+
 write_inventory_figures(
     snakemake.wildcards.model,
     list(snakemake.params.scans),

@@ -6,10 +6,12 @@ params: models, scans, truths (tree table per item, None without), scanners (the
 output: metrics (results/inventory_metrics.csv)
 """
 
-from cubeseg.inventory.inventory_metrics import write_inventory_metrics
 from cubeseg.io.files import log_to_file
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.inventory.inventory_metrics import write_inventory_metrics  # noqa: E402
+
 entries = [
     {"model": m, "scan": s, "inventory": inv, "truth": t, "scanner": o}
     for m, s, inv, t, o in zip(

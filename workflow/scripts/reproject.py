@@ -11,9 +11,11 @@ params: settings (config reprojection: mode, depth_tolerance, threshold, neighbo
 """
 
 from cubeseg.io.files import log_to_file
-from cubeseg.projection.reproject import label_scan
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.projection.reproject import label_scan  # noqa: E402
+
 label_scan(
     snakemake.input.parquet,
     snakemake.input.faces,

@@ -8,9 +8,11 @@ threads); the scan name is the ``scan`` wildcard.
 """
 
 from cubeseg.io.files import keep_freed_memory, log_to_file
-from cubeseg.projection.spherical import write_spherical
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.projection.spherical import write_spherical  # noqa: E402
+
 keep_freed_memory()  # a job process of its own: fewer fresh pages per chunk (see _io)
 write_spherical(
     snakemake.input.scan,

@@ -1,9 +1,11 @@
 """Snakemake wrapper: simulate a TLS scan of a procedural forest plot (LAZ + tree table)."""
 
 from cubeseg.io.files import log_to_file
-from cubeseg.synthetic import ScanSettings, write_synthetic_scan
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.synthetic import ScanSettings, write_synthetic_scan  # noqa: E402
+
 write_synthetic_scan(
     snakemake.output.laz,
     ScanSettings.from_config(snakemake.params.settings),

@@ -9,9 +9,11 @@ params: python (the peer interpreter, peers.threedfin.python resolved), read (th
 """
 
 from cubeseg.io.files import log_to_file
-from cubeseg.peers.threedfin import label_scan_threedfin
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.peers.threedfin import label_scan_threedfin  # noqa: E402
+
 label_scan_threedfin(
     snakemake.input.parquet,
     snakemake.input.scan,

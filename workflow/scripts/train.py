@@ -1,9 +1,11 @@
 """Snakemake wrapper of rule `train`: training set -> U-Net checkpoint (cubeseg.segmentation.train.train_model)."""
 
 from cubeseg.io.files import log_to_file
-from cubeseg.segmentation.train import train_model
 
-log_to_file(snakemake.log[0])
+log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
+
+from cubeseg.segmentation.train import train_model  # noqa: E402
+
 train_model(
     snakemake.input.dataset,
     snakemake.output.model,
