@@ -18,6 +18,7 @@ import re
 import shutil
 import sys
 import tempfile
+import time
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
@@ -78,6 +79,7 @@ def atomic_output(path: str | os.PathLike[str], *, directory: bool = False) -> I
             shutil.rmtree(stale, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent))
     target = tmp if directory else tmp / final.name
+    failed = True
     try:
         try:
             yield target
@@ -86,14 +88,35 @@ def atomic_output(path: str | os.PathLike[str], *, directory: bool = False) -> I
             elif final.exists() or final.is_symlink():
                 final.unlink()
             os.replace(target, final)
+            failed = False
         except Exception as exc:
             err = write_error(final, exc, tmp)  # before the clean-up: the free space as it was
             if err is None:
                 raise
             raise err from exc
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        _remove_tree(tmp, settle=failed)
+
+
+def _remove_tree(path: Path, *, settle: bool = False, tries: int = 12) -> None:
+    """Remove the folder ``path``, again while something still writes into it.
+
+    After one write of a writer failed, its other writes in flight (zarr's concurrent chunk
+    writes) may go on for a moment: one pass of ``rmtree`` can then leave files, and a chunk
+    write can even make the folder anew. With ``settle`` (after a failure) the folder must
+    also stay away for 0.1 s."""
+    for i in range(tries):
+        if path.exists():
+            shutil.rmtree(path, ignore_errors=True)
+        if not path.exists():
+            if not settle:
+                return
+            time.sleep(0.1)
+            if not path.exists():
+                return
+            continue
+        time.sleep(min(0.01 * 2**i, 1.0))  # about 5 s in all
+    log.warning("%s could not be removed (something still writes into it); remove it", path)
 
 
 _DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
