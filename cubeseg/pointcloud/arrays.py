@@ -1,10 +1,13 @@
-"""Small whole-scan helpers on ``(N, 3)`` coordinate arrays, in blocks of bounded memory."""
+"""Small whole-scan helpers on per-point arrays, in blocks of bounded memory."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterable
+from typing import Any
+
 import numpy as np
 
-__all__ = ["finite_rows"]
+__all__ = ["finite_rows", "grouped", "positions"]
 
 #: Rows per block (bounds the ``(block, 3)`` temporaries).
 _BLOCK = 1 << 20
@@ -19,3 +22,36 @@ def finite_rows(xyz: np.ndarray) -> np.ndarray:
     for s in range(0, xyz.shape[0], _BLOCK):
         out[s : s + _BLOCK] = np.isfinite(xyz[s : s + _BLOCK]).all(axis=1)
     return out
+
+
+def positions(mask: np.ndarray) -> np.ndarray:
+    """``np.flatnonzero(mask)`` as int32 below 2**31 points, in blocks (no int64 copy)."""
+    dtype = np.int32 if mask.size < 2**31 else np.int64
+    parts = [(s + np.flatnonzero(mask[s : s + _BLOCK])).astype(dtype)
+             for s in range(0, mask.size, _BLOCK)]  # fmt: skip
+    return np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
+
+
+def grouped(
+    blocks: Callable[[], Iterable[tuple[np.ndarray, np.ndarray]]], n_keys: int, dtype: Any
+) -> tuple[np.ndarray, np.ndarray]:
+    """Items grouped by key, a counting sort in two passes over blocks.
+
+    ``blocks()`` yields ``(items, keys)`` pairs (keys in ``0 .. n_keys - 1``) and is called
+    twice, so the keys need not be kept: memory is the result alone. Returns ``order``, the
+    items key by key (in the order given within a key), as ``dtype``, and ``start``
+    (``n_keys + 1``, int64): key ``k``'s items are ``order[start[k] : start[k + 1]]``."""
+    counts = np.zeros(n_keys, dtype=np.int64)
+    for _, keys in blocks():
+        np.add.at(counts, keys, 1)  # no per-block array of every key
+    start = np.zeros(n_keys + 1, dtype=np.int64)
+    np.cumsum(counts, out=start[1:])
+    order = np.empty(int(start[-1]), dtype=dtype)
+    free = start[:-1].copy()  # the next free position of each key
+    for items, keys in blocks():
+        by = np.argsort(keys, kind="stable")
+        ks = keys[by]
+        first = np.searchsorted(ks, ks, side="left")  # the first of its key in this block
+        order[free[ks] + (np.arange(ks.size) - first)] = items[by]
+        np.add.at(free, ks, 1)
+    return order, start

@@ -42,7 +42,7 @@ import numpy as np
 from cubeseg.errors import ConfigError
 from cubeseg.evaluation.clustering import cluster_points
 from cubeseg.memory import trim
-from cubeseg.pointcloud.arrays import finite_rows
+from cubeseg.pointcloud.arrays import finite_rows, grouped, positions
 
 __all__ = ["COMPLETE_DEFAULTS", "REFINE_DEFAULTS", "complete_stems", "instance_features",
            "line_of_sight", "occluded_below", "open_above", "refine_stems"]  # fmt: skip
@@ -218,25 +218,17 @@ class _SightIndex:
         n_az = int(round(2 * np.pi / _SIGHT_CELL))
         n_el = n_az // 2 + 1
         cell = 2 * np.pi / n_az
-        # a counting sort in two passes over blocks (the cells computed in each, not kept):
-        # cell by cell, scan order within a cell; 4 bytes per point
-        counts = np.zeros(n_az * n_el, dtype=np.int64)
-        top, m = -np.inf, 0
-        for idx, key, el in cls._cells(xyz, o, cell, n_az, n_el):
-            counts += np.bincount(key, minlength=counts.size)
-            top = max(top, float(np.max(el)))
-            m += idx.size
-        start = np.zeros(n_az * n_el + 1, dtype=np.int64)
-        np.cumsum(counts, out=start[1:])
-        order = np.empty(m, dtype=np.int32 if n < 2**31 else np.int64)
-        free = start[:-1].copy()
-        for idx, key, _ in cls._cells(xyz, o, cell, n_az, n_el):
-            by = np.argsort(key, kind="stable")
-            ks = key[by]
-            first = np.searchsorted(ks, ks, side="left")  # first of its cell in this block
-            order[free[ks] + (np.arange(ks.size) - first)] = idx[by]
-            free += np.bincount(ks, minlength=free.size)
-        return cls(o, xyz, order, start, n_az, n_el, float(top) if m else 0.0)
+        top = -np.inf
+
+        def blocks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+            nonlocal top  # the highest elevation, on the way
+            for idx, key, el in cls._cells(xyz, o, cell, n_az, n_el):
+                top = max(top, float(np.max(el)))
+                yield idx, key
+
+        # cell by cell, scan order within a cell; 4 bytes per point (the cells not kept)
+        order, start = grouped(blocks, n_az * n_el, np.int32 if n < 2**31 else np.int64)
+        return cls(o, xyz, order, start, n_az, n_el, float(top) if order.size else 0.0)
 
     @classmethod
     def _cells(
@@ -547,7 +539,7 @@ def refine_stems(
     n = stem_label.shape[0]
     label = np.asarray(stem_label, dtype=np.uint8).copy()
     label[~finite_rows(xyz)] = 0
-    sel = _positions(label != 0)
+    sel = positions(label != 0)
     counts = {"instances": 0, "kept": 0, "joined": 0, "rejected_small": 0, "rejected_height": 0,
               "rejected_tilt": 0, "rejected_elongation": 0, "rejected_base": 0,
               "kept_occluded": 0, "rejected_open_top": 0, "points_removed": 0}  # fmt: skip
@@ -829,7 +821,7 @@ def complete_stems(
                 for s in range(0, free.size, _BLOCK):
                     h = hag[s : s + _BLOCK].astype(np.float64)
                     free[s : s + _BLOCK] &= ~is_ground[s : s + _BLOCK] | (h >= foot)
-    cand = _positions(free)
+    cand = positions(free)
     del free
     if cand.size == 0:
         return label, inst, 0
@@ -876,14 +868,6 @@ def complete_stems(
     return label, inst, added
 
 
-def _positions(mask: np.ndarray) -> np.ndarray:
-    """``np.flatnonzero(mask)`` as int32 below 2**31 points, in blocks (no int64 copy)."""
-    dtype = np.int32 if mask.size < 2**31 else np.int64
-    parts = [(s + np.flatnonzero(mask[s : s + _BLOCK])).astype(dtype)
-             for s in range(0, mask.size, _BLOCK)]  # fmt: skip
-    return np.concatenate(parts) if parts else np.empty(0, dtype=dtype)
-
-
 class _DiskGrid:
     """The candidate points within a horizontal distance of each of K centres, by a grid.
 
@@ -914,22 +898,11 @@ class _DiskGrid:
         need = np.zeros(nx * ny, dtype=bool)
         for ix0, ix1, iy0, iy1 in self.box:
             need.reshape(nx, ny)[ix0 : ix1 + 1, iy0 : iy1 + 1] = True
-        # the candidates in a needed cell, sorted by cell (candidate order within a cell): a
-        # counting sort in two passes over blocks, the cells computed in each (4 bytes per
-        # point kept)
-        counts = np.zeros(nx * ny, dtype=np.int64)
-        for _, k in self._needed(xyz, cand, need, nx, ny):
-            np.add.at(counts, k, 1)  # no per-block array of every cell
-        self.start = np.zeros(nx * ny + 1, dtype=np.int64)
-        np.cumsum(counts, out=self.start[1:])
-        self.sub = np.empty(int(self.start[-1]), dtype=cand.dtype)
-        free = self.start[:-1].copy()
-        for c, k in self._needed(xyz, cand, need, nx, ny):
-            by = np.argsort(k, kind="stable")
-            ks = k[by]
-            first = np.searchsorted(ks, ks, side="left")  # first of its cell in this block
-            self.sub[free[ks] + (np.arange(ks.size) - first)] = c[by]
-            np.add.at(free, ks, 1)
+        # the candidates in a needed cell, sorted by cell (candidate order within a cell);
+        # 4 bytes per point kept
+        self.sub, self.start = grouped(
+            lambda: self._needed(xyz, cand, need, nx, ny), nx * ny, cand.dtype
+        )
 
     def _needed(
         self, xyz: np.ndarray, cand: np.ndarray, need: np.ndarray, nx: int, ny: int

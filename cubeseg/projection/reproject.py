@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +46,7 @@ from cubeseg.io.stores import (
     read_ground,
 )
 from cubeseg.memory import trim
-from cubeseg.pointcloud.arrays import finite_rows
+from cubeseg.pointcloud.arrays import finite_rows, grouped
 from cubeseg.progress import Progress
 
 __all__ = ["MODES", "reproject_probabilities", "label_scan"]
@@ -273,27 +273,16 @@ def _donors_by_slab(
     xyz: np.ndarray, is_donor: np.ndarray, edges: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """The donors' point indices by slab of x (``edges[s] <= x < edges[s + 1]``), in point
-    order within a slab (a counting sort, in blocks), and each slab's first position."""
+    order within a slab (:func:`cubeseg.pointcloud.arrays.grouped`), and each slab's first
+    position."""
     n = xyz.shape[0]
-    dtype = np.int32 if n < 2**31 else np.int64
-    counts = np.zeros(edges.size - 1, dtype=np.int64)
-    for s in range(0, n, _QUERY_BLOCK):
-        idx = s + np.flatnonzero(is_donor[s : s + _QUERY_BLOCK])
-        slab = np.searchsorted(edges, xyz[idx, 0], side="right") - 1
-        counts += np.bincount(slab, minlength=counts.size)
-    start = np.zeros(edges.size, dtype=np.int64)
-    np.cumsum(counts, out=start[1:])
-    order = np.empty(int(start[-1]), dtype=dtype)
-    free = start[:-1].copy()  # next free position of each slab
-    for s in range(0, n, _QUERY_BLOCK):
-        idx = s + np.flatnonzero(is_donor[s : s + _QUERY_BLOCK])
-        slab = np.searchsorted(edges, xyz[idx, 0], side="right") - 1
-        o = np.argsort(slab, kind="stable")
-        c = np.bincount(slab, minlength=counts.size)
-        within = np.arange(idx.size) - np.repeat(np.cumsum(c) - c, c)
-        order[free[slab[o]] + within] = idx[o]
-        free += c
-    return order, start
+
+    def blocks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        for s in range(0, n, _QUERY_BLOCK):
+            idx = s + np.flatnonzero(is_donor[s : s + _QUERY_BLOCK])
+            yield idx, np.searchsorted(edges, xyz[idx, 0], side="right") - 1
+
+    return grouped(blocks, edges.size - 1, np.int32 if n < 2**31 else np.int64)
 
 
 def _borrow_from(
@@ -377,9 +366,7 @@ def _tied_means(
         dist, nn = dist.reshape(todo.size, k), nn.reshape(todo.size, k)
         use = dist <= dk[todo, None]
         done = ~use[:, -1] | (k == n_donors)
-        means[todo[done]] = _mean_of(
-            np.where(use[done], donor_prob[np.minimum(nn[done], n_donors - 1)], 0.0), use[done]
-        )
+        means[todo[done]] = _mean_of(donor_prob[nn[done]], use[done])
         todo = todo[~done]
     return means
 
