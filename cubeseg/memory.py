@@ -1,4 +1,4 @@
-"""Returning freed memory to the operating system between the stages of a job.
+"""Memory between the stages of a job: giving freed pages back, or keeping them for reuse.
 
 numpy takes the temporaries of block-wise loops (a few to some tens of MB each) from the C
 heap, and glibc keeps what they freed in its heap instead of giving it back; Arrow keeps
@@ -7,36 +7,115 @@ measured with ``/proc/self/status`` before and after :func:`trim`: 0.6 GB stayed
 after the views and the hidden points' neighbours, and 1.2 GB in Arrow's pool and the heap
 after reading the ground Parquet, memory no array used; the next stage then started that
 much higher. :func:`trim` gives such pages back; it costs milliseconds and changes no result.
-Without glibc (macOS, musl) only Arrow's pool is released.
+
+Giving pages back has a price: a page the process takes anew is zeroed by the kernel at its
+first touch, and on a VM whose host takes freed memory back (free page reporting, as on this
+project's machines) it is also faulted in from the host: there, filling 0.5 GB of fresh
+memory took 0.1 to 4.3 s. glibc also maps every array above 32 MB (``M_MMAP_THRESHOLD``'s
+ceiling) on its own and unmaps it when freed, so each whole-scan temporary costs fresh pages.
+:func:`keep_freed` turns both off for a block of code, up to a budget: arrays come from the
+heap, what they free is reused by the next ones, and :func:`trim` gives pages back only when
+more than the budget is free. The budget bounds what is kept, so the peak of a large scan
+stays that of its live arrays plus the budget at most.
+
+Without glibc (macOS, musl) only Arrow's pool is released and :func:`keep_freed` does nothing.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import functools
 import sys
+from collections.abc import Iterator
+from typing import Any
 
-__all__ = ["trim"]
+__all__ = ["heap_free", "keep_freed", "trim"]
+
+# glibc's mallopt parameters (malloc.h) and their documented defaults
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -3, -4
+_DEFAULTS = {_M_TRIM_THRESHOLD: 128 * 1024, _M_MMAP_THRESHOLD: 128 * 1024, _M_MMAP_MAX: 65536}
+
+#: Bytes of free heap :func:`trim` leaves in place (set by :func:`keep_freed`; 0: none).
+_keep = 0
+
+
+_MALLINFO2_FIELDS = "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost"
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(name, ctypes.c_size_t) for name in _MALLINFO2_FIELDS.split()]
 
 
 @functools.cache
-def _malloc_trim() -> ctypes._CFuncPtr | None:  # type: ignore[name-defined]
+def _libc() -> Any | None:
     if not sys.platform.startswith("linux"):
         return None
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        return libc.malloc_trim
+        libc.malloc_trim, libc.mallopt  # noqa: B018 - glibc has both
     except (OSError, AttributeError):  # not glibc
         return None
+    return libc
+
+
+@functools.cache
+def _mallinfo2() -> Any | None:
+    libc = _libc()
+    f = getattr(libc, "mallinfo2", None) if libc is not None else None  # glibc >= 2.33
+    if f is not None:
+        f.restype = _MallInfo2
+    return f
+
+
+def heap_free() -> int | None:
+    """Bytes free in the C heap (glibc ``mallinfo2().fordblks``, all arenas; pages already
+    given back by :func:`trim` included); None without."""
+    f = _mallinfo2()
+    return int(f().fordblks) if f is not None else None
 
 
 def trim() -> None:
-    """Give Arrow's pool's and the C heap's free pages back to the operating system
-    (``pyarrow``'s ``release_unused`` when pyarrow is loaded, glibc ``malloc_trim``)."""
+    """Give Arrow's pool's free pages back to the operating system (``pyarrow``'s
+    ``release_unused`` when pyarrow is loaded) and the C heap's (glibc ``malloc_trim``),
+    the heap's only when more than :func:`keep_freed`'s budget is free."""
     pa = sys.modules.get("pyarrow")
     if pa is not None:
         pa.default_memory_pool().release_unused()
-    f = _malloc_trim()
-    if f is not None:
-        f(0)
+    libc = _libc()
+    if libc is None:
+        return
+    if _keep:
+        free = heap_free()
+        if free is not None and free <= _keep:
+            return
+    libc.malloc_trim(0)
+
+
+@contextlib.contextmanager
+def keep_freed(budget: int) -> Iterator[None]:
+    """Within the block, big arrays come from the C heap and up to ``budget`` bytes of freed
+    pages stay in the process for the next arrays (module docstring).
+
+    glibc: ``M_MMAP_MAX`` 0 (no array is mapped on its own), ``M_TRIM_THRESHOLD`` ``budget``
+    (the heap's top is given back beyond it), and :func:`trim` leaves the heap alone while at
+    most ``budget`` is free. On leaving, glibc's defaults come back and the heap is trimmed.
+    Process-wide while it lasts, like any allocator setting; nests (the outer budget wins).
+    """
+    global _keep
+    libc = _libc()
+    if libc is None or _keep or budget <= 0:
+        yield
+        return
+    budget = min(int(budget), 2**31 - 1)  # mallopt takes an int
+    libc.mallopt(_M_MMAP_MAX, 0)
+    libc.mallopt(_M_TRIM_THRESHOLD, budget)
+    _keep = budget
+    try:
+        yield
+    finally:
+        _keep = 0
+        for param, value in _DEFAULTS.items():
+            libc.mallopt(param, value)
+        trim()

@@ -534,7 +534,10 @@ def _write_from_las(
 
 
 def _log_classes(out: Path, codes: np.ndarray) -> None:
-    counts = np.bincount(codes, minlength=256)
+    # in blocks: bincount casts to intp, 8 bytes of fresh memory per point at once
+    counts = np.zeros(256, dtype=np.int64)
+    for s in range(0, codes.size, 1 << 20):
+        counts += np.bincount(codes[s : s + (1 << 20)], minlength=256)
     values = np.flatnonzero(counts)
     counts = counts[values]
     logger.info(

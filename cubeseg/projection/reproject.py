@@ -45,7 +45,7 @@ from cubeseg.io.stores import (
     open_spherical,
     read_ground,
 )
-from cubeseg.memory import trim
+from cubeseg.memory import keep_freed, trim
 from cubeseg.pointcloud.arrays import finite_rows, grouped
 from cubeseg.progress import Progress
 
@@ -68,6 +68,10 @@ _BORROW_MARGIN = 0.5
 _VIEW_BLOCK = 4_000_000
 #: The spherical Parquet's columns that reprojection reads.
 _COLUMNS = ("range", "x", "y", "z", "valid")
+
+#: Freed memory a reprojection job keeps for its next arrays (:func:`cubeseg.memory.keep_freed`):
+#: about what 22 M points free between two steps; a larger scan gives the rest back.
+_KEEP_FREED = 1_500_000_000
 
 
 def _check_mode(mode: str) -> None:
@@ -531,6 +535,7 @@ def _refine(
     return stem_label, stem_instance, counts
 
 
+@keep_freed(_KEEP_FREED)
 def label_scan(
     spherical_parquet: str | os.PathLike[str],
     faces_zarr: str | os.PathLike[str],
@@ -617,8 +622,9 @@ def label_scan(
     float64 x/y/z, bool valid), the per-point face/pixel of one view at a time
     (``5 N``), the working arrays of :func:`reproject_probabilities` and its
     KD-trees (see there) and the output columns (``10 N``). The LAZ is then streamed in
-    chunks of 1 M points. Freed heap and Arrow pool pages are given back between the
-    steps (:func:`cubeseg.memory.trim`). Measured (``ru_maxrss``): 2.3 GB for a 21.7 M-point
+    chunks of 1 M points. Up to 1.5 GB of freed memory is kept for the next arrays, and
+    Arrow's pool and the rest of the heap are given back between the steps
+    (:func:`cubeseg.memory.keep_freed`, :func:`cubeseg.memory.trim`). Measured (``ru_maxrss``): 2.3 GB for a 21.7 M-point
     scan, 5.6 GB for a 99.4 M-point one, the peaks in the neighbour search and in the 3D
     refinement and completion (docs/performance.md).
     """
