@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from cubeseg.pointcloud.arrays import finite_rows, grouped, positions
 
@@ -20,6 +21,50 @@ def test_grouped_is_a_stable_sort_by_key_over_blocks() -> None:
     assert order.dtype == np.int32
     assert np.array_equal(order, items[np.argsort(keys, kind="stable")])
     assert np.array_equal(start, np.r_[0, np.cumsum(np.bincount(keys, minlength=60))])
+
+
+@pytest.mark.parametrize("dtype", [np.int32, np.int64])
+def test_grouped_with_int32_keys_and_either_item_type(dtype) -> None:
+    rng = np.random.default_rng(2)
+    keys = rng.integers(0, 1000, 50_000).astype(np.int32)
+    items = np.arange(keys.size, dtype=np.int64)
+
+    def blocks():
+        for s in range(0, keys.size, 4096):
+            yield items[s : s + 4096], keys[s : s + 4096]
+
+    order, _ = grouped(blocks, 1000, dtype)
+    assert order.dtype == dtype
+    assert np.array_equal(order, np.argsort(keys, kind="stable"))
+
+
+def test_grouped_refuses_a_key_out_of_range_and_blocks_that_change() -> None:
+    with pytest.raises(ValueError, match="outside 0 .. 9"):
+        grouped(lambda: [(np.arange(3), np.array([0, 10, 2]))], 10, np.int32)
+    with pytest.raises(ValueError, match="outside 0 .. 9"):
+        grouped(lambda: [(np.arange(3), np.array([0, -1, 2]))], 10, np.int32)
+    calls = []
+
+    def changing():
+        calls.append(1)
+        keys = np.array([1, 1, 2]) if len(calls) == 1 else np.array([1, 1, 1])
+        return [(np.arange(3), keys)]
+
+    with pytest.raises(ValueError, match="other keys the second time"):
+        grouped(changing, 10, np.int64)
+    calls.clear()
+
+    def fewer():
+        calls.append(1)
+        return [
+            (
+                np.arange(3 if len(calls) == 1 else 2),
+                np.array([1, 1, 2][: 3 if len(calls) == 1 else 2]),
+            )
+        ]
+
+    with pytest.raises(ValueError, match="fewer items"):
+        grouped(fewer, 10, np.int64)
 
 
 def test_positions_and_finite_rows_match_numpy() -> None:

@@ -1,6 +1,6 @@
 """The per-point kernels of the spherical, cubemap and reproject stages (C, one implementation).
 
-Six loops over the points of a chunk, each one pass with no temporaries, written in C
+Eight loops over the points of a chunk, each one pass with no temporaries, written in C
 (``cubeseg/kernels/_points.c``, the extension :mod:`cubeseg.kernels._points`, built by
 ``pip install``; see setup.py):
 
@@ -13,7 +13,9 @@ Six loops over the points of a chunk, each one pass with no temporaries, written
 - :func:`raster`: nearest point per pixel, parallel over faces, and :func:`finish`: its keys
   to row-major images (:class:`cubeseg.projection.cubemap.FaceRaster`);
 - :func:`gather`: one view's pixel probabilities onto its points, with the depth test
-  (:func:`cubeseg.projection.reproject.reproject_probabilities`).
+  (:func:`cubeseg.projection.reproject.reproject_probabilities`);
+- :func:`count_keys` and :func:`place`: the two passes of a counting sort
+  (:func:`cubeseg.pointcloud.arrays.grouped`).
 
 The callers check the arguments' dtypes and shapes; the C functions check buffer sizes
 again and raise ``ValueError`` rather than read or write out of bounds. The C functions
@@ -40,6 +42,8 @@ __all__ = [
     "raster",
     "finish",
     "gather",
+    "count_keys",
+    "place",
     "set_num_threads",
     "get_num_threads",
 ]
@@ -234,3 +238,21 @@ def gather(
     dep = depth if use else np.empty(0, dtype=np.float32)
     args = (face, pixel, rng, prob, dep, float(factor), int(use), n_faces, face_pixels)
     return int(_c().gather(*args, prob_sum, n_direct, n_views))
+
+
+def count_keys(keys: np.ndarray, counts: np.ndarray) -> int:
+    """``counts[k] += 1`` for every key (``keys`` (n,) int64, ``counts`` int64, in place).
+    Returns the number of keys outside ``[0, len(counts))``, which are skipped."""
+    return int(_c().count_keys(keys, counts))
+
+
+def place(
+    items: np.ndarray, keys: np.ndarray, free: np.ndarray, end: np.ndarray, order: np.ndarray
+) -> int:
+    """``order[free[k]] = item; free[k] += 1`` for every item and its key, in the order given
+    (``items`` and ``order`` int32 or int64 alike, ``keys`` (n,) int64, ``free`` and ``end``
+    int64, one per key, ``free`` in place). Returns the number of items skipped: a key out of
+    range, or a key whose room is full (``free[k]`` reached ``end[k]`` or ``len(order)``)."""
+    if items.dtype != order.dtype or order.dtype not in (np.int32, np.int64):
+        raise ValueError(f"items ({items.dtype}) and order ({order.dtype}): both int32 or int64")
+    return int(_c().place(items, keys, free, end, order, order.dtype.itemsize))

@@ -650,6 +650,94 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------------------------- */
+/* count_keys / place: the two passes of a counting sort (pointcloud.arrays.grouped)    */
+/* ---------------------------------------------------------------------------------- */
+
+static PyObject *count_keys(PyObject *self, PyObject *args) {
+    PyObject *ok, *oc;
+    if (!PyArg_ParseTuple(args, "OO", &ok, &oc)) {
+        return NULL;
+    }
+    Py_ssize_t n = PyObject_Length(ok), n_keys = PyObject_Length(oc);
+    if (n < 0 || n_keys < 0) {
+        return NULL;
+    }
+    buf_t ka = {0}, ca = {0};
+    PyObject *result = NULL;
+    Py_ssize_t bad = 0;
+    if (get_contig(ok, &ka, n, 8, 0, "keys") < 0 || get_contig(oc, &ca, n_keys, 8, 1, "counts") < 0) {
+        goto done;
+    }
+    {
+        const int64_t *K = ka.view.buf;
+        int64_t *C = ca.view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++) {
+            int64_t k = K[i];
+            if (k < 0 || k >= n_keys) {
+                bad++;
+                continue;
+            }
+            C[k]++;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = PyLong_FromSsize_t(bad);
+done:
+    release(&ka); release(&ca);
+    return result;
+}
+
+static PyObject *place(PyObject *self, PyObject *args) {
+    PyObject *oi, *ok, *of, *oe, *oo;
+    Py_ssize_t itemsize;
+    if (!PyArg_ParseTuple(args, "OOOOOn", &oi, &ok, &of, &oe, &oo, &itemsize)) {
+        return NULL;
+    }
+    if (itemsize != 4 && itemsize != 8) {
+        PyErr_SetString(PyExc_ValueError, "place: items must be int32 or int64");
+        return NULL;
+    }
+    Py_ssize_t n = PyObject_Length(ok), n_keys = PyObject_Length(of), m = PyObject_Length(oo);
+    if (n < 0 || n_keys < 0 || m < 0) {
+        return NULL;
+    }
+    buf_t ia = {0}, ka = {0}, fa = {0}, ea = {0}, oa = {0};
+    PyObject *result = NULL;
+    Py_ssize_t bad = 0;
+    if (get_contig(oi, &ia, n, itemsize, 0, "items") < 0 || get_contig(ok, &ka, n, 8, 0, "keys") < 0 ||
+        get_contig(of, &fa, n_keys, 8, 1, "free") < 0 ||
+        get_contig(oe, &ea, n_keys, 8, 0, "end") < 0 ||
+        get_contig(oo, &oa, m, itemsize, 1, "order") < 0) {
+        goto done;
+    }
+    {
+        const int64_t *K = ka.view.buf;
+        int64_t *F = fa.view.buf;
+        const int64_t *E = ea.view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++) {
+            int64_t k = K[i];
+            if (k < 0 || k >= n_keys || F[k] < 0 || F[k] >= E[k] || F[k] >= m) {
+                bad++;
+                continue;
+            }
+            int64_t at = F[k]++;
+            if (itemsize == 4) {
+                ((int32_t *)oa.view.buf)[at] = ((const int32_t *)ia.view.buf)[i];
+            } else {
+                ((int64_t *)oa.view.buf)[at] = ((const int64_t *)ia.view.buf)[i];
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = PyLong_FromSsize_t(bad);
+done:
+    release(&ia); release(&ka); release(&fa); release(&ea); release(&oa);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"unpack", unpack, METH_VARARGS, unpack_doc},
     {"range_cos", range_cos, METH_VARARGS,
@@ -665,6 +753,13 @@ static PyMethodDef methods[] = {
     {"gather", gather, METH_VARARGS,
      "gather(face, pixel, range, prob, depth, factor, use_depth, n_faces, face_pixels,\n"
      "       prob_sum, n_direct, n_views) -> number of points with a face or pixel out of range"},
+    {"count_keys", count_keys, METH_VARARGS,
+     "count_keys(keys, counts): counts[k] += 1 for every int64 key k -> number of keys\n"
+     "outside [0, len(counts)) (those are skipped)"},
+    {"place", place, METH_VARARGS,
+     "place(items, keys, free, end, order, itemsize): order[free[k]++] = item for every item\n"
+     "and its int64 key k, in the order given -> number skipped (key out of range, or key k\n"
+     "full: free[k] reached end[k] or len(order))"},
     {NULL, NULL, 0, NULL},
 };
 

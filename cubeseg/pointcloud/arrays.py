@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from cubeseg import kernels
+
 __all__ = ["finite_rows", "grouped", "positions"]
 
 #: Rows per block (bounds the ``(block, 3)`` temporaries).
@@ -35,7 +37,8 @@ def positions(mask: np.ndarray) -> np.ndarray:
 def grouped(
     blocks: Callable[[], Iterable[tuple[np.ndarray, np.ndarray]]], n_keys: int, dtype: Any
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Items grouped by key, a counting sort in two passes over blocks.
+    """Items grouped by key, a counting sort in two passes over blocks (the C kernels
+    :func:`cubeseg.kernels.count_keys` and :func:`cubeseg.kernels.place`).
 
     ``blocks()`` yields ``(items, keys)`` pairs (keys in ``0 .. n_keys - 1``) and is called
     twice, so the keys need not be kept: memory is the result alone. Returns ``order``, the
@@ -43,15 +46,20 @@ def grouped(
     (``n_keys + 1``, int64): key ``k``'s items are ``order[start[k] : start[k + 1]]``."""
     counts = np.zeros(n_keys, dtype=np.int64)
     for _, keys in blocks():
-        np.add.at(counts, keys, 1)  # no per-block array of every key
+        if kernels.count_keys(_keys(keys), counts):
+            raise ValueError(f"grouped: a key outside 0 .. {n_keys - 1}")
     start = np.zeros(n_keys + 1, dtype=np.int64)
     np.cumsum(counts, out=start[1:])
     order = np.empty(int(start[-1]), dtype=dtype)
     free = start[:-1].copy()  # the next free position of each key
     for items, keys in blocks():
-        by = np.argsort(keys, kind="stable")
-        ks = keys[by]
-        first = np.searchsorted(ks, ks, side="left")  # the first of its key in this block
-        order[free[ks] + (np.arange(ks.size) - first)] = items[by]
-        np.add.at(free, ks, 1)
+        its = np.ascontiguousarray(items, dtype=order.dtype)
+        if kernels.place(its, _keys(keys), free, start[1:], order):
+            raise ValueError("grouped: blocks() gave other keys the second time")
+    if not np.array_equal(free, start[1:]):
+        raise ValueError("grouped: blocks() gave fewer items the second time")
     return order, start
+
+
+def _keys(keys: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(keys, dtype=np.int64)
