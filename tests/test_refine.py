@@ -332,3 +332,30 @@ def test_the_completion_grid_finds_what_a_kd_tree_ball_query_finds():
         want = np.sort(cand[np.asarray(tree.query_ball_point(centre[k], reach[k]), dtype=int)])
         np.testing.assert_array_equal(np.sort(grid.within(k)), want)
     assert _DiskGrid(xyz, cand, centre[:0], reach[:0]).sub.size == 0
+
+
+def test_a_finite_mask_given_by_the_caller_gives_the_same_answer():
+    """label_scan computes finite_rows once and hands it to the refinement, its line-of-sight
+    index and the completion: the answer is the one they compute for themselves."""
+    from cubeseg.pointcloud.arrays import finite_rows
+    from cubeseg.pointcloud.refine import complete_stems
+
+    rng = np.random.default_rng(9)
+    stem = _cylinder(rng, 5, 0, 0.0, 8.0, n=1500)
+    crown = rng.normal([5, 0, 10.0], [1.0, 1.0, 1.0], (20000, 3))
+    pole = _cylinder(rng, 0, 6, 0.0, 3.0, r=0.08, n=800)
+    behind = _wall(rng, -3, 3, 25, 26, 0, 8, 20000)
+    xyz = np.vstack([stem, crown, pole, behind])
+    xyz[rng.integers(0, xyz.shape[0], 300)] = np.nan  # invalid points
+    label = np.r_[np.ones(1500), np.zeros(20000), np.ones(800), np.zeros(20000)].astype(np.uint8)
+    label[::7] = 0  # what the completion adds back
+    height = xyz[:, 2].astype(np.float32)
+    finite = finite_rows(xyz)
+    a = refine_stems(xyz, label, height_m=height)
+    b = refine_stems(xyz, label, height_m=height, finite=finite)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]
+    assert a[2]["kept"] == 1 and a[2]["rejected_open_top"] == 1  # the line of sight was used
+    done_a = complete_stems(xyz, a[0], a[1], height_m=height)
+    done_b = complete_stems(xyz, b[0], b[1], height_m=height, finite=finite)
+    assert done_a[2] == done_b[2] > 0
+    assert np.array_equal(done_a[0], done_b[0]) and np.array_equal(done_a[1], done_b[1])

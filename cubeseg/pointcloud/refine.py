@@ -212,7 +212,9 @@ class _SightIndex:
         return 2 * np.pi / self.n_az
 
     @classmethod
-    def build(cls, xyz: np.ndarray, origin: Any) -> _SightIndex:
+    def build(cls, xyz: np.ndarray, origin: Any, finite: np.ndarray | None = None) -> _SightIndex:
+        """The index of ``xyz``'s points with finite coordinates (``finite``, when known:
+        :func:`cubeseg.pointcloud.arrays.finite_rows` of ``xyz``)."""
         o = np.asarray(origin, dtype=np.float64)
         n = xyz.shape[0]
         n_az = int(round(2 * np.pi / _SIGHT_CELL))
@@ -222,7 +224,7 @@ class _SightIndex:
 
         def blocks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
             nonlocal top  # the highest elevation, on the way
-            for idx, key, el in cls._cells(xyz, o, cell, n_az, n_el):
+            for idx, key, el in cls._cells(xyz, o, cell, n_az, n_el, finite):
                 top = max(top, float(np.max(el)))
                 yield idx, key
 
@@ -232,12 +234,19 @@ class _SightIndex:
 
     @classmethod
     def _cells(
-        cls, xyz: np.ndarray, origin: np.ndarray, cell: float, n_az: int, n_el: int
+        cls,
+        xyz: np.ndarray,
+        origin: np.ndarray,
+        cell: float,
+        n_az: int,
+        n_el: int,
+        finite: np.ndarray | None,
     ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per block of the scan: its points with finite coordinates (indices), their
         direction cells and their elevations."""
         for s in range(0, xyz.shape[0], _BLOCK):
-            idx = s + np.flatnonzero(finite_rows(xyz[s : s + _BLOCK]))
+            ok = finite_rows(xyz[s : s + _BLOCK]) if finite is None else finite[s : s + _BLOCK]
+            idx = s + np.flatnonzero(ok)
             if idx.size == 0:
                 continue
             a, e = _directions(cls._relative(xyz, idx, origin))
@@ -493,6 +502,7 @@ def refine_stems(
     occluded_share: float = REFINE_DEFAULTS["occluded_share"],
     open_top_share: float | None = REFINE_DEFAULTS["open_top_share"],
     origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    finite: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
     """Refined labels and stem instances of a labelled scan.
 
@@ -522,6 +532,9 @@ def refine_stems(
         ``None`` skips the test.
     origin
         Scanner position in the coordinates of ``xyz`` (for the occlusion test).
+    finite
+        ``(N,)`` bool, the rows of ``xyz`` with finite coordinates when the caller has them
+        (:func:`cubeseg.pointcloud.arrays.finite_rows`), or ``None``: computed here.
 
     Notes
     -----
@@ -538,7 +551,7 @@ def refine_stems(
                     min_elongation, occluded_share, open_top_share, band_m)  # fmt: skip
     n = stem_label.shape[0]
     label = np.asarray(stem_label, dtype=np.uint8).copy()
-    label[~finite_rows(xyz)] = 0
+    label[~(finite_rows(xyz) if finite is None else finite)] = 0
     sel = positions(label != 0)
     counts = {"instances": 0, "kept": 0, "joined": 0, "rejected_small": 0, "rejected_height": 0,
               "rejected_tilt": 0, "rejected_elongation": 0, "rejected_base": 0,
@@ -563,7 +576,7 @@ def refine_stems(
     # A group of pieces is a stem when one of its pieces reaches the ground.
     grounded = np.zeros(k, dtype=bool)
     np.logical_or.at(grounded, group[shaped & ~high], True)
-    sight = _LazySight(xyz, origin)  # built once, for both line-of-sight tests
+    sight = _LazySight(xyz, origin, finite)  # built once, for both line-of-sight tests
     n_occluded = 0
     if occluded_base and high.any() and height_m is not None:
         hidden = _hidden_feet(sight, feats, group, shaped & ~grounded[group], occluded_share)
@@ -701,14 +714,15 @@ def _banded(
 class _LazySight:
     """The scan's :class:`_SightIndex`, built on first use (by either line-of-sight test)."""
 
-    def __init__(self, xyz: np.ndarray, origin: Any) -> None:
-        self._xyz, self._origin, self._index = xyz, origin, None
+    def __init__(self, xyz: np.ndarray, origin: Any, finite: np.ndarray | None) -> None:
+        self._xyz, self._origin, self._finite = xyz, origin, finite
+        self._index: _SightIndex | None = None
 
     @property
     def index(self) -> _SightIndex:
         if self._index is None:
             trim()  # the clustering's freed temporaries, before 9 bytes per point more
-            self._index = _SightIndex.build(self._xyz, self._origin)
+            self._index = _SightIndex.build(self._xyz, self._origin, self._finite)
         return self._index
 
 
@@ -777,6 +791,7 @@ def complete_stems(
     extend_m: float = COMPLETE_DEFAULTS["extend_m"],
     foot_min_height_m: float | None = COMPLETE_DEFAULTS["foot_min_height_m"],
     in_place: bool = False,
+    finite: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Label the points of each kept stem that the network missed.
 
@@ -789,7 +804,9 @@ def complete_stems(
     point joins; without heights no ground point joins either).
     Returns the new labels, the new instance ids and the number of points added; with
     ``in_place`` those are ``stem_label`` and ``stem_instance`` themselves (uint8 and uint32
-    arrays), written in place instead of copied (5 bytes per point less).
+    arrays), written in place instead of copied (5 bytes per point less). ``finite``: the
+    rows of ``xyz`` with finite coordinates when the caller has them, as in
+    :func:`refine_stems`.
     """
     if not radius_tolerance_m >= 0 or not extend_m >= 0:
         raise ConfigError(
@@ -806,7 +823,7 @@ def complete_stems(
     sel = np.flatnonzero(inst > 0)
     if sel.size == 0:
         return label, inst, 0
-    free = (label == 0) & finite_rows(xyz)
+    free = (label == 0) & (finite_rows(xyz) if finite is None else finite)
     if ground is not None:
         is_ground = np.asarray(ground, dtype=bool)
         if foot_min_height_m is None or height_m is None:

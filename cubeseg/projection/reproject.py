@@ -106,8 +106,10 @@ def _reproject(
     mode: str,
     depth_tolerance: float,
     neighbours: int,
+    finite: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
-    """Core of :func:`reproject_probabilities`; also returns counts for the log."""
+    """Core of :func:`reproject_probabilities`; also returns counts for the log. ``finite``:
+    :func:`finite_rows` of ``xyz`` when the caller has it."""
     _check_mode(mode)
     if depth_tolerance <= 0 or not np.isfinite(depth_tolerance):
         raise ConfigError(
@@ -189,10 +191,10 @@ def _reproject(
     if mode == "depth" and counts["n_hidden"] > 0:
         assert xyz is not None
         xyz = np.asarray(xyz, dtype=np.float64)
-        finite = finite_rows(xyz)
+        if finite is None:
+            finite = finite_rows(xyz)
         direct &= finite  # the donors
         takers = np.flatnonzero(hidden & finite)
-        del finite
         n_donors = int(np.count_nonzero(direct))
         if n_donors == 0 or takers.size == 0:
             logger.warning(
@@ -320,7 +322,7 @@ def _borrow_from(
         else:
             good = dist[:, k - 1] < np.minimum(p[:, 0] - slab[0], slab[1] - p[:, 0])
         reach[start : start + block.size][~good] = dist[~good, k - 1]
-        prob = _mean_of(donor_prob[nn[:, :k]], np.ones((nn.shape[0], k), dtype=bool))
+        prob = _mean_of(donor_prob[nn[:, :k]], None)
         if kq > k:  # ties at the k-th distance: the mean over every donor at that distance
             tie = np.flatnonzero(good & (dist[:, k] == dist[:, k - 1]))
             tied[block[tie]] = True
@@ -375,11 +377,14 @@ def _tied_means(
     return means
 
 
-def _mean_of(values: np.ndarray, use: np.ndarray) -> np.ndarray:
-    """Per row, the mean of ``values[use]`` (float64), summed in sorted order: the same
-    whatever order a KD-tree returned equally distant neighbours in."""
-    v = np.sort(np.where(use, values.astype(np.float64), 0.0), axis=1)
-    return v.sum(axis=1) / use.sum(axis=1)
+def _mean_of(values: np.ndarray, use: np.ndarray | None) -> np.ndarray:
+    """Per row, the mean of ``values[use]`` (all of a row with ``use`` None) in float64,
+    summed in sorted order: the same whatever order a KD-tree returned equally distant
+    neighbours in. Sorted in the values' own dtype (float32: the same order as in float64,
+    to which it converts exactly)."""
+    v = values if use is None else np.where(use, values, values.dtype.type(0))
+    v = np.sort(v, axis=1).astype(np.float64)
+    return v.sum(axis=1) / (v.shape[1] if use is None else use.sum(axis=1))
 
 
 def reproject_probabilities(
@@ -496,6 +501,7 @@ def _refine(
     height: np.ndarray | None,
     ground: np.ndarray | None,
     refinement: Mapping[str, Any] | None,
+    finite: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """The 3D refinement and, when configured, the completion (:mod:`cubeseg.pointcloud.refine`).
 
@@ -518,7 +524,9 @@ def _refine(
         settings = dict(refinement)
     complete = bool(settings.pop("complete", refinement is not None))
     completion = {k: settings.pop(k, v) for k, v in COMPLETE_DEFAULTS.items()}
-    stem_label, stem_instance, counts = refine_stems(xyz, stem_label, height_m=height, **settings)
+    stem_label, stem_instance, counts = refine_stems(
+        xyz, stem_label, height_m=height, finite=finite, **settings
+    )
     counts["completed"] = 0
     if complete:
         trim()  # the refinement's freed temporaries
@@ -530,6 +538,7 @@ def _refine(
             height_m=height,
             band_m=settings.get("band_m", REFINE_DEFAULTS["band_m"]),
             in_place=True,  # refine_stems' own arrays: no copies
+            finite=finite,
             **completion,
         )
     return stem_label, stem_instance, counts
@@ -642,6 +651,7 @@ def label_scan(
     check_faces_match_spherical(faces, faces_zarr, sph)
 
     xyz, rng, valid = _points(cols)
+    finite = finite_rows(xyz)  # once for every step
 
     steps.update(1, note="the views' probabilities and the hidden points' neighbours")
     stem_prob, n_views, counts = _reproject(
@@ -654,6 +664,7 @@ def label_scan(
         mode=mode,
         depth_tolerance=depth_tolerance,
         neighbours=neighbours,
+        finite=finite,
     )
     del rng
     trim()  # the views' and the neighbour search's freed temporaries
@@ -679,9 +690,9 @@ def label_scan(
     keep_off = ground if (ground_parquet is not None and forbid_ground) else None
     steps.update(1, note="the 3D refinement")
     stem_label, stem_instance, refine_counts = _refine(
-        xyz, stem_label, height, keep_off, refinement
+        xyz, stem_label, height, keep_off, refinement, finite
     )
-    del xyz, height
+    del xyz, height, finite
     counts.update({f"refine_{k}": v for k, v in refine_counts.items()})
     counts["n_instances"] = refine_counts["kept"]
     counts["n_stem"] = int(np.count_nonzero(stem_label))
