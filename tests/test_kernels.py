@@ -312,10 +312,12 @@ def _gather_numpy(face, pixel, rng, prob, depth, factor, face_pixels, prob_sum, 
     n_direct[sel] += 1
 
 
+@pytest.mark.parametrize("n_threads", [1, 2, 3])
 @pytest.mark.parametrize("use_depth", [True, False])
-def test_gather_matches_numpy(use_depth):
+def test_gather_matches_numpy(use_depth, n_threads, threads):
+    threads(n_threads)  # split by point ranges from 65,536 points
     rs = np.random.default_rng(5)
-    n, n_faces, fp = 50_000, 3, 64
+    n, n_faces, fp = 200_000, 3, 64
     face = rs.integers(-1, n_faces, n).astype(np.int8)
     pixel = np.where(face >= 0, rs.integers(0, fp, n), -1).astype(np.int32)
     prob = rs.random(n_faces * fp).astype(np.float32)

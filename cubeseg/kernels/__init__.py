@@ -12,14 +12,14 @@ Eight loops over the points of a chunk, each one pass with no temporaries, writt
   (:func:`cubeseg.projection.cubemap.project_to_faces`);
 - :func:`raster`: nearest point per pixel, parallel over faces, and :func:`finish`: its keys
   to row-major images (:class:`cubeseg.projection.cubemap.FaceRaster`);
-- :func:`gather`: one view's pixel probabilities onto its points, with the depth test
-  (:func:`cubeseg.projection.reproject.reproject_probabilities`);
+- :func:`gather`: one view's pixel probabilities onto its points, with the depth test,
+  parallel over points (:func:`cubeseg.projection.reproject.reproject_probabilities`);
 - :func:`count_keys` and :func:`place`: the two passes of a counting sort
   (:func:`cubeseg.pointcloud.arrays.grouped`).
 
 The callers check the arguments' dtypes and shapes; the C functions check buffer sizes
 again and raise ``ValueError`` rather than read or write out of bounds. The C functions
-release the GIL; the two parallel kernels are split here into index or face ranges run on a
+release the GIL; the three parallel kernels are split here into index or face ranges run on a
 thread pool of :func:`get_num_threads` threads (default: the CPUs this process may use).
 Results are bit for bit those of the numpy expressions they replace (built without FMA
 contraction; tests/test_kernels.py).
@@ -91,7 +91,7 @@ def _c() -> ModuleType:
 
 
 def set_num_threads(n: int) -> None:
-    """Threads of the parallel kernels (:func:`assign`, :func:`raster`); at least 1."""
+    """Threads of the parallel kernels (:func:`assign`, :func:`raster`, :func:`gather`); at least 1."""
     n = max(1, int(n))
     if n != _state["threads"] and _state["pool"] is not None:
         _state["pool"].shutdown(wait=True)
@@ -233,11 +233,19 @@ def gather(
     ``rng <= float64(depth) * factor``. Returns the number of points whose face or pixel is
     out of range (those are skipped).
     """
+    c = _c()
     n_faces = prob.shape[0] // face_pixels
     use = depth is not None
     dep = depth if use else np.empty(0, dtype=np.float32)
-    args = (face, pixel, rng, prob, dep, float(factor), int(use), n_faces, face_pixels)
-    return int(_c().gather(*args, prob_sum, n_direct, n_views))
+    n = face.shape[0]
+    parts = _split(n, _state["threads"] if n >= _MIN_SPLIT else 1)
+
+    def part(lo: int, hi: int) -> int:  # every point on its own: split by point ranges
+        return int(c.gather(face[lo:hi], pixel[lo:hi], rng[lo:hi], prob, dep, float(factor),
+                            int(use), n_faces, face_pixels, prob_sum[lo:hi], n_direct[lo:hi],
+                            n_views[lo:hi]))  # fmt: skip
+
+    return sum(_run_parts(part, parts))
 
 
 def count_keys(keys: np.ndarray, counts: np.ndarray) -> int:

@@ -8,7 +8,7 @@
  * goal (docs/projection.md, "Implementation").
  *
  * Every function releases the GIL while it loops: the Python wrappers in
- * cubeseg/kernels/__init__.py split the two parallel kernels into index or face ranges and
+ * cubeseg/kernels/__init__.py split the three parallel kernels into index or face ranges and
  * run them on a thread pool.
  * Floating point: built with -ffp-contract=off, so no FMA changes a rounding; the results
  * are bit for bit those of the numpy expressions they replace (tests/test_kernels.py).
