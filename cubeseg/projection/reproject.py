@@ -38,6 +38,7 @@ from cubeseg.errors import ConfigError
 from cubeseg.io.formats import GRID_FORMATS, SCAN_SUFFIXES
 from cubeseg.io.lasout import write_labeled_las
 from cubeseg.io.stores import (
+    SphericalFile,
     check_faces_match_spherical,
     invalid,
     open_faces,
@@ -70,8 +71,11 @@ _VIEW_BLOCK = 4_000_000
 _COLUMNS = ("range", "x", "y", "z", "valid")
 
 #: Freed memory a reprojection job keeps for its next arrays (:func:`cubeseg.memory.keep_freed`):
-#: about what 22 M points free between two steps; a larger scan gives the rest back.
+#: about what 22 M points free between two steps; beyond it the rest goes back.
 _KEEP_FREED = 1_500_000_000
+#: Scans above this many points keep nothing: their arrays leave holes in the heap that the
+#: next, larger ones cannot use (at 99.4 M points the job's peak rose from 5.41 to 6.39 GB).
+_KEEP_FREED_POINTS = 30_000_000
 
 
 def _check_mode(mode: str) -> None:
@@ -544,7 +548,6 @@ def _refine(
     return stem_label, stem_instance, counts
 
 
-@keep_freed(_KEEP_FREED)
 def label_scan(
     spherical_parquet: str | os.PathLike[str],
     faces_zarr: str | os.PathLike[str],
@@ -631,8 +634,8 @@ def label_scan(
     float64 x/y/z, bool valid), the per-point face/pixel of one view at a time
     (``5 N``), the working arrays of :func:`reproject_probabilities` and its
     KD-trees (see there) and the output columns (``10 N``). The LAZ is then streamed in
-    chunks of 1 M points. Up to 1.5 GB of freed memory is kept for the next arrays, and
-    Arrow's pool and the rest of the heap are given back between the steps
+    chunks of 1 M points. Up to 30 M points, up to 1.5 GB of freed memory is kept for the
+    next arrays; Arrow's pool and the rest of the heap are given back between the steps
     (:func:`cubeseg.memory.keep_freed`, :func:`cubeseg.memory.trim`). Measured (``ru_maxrss``): 2.3 GB for a 21.7 M-point
     scan, 5.6 GB for a 99.4 M-point one, the peaks in the neighbour search and in the 3D
     refinement and completion (docs/performance.md).
@@ -642,9 +645,50 @@ def label_scan(
         raise ConfigError(
             f"reprojection.threshold is {threshold!r}; expected a number in [0, 1] (e.g. 0.5)."
         )
+    sph = open_spherical(spherical_parquet, columns=_COLUMNS)
+    with keep_freed(_KEEP_FREED if sph.n_points <= _KEEP_FREED_POINTS else 0):
+        return _label_scan(
+            sph,
+            spherical_parquet,
+            faces_zarr,
+            predictions_zarr,
+            scan_path,
+            out_path,
+            mode=mode,
+            depth_tolerance=depth_tolerance,
+            threshold=threshold,
+            neighbours=neighbours,
+            engine=engine,
+            scan_index=scan_index,
+            ground_parquet=ground_parquet,
+            forbid_ground=forbid_ground,
+            refinement=refinement,
+            las_classes=las_classes,
+        )
+
+
+def _label_scan(
+    sph: SphericalFile,
+    spherical_parquet: str | os.PathLike[str],
+    faces_zarr: str | os.PathLike[str],
+    predictions_zarr: str | os.PathLike[str],
+    scan_path: str | os.PathLike[str],
+    out_path: str | os.PathLike[str],
+    *,
+    mode: str,
+    depth_tolerance: float,
+    threshold: float,
+    neighbours: int,
+    engine: str,
+    scan_index: int | None,
+    ground_parquet: str | os.PathLike[str] | None,
+    forbid_ground: bool,
+    refinement: Mapping[str, Any] | None,
+    las_classes: Mapping[str, Any] | None,
+) -> dict[str, Any]:
+    """:func:`label_scan` after its checks, ``sph`` the opened spherical Parquet."""
     steps = Progress(f"reproject {Path(out_path).name}", 4, unit="steps", logger=logger)
     steps.update(0, note="reading the spherical Parquet and the stores")
-    sph = open_spherical(spherical_parquet, columns=_COLUMNS)
     cols = sph.read(_COLUMNS, xyz=True)
     faces = open_faces(faces_zarr, ("face", "pixel", "depth"))
     pred = open_predictions(predictions_zarr, faces, faces_zarr)
