@@ -14,7 +14,9 @@ Measures, in one run, side by side, on the outputs of a real run of the workflow
 Goal (issue 15): ours at most 2x the baseline at 20 M points. Each round runs both, one
 after the other; the best of ``--repeat`` rounds and each round's paired ratio are printed,
 with CPU seconds and peak RSS (``ru_maxrss``) of every process. ``--profile`` also prints
-where ours spends its time (cProfile of one extra run, cumulative, top entries).
+where ours spends its time (cProfile of one extra run, cumulative, top entries), ``--steps``
+the wall and CPU seconds of its steps in each round (they nest: "views and neighbours"
+holds the gather and the neighbours, "refinement" its line-of-sight index).
 
 Usage::
 
@@ -42,9 +44,39 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 
 _OURS = """
-import json, os, resource, sys, time
+import functools, json, os, resource, sys, time
+import cubeseg.pointcloud.refine as rf
+import cubeseg.projection.reproject as rp
+from cubeseg import kernels
+from cubeseg.io.stores import SphericalFile
 from cubeseg.projection.reproject import label_scan
 args = json.loads(sys.argv[1])
+steps = {}
+def timed(owner, name, label):  # wall and CPU seconds of each call, summed by label
+    f = getattr(owner, name)
+    @functools.wraps(f)
+    def g(*a, **k):
+        t, c = time.perf_counter(), os.times()
+        try:
+            return f(*a, **k)
+        finally:
+            c2 = os.times()
+            w, u = steps.get(label, (0.0, 0.0))
+            steps[label] = (w + time.perf_counter() - t, u + c2.user + c2.system - c.user - c.system)
+    setattr(owner, name, g)
+if args.pop("steps"):
+    for owner, name, label in [
+        (SphericalFile, "read", "read the spherical Parquet"),
+        (kernels, "gather", "views: gather"),
+        (rp, "_borrow", "hidden points' neighbours"),
+        (rp, "_reproject", "views and neighbours"),
+        (rp, "read_ground", "read the ground Parquet"),
+        (rf._SightIndex, "build", "refinement: line-of-sight index"),
+        (rf, "refine_stems", "refinement"),
+        (rf, "complete_stems", "completion"),
+        (rp, "write_labeled_las", "write the labelled LAZ"),
+    ]:
+        timed(owner, name, label)
 t, c = time.perf_counter(), os.times()
 if args.pop("profile"):
     import cProfile, pstats
@@ -53,6 +85,8 @@ if args.pop("profile"):
 else:
     label_scan(**args)
 c2 = os.times()
+for label, (w, u) in steps.items():
+    print(f"    {label}: {w:.2f} s wall, {u:.2f} s CPU")
 print(json.dumps({"s": time.perf_counter() - t, "cpu": c2.user + c2.system - c.user - c.system,
                   "rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20}))
 """
@@ -128,6 +162,8 @@ def main() -> None:
     ap.add_argument("--configfile", type=Path, nargs="+", default=[ROOT / "config/config.yaml"])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--profile", action="store_true", help="cProfile one more run of ours")
+    ap.add_argument("--steps", action="store_true",
+                    help="print the wall and CPU seconds of ours' steps in each round")  # fmt: skip
     args = ap.parse_args()
     kwargs = rule_arguments(args.run.resolve(), args.configfile, args.scan, args.model)
     import laspy
@@ -142,7 +178,9 @@ def main() -> None:
             base = _run(_BASE, kwargs["scan_path"], str(work / "copy.laz"), cwd=work)
             (work / "copy.laz").unlink()
             ours = _run(
-                _OURS, json.dumps({**kwargs, "out_path": str(work / "out.laz"), "profile": False}),
+                _OURS,
+                json.dumps({**kwargs, "out_path": str(work / "out.laz"), "profile": False,
+                            "steps": args.steps}),
                 cwd=work,
             )  # fmt: skip
             (work / "out.laz").unlink()
@@ -151,7 +189,8 @@ def main() -> None:
                   f"GB) vs laspy read+write {base['s']:.2f} s (CPU {base['cpu']:.2f} s, "
                   f"{base['rss_gb']:.2f} GB): {ours['s'] / base['s']:.2f}x")  # fmt: skip
         if args.profile:
-            _run(_OURS, json.dumps({**kwargs, "out_path": str(work / "out.laz"), "profile": True}),
+            _run(_OURS, json.dumps({**kwargs, "out_path": str(work / "out.laz"), "profile": True,
+                                    "steps": False}),
                  cwd=work)  # fmt: skip
     best_o = min(o["s"] for o, _ in rows)
     best_b = min(b["s"] for _, b in rows)
