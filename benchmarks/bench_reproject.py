@@ -11,8 +11,8 @@ Measures, in one run, side by side, on the outputs of a real run of the workflow
 - the baseline: ``laspy.read`` of the same source LAZ plus ``LasData.write`` of a copy (LAZ,
   lazrs), in a fresh process after ``import laspy``.
 
-Goal (issue 15): ours at most 2x the baseline at 20 M points. Each round runs both, one
-after the other; the best of ``--repeat`` rounds and each round's paired ratio are printed,
+Goal (issue 15): ours at most 2x the baseline at 20 M points. One untimed baseline run
+warms the machine up; then each round runs both, one after the other; the best of ``--repeat`` rounds and each round's paired ratio are printed,
 with CPU seconds and peak RSS (``ru_maxrss``) of every process. ``--profile`` also prints
 where ours spends its time (cProfile of one extra run, cumulative, top entries), ``--steps``
 the wall and CPU seconds of its steps in each round (they nest: "views and neighbours"
@@ -148,7 +148,7 @@ def _run(code: str, *argv: str, cwd: Path) -> dict:
     )
     if out.returncode != 0:
         raise SystemExit(f"benchmark process failed:\n{out.stderr[-3000:]}")
-    *text, last = out.stdout.strip().splitlines() or [""]
+    *text, last = out.stdout.rstrip().splitlines() or [""]
     if text:
         print("\n".join(text))
     return json.loads(last)
@@ -174,6 +174,10 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_reproject_") as tmp:
         work = Path(tmp)
+        # untimed: the first process after a pause pays for fresh memory (this VM's host
+        # takes freed pages back), which made a first baseline up to 1.8x slower
+        _run(_BASE, kwargs["scan_path"], str(work / "copy.laz"), cwd=work)
+        (work / "copy.laz").unlink()
         for _ in range(args.repeat):
             base = _run(_BASE, kwargs["scan_path"], str(work / "copy.laz"), cwd=work)
             (work / "copy.laz").unlink()
