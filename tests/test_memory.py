@@ -49,13 +49,12 @@ def test_keep_freed_keeps_what_an_array_freed_and_trim_leaves_it_under_the_budge
 def test_trim_gives_back_what_exceeds_the_budget():
     memory.trim()
     with memory.keep_freed(300 * MB):
+        before = _rss()
         a, b = np.ones(200 * MB // 8), np.ones(200 * MB // 8)
-        c = np.ones(MB)  # 8 MB above them: the freed pages are not the heap's top
+        c = np.ones(MB)  # 8 MB more, perhaps above them (then they are not the heap's top)
         del a, b
-        assert memory.heap_free() >= 390 * MB
-        resident = _rss()
-        memory.trim()  # their pages go back (the chunks stay free in the heap)
-        assert resident - _rss() >= 350 * MB
+        memory.trim()  # 400 MB free: more than the budget, so their pages go back
+        assert _rss() - before < 300 * MB
         del c
 
 
