@@ -63,11 +63,12 @@ def test_keep_freed_as_a_decorator_and_nested_restores_the_defaults():
     @memory.keep_freed(1 << 30)
     def job() -> int:
         with memory.keep_freed(1 << 20):  # the outer budget stays
+            assert memory._keep == 1 << 30
             _free_a_big_array()
-            memory.trim()
             return memory.heap_free()
 
     assert job() >= 190 * MB
+    assert memory._keep == 0
     memory.trim()
     before = memory.heap_free()
     _free_a_big_array()
