@@ -186,7 +186,7 @@ if mode == "laspy":
     las = laspy.read(laz)
     out["n"] = len(las.points)
 elif mode == "spherical":
-    from cubeseg.io.files import keep_freed_memory
+    from cubeseg.memory import keep_freed_memory
     from cubeseg.projection.spherical import write_spherical
     keep_freed_memory()  # as workflow/scripts/spherical.py does
     t, c = time.perf_counter(), os.times()
@@ -195,7 +195,7 @@ else:
     # exactly the imports of workflow/scripts/cubemap.py: what write_faces imports itself
     # (pyarrow.parquet, zarr, PIL) is inside the clock, as it is in the rule's job
     from cubeseg import kernels  # noqa: F401
-    from cubeseg.io.files import keep_freed_memory
+    from cubeseg.memory import keep_freed_memory
     from cubeseg.projection.cubemap import write_faces
     keep_freed_memory()  # as workflow/scripts/cubemap.py does
     prev = sys.argv[4] if len(sys.argv) > 4 else work + "/prev"
@@ -367,12 +367,12 @@ def laz_rows(r: dict, repeat: int) -> tuple[list, list[str]]:
 
 # a whole job process of each stage, interpreter start to exit, as the rule's script runs it
 _JOBS = {
-    "spherical": "from cubeseg.io.files import keep_freed_memory\n"
+    "spherical": "from cubeseg.memory import keep_freed_memory\n"
     "from cubeseg.projection.spherical import write_spherical\n"
     "keep_freed_memory()\n"
     "write_spherical('scan.laz', 's.parquet', scan_name='s')\n",
     "cubemap": "from cubeseg import kernels\n"
-    "from cubeseg.io.files import keep_freed_memory\n"
+    "from cubeseg.memory import keep_freed_memory\n"
     "from cubeseg.projection.cubemap import write_faces\n"
     "keep_freed_memory()\n"
     "kernels.set_num_threads(2)\n"

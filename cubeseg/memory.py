@@ -31,7 +31,7 @@ import sys
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["heap_free", "keep_freed", "trim"]
+__all__ = ["heap_free", "keep_freed", "keep_freed_memory", "trim"]
 
 # glibc's mallopt parameters (malloc.h) and their documented defaults
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -3, -4
@@ -93,6 +93,28 @@ def trim() -> None:
     libc.malloc_trim(0)
 
 
+def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 << 30) -> bool:
+    """Make glibc's malloc keep freed memory for reuse instead of returning it to the OS.
+
+    For a streaming job process (the ``spherical`` and ``cubemap`` rules): every chunk
+    allocates tens of MB of fresh arrays. By default glibc hands blocks above its mmap
+    threshold straight back to the kernel when they are freed, so each chunk page-faults
+    fresh, zeroed pages again (measured on 20 M points: 60 k minor faults in the spherical
+    stage, 26 k with this setting). On a VM that reports free memory to its host, a fresh
+    page can cost far more than zeroing it.
+
+    Call it once at the start of a job's process; it changes malloc for the whole process
+    (memory stays with the process until it exits), so the library never calls it itself
+    (:func:`keep_freed` is the form for one block of code, with a budget).
+    Returns True when both settings were applied (glibc), False elsewhere.
+    """
+    libc = _libc()
+    if libc is None:  # not glibc (e.g. musl has no mallopt)
+        return False
+    ok = libc.mallopt(_M_MMAP_THRESHOLD, int(mmap_threshold)) == 1
+    return bool(libc.mallopt(_M_TRIM_THRESHOLD, int(trim_threshold)) == 1 and ok)
+
+
 @contextlib.contextmanager
 def keep_freed(budget: int) -> Iterator[None]:
     """Within the block, big arrays come from the C heap and up to ``budget`` bytes of freed
@@ -102,6 +124,8 @@ def keep_freed(budget: int) -> Iterator[None]:
     (the heap's top is given back beyond it), and :func:`trim` leaves the heap alone while at
     most ``budget`` is free. On leaving, glibc's defaults come back and the heap is trimmed.
     Process-wide while it lasts, like any allocator setting; nests (the outer budget wins).
+    Not for a process that called :func:`keep_freed_memory`: leaving restores glibc's
+    defaults, not that function's settings.
     """
     global _keep
     libc = _libc()

@@ -6,7 +6,8 @@ import sys
 
 import pytest
 
-from cubeseg.io.files import atomic_output, keep_freed_memory
+from cubeseg.io.files import atomic_output
+from cubeseg.memory import keep_freed_memory
 
 
 def test_output_appears_only_when_complete(tmp_path):

@@ -28,7 +28,6 @@ __all__ = [
     "atomic_output",
     "exit_with_snakemake",
     "is_disk_full",
-    "keep_freed_memory",
     "log_to_file",
     "open_output",
     "sha256_file",
@@ -413,33 +412,3 @@ def log_to_file(path: str | os.PathLike[str]) -> None:
         force=True,
     )
     exit_with_snakemake(path)
-
-
-def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 << 30) -> bool:
-    """Make glibc's malloc keep freed memory for reuse instead of returning it to the OS.
-
-    For a streaming job process (the ``spherical`` and ``cubemap`` rules): every chunk
-    allocates tens of MB of fresh arrays. By default glibc hands blocks above its mmap
-    threshold straight back to the kernel when they are freed, so each chunk page-faults
-    fresh, zeroed pages again (measured on 20 M points: 60 k minor faults in the spherical
-    stage, 26 k with this setting). On a VM that reports free memory to its host, a fresh
-    page can cost far more than zeroing it.
-
-    Call it once at the start of a job's process; it changes malloc for the whole process
-    (memory stays with the process until it exits), so the library never calls it itself.
-    Returns True when both settings were applied (glibc), False elsewhere.
-    """
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    if not name or not sys.platform.startswith("linux"):
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # not glibc (e.g. musl has no mallopt)
-        return False
-    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
-    ok = mallopt(m_mmap_threshold, int(mmap_threshold)) == 1
-    return bool(mallopt(m_trim_threshold, int(trim_threshold)) == 1 and ok)

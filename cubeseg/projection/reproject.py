@@ -38,7 +38,6 @@ from cubeseg.errors import ConfigError
 from cubeseg.io.formats import GRID_FORMATS, SCAN_SUFFIXES
 from cubeseg.io.lasout import write_labeled_las
 from cubeseg.io.stores import (
-    SphericalFile,
     check_faces_match_spherical,
     invalid,
     open_faces,
@@ -648,139 +647,99 @@ def label_scan(
         )
     sph = open_spherical(spherical_parquet, columns=_COLUMNS)
     with keep_freed(_KEEP_FREED if sph.n_points <= _KEEP_FREED_POINTS else 0):
-        return _label_scan(
-            sph,
-            spherical_parquet,
-            faces_zarr,
-            predictions_zarr,
-            scan_path,
-            out_path,
+        steps = Progress(f"reproject {Path(out_path).name}", 4, unit="steps", logger=logger)
+        steps.update(0, note="reading the spherical Parquet and the stores")
+        cols = sph.read(_COLUMNS, xyz=True)
+        faces = open_faces(faces_zarr, ("face", "pixel", "depth"))
+        pred = open_predictions(predictions_zarr, faces, faces_zarr)
+        check_faces_match_spherical(faces, faces_zarr, sph)
+
+        xyz, rng, valid = _points(cols)
+        finite = finite_rows(xyz)  # once for every step
+
+        steps.update(1, note="the views' probabilities and the hidden points' neighbours")
+        stem_prob, n_views, counts = _reproject(
+            faces["face"],
+            faces["pixel"],
+            rng,
+            faces["depth"][...],
+            pred["prob"][...],
+            xyz=xyz,
             mode=mode,
             depth_tolerance=depth_tolerance,
-            threshold=threshold,
             neighbours=neighbours,
+            finite=finite,
+        )
+        del rng
+        trim()  # the views' and the neighbour search's freed temporaries
+        bad = int(np.count_nonzero(n_views[~valid]))
+        if bad:
+            raise invalid(
+                "faces", faces_zarr,
+                f"it puts {bad} points on a face that the spherical Parquet {spherical_parquet} "
+                "marks invalid (out of step)",
+            )  # fmt: skip
+        with np.errstate(invalid="ignore"):
+            stem_label = (stem_prob >= float(threshold)).astype(np.uint8)  # NaN -> 0
+        stem_label[n_views == 0] = 0
+        counts["n_ground_unlabelled"] = 0
+        height = None
+        ground = None
+        if ground_parquet is not None:
+            ground, height = read_ground(ground_parquet, sph.n_points)
+            trim()  # what the Parquet read left in Arrow's pool and the heap
+            if forbid_ground:
+                counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
+                stem_label[ground] = 0
+        keep_off = ground if (ground_parquet is not None and forbid_ground) else None
+        steps.update(1, note="the 3D refinement")
+        stem_label, stem_instance, refine_counts = _refine(
+            xyz, stem_label, height, keep_off, refinement, finite
+        )
+        del xyz, height, finite
+        counts.update({f"refine_{k}": v for k, v in refine_counts.items()})
+        counts["n_instances"] = refine_counts["kept"]
+        counts["n_stem"] = int(np.count_nonzero(stem_label))
+        logger.info(
+            "%s: %d points, %d seen, %d directly labelled, %d hidden (%d from neighbours, %d of "
+            "them with neighbours tied at the k-th distance), %d stem at threshold %.3g (mode %s), "
+            "%d more were ground",
+            Path(scan_path).name,
+            counts["n_points"],
+            counts["n_seen"],
+            counts["n_direct"],
+            counts["n_hidden"],
+            counts["n_filled"],
+            counts["n_tied"],
+            counts["n_stem"],
+            threshold,
+            mode,
+            counts["n_ground_unlabelled"],
+        )
+        limits = None
+        if SCAN_SUFFIXES.get(Path(scan_path).suffix.lower()) in GRID_FORMATS:
+            limits = sph.intensity_limits()
+        steps.update(1, note="writing the labelled LAZ")
+        write_labeled_las(
+            scan_path,
+            out_path,
+            {
+                "stem_prob": stem_prob,
+                "stem_label": stem_label,
+                "n_views": n_views,
+                "stem_instance": stem_instance,
+            },
             engine=engine,
             scan_index=scan_index,
-            ground_parquet=ground_parquet,
-            forbid_ground=forbid_ground,
-            refinement=refinement,
+            intensity_limits=limits,
             las_classes=las_classes,
+            ground=ground,
         )
-
-
-def _label_scan(
-    sph: SphericalFile,
-    spherical_parquet: str | os.PathLike[str],
-    faces_zarr: str | os.PathLike[str],
-    predictions_zarr: str | os.PathLike[str],
-    scan_path: str | os.PathLike[str],
-    out_path: str | os.PathLike[str],
-    *,
-    mode: str,
-    depth_tolerance: float,
-    threshold: float,
-    neighbours: int,
-    engine: str,
-    scan_index: int | None,
-    ground_parquet: str | os.PathLike[str] | None,
-    forbid_ground: bool,
-    refinement: Mapping[str, Any] | None,
-    las_classes: Mapping[str, Any] | None,
-) -> dict[str, Any]:
-    """:func:`label_scan` after its checks, ``sph`` the opened spherical Parquet."""
-    steps = Progress(f"reproject {Path(out_path).name}", 4, unit="steps", logger=logger)
-    steps.update(0, note="reading the spherical Parquet and the stores")
-    cols = sph.read(_COLUMNS, xyz=True)
-    faces = open_faces(faces_zarr, ("face", "pixel", "depth"))
-    pred = open_predictions(predictions_zarr, faces, faces_zarr)
-    check_faces_match_spherical(faces, faces_zarr, sph)
-
-    xyz, rng, valid = _points(cols)
-    finite = finite_rows(xyz)  # once for every step
-
-    steps.update(1, note="the views' probabilities and the hidden points' neighbours")
-    stem_prob, n_views, counts = _reproject(
-        faces["face"],
-        faces["pixel"],
-        rng,
-        faces["depth"][...],
-        pred["prob"][...],
-        xyz=xyz,
-        mode=mode,
-        depth_tolerance=depth_tolerance,
-        neighbours=neighbours,
-        finite=finite,
-    )
-    del rng
-    trim()  # the views' and the neighbour search's freed temporaries
-    bad = int(np.count_nonzero(n_views[~valid]))
-    if bad:
-        raise invalid(
-            "faces", faces_zarr,
-            f"it puts {bad} points on a face that the spherical Parquet {spherical_parquet} "
-            "marks invalid (out of step)",
-        )  # fmt: skip
-    with np.errstate(invalid="ignore"):
-        stem_label = (stem_prob >= float(threshold)).astype(np.uint8)  # NaN -> 0
-    stem_label[n_views == 0] = 0
-    counts["n_ground_unlabelled"] = 0
-    height = None
-    ground = None
-    if ground_parquet is not None:
-        ground, height = read_ground(ground_parquet, sph.n_points)
-        trim()  # what the Parquet read left in Arrow's pool and the heap
-        if forbid_ground:
-            counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
-            stem_label[ground] = 0
-    keep_off = ground if (ground_parquet is not None and forbid_ground) else None
-    steps.update(1, note="the 3D refinement")
-    stem_label, stem_instance, refine_counts = _refine(
-        xyz, stem_label, height, keep_off, refinement, finite
-    )
-    del xyz, height, finite
-    counts.update({f"refine_{k}": v for k, v in refine_counts.items()})
-    counts["n_instances"] = refine_counts["kept"]
-    counts["n_stem"] = int(np.count_nonzero(stem_label))
-    logger.info(
-        "%s: %d points, %d seen, %d directly labelled, %d hidden (%d from neighbours, %d of "
-        "them with neighbours tied at the k-th distance), %d stem at threshold %.3g (mode %s), "
-        "%d more were ground",
-        Path(scan_path).name,
-        counts["n_points"],
-        counts["n_seen"],
-        counts["n_direct"],
-        counts["n_hidden"],
-        counts["n_filled"],
-        counts["n_tied"],
-        counts["n_stem"],
-        threshold,
-        mode,
-        counts["n_ground_unlabelled"],
-    )
-    limits = None
-    if SCAN_SUFFIXES.get(Path(scan_path).suffix.lower()) in GRID_FORMATS:
-        limits = sph.intensity_limits()
-    steps.update(1, note="writing the labelled LAZ")
-    write_labeled_las(
-        scan_path,
-        out_path,
-        {
-            "stem_prob": stem_prob,
-            "stem_label": stem_label,
-            "n_views": n_views,
-            "stem_instance": stem_instance,
-        },
-        engine=engine,
-        scan_index=scan_index,
-        intensity_limits=limits,
-        las_classes=las_classes,
-        ground=ground,
-    )
-    steps.update(1)
-    steps.close()
-    return {
-        "out": str(out_path),
-        "mode": mode,
-        "threshold": float(threshold),
-        **counts,
-    }
+        steps.update(1)
+        steps.close()
+        return {
+            "out": str(out_path),
+            "mode": mode,
+            "threshold": float(threshold),
+            **counts,
+        }

@@ -5,11 +5,12 @@ Expects ``input.parquet``, ``output.zarr`` and ``output.previews`` (PNG folder),
 ``projection`` section of the config); calls :func:`cubeseg.projection.cubemap.write_faces`.
 """
 
-from cubeseg.io.files import keep_freed_memory, log_to_file
+from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
 
 from cubeseg import kernels  # noqa: E402
+from cubeseg.memory import keep_freed_memory  # noqa: E402
 from cubeseg.projection.cubemap import write_faces  # noqa: E402
 
 keep_freed_memory()  # a job process of its own: fewer fresh pages per batch (see _io)

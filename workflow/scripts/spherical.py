@@ -7,10 +7,11 @@ config entry, ``min_range`` from ``projection``) and ``threads`` (LAZ decompress
 threads); the scan name is the ``scan`` wildcard.
 """
 
-from cubeseg.io.files import keep_freed_memory, log_to_file
+from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
 
+from cubeseg.memory import keep_freed_memory  # noqa: E402
 from cubeseg.projection.spherical import write_spherical  # noqa: E402
 
 keep_freed_memory()  # a job process of its own: fewer fresh pages per chunk (see _io)
