@@ -12,6 +12,14 @@ min_version("9.0")
 if os.path.isdir(str(workflow.current_basedir)):
     os.environ.setdefault("CUBESEG_SOURCE", str(workflow.current_basedir))
 
+# Job processes inherit this environment: numpy asks no transparent huge pages for its arrays
+# (a fresh array's first touch could wait for the kernel to compact memory; see
+# cubeseg.memory.JOB_ENVIRONMENT and docs/performance.md). A value set beforehand is kept.
+from cubeseg.memory import JOB_ENVIRONMENT
+
+for _name, _value in JOB_ENVIRONMENT.items():
+    os.environ.setdefault(_name, _value)
+
 
 configfile: "config/config.yaml"
 

@@ -11,6 +11,10 @@ Measures, in one run, side by side, on the outputs of a real run of the workflow
 - the baseline: ``laspy.read`` of the same source LAZ plus ``LasData.write`` of a copy (LAZ,
   lazrs), in a fresh process after ``import laspy``.
 
+Both processes run in the environment the workflow gives its jobs
+(:data:`cubeseg.memory.JOB_ENVIRONMENT`: numpy asks no transparent huge pages; a variable
+already set is kept, so ``NUMPY_MADVISE_HUGEPAGE=1`` measures numpy's default).
+
 Goal (issue 15): ours at most 2x the baseline at 20 M points. One untimed baseline run
 warms the machine up; then each round runs both, one after the other; the best of ``--repeat`` rounds and each round's paired ratio are printed,
 with CPU seconds and peak RSS (``ru_maxrss``) of every process. ``--profile`` also prints
@@ -40,6 +44,8 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
+from cubeseg.memory import JOB_ENVIRONMENT
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -143,8 +149,10 @@ def rule_arguments(run: Path, configfiles: list[Path], scan: str, model: str) ->
 
 
 def _run(code: str, *argv: str, cwd: Path) -> dict:
+    # both processes in the environment the workflow gives its jobs (JOB_ENVIRONMENT)
+    env = {**JOB_ENVIRONMENT, **os.environ}
     out = subprocess.run(
-        [sys.executable, "-c", code, *argv], cwd=cwd, capture_output=True, text=True
+        [sys.executable, "-c", code, *argv], cwd=cwd, capture_output=True, text=True, env=env
     )
     if out.returncode != 0:
         raise SystemExit(f"benchmark process failed:\n{out.stderr[-3000:]}")
@@ -174,8 +182,8 @@ def main() -> None:
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_reproject_") as tmp:
         work = Path(tmp)
-        # untimed: the first process after a pause pays for fresh memory (this VM's host
-        # takes freed pages back), which made a first baseline up to 1.8x slower
+        # untimed: the first process after a pause is the slowest (a first baseline took up to
+        # 1.8x as long, when numpy still asked for huge pages)
         _run(_BASE, kwargs["scan_path"], str(work / "copy.laz"), cwd=work)
         (work / "copy.laz").unlink()
         for _ in range(args.repeat):

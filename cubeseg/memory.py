@@ -9,9 +9,15 @@ after reading the ground Parquet, memory no array used; the next stage then star
 much higher. :func:`trim` gives such pages back; it costs milliseconds and changes no result.
 
 Giving pages back has a price: a page the process takes anew is zeroed by the kernel at its
-first touch, and on a VM whose host takes freed memory back (free page reporting, as on this
-project's machines) it is also faulted in from the host: there, filling 0.5 GB of fresh
-memory took 0.1 to 4.3 s. glibc also maps every array above 32 MB (``M_MMAP_THRESHOLD``'s
+first touch (about 0.35 s per GB on this project's machines). It costs far more when the
+page is asked for as part of a transparent huge page, which numpy does for every array of 4
+MB and more (``madvise(MADV_HUGEPAGE)``): with the kernel's defaults (``enabled`` and
+``defrag`` both ``madvise`` in ``/sys/kernel/mm/transparent_hugepage``) a fault in such a
+region waits for the kernel to compact memory into free 2 MB blocks, and once the page
+cache holds the scans just read there are few. Filling 2 GB of fresh arrays took 11.6-16.9
+s that way and 0.7-0.8 s without (``benchmarks/bench_reproject.py``'s scan: reprojection of
+21.7 M points 34.1 s, 23.7-24.1 s without; numpy/numpy#31590 describes the stall). The
+workflow therefore runs its jobs with :data:`JOB_ENVIRONMENT`. glibc also maps every array above 32 MB (``M_MMAP_THRESHOLD``'s
 ceiling) on its own and unmaps it when freed, so each whole-scan temporary costs fresh pages.
 :func:`keep_freed` turns both off for a block of code, up to a budget: arrays come from the
 heap, what they free is reused by the next ones, and :func:`trim` gives pages back only when
@@ -31,7 +37,14 @@ import sys
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["heap_free", "keep_freed", "keep_freed_memory", "trim"]
+__all__ = ["JOB_ENVIRONMENT", "heap_free", "keep_freed", "keep_freed_memory", "trim"]
+
+#: Environment variables the workflow gives its job processes (the Snakefile sets each one
+#: the user has not set; jobs inherit them): ``NUMPY_MADVISE_HUGEPAGE=0``, numpy's documented
+#: switch, so that numpy asks no transparent huge pages for its arrays and a first touch of
+#: fresh memory never waits for the kernel to compact memory (module docstring). Set it to 1
+#: before running Snakemake to have numpy's default back.
+JOB_ENVIRONMENT: dict[str, str] = {"NUMPY_MADVISE_HUGEPAGE": "0"}
 
 # glibc's mallopt parameters (malloc.h) and their documented defaults
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD, _M_MMAP_MAX = -1, -3, -4
@@ -100,8 +113,8 @@ def keep_freed_memory(mmap_threshold: int = 32 << 20, trim_threshold: int = 1 <<
     allocates tens of MB of fresh arrays. By default glibc hands blocks above its mmap
     threshold straight back to the kernel when they are freed, so each chunk page-faults
     fresh, zeroed pages again (measured on 20 M points: 60 k minor faults in the spherical
-    stage, 26 k with this setting). On a VM that reports free memory to its host, a fresh
-    page can cost far more than zeroing it.
+    stage, 26 k with this setting). A fresh page costs at least its zeroing, and far more
+    when it waits for a huge page (module docstring).
 
     Call it once at the start of a job's process; it changes malloc for the whole process
     (memory stays with the process until it exits), so the library never calls it itself

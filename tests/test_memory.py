@@ -78,3 +78,21 @@ def test_keep_freed_as_a_decorator_and_nested_restores_the_defaults():
 def test_keep_freed_with_no_budget_changes_nothing():
     with memory.keep_freed(0):
         assert memory._keep == 0
+
+
+def test_job_environment_turns_numpy_huge_pages_off_in_a_fresh_process():
+    """The variables the workflow gives its jobs have the effect it names: a fresh Python
+    with them sees numpy asking no transparent huge pages (and one without, numpy's default,
+    on Linux)."""
+    import os
+    import subprocess
+    import sys
+
+    probe = "from numpy._core import multiarray as m; print(m._get_madvise_hugepage())"
+    env = {k: v for k, v in os.environ.items() if k not in memory.JOB_ENVIRONMENT}
+    run = [sys.executable, "-c", probe]
+    job = subprocess.run(run, env={**env, **memory.JOB_ENVIRONMENT}, capture_output=True)
+    assert job.stdout.decode().strip() == "False", job.stderr.decode()
+    if sys.platform.startswith("linux"):
+        default = subprocess.run(run, env=env, capture_output=True, check=True)
+        assert default.stdout.decode().strip() == "True"
