@@ -36,6 +36,7 @@ from typing import Any
 
 from cubeseg import __version__
 from cubeseg.errors import CubesegError
+from cubeseg.memory import JOB_ENVIRONMENT
 
 __all__ = ["describe", "main", "segment", "workflow_root"]
 
@@ -558,6 +559,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         datefmt="%H:%M:%S",
         stream=sys.stderr,
     )
+    # a process of its own, like a workflow job: the jobs' environment (numpy, not imported
+    # yet, then asks no transparent huge pages; `run` hands it on to Snakemake)
+    for name, value in JOB_ENVIRONMENT.items():
+        os.environ.setdefault(name, value)
     try:
         if args.command == "run":
             return run_workflow(extra, workflow_dir=args.workflow_dir)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cubeseg.pointcloud.arrays import finite_rows, grouped, positions
+from cubeseg.pointcloud.arrays import finite_rows, grouped, in_threads, positions
 
 
 def test_grouped_is_a_stable_sort_by_key_over_blocks() -> None:
@@ -75,3 +75,43 @@ def test_positions_and_finite_rows_match_numpy() -> None:
     assert np.array_equal(finite, np.isfinite(xyz).all(axis=1))
     assert np.array_equal(positions(finite), np.flatnonzero(finite))
     assert positions(finite).dtype == np.int32
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_in_threads_yields_in_order_and_bounds_what_runs_ahead(threads):
+    import threading
+    import time
+
+    lock = threading.Lock()
+    state = {"running": 0, "most": 0, "taken": 0, "ahead": 0}
+
+    def fn(i):
+        with lock:
+            state["running"] += 1
+            state["most"] = max(state["most"], state["running"])
+            state["ahead"] = max(state["ahead"], i - state["taken"])
+        time.sleep(0.002 * (i % 3))  # out of step, so order is not by finishing time
+        with lock:
+            state["running"] -= 1
+        return i * i
+
+    out = []
+    for r in in_threads(fn, range(40), threads):
+        out.append(r)
+        state["taken"] += 1
+    assert out == [i * i for i in range(40)]
+    assert state["most"] <= max(threads, 1)
+    assert state["ahead"] <= max(threads, 1)
+
+
+def test_in_threads_raises_at_the_failing_item():
+    def fn(i):
+        if i == 5:
+            raise ValueError("block 5 is bad")
+        return i
+
+    seen = []
+    with pytest.raises(ValueError, match="block 5"):
+        for r in in_threads(fn, range(20), 2):
+            seen.append(r)
+    assert seen == [0, 1, 2, 3, 4]

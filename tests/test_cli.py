@@ -328,3 +328,20 @@ def test_import_installs_no_warnings_filter() -> None:
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
+
+
+def test_the_console_script_runs_in_the_jobs_environment(scan: Path) -> None:
+    """``cubeseg`` is a process of its own like a workflow job: it sets the jobs' environment
+    (cubeseg.memory.JOB_ENVIRONMENT) before numpy is imported, so numpy asks no huge pages."""
+    from cubeseg.memory import JOB_ENVIRONMENT
+
+    probe = (
+        "import sys; from cubeseg.cli import main; rc = main(['-q', 'describe', sys.argv[1]]); "
+        "from numpy._core import multiarray as m; print(rc, m._get_madvise_hugepage())"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in JOB_ENVIRONMENT}
+    proc = subprocess.run(
+        [sys.executable, "-c", probe, str(scan)], env=env, capture_output=True, text=True
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().splitlines()[-1] == "0 False"

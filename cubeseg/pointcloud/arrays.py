@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
-from typing import Any
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, TypeVar
 
 import numpy as np
 
 from cubeseg import kernels
 
-__all__ = ["finite_rows", "grouped", "positions"]
+__all__ = ["finite_rows", "grouped", "in_threads", "positions"]
+
+_T = TypeVar("_T")
+_R = TypeVar("_R")
 
 #: Rows per block (bounds the ``(block, 3)`` temporaries).
 _BLOCK = 1 << 20
@@ -24,6 +29,32 @@ def finite_rows(xyz: np.ndarray) -> np.ndarray:
     for s in range(0, xyz.shape[0], _BLOCK):
         out[s : s + _BLOCK] = np.isfinite(xyz[s : s + _BLOCK]).all(axis=1)
     return out
+
+
+def in_threads(fn: Callable[[_T], _R], items: Iterable[_T], threads: int) -> Iterator[_R]:
+    """``fn(item)`` for each item, yielded in the items' order, computed by ``threads``
+    threads (numpy's array operations release the GIL, so blocks run side by side).
+
+    At most ``threads`` results wait or run ahead of the one the caller has, so memory is
+    that of ``threads + 1`` blocks. An exception of ``fn`` reaches the caller at its item;
+    the calls already started finish first. ``threads <= 1``: one call after the other, in
+    the caller's thread.
+    """
+    if threads <= 1:
+        yield from map(fn, items)
+        return
+    with ThreadPoolExecutor(threads, thread_name_prefix="cubeseg-blocks") as pool:
+        pending: deque[Future[_R]] = deque()
+        try:
+            for item in items:
+                pending.append(pool.submit(fn, item))
+                if len(pending) > threads:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for f in pending:
+                f.cancel()
 
 
 def positions(mask: np.ndarray) -> np.ndarray:

@@ -39,10 +39,11 @@ from typing import Any
 
 import numpy as np
 
+from cubeseg import kernels
 from cubeseg.errors import ConfigError
 from cubeseg.evaluation.clustering import cluster_points
 from cubeseg.memory import trim
-from cubeseg.pointcloud.arrays import finite_rows, grouped, positions
+from cubeseg.pointcloud.arrays import finite_rows, grouped, in_threads, positions
 
 __all__ = ["COMPLETE_DEFAULTS", "REFINE_DEFAULTS", "complete_stems", "instance_features",
            "line_of_sight", "occluded_below", "open_above", "refine_stems"]  # fmt: skip
@@ -243,14 +244,18 @@ class _SightIndex:
         finite: np.ndarray | None,
     ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Per block of the scan: its points with finite coordinates (indices), their
-        direction cells and their elevations."""
-        for s in range(0, xyz.shape[0], _BLOCK):
+        direction cells and their elevations; blocks computed on the kernels' threads."""
+
+        def one(s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             ok = finite_rows(xyz[s : s + _BLOCK]) if finite is None else finite[s : s + _BLOCK]
             idx = s + np.flatnonzero(ok)
-            if idx.size == 0:
-                continue
             a, e = _directions(cls._relative(xyz, idx, origin))
-            yield idx, _cell_of(a, e, cell, n_az, n_el), e
+            return idx, _cell_of(a, e, cell, n_az, n_el), e
+
+        starts = range(0, xyz.shape[0], _BLOCK)
+        for idx, key, e in in_threads(one, starts, kernels.get_num_threads()):
+            if idx.size:
+                yield idx, key, e
 
     @staticmethod
     def _relative(xyz: np.ndarray, idx: np.ndarray, origin: np.ndarray) -> np.ndarray:
