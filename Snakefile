@@ -13,7 +13,7 @@ if os.path.isdir(str(workflow.current_basedir)):
     os.environ.setdefault("CUBESEG_SOURCE", str(workflow.current_basedir))
 
 # Job processes inherit this environment: numpy asks no transparent huge pages for its arrays
-# (a fresh array's first touch could wait for the kernel to compact memory; see
+# (a fresh huge page's first touch cost 25 times a small page's on our machines; see
 # cubeseg.memory.JOB_ENVIRONMENT and docs/performance.md). A value set beforehand is kept.
 from cubeseg.memory import JOB_ENVIRONMENT
 

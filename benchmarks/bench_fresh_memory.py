@@ -4,9 +4,9 @@ Each round starts two fresh processes, one with ``NUMPY_MADVISE_HUGEPAGE=1`` (nu
 on Linux: ``madvise(MADV_HUGEPAGE)`` on every array of 4 MB and more) and one with ``0``
 (:data:`cubeseg.memory.JOB_ENVIRONMENT`, what the workflow gives its jobs). Each fills a new
 array of ``--gb`` GB (``numpy.ones``: every page touched once), then fills it again (pages
-already there), and prints both times, the kernel's transparent huge page settings and the
-``compact_stall`` count of ``/proc/vmstat`` (direct compactions a fault waited for) before
-and after. The first process of a round is the one that meets the least free 2 MB blocks;
+already there), and prints both times, the kernel's transparent huge page settings, and
+what ``/proc/vmstat`` counted meanwhile: ``thp_fault_alloc`` (faults served with a huge
+page) and ``compact_stall`` (faults that waited for the kernel to compact memory). The first process of a round is the one that meets the least free 2 MB blocks;
 ``--pause`` seconds between rounds let the page cache and the kernel settle as between jobs.
 
 Usage::
@@ -36,14 +36,14 @@ print(json.dumps({"huge_pages": bool(multiarray._get_madvise_hugepage()), "first
 """
 
 
-def _stalls() -> int | None:
+def _vmstat() -> dict[str, int]:
+    """The counters of ``/proc/vmstat`` this script reports (empty where there is none)."""
     try:
-        for line in Path("/proc/vmstat").read_text().splitlines():
-            if line.startswith("compact_stall "):
-                return int(line.split()[1])
+        lines = Path("/proc/vmstat").read_text().splitlines()
     except OSError:
-        pass
-    return None
+        return {}
+    pairs = (line.split() for line in lines)
+    return {k: int(v) for k, v in pairs if k in ("thp_fault_alloc", "compact_stall")}
 
 
 def _setting(name: str) -> str:
@@ -64,7 +64,7 @@ def main() -> None:
         if r:
             time.sleep(args.pause)
         for value in ("1", "0"):
-            before = _stalls()
+            before = _vmstat()
             env = {**os.environ, "NUMPY_MADVISE_HUGEPAGE": value}
             out = subprocess.run(
                 [sys.executable, "-c", _CHILD, str(args.gb)],
@@ -74,13 +74,12 @@ def main() -> None:
                 check=True,
             )
             res = json.loads(out.stdout)
-            after = _stalls()
-            stalls = "?" if before is None or after is None else str(after - before)
+            after = _vmstat()
+            counts = ", ".join(f"{k} +{after[k] - before[k]}" for k in sorted(before))
             print(
                 f"round {r + 1}, NUMPY_MADVISE_HUGEPAGE={value} (huge pages "
                 f"{'asked' if res['huge_pages'] else 'not asked'}): {args.gb:g} GB filled fresh "
-                f"in {res['first']:.2f} s, again in {res['again']:.2f} s; {stalls} compaction "
-                "stalls"
+                f"in {res['first']:.2f} s, again in {res['again']:.2f} s; {counts or '-'}"
             )
 
 

@@ -10,19 +10,24 @@ much higher. :func:`trim` gives such pages back; it costs milliseconds and chang
 
 Giving pages back has a price: a page the process takes anew is zeroed by the kernel at its
 first touch (about 0.35 s per GB on this project's machines). It costs far more when the
-page is asked for as part of a transparent huge page, which numpy does for every array of 4
-MB and more (``madvise(MADV_HUGEPAGE)``): with the kernel's defaults (``enabled`` and
-``defrag`` both ``madvise`` in ``/sys/kernel/mm/transparent_hugepage``) a fault in such a
-region waits for the kernel to compact memory into free 2 MB blocks, and once the page
-cache holds the scans just read there are few. Filling 2 GB of fresh arrays took 11.6-16.9
-s that way and 0.7-0.8 s without (``benchmarks/bench_reproject.py``'s scan: reprojection of
-21.7 M points 34.1 s, 23.7-24.1 s without; numpy/numpy#31590 describes the stall). The
-workflow therefore runs its jobs with :data:`JOB_ENVIRONMENT`. glibc also maps every array above 32 MB (``M_MMAP_THRESHOLD``'s
-ceiling) on its own and unmaps it when freed, so each whole-scan temporary costs fresh pages.
-:func:`keep_freed` turns both off for a block of code, up to a budget: arrays come from the
-heap, what they free is reused by the next ones, and :func:`trim` gives pages back only when
-more than the budget is free. The budget bounds what is kept, so the peak of a large scan
-stays that of its live arrays plus the budget at most.
+page is a transparent huge page, which numpy asks for every array of 4 MB and more
+(``madvise(MADV_HUGEPAGE)``; the kernel's ``enabled`` and ``defrag`` are ``madvise`` there).
+Most likely because these VMs report free memory to their host in 2 MB blocks (free page
+reporting), the host takes those blocks back, and a huge page is such a block, so that its
+first touch faults it back in from the host: filling 2 GB of fresh arrays took 18.6-20.1 s that way and 0.7-0.8 s
+without (``benchmarks/bench_fresh_memory.py``; no compaction stall; elsewhere the same
+advice can make a fault wait for the kernel to compact memory, numpy/numpy#31590). The
+reprojection of 21.7 M points took 30.7-34.0 s with huge pages, 23.3-24.9 s without. The
+workflow therefore runs its jobs with :data:`JOB_ENVIRONMENT`.
+
+glibc also maps every array above 32 MB (``M_MMAP_THRESHOLD``'s ceiling) on its own and
+unmaps it when freed, so each whole-scan temporary costs fresh pages. :func:`keep_freed`
+turns both off for a block of code, up to a budget: arrays come from the heap, what they
+free is reused by the next ones, and :func:`trim` gives pages back only when more than the
+budget is free. It saved 4-5 s of a 21.7 M-point reprojection while numpy asked for huge
+pages, and makes no visible difference in the jobs' environment (docs/performance.md). The
+budget bounds what is kept, so the peak of a large scan stays that of its live arrays plus
+the budget at most.
 
 Without glibc (macOS, musl) only Arrow's pool is released and :func:`keep_freed` does nothing.
 """
@@ -41,8 +46,8 @@ __all__ = ["JOB_ENVIRONMENT", "heap_free", "keep_freed", "keep_freed_memory", "t
 
 #: Environment variables the workflow gives its job processes (the Snakefile sets each one
 #: the user has not set; jobs inherit them): ``NUMPY_MADVISE_HUGEPAGE=0``, numpy's documented
-#: switch, so that numpy asks no transparent huge pages for its arrays and a first touch of
-#: fresh memory never waits for the kernel to compact memory (module docstring). Set it to 1
+#: switch, so that numpy asks no transparent huge pages for its arrays, whose first touch
+#: can cost 25 times a small page's (module docstring). Set it to 1
 #: before running Snakemake to have numpy's default back.
 JOB_ENVIRONMENT: dict[str, str] = {"NUMPY_MADVISE_HUGEPAGE": "0"}
 
