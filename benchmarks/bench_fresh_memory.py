@@ -6,8 +6,8 @@ on Linux: ``madvise(MADV_HUGEPAGE)`` on every array of 4 MB and more) and one wi
 array of ``--gb`` GB (``numpy.ones``: every page touched once), then fills it again (pages
 already there), and prints both times, the kernel's transparent huge page settings, and
 what ``/proc/vmstat`` counted meanwhile: ``thp_fault_alloc`` (faults served with a huge
-page) and ``compact_stall`` (faults that waited for the kernel to compact memory). The first process of a round is the one that meets the least free 2 MB blocks;
-``--pause`` seconds between rounds let the page cache and the kernel settle as between jobs.
+page) and ``compact_stall`` (faults that waited for the kernel to compact memory).
+``--pause`` seconds pass between rounds, as between the jobs of a run.
 
 Usage::
 

@@ -14,11 +14,11 @@ page is a transparent huge page, which numpy asks for every array of 4 MB and mo
 (``madvise(MADV_HUGEPAGE)``; the kernel's ``enabled`` and ``defrag`` are ``madvise`` there).
 Most likely because these VMs report free memory to their host in 2 MB blocks (free page
 reporting), the host takes those blocks back, and a huge page is such a block, so that its
-first touch faults it back in from the host: filling 2 GB of fresh arrays took 18.6-20.1 s that way and 0.7-0.8 s
-without (``benchmarks/bench_fresh_memory.py``; no compaction stall; elsewhere the same
-advice can make a fault wait for the kernel to compact memory, numpy/numpy#31590). The
-reprojection of 21.7 M points took 30.7-34.0 s with huge pages, 23.3-24.9 s without. The
-workflow therefore runs its jobs with :data:`JOB_ENVIRONMENT`.
+first touch faults it back in from the host: filling 2 GB of fresh arrays took 18.6-20.1 s
+that way and 0.7-0.8 s without (``benchmarks/bench_fresh_memory.py``; no compaction stall;
+elsewhere the same advice can make a fault wait for the kernel to compact memory,
+numpy/numpy#31590). The reprojection of 21.7 M points took 30.7-34.0 s with huge pages,
+23.3-24.9 s without. The workflow therefore runs its jobs with :data:`JOB_ENVIRONMENT`.
 
 glibc also maps every array above 32 MB (``M_MMAP_THRESHOLD``'s ceiling) on its own and
 unmaps it when freed, so each whole-scan temporary costs fresh pages. :func:`keep_freed`
@@ -47,8 +47,8 @@ __all__ = ["JOB_ENVIRONMENT", "heap_free", "keep_freed", "keep_freed_memory", "t
 #: Environment variables the workflow gives its job processes (the Snakefile sets each one
 #: the user has not set; jobs inherit them): ``NUMPY_MADVISE_HUGEPAGE=0``, numpy's documented
 #: switch, so that numpy asks no transparent huge pages for its arrays, whose first touch
-#: can cost 25 times a small page's (module docstring). Set it to 1
-#: before running Snakemake to have numpy's default back.
+#: can cost 25 times a small page's (module docstring). Set it to 1 before running Snakemake
+#: to have numpy's default back.
 JOB_ENVIRONMENT: dict[str, str] = {"NUMPY_MADVISE_HUGEPAGE": "0"}
 
 # glibc's mallopt parameters (malloc.h) and their documented defaults
