@@ -16,8 +16,9 @@ Both processes run in the environment the workflow gives its jobs
 already set is kept, so ``NUMPY_MADVISE_HUGEPAGE=1`` measures numpy's default).
 
 Goal (issue 15): ours at most 2x the baseline at 20 M points. One untimed baseline run
-warms the machine up; then each round runs both, one after the other; the best of ``--repeat`` rounds and each round's paired ratio are printed,
-with CPU seconds and peak RSS (``ru_maxrss``) of every process. ``--profile`` also prints
+warms the machine up; then each round runs both, one after the other; the best of
+``--repeat`` rounds and each round's paired ratio are printed, with CPU seconds and peak
+RSS (``ru_maxrss``) of every process. ``--profile`` also prints
 where ours spends its time (cProfile of one extra run, cumulative, top entries), ``--steps``
 the wall and CPU seconds of its steps in each round (they nest: "views and neighbours"
 holds the gather and the neighbours, "refinement" its line-of-sight index).
@@ -68,7 +69,8 @@ def timed(owner, name, label):  # wall and CPU seconds of each call, summed by l
         finally:
             c2 = os.times()
             w, u = steps.get(label, (0.0, 0.0))
-            steps[label] = (w + time.perf_counter() - t, u + c2.user + c2.system - c.user - c.system)
+            cpu = c2.user + c2.system - c.user - c.system
+            steps[label] = (w + time.perf_counter() - t, u + cpu)
     setattr(owner, name, g)
 if args.pop("steps"):
     for owner, name, label in [

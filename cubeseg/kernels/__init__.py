@@ -91,7 +91,8 @@ def _c() -> ModuleType:
 
 
 def set_num_threads(n: int) -> None:
-    """Threads of the parallel kernels (:func:`assign`, :func:`raster`, :func:`gather`); at least 1."""
+    """Threads of the parallel kernels (:func:`assign`, :func:`raster`, :func:`gather`);
+    at least 1."""
     n = max(1, int(n))
     if n != _state["threads"] and _state["pool"] is not None:
         _state["pool"].shutdown(wait=True)

@@ -636,9 +636,9 @@ def label_scan(
     chunks of 1 M points. Up to 30 M points, up to 1.5 GB of freed memory is kept for the
     next arrays; Arrow's pool and the rest of the heap are given back between the steps
     (:func:`cubeseg.memory.keep_freed`, :func:`cubeseg.memory.trim`). Measured: 2.3 GB
-    (``ru_maxrss``) for a 21.7 M-point scan, 5.4 GB (Snakemake's ``max_rss``) for a
-    99.4 M-point one, the peaks in the neighbour search and in the 3D refinement and
-    completion (docs/performance.md).
+    (``ru_maxrss``) for a 21.7 M-point scan, 5.55 GB (Snakemake's ``max_rss``; 5.67 GB
+    ``ru_maxrss``) for a 99.4 M-point one, the peaks in the neighbour search and in the 3D
+    refinement and completion (docs/performance.md).
     """
     _check_mode(mode)
     if not 0.0 <= float(threshold) <= 1.0:
