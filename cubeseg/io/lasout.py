@@ -36,6 +36,7 @@ import numpy as np
 from laspy.vlrs.known import ExtraBytesVlr
 
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
+from cubeseg.io import lazsplice
 from cubeseg.io.files import atomic_output, open_output
 from cubeseg.io.formats import GRID_FORMATS, SCAN_SUFFIXES
 
@@ -252,6 +253,7 @@ def write_labeled_las(
     chunk_size: int = _CHUNK,
     las_classes: Mapping[str, Any] | None = None,
     ground: np.ndarray | None = None,
+    splice: bool = True,
 ) -> None:
     """Copy a scan to LAS/LAZ with extra per-point dimensions appended.
 
@@ -292,6 +294,12 @@ def write_labeled_las(
     ground
         (N,) bool, the ground points (``results/ground/{scan}.parquet``); None: no
         point gets class 2.
+    splice
+        For a LAZ 1.4 source of point format 6, 7 or 8 in fixed-size chunks and a ``.laz``
+        output (laspy engine): copy the compressed layers of the fields that do not
+        change and compress only the classification and the new extra bytes
+        (:mod:`cubeseg.io.lazsplice`; the same file, written faster). False
+        decompresses and compresses every field with laspy.
 
     Raises
     ------
@@ -323,7 +331,7 @@ def write_labeled_las(
         if chosen == "pdal":
             _write_pdal(src, Path(out_path), cols, classes, ground)
         else:
-            _write_from_las(src, Path(out_path), cols, chunk_size, classes, ground)
+            _write_from_las(src, Path(out_path), cols, chunk_size, classes, ground, splice)
     elif SCAN_SUFFIXES.get(suffix) in GRID_FORMATS:
         if chosen == "pdal":
             raise ConfigError(
@@ -444,6 +452,7 @@ def _write_from_las(
     chunk_size: int,
     classes: Mapping[str, Any] | None = None,
     ground: np.ndarray | None = None,
+    splice: bool = True,
 ) -> None:
     try:
         reader = laspy.open(str(src))
@@ -462,7 +471,6 @@ def _write_from_las(
                 cols["stem_label"], ground, _stem_class(classes, hdr.point_format.id)
             )
             header_cols[SOURCE_CLASSIFICATION] = np.zeros(0, dtype=np.uint8)
-        kept_lo, kept_hi = 255, -1
         evlrs = hdr.evlrs if hdr.evlrs is not None else []
         if len(evlrs) and hdr.version.minor < 4:
             raise ScanReadError(
@@ -472,65 +480,124 @@ def _write_from_las(
         new_hdr = _labelled_header(hdr, header_cols)
         evlrs = _drop_copc(src, new_hdr, evlrs)
         compress = out.suffix.lower() == ".laz"
-        old_names = list(hdr.point_format.dtype().names)
+        the_plan = lazsplice.plan(hdr, new_hdr) if compress and splice else None
         with atomic_output(out) as tmp:
             with open_output(tmp) as fh:
-                writer = laspy.LasWriter(
-                    fh,
-                    new_hdr,
-                    do_compress=compress,
-                    laz_backend=_lazrs_backends() if compress else None,
-                    closefd=False,
-                )
-                done = 0
-                prefix = _record_prefix(hdr.point_format.dtype(), new_hdr.point_format.dtype())
-                # one record buffer for every chunk (every field is set anew in each)
-                buffer = laspy.PackedPointRecord.zeros(
-                    min(int(chunk_size), n), new_hdr.point_format
-                )
-                for chunk in reader.chunk_iterator(int(chunk_size)):
-                    m = len(chunk)
-                    rec = laspy.PackedPointRecord(buffer.array[:m], new_hdr.point_format)
-                    if prefix:  # the source record is the new one's first bytes: one copy
-                        out_bytes = rec.array.view(np.uint8).reshape(m, -1)
-                        out_bytes[:, :prefix] = chunk.array.view(np.uint8).reshape(m, -1)
-                    else:
-                        for name in old_names:
-                            rec.array[name] = chunk.array[name]
-                    for name, arr in cols.items():
-                        rec.array[name] = arr[done : done + m]
-                    if codes is not None:  # the class bits only: the flags stay as they were
-                        kept = np.asarray(chunk["classification"], dtype=np.uint8)
-                        rec.array[SOURCE_CLASSIFICATION] = kept
-                        if m:
-                            kept_lo, kept_hi = (
-                                min(kept_lo, int(kept.min())),
-                                max(kept_hi, int(kept.max())),
-                            )
-                        rec["classification"] = codes[done : done + m]
-                    writer.write_points(rec)
-                    done += m
-                if done != n:
-                    raise ScanReadError(
-                        f"{src}: header says {n} points but {done} could be read; the file is "
-                        "truncated or corrupt."
+                if the_plan is not None:
+                    try:
+                        _write_spliced(fh, src, hdr, new_hdr, the_plan, cols, codes, evlrs)
+                    except lazsplice.Unspliceable as exc:
+                        logger.warning("%s; every field is compressed again instead", exc)
+                        fh.seek(0)
+                        fh.truncate()
+                        the_plan = None
+                if the_plan is None:
+                    _write_records(
+                        fh, src, reader, new_hdr, cols, codes, chunk_size, compress, evlrs
                     )
-                if len(evlrs):
-                    writer.write_evlrs(evlrs)
-                # laspy recomputes extra-bytes min/max while writing (and not reliably): put
-                # back the source's own structs verbatim and exact statistics for the new dims.
-                stats_cols = dict(cols)
-                if codes is not None:
-                    stats_cols[SOURCE_CLASSIFICATION] = np.array(
-                        [kept_lo, kept_hi] if kept_hi >= 0 else [], dtype=np.uint8
-                    )
-                writer.header.vlrs.get("ExtraBytesVlr")[0].extra_bytes_structs = _final_structs(
-                    new_hdr, stats_cols
-                )
-                writer.close()
     logger.info("wrote %s: %d points, added %s", out, n, ", ".join(added))
     if codes is not None:
         _log_classes(out, codes)
+
+
+def _write_spliced(
+    fh: Any,
+    src: Path,
+    hdr: laspy.LasHeader,
+    new_hdr: laspy.LasHeader,
+    the_plan: lazsplice.Plan,
+    cols: Mapping[str, np.ndarray],
+    codes: np.ndarray | None,
+    evlrs: Any,
+) -> tuple[int, int] | None:
+    """The labelled LAZ by :mod:`cubeseg.io.lazsplice`; returns the source classes' range."""
+    written, kept = lazsplice.write(
+        fh, src, hdr, new_hdr, the_plan, dict(cols), codes,
+        SOURCE_CLASSIFICATION if codes is not None else None,
+    )  # fmt: skip
+    if len(evlrs):
+        written.number_of_evlrs = len(evlrs)
+        written.start_of_first_evlr = fh.tell()
+        evlrs.write_to(fh, as_extended=True)
+    written.vlrs.get("ExtraBytesVlr")[0].extra_bytes_structs = _final_structs(
+        new_hdr, _stats_cols(cols, codes, kept)
+    )
+    fh.seek(0)
+    written.write_to(fh, ensure_same_size=True)
+    return kept
+
+
+def _stats_cols(
+    cols: Mapping[str, np.ndarray], codes: np.ndarray | None, kept: tuple[int, int] | None
+) -> dict[str, np.ndarray]:
+    """The arrays whose min/max the new Extra Bytes descriptors get."""
+    stats = dict(cols)
+    if codes is not None:
+        stats[SOURCE_CLASSIFICATION] = np.array(kept if kept else [], dtype=np.uint8)
+    return stats
+
+
+def _write_records(
+    fh: Any,
+    src: Path,
+    reader: Any,
+    new_hdr: laspy.LasHeader,
+    cols: Mapping[str, np.ndarray],
+    codes: np.ndarray | None,
+    chunk_size: int,
+    compress: bool,
+    evlrs: Any,
+) -> tuple[int, int] | None:
+    """The labelled LAS/LAZ by laspy, record by record; returns the source classes' range."""
+    hdr = reader.header
+    n = int(hdr.point_count)
+    kept_lo, kept_hi = 255, -1
+    old_names = list(hdr.point_format.dtype().names)
+    writer = laspy.LasWriter(
+        fh,
+        new_hdr,
+        do_compress=compress,
+        laz_backend=_lazrs_backends() if compress else None,
+        closefd=False,
+    )
+    done = 0
+    prefix = _record_prefix(hdr.point_format.dtype(), new_hdr.point_format.dtype())
+    # one record buffer for every chunk (every field is set anew in each)
+    buffer = laspy.PackedPointRecord.zeros(min(int(chunk_size), n), new_hdr.point_format)
+    for chunk in reader.chunk_iterator(int(chunk_size)):
+        m = len(chunk)
+        rec = laspy.PackedPointRecord(buffer.array[:m], new_hdr.point_format)
+        if prefix:  # the source record is the new one's first bytes: one copy
+            out_bytes = rec.array.view(np.uint8).reshape(m, -1)
+            out_bytes[:, :prefix] = chunk.array.view(np.uint8).reshape(m, -1)
+        else:
+            for name in old_names:
+                rec.array[name] = chunk.array[name]
+        for name, arr in cols.items():
+            rec.array[name] = arr[done : done + m]
+        if codes is not None:  # the class bits only: the flags stay as they were
+            kept = np.asarray(chunk["classification"], dtype=np.uint8)
+            rec.array[SOURCE_CLASSIFICATION] = kept
+            if m:
+                kept_lo, kept_hi = min(kept_lo, int(kept.min())), max(kept_hi, int(kept.max()))
+            rec["classification"] = codes[done : done + m]
+        writer.write_points(rec)
+        done += m
+    if done != n:
+        raise ScanReadError(
+            f"{src}: header says {n} points but {done} could be read; the file is "
+            "truncated or corrupt."
+        )
+    if len(evlrs):
+        writer.write_evlrs(evlrs)
+    range_ = (kept_lo, kept_hi) if codes is not None and kept_hi >= 0 else None
+    # laspy recomputes extra-bytes min/max while writing (and not reliably): put
+    # back the source's own structs verbatim and exact statistics for the new dims.
+    writer.header.vlrs.get("ExtraBytesVlr")[0].extra_bytes_structs = _final_structs(
+        new_hdr, _stats_cols(cols, codes, range_)
+    )
+    writer.close()
+    return range_
 
 
 def _log_classes(out: Path, codes: np.ndarray) -> None:
