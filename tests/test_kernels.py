@@ -348,3 +348,41 @@ def test_gather_counts_faces_and_pixels_out_of_range():
     assert out[2].tolist() == [1, 1, 0, 0, 0]
     with pytest.raises(ValueError, match="prob_sum: expected"):
         kernels.gather(face, pixel, np.zeros(5), prob, None, 1.0, 4, np.zeros(4), *out[1:])
+
+
+def test_copy_column_matches_numpy():
+    rng = np.random.default_rng(11)
+    src = rng.integers(0, 256, (5001, 41), dtype=np.uint8)
+    dst = rng.integers(0, 256, (5001, 23), dtype=np.uint8)
+    want = dst.copy()
+    want[:, 3] = src[:, 15] & 0x30
+    want[:, 7:11] = src[:, 0:4]
+    values = rng.random(5001).astype(np.float32)
+    want[:, 12:16] = values.view(np.uint8).reshape(-1, 4)
+    kernels.copy_column(dst, 3, src, 15, 1, 0x30)
+    kernels.copy_column(dst, 7, src, 0, 4)
+    kernels.copy_column(dst, 12, values, 0, 4)  # a 1-D array is (n, itemsize)
+    np.testing.assert_array_equal(dst, want)
+    with pytest.raises(ValueError, match="too short|stride"):
+        kernels.copy_column(dst, 20, src, 0, 4)  # past the end of each row
+    with pytest.raises(ValueError, match="rows"):
+        kernels.copy_column(dst[:10], 0, src, 0, 1)
+    with pytest.raises(ValueError, match="contiguous"):
+        kernels.copy_column(dst, 0, src[:, ::2], 0, 1)
+
+
+def test_record_stats_matches_numpy():
+    rng = np.random.default_rng(12)
+    rec = rng.integers(0, 256, (7003, 30), dtype=np.uint8)
+    rec[5, 0:4] = np.array([np.iinfo(np.int32).min], np.int32).view(np.uint8)
+    rec[6, 4:8] = np.array([np.iinfo(np.int32).max], np.int32).view(np.uint8)
+    got = kernels.record_stats(rec)
+    xyz = rec[:, :12].copy().view(np.int32)
+    want = np.r_[
+        np.column_stack([xyz.min(axis=0), xyz.max(axis=0)]).ravel(),
+        np.bincount(rec[:, 14] & 0x0F, minlength=16),
+        rec[:, 16].min(),
+        rec[:, 16].max(),
+    ]
+    np.testing.assert_array_equal(got, want)
+    assert got[0] == np.iinfo(np.int32).min and got[3] == np.iinfo(np.int32).max

@@ -37,14 +37,17 @@ from __future__ import annotations
 import copy
 import io
 import struct
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 import laspy
 import lazrs
 import numpy as np
 from laspy.vlrs.known import LasZipVlr
+
+from cubeseg import kernels
 
 __all__ = ["Plan", "Unspliceable", "plan", "write"]
 
@@ -177,6 +180,19 @@ def _chunk_parts(
     return chunk[:record], bytes(chunk[record : record + 4]), layers
 
 
+def _grow(hdr: laspy.LasHeader, stats: np.ndarray, m: int) -> None:
+    """What ``laspy.LasHeader.grow`` counts of ``m`` points with these
+    :func:`cubeseg.kernels.record_stats`: the point count, the bounds (each computed as laspy
+    does) and the points by return; not the Extra Bytes statistics (the caller writes exact
+    ones) nor the GPS time range (no LAS header field)."""
+    for i in range(3):
+        lo, hi = np.int32(stats[2 * i]), np.int32(stats[2 * i + 1])
+        hdr.maxs[i] = max(hdr.maxs[i], hi * hdr.scales[i] + hdr.offsets[i])
+        hdr.mins[i] = min(hdr.mins[i], lo * hdr.scales[i] + hdr.offsets[i])
+    hdr.number_of_points_by_return[:15] += stats[7:22].astype(np.uint64)
+    hdr.point_count += m
+
+
 def _stand_in_chunks(stand_in: np.ndarray, vlr: lazrs.LazVlr, chunk_size: int) -> bytes:
     """lazrs' compressed chunks of the stand-in records (without the offset and table)."""
     buf = io.BytesIO()
@@ -235,9 +251,18 @@ def write(
     stand_vlr = lazrs.LazVlr(p.stand_in_vlr)
     per_block = max(1, _BLOCK_POINTS // cs) * cs
     decoded = np.zeros(min(per_block, n) * src_size, dtype=np.uint8)
-    records = np.zeros(min(per_block, n), dtype=out_fmt.dtype())
     stand_in = np.zeros((min(per_block, n), stand_size), dtype=np.uint8)
-    with open(src, "rb") as raw, open(src, "rb") as for_lazrs:
+    # where each new dimension's bytes go in a stand-in record
+    new_at = {
+        name: _POINT14_SIZE + off - src_size
+        for name, (_, off, *_) in (out_fmt.dtype().fields or {}).items()
+        if off >= src_size
+    }
+    with (
+        open(src, "rb") as raw,
+        open(src, "rb") as for_lazrs,
+        ThreadPoolExecutor(1, thread_name_prefix="cubeseg-laz-write") as writer,
+    ):
         raw.seek(source.offset_to_point_data)
         src_vlr = lazrs.LazVlr(p.source_vlr)
         src_table = lazrs.read_chunk_table(raw, src_vlr)
@@ -251,32 +276,29 @@ def write(
             for_lazrs, p.source_vlr, lazrs.DecompressionSelection(selection)
         )
         raw.seek(source.offset_to_point_data + 8)
+        pending: list[Future[Any]] = []  # the file is written on a thread, a block behind
         for c0 in range(0, n_chunks, per_block // cs):
             c1 = min(c0 + per_block // cs, n_chunks)
             p0, p1 = c0 * cs, min(c1 * cs, n)
             m = p1 - p0
-            dec = decoded[: m * src_size]
-            decompressor.decompress_many(dec)
-            rec = records[:m]
-            rec_bytes = rec.view(np.uint8).reshape(m, out_size)
-            rec_bytes[:, :src_size] = dec.reshape(m, src_size)
+            dec = decoded[: m * src_size].reshape(m, src_size)
+            decompressor.decompress_many(dec.reshape(-1))
+            stats = kernels.record_stats(dec)
+            _grow(hdr, stats, m)
+            sb = stand_in[:m]
+            kernels.copy_column(sb, _BITFIELDS, dec, _BITFIELDS, 1)
+            kernels.copy_column(sb, _FLAGS, dec, _FLAGS, 1, _CHANNEL_BITS)
             for name, arr in cols.items():
-                rec[name] = arr[p0:p1]
+                values = np.ascontiguousarray(arr[p0:p1])
+                kernels.copy_column(sb, new_at[name], values, 0, values.dtype.itemsize)
             if codes is not None:
                 assert source_classification is not None
-                kept = rec["classification"]
-                if m:
-                    kept_lo, kept_hi = min(kept_lo, int(kept.min())), max(kept_hi, int(kept.max()))
-                rec[source_classification] = kept
-                rec["classification"] = codes[p0:p1]
-            hdr.grow(laspy.PackedPointRecord(rec, out_fmt))
-            stand = stand_in[:m]
-            stand[:, _BITFIELDS] = rec_bytes[:, _BITFIELDS]
-            stand[:, _FLAGS] = rec_bytes[:, _FLAGS] & _CHANNEL_BITS
-            stand[:, _CLASS] = rec_bytes[:, _CLASS]
-            stand[:, _POINT14_SIZE:] = rec_bytes[:, src_size:]
-            coded = memoryview(_stand_in_chunks(stand, stand_vlr, cs))
+                kept_lo, kept_hi = min(kept_lo, int(stats[22])), max(kept_hi, int(stats[23]))
+                kernels.copy_column(sb, new_at[source_classification], dec, _CLASS, 1)
+                kernels.copy_column(sb, _CLASS, codes[p0:p1], 0, 1)
+            coded = memoryview(_stand_in_chunks(sb, stand_vlr, cs))
             block = memoryview(raw.read(sum(b for _, b in src_table[c0:c1])))
+            parts: list[Any] = []
             at = at_stand = 0
             for c in range(c0, c1):
                 points = min(cs, n - c * cs)
@@ -293,24 +315,22 @@ def write(
                     stand_chunk[:stand_len], stand_size, stand_layers, points, f"{where} (stand-in)"
                 )
                 at_stand += stand_len
-                # the first point raw: the source's record, then the new bytes (and class)
-                row = rec_bytes[c * cs - p0].copy()
-                row[:src_size] = np.frombuffer(first, dtype=np.uint8)
+                # the first point raw: the source's record (its new class), then the new bytes
+                row = bytearray(first)
                 if codes is not None:
-                    row[_CLASS] = rec_bytes[c * cs - p0, _CLASS]
+                    row[_CLASS] = sb[c * cs - p0, _CLASS]
                     layers[_CLASS_LAYER] = stand_parts[_CLASS_LAYER]
+                row += sb[c * cs - p0, _POINT14_SIZE:].tobytes()
                 layers += stand_parts[_LAYERS[_POINT14] :]
-                chunk_out = [
-                    row.tobytes(),
-                    count,
-                    struct.pack(f"<{len(layers)}I", *map(len, layers)),
-                ]
-                fh.write(b"".join(chunk_out))
-                for layer in layers:
-                    fh.write(layer)
+                parts += [row, count, struct.pack(f"<{len(layers)}I", *map(len, layers)), *layers]
                 table.append((points, out_size + 4 + 4 * len(layers) + sum(map(len, layers))))
             if at != len(block) or at_stand != len(coded):
                 raise Unspliceable(f"{src}: chunks {c0}-{c1 - 1} do not add up to their bytes")
+            for f in pending:  # at most one block waits to be written
+                f.result()
+            pending = [writer.submit(fh.write, b"".join(parts))]
+        for f in pending:
+            f.result()
     table_at = fh.tell()
     lazrs.write_chunk_table(fh, table, lazrs.LazVlr(p.out_vlr))
     end = fh.tell()

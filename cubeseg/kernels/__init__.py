@@ -44,6 +44,8 @@ __all__ = [
     "gather",
     "count_keys",
     "place",
+    "copy_column",
+    "record_stats",
     "set_num_threads",
     "get_num_threads",
 ]
@@ -265,3 +267,36 @@ def place(
     if items.dtype != order.dtype or order.dtype not in (np.int32, np.int64):
         raise ValueError(f"items ({items.dtype}) and order ({order.dtype}): both int32 or int64")
     return int(_c().place(items, keys, free, end, order, order.dtype.itemsize))
+
+
+def copy_column(
+    dst: np.ndarray, dst_offset: int, src: np.ndarray, src_offset: int, width: int,
+    mask: int = 0xFF,
+) -> None:  # fmt: skip
+    """Copy one column of bytes between two tables of records, in one pass: for every row
+    ``i``, ``dst[i, dst_offset : dst_offset + width] = src[i, src_offset : ...]`` (one-byte
+    columns ANDed with ``mask``). ``dst`` and ``src``: C-contiguous (n, row bytes) uint8
+    (a 1-D array of n items counts as (n, itemsize)); ``dst`` in place."""
+    d, s_ = _rows(dst), _rows(src)
+    if d.shape[0] != s_.shape[0]:
+        raise ValueError(f"copy_column: {d.shape[0]} rows to {s_.shape[0]}")
+    _c().copy_column(d, d.shape[1], int(dst_offset), s_, s_.shape[1], int(src_offset),
+                     int(width), d.shape[0], int(mask))  # fmt: skip
+
+
+def _rows(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a)
+    if not a.flags.c_contiguous:
+        raise ValueError("copy_column: the arrays must be C-contiguous")
+    return a.view(np.uint8).reshape(a.shape[0], -1) if a.ndim == 1 else a.view(np.uint8)
+
+
+def record_stats(records: np.ndarray) -> np.ndarray:
+    """One pass over raw point records of formats 6-10 (C-contiguous (n, size) uint8, n >= 1):
+    int64 ``[minX, maxX, minY, maxY, minZ, maxZ]`` of the raw coordinates, then the counts
+    of the return numbers 0-15 (byte 14's low bits), then min and max of the class (byte
+    16)."""
+    rec = np.asarray(records)
+    out = np.zeros(24, dtype=np.int64)
+    _c().record_stats(rec, rec.shape[0], rec.shape[1], out)
+    return out

@@ -738,6 +738,118 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------------------------- */
+/* copy_column / record_stats: the labelled LAZ's stand-in records (io.lazsplice)       */
+/* ---------------------------------------------------------------------------------- */
+
+static PyObject *copy_column(PyObject *self, PyObject *args) {
+    PyObject *od, *os_;
+    Py_ssize_t n, d_stride, d_off, s_stride, s_off, width;
+    int mask;
+    if (!PyArg_ParseTuple(args, "OnnOnnnni", &od, &d_stride, &d_off, &os_, &s_stride, &s_off,
+                          &width, &n, &mask)) {
+        return NULL;
+    }
+    if (n < 0 || width < 1 || d_off < 0 || s_off < 0 || d_stride < d_off + width ||
+        s_stride < s_off + width) {
+        PyErr_SetString(PyExc_ValueError, "copy_column: bad count, width, stride or offset");
+        return NULL;
+    }
+    Py_buffer dv, sv;
+    if (PyObject_GetBuffer(od, &dv, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        return NULL;
+    }
+    if (PyObject_GetBuffer(os_, &sv, PyBUF_C_CONTIGUOUS) < 0) {
+        PyBuffer_Release(&dv);
+        return NULL;
+    }
+    PyObject *result = NULL;
+    if (n > 0 && ((n - 1) * d_stride + d_off + width > dv.len ||
+                  (n - 1) * s_stride + s_off + width > sv.len)) {
+        PyErr_SetString(PyExc_ValueError, "copy_column: the buffers are too short");
+        goto done;
+    }
+    {
+        uint8_t *D = (uint8_t *)dv.buf + d_off;
+        const uint8_t *S = (const uint8_t *)sv.buf + s_off;
+        uint8_t m = (uint8_t)mask;
+        Py_BEGIN_ALLOW_THREADS
+        if (width == 1) {
+            for (Py_ssize_t i = 0; i < n; i++) {
+                D[i * d_stride] = S[i * s_stride] & m;
+            }
+        } else {
+            for (Py_ssize_t i = 0; i < n; i++) {
+                memcpy(D + i * d_stride, S + i * s_stride, (size_t)width);
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyBuffer_Release(&dv);
+    PyBuffer_Release(&sv);
+    return result;
+}
+
+static PyObject *record_stats(PyObject *self, PyObject *args) {
+    PyObject *orec, *oout;
+    Py_ssize_t n, size;
+    if (!PyArg_ParseTuple(args, "OnnO", &orec, &n, &size, &oout)) {
+        return NULL;
+    }
+    if (n < 1 || size < 17) {
+        PyErr_SetString(PyExc_ValueError, "record_stats: needs >= 1 record of >= 17 bytes");
+        return NULL;
+    }
+    buf_t ra = {0}, oa = {0};
+    PyObject *result = NULL;
+    if (get_contig(orec, &ra, n, size, 0, "records") < 0 ||
+        get_contig(oout, &oa, 24, 8, 1, "stats") < 0) {
+        goto done;
+    }
+    {
+        const uint8_t *R = ra.view.buf;
+        int64_t *O = oa.view.buf;
+        int32_t lo[3], hi[3];
+        int64_t returns[16] = {0};
+        uint8_t clo = 255, chi = 0;
+        for (int a = 0; a < 3; a++) {
+            memcpy(&lo[a], R + 4 * a, 4);
+            hi[a] = lo[a];
+        }
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t i = 0; i < n; i++) {
+            const uint8_t *r = R + i * size;
+            for (int a = 0; a < 3; a++) {
+                int32_t v;
+                memcpy(&v, r + 4 * a, 4);
+                lo[a] = v < lo[a] ? v : lo[a];
+                hi[a] = v > hi[a] ? v : hi[a];
+            }
+            returns[r[14] & 0x0F]++;
+            clo = r[16] < clo ? r[16] : clo;
+            chi = r[16] > chi ? r[16] : chi;
+        }
+        Py_END_ALLOW_THREADS
+        for (int a = 0; a < 3; a++) {
+            O[2 * a] = lo[a];
+            O[2 * a + 1] = hi[a];
+        }
+        for (int k = 0; k < 16; k++) {
+            O[6 + k] = returns[k];
+        }
+        O[22] = clo;
+        O[23] = chi;
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    release(&ra); release(&oa);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"unpack", unpack, METH_VARARGS, unpack_doc},
     {"range_cos", range_cos, METH_VARARGS,
@@ -760,6 +872,13 @@ static PyMethodDef methods[] = {
      "place(items, keys, free, end, order, itemsize): order[free[k]++] = item for every item\n"
      "and its int64 key k, in the order given -> number skipped (key out of range, or key k\n"
      "full: free[k] reached end[k] or len(order))"},
+    {"copy_column", copy_column, METH_VARARGS,
+     "copy_column(dst, d_stride, d_off, src, s_stride, s_off, width, n, mask): n items of\n"
+     "width bytes from src[i * s_stride + s_off] to dst[i * d_stride + d_off] (1-byte items\n"
+     "ANDed with mask)"},
+    {"record_stats", record_stats, METH_VARARGS,
+     "record_stats(records, n, size, out): int64 out[24] = min/max of the int32 X, Y, Z at\n"
+     "bytes 0, 4, 8, counts of byte 14 & 15, min/max of byte 16 (point formats 6-10)"},
     {NULL, NULL, 0, NULL},
 };
 
