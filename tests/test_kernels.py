@@ -386,3 +386,50 @@ def test_record_stats_matches_numpy():
     ]
     np.testing.assert_array_equal(got, want)
     assert got[0] == np.iinfo(np.int32).min and got[3] == np.iinfo(np.int32).max
+
+
+def _brute_knn(pts: np.ndarray, q: np.ndarray, k: int) -> np.ndarray:
+    out = []
+    for row in q:  # one query at a time: (n, 3) temporaries
+        d = row - pts
+        dist = np.sqrt((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) + d[:, 2] * d[:, 2])
+        out.append(np.sort(dist)[:k])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("n_threads", [1, 2, 3])
+@pytest.mark.parametrize("leaf", [1, 16])
+def test_kdtree_is_exact(threads, n_threads, leaf):
+    """Random, quantised (ties) and duplicated points; distances equal brute force's bit
+    for bit, indices point at points at those distances."""
+    threads(n_threads)  # built in parts from 65,536 points
+    rng = np.random.default_rng(21)
+    pts = np.round(rng.normal(0, 3, (70_000, 3)) / 0.01) * 0.01  # LAS-like quantised
+    pts[:500] = pts[500:1000]  # duplicates
+    pts[1000:1100, 2] = 7.0  # a flat patch
+    q = np.round(rng.normal(0, 3, (300, 3)) / 0.01) * 0.01
+    q[:100] = pts[:100]  # queries on points
+    tree = kernels.KDTree(pts, leafsize=leaf)
+    brute = _brute_knn(pts, q, 40)
+    for k in (1, 9, 40):
+        dist, idx = tree.query(q, k)
+        want = brute[:, :k]
+        np.testing.assert_array_equal(dist, want)
+        d = q[:, None, :] - pts[idx]
+        again = np.sqrt((d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2])
+        np.testing.assert_array_equal(again, dist)
+        assert all(len(set(row)) == k for row in idx[:50])  # no point twice
+
+
+def test_kdtree_small_and_bad_inputs():
+    pts = np.array([[0.0, 0, 0], [1, 0, 0], [0, 2, 0]])
+    tree = kernels.KDTree(pts)
+    dist, idx = tree.query(np.array([[0.9, 0, 0]]), 3)
+    np.testing.assert_array_equal(idx, [[1, 0, 2]])
+    np.testing.assert_allclose(dist[0], [0.1, 0.9, np.hypot(0.9, 2)])
+    with pytest.raises(ValueError, match="1 <= k <= 3"):
+        tree.query(np.zeros((1, 3)), 4)
+    with pytest.raises(ValueError, match=r"\(n >= 1, 3\)"):
+        kernels.KDTree(np.zeros((0, 3)))
+    d0, i0 = tree.query(np.zeros((0, 3)), 2)
+    assert d0.shape == (0, 2) and i0.shape == (0, 2)

@@ -46,6 +46,7 @@ __all__ = [
     "place",
     "copy_column",
     "record_stats",
+    "KDTree",
     "set_num_threads",
     "get_num_threads",
 ]
@@ -300,3 +301,79 @@ def record_stats(records: np.ndarray) -> np.ndarray:
     out = np.zeros(24, dtype=np.int64)
     _c().record_stats(rec, rec.shape[0], rec.shape[1], out)
     return out
+
+
+class KDTree:
+    """Exact k nearest neighbours among 3-D points (float64), built and queried on the kernels'
+    threads.
+
+    A k-d tree: each node splits its points near their median (that of a sample of at most
+    63 of them) along the longest side of its box, down to leaves of at most
+    ``leafsize`` points; the points are sorted into tree order, so a node's points are
+    contiguous in memory (``copy=False``: the caller's C-contiguous float64 array is sorted
+    in place instead of a copy). :meth:`query` is exact:
+    it returns the ``k`` smallest Euclidean distances (``sqrt(dx*dx + dy*dy + dz*dz)`` in
+    float64, the sum in x, y, z order) with the points' indices; among points at the same
+    distance which ones come first is not defined.
+    """
+
+    def __init__(self, points: np.ndarray, leafsize: int = 16, *, copy: bool = True) -> None:
+        pts = np.array(points, dtype=np.float64, order="C", copy=True if copy else None)
+        if pts.ndim != 2 or pts.shape[1] != 3 or pts.shape[0] == 0:
+            raise ValueError(f"KDTree: expected (n >= 1, 3) points, got {pts.shape}")
+        c = _c()
+        n = self.n = int(pts.shape[0])
+        self.leafsize = leaf = max(1, int(leafsize))
+        # two levels more than a tree of exact medians needs: a node beyond them is a leaf
+        levels = max(1, int(np.ceil(np.log2(max(1.0, n / leaf)))) + 2)
+        self._split = np.zeros((1 << levels) - 1, dtype=np.float64)
+        self._axis = np.zeros((1 << levels) - 1, dtype=np.int8)
+        self._mid = np.zeros((1 << levels) - 1, dtype=np.int64)
+        self._order = np.arange(n, dtype=np.int64)
+        threads = _state["threads"] if n >= _MIN_SPLIT else 1
+        top = int(np.ceil(np.log2(threads))) if threads > 1 else 0
+        args = (pts, self._order, self._split, self._axis, self._mid, n, leaf)
+        if top == 0:
+            c.kd_build(*args, 0, 0, n, -1, 0)
+        else:  # the top levels here, then each subtree below them on a thread of its own
+            c.kd_build(*args, 0, 0, n, top, 0)
+            nodes = [(0, 0, n)]
+            for _ in range(top):
+                nodes = [
+                    child
+                    for node, lo, hi in nodes
+                    for child in (
+                        [
+                            (2 * node + 1, lo, int(self._mid[node])),
+                            (2 * node + 2, int(self._mid[node]), hi),
+                        ]
+                        if hi - lo > leaf and node < self._split.size
+                        else [(node, lo, hi)]
+                    )
+                ]
+            _run_parts(lambda lo, hi: [c.kd_build(*args, node, a, b, -1, top)
+                                       for node, a, b in nodes[lo:hi]],
+                       _split(len(nodes), threads))  # fmt: skip
+        self._tree = pts
+
+    def query(self, points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The ``k`` nearest points (1 <= k <= n) of each of ``points`` (m, 3): distances
+        (m, k) float64 ascending and indices (m, k) int64 into the tree's points."""
+        q = np.ascontiguousarray(points, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != 3:
+            raise ValueError(f"KDTree.query: expected (m, 3) points, got {q.shape}")
+        k = int(k)
+        if not 1 <= k <= self.n:
+            raise ValueError(f"KDTree.query: k = {k}; expected 1 <= k <= {self.n}")
+        m = q.shape[0]
+        dist = np.empty((m, k), dtype=np.float64)
+        index = np.empty((m, k), dtype=np.int64)
+        c = _c()
+
+        def part(lo: int, hi: int) -> None:
+            c.kd_query(self._tree, self._order, self._split, self._axis, self._mid, self.n,
+                       self.leafsize,
+                       q[lo:hi], hi - lo, k, dist[lo:hi], index[lo:hi])  # fmt: skip
+
+        _run_parts(part, _split(m, _state["threads"] if m >= 1024 else 1) if m else [])
+        return dist, index

@@ -850,6 +850,299 @@ done:
     return result;
 }
 
+/* ---------------------------------------------------------------------------------- */
+/* kd_build / kd_query: exact k nearest neighbours in 3-D (reproject's hidden points)   */
+/* ---------------------------------------------------------------------------------- */
+/* A k-d tree over n points: node 0 holds positions [0, n); a node i holding [lo, hi) with
+ * more than `leaf` points (and i < the nodes' count) splits them along the longest side of
+ * its box (the points' box at the root, cut at each split below) near their median
+ * (kd_partition), at position mid[i]: left child 2i+1
+ * holds [lo, mid) (coordinates <= split[i]), right child 2i+2 holds [mid, hi) (coordinates
+ * >= split[i]). kd_build sorts the points themselves
+ * (`tree`, the caller's copy) into tree positions, `order` alongside (each position's index
+ * among the points given), so that a node's points are contiguous. Distances are those of
+ * sqrt(dx*dx + dy*dy + dz*dz) in double, summed in x, y, z order (no FMA). */
+
+static inline void kd_swap(double *T, int64_t *O, int64_t i, int64_t j) {
+    double *a = T + 3 * i, *b = T + 3 * j;
+    double t0 = a[0], t1 = a[1], t2 = a[2];
+    a[0] = b[0]; a[1] = b[1]; a[2] = b[2];
+    b[0] = t0; b[1] = t1; b[2] = t2;
+    int64_t t = O[i]; O[i] = O[j]; O[j] = t;
+}
+
+static void kd_select(double *T, int64_t *O, int64_t lo, int64_t hi, int64_t kth, int d) {
+    /* nth_element on the points themselves (rows of T, with O alongside): row kth holds
+     * the point of rank kth along axis d among rows [lo, hi), smaller or equal ones before
+     * it, greater or equal ones after it */
+    while (hi - lo > 1) {
+        int64_t a = lo, b = hi - 1, m = lo + (hi - lo) / 2;
+        double va = T[3 * a + d], vb = T[3 * b + d], vm = T[3 * m + d];
+        double pivot = va < vb ? (vm < va ? va : (vm < vb ? vm : vb))
+                               : (vm < vb ? vb : (vm < va ? vm : va));
+        int64_t i = lo, j = hi - 1;
+        while (i <= j) {
+            while (T[3 * i + d] < pivot) i++;
+            while (T[3 * j + d] > pivot) j--;
+            if (i <= j) {
+                kd_swap(T, O, i, j);
+                i++; j--;
+            }
+        }
+        if (kth <= j) {
+            hi = j + 1;
+        } else if (kth >= i) {
+            lo = i;
+        } else {
+            return; /* between j and i: equal to the pivot */
+        }
+    }
+}
+
+static int64_t kd_partition(double *T, int64_t *O, int64_t lo, int64_t hi, int d, double *value) {
+    /* split rows [lo, hi) along axis d near their middle: the median of a sample of at most
+     * 63 of them as the pivot, one Hoare pass; returns mid with rows [lo, mid) <= *value
+     * <= rows [mid, hi), lo < mid < hi (an exact median where the sample's fails) */
+    int64_t n = hi - lo, want = lo + n / 2;
+    double sample[63];
+    int s = n < 63 ? (int)n : 63;
+    for (int t = 0; t < s; t++) {
+        double x = T[3 * (lo + (int64_t)t * n / s) + d];
+        int u = t - 1;
+        while (u >= 0 && sample[u] > x) {
+            sample[u + 1] = sample[u];
+            u--;
+        }
+        sample[u + 1] = x;
+    }
+    double pivot = sample[s / 2];
+    int64_t i = lo, j = hi - 1;
+    while (i <= j) {
+        while (T[3 * i + d] < pivot) i++;
+        while (T[3 * j + d] > pivot) j--;
+        if (i <= j) {
+            kd_swap(T, O, i, j);
+            i++; j--;
+        }
+    }
+    /* rows [lo, j] <= pivot, rows [i, hi) >= pivot, rows between equal to it */
+    int64_t mid = want < j + 1 ? j + 1 : (want > i ? i : want);
+    if (mid <= lo || mid >= hi) {
+        kd_select(T, O, lo, hi, want, d);
+        *value = T[3 * want + d];
+        return want;
+    }
+    *value = pivot;
+    return mid;
+}
+
+static void kd_node(double *T, int64_t *O, double *split, int8_t *axis, int64_t *mids,
+                    int64_t n_nodes, int64_t node, int64_t lo, int64_t hi, int64_t leaf,
+                    int64_t stop_depth, int64_t depth, const double *box_lo,
+                    const double *box_hi) {
+    /* box_lo, box_hi: a box holding the node's points (its parent's, cut at the split) */
+    double mn[3] = {box_lo[0], box_lo[1], box_lo[2]}, mx[3] = {box_hi[0], box_hi[1], box_hi[2]};
+    while (hi - lo > leaf && node < n_nodes) {
+        if (stop_depth >= 0 && depth >= stop_depth) {
+            return;
+        }
+        int d = 0;
+        for (int e = 1; e < 3; e++) {
+            if (mx[e] - mn[e] > mx[d] - mn[d]) d = e;
+        }
+        double value;
+        int64_t mid = kd_partition(T, O, lo, hi, d, &value);
+        split[node] = value;
+        axis[node] = (int8_t)d;
+        mids[node] = mid;
+        /* the left child here, the right one in a loop turn */
+        double left_hi[3] = {mx[0], mx[1], mx[2]};
+        left_hi[d] = value;
+        kd_node(T, O, split, axis, mids, n_nodes, 2 * node + 1, lo, mid, leaf, stop_depth,
+                depth + 1, mn, left_hi);
+        mn[d] = value;
+        node = 2 * node + 2;
+        lo = mid;
+        depth++;
+    }
+}
+
+static PyObject *kd_build(PyObject *self, PyObject *args) {
+    PyObject *op, *oo, *os_, *oa, *om;
+    Py_ssize_t n, leaf, node, lo, hi, stop_depth, depth;
+    if (!PyArg_ParseTuple(args, "OOOOOnnnnnnn", &op, &oo, &os_, &oa, &om, &n, &leaf, &node, &lo,
+                          &hi, &stop_depth, &depth)) {
+        return NULL;
+    }
+    if (n < 0 || leaf < 1 || lo < 0 || hi > n || lo > hi || node < 0) {
+        PyErr_SetString(PyExc_ValueError, "kd_build: bad sizes");
+        return NULL;
+    }
+    Py_ssize_t n_nodes = PyObject_Length(os_);
+    if (n_nodes < 0) {
+        return NULL;
+    }
+    buf_t pa = {0}, oa_ = {0}, sa = {0}, aa = {0}, ma = {0};
+    PyObject *result = NULL;
+    if (get_contig(op, &pa, 3 * n, 8, 1, "tree") < 0 ||
+        get_contig(oo, &oa_, n, 8, 1, "order") < 0 ||
+        get_contig(os_, &sa, n_nodes, 8, 1, "split") < 0 ||
+        get_contig(oa, &aa, n_nodes, 1, 1, "axis") < 0 ||
+        get_contig(om, &ma, n_nodes, 8, 1, "mid") < 0) {
+        goto done;
+    }
+    {
+        double *T = pa.view.buf;
+        int64_t *O = oa_.view.buf, *M = ma.view.buf;
+        double *S = sa.view.buf;
+        int8_t *A = aa.view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        if (hi > lo) {
+            double mn[3], mx[3]; /* the box of the points, one pass */
+            for (int d = 0; d < 3; d++) {
+                mn[d] = mx[d] = T[3 * lo + d];
+            }
+            for (Py_ssize_t i = lo + 1; i < hi; i++) {
+                const double *p = T + 3 * i;
+                for (int d = 0; d < 3; d++) {
+                    mn[d] = p[d] < mn[d] ? p[d] : mn[d];
+                    mx[d] = p[d] > mx[d] ? p[d] : mx[d];
+                }
+            }
+            kd_node(T, O, S, A, M, n_nodes, node, lo, hi, leaf, stop_depth, depth, mn, mx);
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    release(&pa); release(&oa_); release(&sa); release(&aa); release(&ma);
+    return result;
+}
+
+typedef struct {
+    const double *T; /* points in tree order */
+    const double *S;
+    const int8_t *A;
+    const int64_t *M;
+    int64_t n, n_nodes, leaf, k;
+    double *best; /* k squared distances, ascending */
+    int64_t *who; /* their tree positions */
+    int64_t found;
+} kd_search_t;
+
+static void kd_offer(kd_search_t *s, double d2, int64_t pos) {
+    int64_t k = s->k;
+    if (s->found == k && d2 >= s->best[k - 1]) {
+        return;
+    }
+    int64_t t = s->found < k ? s->found : k - 1;
+    while (t > 0 && s->best[t - 1] > d2) {
+        s->best[t] = s->best[t - 1];
+        s->who[t] = s->who[t - 1];
+        t--;
+    }
+    s->best[t] = d2;
+    s->who[t] = pos;
+    if (s->found < k) s->found++;
+}
+
+static void kd_visit(kd_search_t *s, const double *q, int64_t node, int64_t lo, int64_t hi,
+                     double *off, double rd) {
+    if (hi - lo <= s->leaf || node >= s->n_nodes) {
+        for (int64_t i = lo; i < hi; i++) {
+            const double *p = s->T + 3 * i;
+            double dx = q[0] - p[0], dy = q[1] - p[1], dz = q[2] - p[2];
+            double d2 = dx * dx + dy * dy + dz * dz;
+            kd_offer(s, d2, i);
+        }
+        return;
+    }
+    int d = s->A[node];
+    int64_t mid = s->M[node];
+    double diff = q[d] - s->S[node];
+    int64_t near_c, far_c, nlo, nhi, flo, fhi;
+    if (diff < 0) {
+        near_c = 2 * node + 1; nlo = lo; nhi = mid;
+        far_c = 2 * node + 2; flo = mid; fhi = hi;
+    } else {
+        near_c = 2 * node + 2; nlo = mid; nhi = hi;
+        far_c = 2 * node + 1; flo = lo; fhi = mid;
+    }
+    kd_visit(s, q, near_c, nlo, nhi, off, rd);
+    double old = off[d];
+    double rd_far = rd - old * old + diff * diff; /* lower bound of the far side's distances */
+    if (s->found < s->k || rd_far <= s->best[s->k - 1]) {
+        off[d] = diff;
+        kd_visit(s, q, far_c, flo, fhi, off, rd_far);
+        off[d] = old;
+    }
+}
+
+static PyObject *kd_query(PyObject *self, PyObject *args) {
+    PyObject *ot, *oo, *os_, *oa, *om, *oq, *od, *oi;
+    Py_ssize_t n, leaf, m, k;
+    if (!PyArg_ParseTuple(args, "OOOOOnnOnnOO", &ot, &oo, &os_, &oa, &om, &n, &leaf, &oq, &m, &k,
+                          &od, &oi)) {
+        return NULL;
+    }
+    if (n < 1 || leaf < 1 || m < 0 || k < 1 || k > n) {
+        PyErr_SetString(PyExc_ValueError, "kd_query: bad sizes (1 <= k <= n)");
+        return NULL;
+    }
+    Py_ssize_t n_nodes = PyObject_Length(os_);
+    if (n_nodes < 0) {
+        return NULL;
+    }
+    buf_t ta = {0}, oa_ = {0}, sa = {0}, aa = {0}, ma = {0}, qa = {0}, da = {0}, ia = {0};
+    PyObject *result = NULL;
+    double *best = NULL;
+    int64_t *who = NULL;
+    if (get_contig(ot, &ta, 3 * n, 8, 0, "tree") < 0 ||
+        get_contig(oo, &oa_, n, 8, 0, "order") < 0 ||
+        get_contig(os_, &sa, n_nodes, 8, 0, "split") < 0 ||
+        get_contig(oa, &aa, n_nodes, 1, 0, "axis") < 0 ||
+        get_contig(om, &ma, n_nodes, 8, 0, "mid") < 0 ||
+        get_contig(oq, &qa, 3 * m, 8, 0, "queries") < 0 ||
+        get_contig(od, &da, m * k, 8, 1, "dist") < 0 ||
+        get_contig(oi, &ia, m * k, 8, 1, "index") < 0) {
+        goto done;
+    }
+    best = PyMem_RawMalloc(sizeof(double) * (size_t)k);
+    who = PyMem_RawMalloc(sizeof(int64_t) * (size_t)k);
+    if (best == NULL || who == NULL) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    {
+        kd_search_t s = {ta.view.buf, sa.view.buf, aa.view.buf, ma.view.buf, n, n_nodes, leaf, k,
+                         best, who, 0};
+        const int64_t *O = oa_.view.buf;
+        const double *Q = qa.view.buf;
+        double *D = da.view.buf;
+        int64_t *I = ia.view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t j = 0; j < m; j++) {
+            double off[3] = {0.0, 0.0, 0.0};
+            s.found = 0;
+            kd_visit(&s, Q + 3 * j, 0, 0, n, off, 0.0);
+            for (Py_ssize_t t = 0; t < k; t++) {
+                D[j * k + t] = sqrt(best[t]);
+                I[j * k + t] = O[who[t]];
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    result = Py_None;
+    Py_INCREF(result);
+done:
+    PyMem_RawFree(best);
+    PyMem_RawFree(who);
+    release(&ta); release(&oa_); release(&sa); release(&aa); release(&ma); release(&qa);
+    release(&da); release(&ia);
+    return result;
+}
+
 static PyMethodDef methods[] = {
     {"unpack", unpack, METH_VARARGS, unpack_doc},
     {"range_cos", range_cos, METH_VARARGS,
@@ -879,6 +1172,13 @@ static PyMethodDef methods[] = {
     {"record_stats", record_stats, METH_VARARGS,
      "record_stats(records, n, size, out): int64 out[24] = min/max of the int32 X, Y, Z at\n"
      "bytes 0, 4, 8, counts of byte 14 & 15, min/max of byte 16 (point formats 6-10)"},
+    {"kd_build", kd_build, METH_VARARGS,
+     "kd_build(tree, order, split, axis, mid, n, leaf, node, lo, hi, stop_depth, depth): the\n"
+     "k-d tree's node `node` over rows [lo, hi) of tree (and order) and below it,\n"
+     "down to stop_depth (-1: to the leaves), the rows sorted in place"},
+    {"kd_query", kd_query, METH_VARARGS,
+     "kd_query(tree, order, split, axis, mid, n, leaf, queries, m, k, dist, index): the k\n"
+     "nearest points of each query, ascending (float64 distances, int64 point indices)"},
     {NULL, NULL, 0, NULL},
 };
 

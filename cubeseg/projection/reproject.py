@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pykdtree.kdtree import KDTree
 
 from cubeseg import kernels
 from cubeseg.errors import ConfigError
@@ -59,7 +58,7 @@ MODES: tuple[str, ...] = ("pixel", "depth")
 #: Hidden points queried against the KD-tree per block (bounds the query's memory).
 _QUERY_BLOCK = 1 << 20
 #: Donors (directly labelled points) per slab of the hidden points' neighbour search (bounds
-#: the memory of its KD-tree: about 31 bytes per donor, 0.6 GB for a slab).
+#: the memory of its k-d tree: about 36 bytes per donor, 0.7 GB for a slab).
 _SLAB_DONORS = 20_000_000
 #: Margin (m) of a slab's donors around it.
 _BORROW_MARGIN = 0.5
@@ -221,8 +220,8 @@ def _borrow(
     answer does not depend on how a KD-tree orders ties). Returns float32, one per taker,
     and the number of takers with such a tie.
 
-    With at most ``_SLAB_DONORS`` donors, one KD-tree (pykdtree: exact, its queries on all
-    cores) over all of them answers every taker. Beyond, the scan is cut into slabs of x
+    With at most ``_SLAB_DONORS`` donors, one k-d tree (:class:`cubeseg.kernels.KDTree`: exact,
+    built and queried on the kernels' threads) over all of them answers every taker. Beyond, the scan is cut into slabs of x
     holding at most ``_SLAB_DONORS`` donors each; a slab's
     takers are answered from a KD-tree of the donors within ``_BORROW_MARGIN`` of the slab.
     A taker whose k-th distance there is not below its distance to the margin's edge (a
@@ -313,12 +312,12 @@ def _borrow_from(
     if donors.size < k:
         reach[:] = np.inf
         return reach
-    tree = KDTree(np.ascontiguousarray(xyz[donors]), leafsize=16)
+    tree = kernels.KDTree(xyz[donors], copy=False)  # a fresh array, sorted in place
     kq = min(k + 1, donors.size)  # one more, to see a tie at the k-th distance
     for start in range(0, which.size, _QUERY_BLOCK):
         block = which[start : start + _QUERY_BLOCK]
         p = np.ascontiguousarray(xyz[takers[block]])
-        dist, nn = tree.query(p, k=kq)
+        dist, nn = tree.query(p, kq)
         dist, nn = dist.reshape(p.shape[0], kq), nn.reshape(p.shape[0], kq)
         if slab is None:
             good = np.ones(p.shape[0], dtype=bool)
@@ -361,7 +360,12 @@ def _in_cubes(
 
 
 def _tied_means(
-    tree: KDTree, n_donors: int, donor_prob: np.ndarray, p: np.ndarray, dk: np.ndarray, k: int
+    tree: kernels.KDTree,
+    n_donors: int,
+    donor_prob: np.ndarray,
+    p: np.ndarray,
+    dk: np.ndarray,
+    k: int,
 ) -> np.ndarray:
     """Per point ``p[i]``, the mean ``donor_prob`` of every donor at distance ``<= dk[i]``
     (``dk`` the k-th distance a query gave), so the k nearest and every donor tied with the
@@ -371,7 +375,7 @@ def _tied_means(
     todo = np.arange(p.shape[0])
     while todo.size:
         k = min(4 * k, n_donors)
-        dist, nn = tree.query(p[todo], k=k)
+        dist, nn = tree.query(p[todo], k)
         dist, nn = dist.reshape(todo.size, k), nn.reshape(todo.size, k)
         use = dist <= dk[todo, None]
         done = ~use[:, -1] | (k == n_donors)
@@ -468,11 +472,11 @@ def reproject_probabilities(
     float32 result, two uint8 counts), 13 bytes per point of a block of 4 M points
     while a view goes through :func:`cubeseg.kernels.gather`, then in ``depth`` mode
     4 bytes per directly labelled point (their indices) and one KD-tree at a time (about
-    31 bytes per donor it holds): over all of them up to 20 M, else over a slab of at most
+    36 bytes per donor it holds): over all of them up to 20 M, else over a slab of at most
     20 M and its margin, and once over those in the cubes around the hidden points that
     need more (see ``_borrow``; this second tree grows with the scan's isolated hidden
-    points). Time is dominated by the trees' builds (one core) and the hidden points'
-    queries (all cores).
+    points). Time is dominated by the trees' builds and the hidden points' queries (both on
+    the kernels' threads).
     """
     stem_prob, n_views, _ = _reproject(
         face,

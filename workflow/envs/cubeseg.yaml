@@ -22,7 +22,6 @@ dependencies:
   - laspy >=2.6.1
   - lazrs-python
   - scipy >=1.11
-  - pykdtree >=1.3.10
   - pillow >=10
   - matplotlib-base >=3.8
   - pip:
