@@ -350,25 +350,30 @@ def test_gather_counts_faces_and_pixels_out_of_range():
         kernels.gather(face, pixel, np.zeros(5), prob, None, 1.0, 4, np.zeros(4), *out[1:])
 
 
-def test_copy_column_matches_numpy():
+@pytest.mark.parametrize("n_threads", [1, 2])
+def test_copy_columns_matches_numpy(threads, n_threads):
+    threads(n_threads)  # split by rows from 65,536 rows
     rng = np.random.default_rng(11)
-    src = rng.integers(0, 256, (5001, 41), dtype=np.uint8)
-    dst = rng.integers(0, 256, (5001, 23), dtype=np.uint8)
+    n = 70_001
+    src = rng.integers(0, 256, (n, 41), dtype=np.uint8)
+    dst = rng.integers(0, 256, (n, 23), dtype=np.uint8)
     want = dst.copy()
     want[:, 3] = src[:, 15] & 0x30
     want[:, 7:11] = src[:, 0:4]
-    values = rng.random(5001).astype(np.float32)
+    values = rng.random(n).astype(np.float32)
     want[:, 12:16] = values.view(np.uint8).reshape(-1, 4)
-    kernels.copy_column(dst, 3, src, 15, 1, 0x30)
-    kernels.copy_column(dst, 7, src, 0, 4)
-    kernels.copy_column(dst, 12, values, 0, 4)  # a 1-D array is (n, itemsize)
+    # a 1-D array is (n, itemsize)
+    kernels.copy_columns(
+        dst, [(3, src, 15, 1, 0x30), (7, src, 0, 4, 0xFF), (12, values, 0, 4, 0xFF)]
+    )
     np.testing.assert_array_equal(dst, want)
-    with pytest.raises(ValueError, match="too short|stride"):
-        kernels.copy_column(dst, 20, src, 0, 4)  # past the end of each row
+    with pytest.raises(ValueError, match="bad width, stride or offset"):
+        kernels.copy_columns(dst, [(20, src, 0, 4, 0xFF)])  # past the end of each row
     with pytest.raises(ValueError, match="rows"):
-        kernels.copy_column(dst[:10], 0, src, 0, 1)
+        kernels.copy_columns(dst[:10], [(0, src, 0, 1, 0xFF)])
     with pytest.raises(ValueError, match="contiguous"):
-        kernels.copy_column(dst, 0, src[:, ::2], 0, 1)
+        kernels.copy_columns(dst, [(0, src[:, ::2], 0, 1, 0xFF)])
+    np.testing.assert_array_equal(dst, want)  # a refused call wrote nothing
 
 
 def test_record_stats_matches_numpy():

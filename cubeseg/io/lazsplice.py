@@ -286,16 +286,17 @@ def write(
             stats = kernels.record_stats(dec)
             _grow(hdr, stats, m)
             sb = stand_in[:m]
-            kernels.copy_column(sb, _BITFIELDS, dec, _BITFIELDS, 1)
-            kernels.copy_column(sb, _FLAGS, dec, _FLAGS, 1, _CHANNEL_BITS)
+            columns = [(_BITFIELDS, dec, _BITFIELDS, 1, 0xFF),
+                       (_FLAGS, dec, _FLAGS, 1, _CHANNEL_BITS)]  # fmt: skip
             for name, arr in cols.items():
                 values = np.ascontiguousarray(arr[p0:p1])
-                kernels.copy_column(sb, new_at[name], values, 0, values.dtype.itemsize)
+                columns.append((new_at[name], values, 0, values.dtype.itemsize, 0xFF))
             if codes is not None:
                 assert source_classification is not None
                 kept_lo, kept_hi = min(kept_lo, int(stats[22])), max(kept_hi, int(stats[23]))
-                kernels.copy_column(sb, new_at[source_classification], dec, _CLASS, 1)
-                kernels.copy_column(sb, _CLASS, codes[p0:p1], 0, 1)
+                columns.append((new_at[source_classification], dec, _CLASS, 1, 0xFF))
+                columns.append((_CLASS, codes[p0:p1], 0, 1, 0xFF))
+            kernels.copy_columns(sb, columns)
             coded = memoryview(_stand_in_chunks(sb, stand_vlr, cs))
             block = memoryview(raw.read(sum(b for _, b in src_table[c0:c1])))
             parts: list[Any] = []

@@ -44,7 +44,7 @@ __all__ = [
     "gather",
     "count_keys",
     "place",
-    "copy_column",
+    "copy_columns",
     "record_stats",
     "KDTree",
     "set_num_threads",
@@ -270,25 +270,34 @@ def place(
     return int(_c().place(items, keys, free, end, order, order.dtype.itemsize))
 
 
-def copy_column(
-    dst: np.ndarray, dst_offset: int, src: np.ndarray, src_offset: int, width: int,
-    mask: int = 0xFF,
-) -> None:  # fmt: skip
-    """Copy one column of bytes between two tables of records, in one pass: for every row
-    ``i``, ``dst[i, dst_offset : dst_offset + width] = src[i, src_offset : ...]`` (one-byte
-    columns ANDed with ``mask``). ``dst`` and ``src``: C-contiguous (n, row bytes) uint8
-    (a 1-D array of n items counts as (n, itemsize)); ``dst`` in place."""
-    d, s_ = _rows(dst), _rows(src)
-    if d.shape[0] != s_.shape[0]:
-        raise ValueError(f"copy_column: {d.shape[0]} rows to {s_.shape[0]}")
-    _c().copy_column(d, d.shape[1], int(dst_offset), s_, s_.shape[1], int(src_offset),
-                     int(width), d.shape[0], int(mask))  # fmt: skip
+def copy_columns(dst: np.ndarray, columns: list[tuple[int, np.ndarray, int, int, int]]) -> None:
+    """Fill columns of a table of records from other tables, row by row on the kernels'
+    threads: for every row ``i`` and every ``(dst_offset, src, src_offset, width, mask)``,
+    ``dst[i, dst_offset : dst_offset + width] = src[i, src_offset : src_offset + width]``
+    (one-byte columns ANDed with ``mask``). ``dst`` and each ``src``: C-contiguous (n, row
+    bytes) uint8 with as many rows (a 1-D array of n items counts as (n, itemsize)); at
+    most 16 columns; ``dst`` in place."""
+    d = _rows(dst)
+    n = d.shape[0]
+    cols = []
+    for dst_offset, src, src_offset, width, mask in columns:
+        s_ = _rows(src)
+        if s_.shape[0] != n:
+            raise ValueError(f"copy_columns: {n} rows to fill from {s_.shape[0]}")
+        cols.append((int(dst_offset), s_, s_.shape[1], int(src_offset), int(width), int(mask)))
+    c = _c()
+
+    def part(lo: int, hi: int) -> None:
+        c.copy_columns(d[lo:hi], d.shape[1], hi - lo,
+                       [(o, s_[lo:hi], st, so, w, m) for o, s_, st, so, w, m in cols])  # fmt: skip
+
+    _run_parts(part, _split(n, _state["threads"] if n >= _MIN_SPLIT else 1) if n else [])
 
 
 def _rows(a: np.ndarray) -> np.ndarray:
     a = np.asarray(a)
     if not a.flags.c_contiguous:
-        raise ValueError("copy_column: the arrays must be C-contiguous")
+        raise ValueError("copy_columns: the arrays must be C-contiguous")
     return a.view(np.uint8).reshape(a.shape[0], -1) if a.ndim == 1 else a.view(np.uint8)
 
 

@@ -742,45 +742,76 @@ done:
 /* copy_column / record_stats: the labelled LAZ's stand-in records (io.lazsplice)       */
 /* ---------------------------------------------------------------------------------- */
 
-static PyObject *copy_column(PyObject *self, PyObject *args) {
-    PyObject *od, *os_;
-    Py_ssize_t n, d_stride, d_off, s_stride, s_off, width;
-    int mask;
-    if (!PyArg_ParseTuple(args, "OnnOnnnni", &od, &d_stride, &d_off, &os_, &s_stride, &s_off,
-                          &width, &n, &mask)) {
+#define MAX_COLUMNS 16
+
+static PyObject *copy_columns(PyObject *self, PyObject *args) {
+    /* copy_columns(dst, d_stride, n, columns): columns a sequence of
+     * (d_off, src, s_stride, s_off, width, mask); each row of dst filled in one go */
+    PyObject *od, *ocols;
+    Py_ssize_t n, d_stride;
+    if (!PyArg_ParseTuple(args, "OnnO", &od, &d_stride, &n, &ocols)) {
         return NULL;
     }
-    if (n < 0 || width < 1 || d_off < 0 || s_off < 0 || d_stride < d_off + width ||
-        s_stride < s_off + width) {
-        PyErr_SetString(PyExc_ValueError, "copy_column: bad count, width, stride or offset");
+    PyObject *cols = PySequence_Fast(ocols, "copy_columns: columns must be a sequence");
+    if (cols == NULL) {
         return NULL;
     }
-    Py_buffer dv, sv;
-    if (PyObject_GetBuffer(od, &dv, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
-        return NULL;
-    }
-    if (PyObject_GetBuffer(os_, &sv, PyBUF_C_CONTIGUOUS) < 0) {
-        PyBuffer_Release(&dv);
-        return NULL;
-    }
+    Py_ssize_t nc = PySequence_Fast_GET_SIZE(cols);
+    Py_buffer dv;
+    Py_buffer sv[MAX_COLUMNS];
+    Py_ssize_t d_off[MAX_COLUMNS], s_stride[MAX_COLUMNS], s_off[MAX_COLUMNS], width[MAX_COLUMNS];
+    int mask[MAX_COLUMNS];
+    int held = 0, have_dst = 0;
     PyObject *result = NULL;
-    if (n > 0 && ((n - 1) * d_stride + d_off + width > dv.len ||
-                  (n - 1) * s_stride + s_off + width > sv.len)) {
-        PyErr_SetString(PyExc_ValueError, "copy_column: the buffers are too short");
+    if (nc > MAX_COLUMNS || n < 0 || d_stride < 1) {
+        PyErr_SetString(PyExc_ValueError, "copy_columns: at most 16 columns, n >= 0, stride >= 1");
         goto done;
     }
+    if (PyObject_GetBuffer(od, &dv, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        goto done;
+    }
+    have_dst = 1;
+    if (n > 0 && (n - 1) * d_stride + d_stride > dv.len) {
+        PyErr_SetString(PyExc_ValueError, "copy_columns: dst is too short");
+        goto done;
+    }
+    for (Py_ssize_t c = 0; c < nc; c++) {
+        PyObject *src;
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(cols, c), "nOnnni", &d_off[c], &src,
+                              &s_stride[c], &s_off[c], &width[c], &mask[c])) {
+            goto done;
+        }
+        if (width[c] < 1 || d_off[c] < 0 || s_off[c] < 0 || d_off[c] + width[c] > d_stride ||
+            s_stride[c] < s_off[c] + width[c]) {
+            PyErr_Format(PyExc_ValueError, "copy_columns: column %zd: bad width, stride or offset",
+                         c);
+            goto done;
+        }
+        if (PyObject_GetBuffer(src, &sv[c], PyBUF_C_CONTIGUOUS) < 0) {
+            goto done;
+        }
+        held++;
+        if (n > 0 && (n - 1) * s_stride[c] + s_off[c] + width[c] > sv[c].len) {
+            PyErr_Format(PyExc_ValueError, "copy_columns: column %zd: src is too short", c);
+            goto done;
+        }
+    }
     {
-        uint8_t *D = (uint8_t *)dv.buf + d_off;
-        const uint8_t *S = (const uint8_t *)sv.buf + s_off;
-        uint8_t m = (uint8_t)mask;
+        uint8_t *D = dv.buf;
+        const uint8_t *S[MAX_COLUMNS];
+        for (Py_ssize_t c = 0; c < nc; c++) {
+            S[c] = (const uint8_t *)sv[c].buf + s_off[c];
+        }
         Py_BEGIN_ALLOW_THREADS
-        if (width == 1) {
-            for (Py_ssize_t i = 0; i < n; i++) {
-                D[i * d_stride] = S[i * s_stride] & m;
-            }
-        } else {
-            for (Py_ssize_t i = 0; i < n; i++) {
-                memcpy(D + i * d_stride, S + i * s_stride, (size_t)width);
+        for (Py_ssize_t i = 0; i < n; i++) {
+            uint8_t *row = D + i * d_stride;
+            for (Py_ssize_t c = 0; c < nc; c++) {
+                const uint8_t *from = S[c] + i * s_stride[c];
+                if (width[c] == 1) {
+                    row[d_off[c]] = from[0] & (uint8_t)mask[c];
+                } else {
+                    memcpy(row + d_off[c], from, (size_t)width[c]);
+                }
             }
         }
         Py_END_ALLOW_THREADS
@@ -788,8 +819,13 @@ static PyObject *copy_column(PyObject *self, PyObject *args) {
     result = Py_None;
     Py_INCREF(result);
 done:
-    PyBuffer_Release(&dv);
-    PyBuffer_Release(&sv);
+    for (int c = 0; c < held; c++) {
+        PyBuffer_Release(&sv[c]);
+    }
+    if (have_dst) {
+        PyBuffer_Release(&dv);
+    }
+    Py_DECREF(cols);
     return result;
 }
 
@@ -1165,10 +1201,10 @@ static PyMethodDef methods[] = {
      "place(items, keys, free, end, order, itemsize): order[free[k]++] = item for every item\n"
      "and its int64 key k, in the order given -> number skipped (key out of range, or key k\n"
      "full: free[k] reached end[k] or len(order))"},
-    {"copy_column", copy_column, METH_VARARGS,
-     "copy_column(dst, d_stride, d_off, src, s_stride, s_off, width, n, mask): n items of\n"
-     "width bytes from src[i * s_stride + s_off] to dst[i * d_stride + d_off] (1-byte items\n"
-     "ANDed with mask)"},
+    {"copy_columns", copy_columns, METH_VARARGS,
+     "copy_columns(dst, d_stride, n, columns): for each of n rows and each column\n"
+     "(d_off, src, s_stride, s_off, width, mask), width bytes from src[i * s_stride + s_off]\n"
+     "to dst[i * d_stride + d_off] (1-byte items ANDed with mask); at most 16 columns"},
     {"record_stats", record_stats, METH_VARARGS,
      "record_stats(records, n, size, out): int64 out[24] = min/max of the int32 X, Y, Z at\n"
      "bytes 0, 4, 8, counts of byte 14 & 15, min/max of byte 16 (point formats 6-10)"},
