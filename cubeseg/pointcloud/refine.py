@@ -929,16 +929,20 @@ class _DiskGrid:
     def _needed(
         self, xyz: np.ndarray, cand: np.ndarray, need: np.ndarray, nx: int, ny: int
     ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """Per block of ``cand``: the candidates in a needed cell and their cells."""
+        """Per block of ``cand``: the candidates in a needed cell and their cells (blocks
+        computed on the kernels' threads, yielded in order)."""
         lo, g = self.lo, self.g
-        for s in range(0, cand.size, _BLOCK):
+
+        def one(s: int) -> tuple[np.ndarray, np.ndarray]:
             c = cand[s : s + _BLOCK]
             ix = np.floor((xyz[c, 0] - lo[0]) / g)
             iy = np.floor((xyz[c, 1] - lo[1]) / g)
             inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
             k = np.where(inside, ix * ny + iy, 0).astype(np.int32)  # at most 4 M cells
             keep = inside & need[k]
-            yield c[keep], k[keep]
+            return c[keep], k[keep]
+
+        yield from in_threads(one, range(0, cand.size, _BLOCK), kernels.get_num_threads())
 
     def within(self, k: int) -> np.ndarray:
         """The candidates within ``reach[k]`` of ``centre[k]`` (indices into ``xyz``)."""
