@@ -7,7 +7,9 @@ source order, and the header (version, point format, scales, offsets, global
 encoding, ids, dates), VLRs and EVLRs (CRS included) are kept; only the Extra
 Bytes VLR grows by the new dimensions. E57/PTX sources become a new LAS 1.4
 point format 7 file. Every float dimension cubeseg adds has ``no_data`` NaN in
-its Extra Bytes descriptor.
+its Extra Bytes descriptor. A LAZ 1.4 source of point format 6-8 is copied by splicing its
+compressed layers (:mod:`cubeseg.io.lazsplice`: the same file, without decompressing and
+compressing again the fields that do not change).
 
 With ``las_classes`` (config ``reprojection.las_classes``) the ``classification``
 field is rewritten so that GIS tools' class filters see the result: ground 2,
