@@ -3,8 +3,7 @@
 A labelled copy (:func:`cubeseg.io.lasout.write_labeled_las`) keeps every field of every
 source record and changes only the class of each point (with ``las_classes``) and the new
 extra bytes appended to it. Decompressing the whole source and compressing the whole copy
-again costs about as much as ``laspy`` reading and writing the file (lazrs, 21.7 M points:
-8.3 CPU seconds to decompress every field, 9-10 to compress them).
+again costs about as much as ``laspy`` reading and writing the file.
 
 LAZ 1.4 point formats 6-8 are compressed in *layers* (LASzip's "layered chunked"
 compressor, the ``POINT14``, ``RGB14``, ``RGBNIR14`` and ``BYTE14`` items of version 3):
@@ -22,7 +21,11 @@ and, for the classification, on the points' return number and number of returns.
   layers exactly as in the copy, since nothing else enters them;
 * only the returns, the scanner channel, Z (for the header's bounds) and, with
   ``las_classes``, the classification are decompressed from the source (lazrs' selective
-  decompression): 3.9 CPU seconds at 21.7 M points instead of 8.3.
+  decompression).
+
+At 21.7 M points the labelled LAZ took 5.1-5.4 s (8.9-9.3 s CPU) to write instead of
+11.0-11.3 s (18.8-19.2 s CPU) (``benchmarks/bench_reproject.py --steps``,
+docs/performance.md).
 
 The file written is byte for byte the one laspy writes with lazrs (same chunk size, same
 header, VLRs, chunk table and EVLRs; ``tests/test_lazsplice.py`` compares them). Sources
