@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from test_lasout import _extra, _make_source
 
+from cubeseg.errors import ScanReadError
 from cubeseg.io import lazsplice
 from cubeseg.io.lasout import SOURCE_CLASSIFICATION, write_labeled_las
 
@@ -181,3 +182,15 @@ def test_plan_refuses_what_it_cannot_splice(tmp_path):
     _make_source(src7, point_format=7, n=10)
     hdr7 = laspy.open(str(src7)).header
     assert lazsplice.plan(hdr7, hdr7) is None  # no new bytes to add
+
+
+@pytest.mark.parametrize("splice", [True, False])
+def test_a_truncated_laz_is_a_clear_error_and_leaves_no_output(tmp_path, splice):
+    src = tmp_path / "src.laz"
+    _make_source(src, point_format=7, n=N)
+    data = src.read_bytes()
+    src.write_bytes(data[: len(data) // 2])
+    out = tmp_path / "out" / "labeled.laz"
+    with pytest.raises(ScanReadError, match=r"src\.laz: cannot decompress the LAZ scan's points"):
+        write_labeled_las(src, out, _extra(N), las_classes={"enabled": True}, splice=splice)
+    assert not out.parent.exists() or list(out.parent.iterdir()) == []

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import laspy
+import lazrs
 import numpy as np
 from laspy.vlrs.known import ExtraBytesVlr
 
@@ -484,19 +485,26 @@ def _write_from_las(
         compress = out.suffix.lower() == ".laz"
         the_plan = lazsplice.plan(hdr, new_hdr) if compress and splice else None
         with atomic_output(out) as tmp:
-            with open_output(tmp) as fh:
-                if the_plan is not None:
-                    try:
-                        _write_spliced(fh, src, hdr, new_hdr, the_plan, cols, codes, evlrs)
-                    except lazsplice.Unspliceable as exc:
-                        logger.warning("%s; every field is compressed again instead", exc)
-                        fh.seek(0)
-                        fh.truncate()
-                        the_plan = None
-                if the_plan is None:
-                    _write_records(
-                        fh, src, reader, new_hdr, cols, codes, chunk_size, compress, evlrs
-                    )
+            try:
+                with open_output(tmp) as fh:  # a write error comes out as OSError
+                    if the_plan is not None:
+                        try:
+                            _write_spliced(fh, src, hdr, new_hdr, the_plan, cols, codes, evlrs)
+                        except lazsplice.Unspliceable as exc:
+                            logger.warning("%s; every field is compressed again instead", exc)
+                            fh.seek(0)
+                            fh.truncate()
+                            the_plan = None
+                    if the_plan is None:
+                        _write_records(
+                            fh, src, reader, new_hdr, cols, codes, chunk_size, compress, evlrs
+                        )
+            except lazrs.LazrsError as exc:  # reading the source's compressed points failed
+                raise ScanReadError(
+                    f"{src}: cannot decompress the LAZ scan's points ({exc}); the file is "
+                    "truncated or corrupt. Copy it again from the scanner's export, or check "
+                    "it with `lasinfo` or `pdal info`."
+                ) from exc
     logger.info("wrote %s: %d points, added %s", out, n, ", ".join(added))
     if codes is not None:
         _log_classes(out, codes)
