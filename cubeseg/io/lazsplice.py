@@ -27,8 +27,10 @@ At 21.7 M points the labelled LAZ took 5.1-5.4 s (8.9-9.3 s CPU) to write instea
 11.0-11.3 s (18.8-19.2 s CPU) (``benchmarks/bench_reproject.py --steps``,
 docs/performance.md).
 
-The file written is byte for byte the one laspy writes with lazrs (same chunk size, same
-header, VLRs, chunk table and EVLRs; ``tests/test_lazsplice.py`` compares them). Sources
+The copy keeps the source's chunk size; where that is lazrs' default (50,000 points, what
+laspy writes) the file is byte for byte the one laspy writes with lazrs, header, VLRs, chunk
+table and EVLRs included (``tests/test_lazsplice.py`` compares them; with another chunk size
+the points, header fields and VLRs are the same). Sources
 of other kinds (LAS, LAZ of point formats 0-5, waveform formats 9 and 10, variable-size
 chunks such as COPC's, items of other versions) return ``None`` from :func:`plan` and
 the caller re-encodes every field with laspy. A chunk that does not parse as its chunk table says
