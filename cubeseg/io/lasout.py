@@ -108,6 +108,17 @@ def _lazrs_backends() -> tuple[laspy.LazBackend, ...]:
     return tuple(backends)
 
 
+def _las_writer(fh: Any, hdr: laspy.LasHeader, compress: bool) -> laspy.LasWriter:
+    """laspy's writer of ``hdr`` on ``fh`` (left open), LAZ through lazrs where ``compress``."""
+    return laspy.LasWriter(
+        fh,
+        hdr,
+        do_compress=compress,
+        laz_backend=_lazrs_backends() if compress else None,
+        closefd=False,
+    )
+
+
 def _check_extra(extra: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
     for name, arr in extra.items():
@@ -563,13 +574,7 @@ def _write_records(
     n = int(hdr.point_count)
     kept_lo, kept_hi = 255, -1
     old_names = list(hdr.point_format.dtype().names)
-    writer = laspy.LasWriter(
-        fh,
-        new_hdr,
-        do_compress=compress,
-        laz_backend=_lazrs_backends() if compress else None,
-        closefd=False,
-    )
+    writer = _las_writer(fh, new_hdr, compress)
     done = 0
     prefix = _record_prefix(hdr.point_format.dtype(), new_hdr.point_format.dtype())
     # one record buffer for every chunk (every field is set anew in each)
@@ -817,13 +822,7 @@ def _write_from_grid(
                 fin = np.isfinite(xyz).all(axis=1)
                 hdr.offsets = np.floor(xyz[fin].min(axis=0)) if fin.any() else np.zeros(3)
                 hdr.add_extra_dims(params)
-                writer = laspy.LasWriter(
-                    fh,
-                    hdr,
-                    do_compress=compress,
-                    laz_backend=_lazrs_backends() if compress else None,
-                    closefd=False,
-                )
+                writer = _las_writer(fh, hdr, compress)
             assert hdr is not None
             bad = ~np.isfinite(xyz).all(axis=1)
             xyz[bad] = hdr.offsets  # LAS cannot hold NaN; such points have valid = 0

@@ -164,25 +164,28 @@ def plan(source: laspy.LasHeader, out: laspy.LasHeader) -> Plan | None:
 
 
 def _chunk_parts(
-    chunk: memoryview, record: int, n_layers: int, points: int, where: str
-) -> tuple[memoryview, bytes, list[memoryview]]:
-    """(raw first point, count bytes, layers) of one compressed chunk."""
+    buf: memoryview, record: int, n_layers: int, points: int, where: str, size: int | None = None
+) -> tuple[memoryview, bytes, list[memoryview], int]:
+    """(raw first point, count bytes, layers, byte size) of the compressed chunk at the start
+    of ``buf``: of ``size`` bytes (the chunk table's), or as many as its layers take."""
     head = record + 4 + 4 * n_layers
-    if len(chunk) < head:
-        raise Unspliceable(f"{where}: {len(chunk)} bytes, fewer than its first point and sizes")
-    count = struct.unpack_from("<I", chunk, record)[0]
+    if len(buf) < head:
+        raise Unspliceable(f"{where}: {len(buf)} bytes, fewer than its first point and sizes")
+    count = struct.unpack_from("<I", buf, record)[0]
     if count != points:
         raise Unspliceable(f"{where}: holds {count} points, the chunk table says {points}")
-    sizes = struct.unpack_from(f"<{n_layers}I", chunk, record + 4)
-    if head + sum(sizes) != len(chunk):
+    sizes = struct.unpack_from(f"<{n_layers}I", buf, record + 4)
+    if size is not None and head + sum(sizes) != size:
         raise Unspliceable(
-            f"{where}: its layers take {head + sum(sizes)} bytes, the chunk table says {len(chunk)}"
+            f"{where}: its layers take {head + sum(sizes)} bytes, the chunk table says {size}"
         )
+    if head + sum(sizes) > len(buf):
+        raise Unspliceable(f"{where}: its layers take more bytes than there are")
     layers, pos = [], head
     for s in sizes:
-        layers.append(chunk[pos : pos + s])
+        layers.append(buf[pos : pos + s])
         pos += s
-    return chunk[:record], bytes(chunk[record : record + 4]), layers
+    return buf[:record], bytes(buf[record : record + 4]), layers, pos
 
 
 def _grow(hdr: laspy.LasHeader, stats: np.ndarray, m: int) -> None:
@@ -233,7 +236,7 @@ def write(
     cs = p.chunk_size
     n_chunks = -(-n // cs)
     src_fmt, out_fmt = source.point_format, out.point_format
-    src_size, out_size = src_fmt.size, out_fmt.size
+    src_size = src_fmt.size
     src_layers = _LAYERS[_POINT14] + p.colour_layers + p.source_bytes
     stand_layers = _LAYERS[_POINT14] + p.new_bytes
     stand_size = _POINT14_SIZE + p.new_bytes
@@ -310,15 +313,12 @@ def write(
                 points = min(cs, n - c * cs)
                 size = src_table[c][1]
                 where = f"{src}: chunk {c}"
-                first, count, layers = _chunk_parts(
-                    block[at : at + size], src_size, src_layers, points, where
+                first, count, layers, _ = _chunk_parts(
+                    block[at:], src_size, src_layers, points, where, size
                 )
                 at += size
-                stand_chunk = coded[at_stand:]
-                sizes = struct.unpack_from(f"<{stand_layers}I", stand_chunk, stand_size + 4)
-                stand_len = stand_size + 4 + 4 * stand_layers + sum(sizes)
-                _, _, stand_parts = _chunk_parts(
-                    stand_chunk[:stand_len], stand_size, stand_layers, points, f"{where} (stand-in)"
+                _, _, stand_parts, stand_len = _chunk_parts(
+                    coded[at_stand:], stand_size, stand_layers, points, f"{where} (stand-in)"
                 )
                 at_stand += stand_len
                 # the first point raw: the source's record (its new class), then the new bytes
@@ -328,8 +328,9 @@ def write(
                     layers[_CLASS_LAYER] = stand_parts[_CLASS_LAYER]
                 row += sb[c * cs - p0, _POINT14_SIZE:].tobytes()
                 layers += stand_parts[_LAYERS[_POINT14] :]
-                parts += [row, count, struct.pack(f"<{len(layers)}I", *map(len, layers)), *layers]
-                table.append((points, out_size + 4 + 4 * len(layers) + sum(map(len, layers))))
+                chunk = [row, count, struct.pack(f"<{len(layers)}I", *map(len, layers)), *layers]
+                parts += chunk
+                table.append((points, sum(map(len, chunk))))
             if at != len(block) or at_stand != len(coded):
                 raise Unspliceable(f"{src}: chunks {c0}-{c1 - 1} do not add up to their bytes")
             for f in pending:  # at most one block waits to be written

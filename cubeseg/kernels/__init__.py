@@ -317,13 +317,12 @@ class KDTree:
     threads.
 
     A k-d tree: each node splits its points near their median (that of a sample of at most
-    63 of them) along the longest side of its box, down to leaves of at most
-    ``leafsize`` points; the points are sorted into tree order, so a node's points are
-    contiguous in memory (``copy=False``: the caller's C-contiguous float64 array is sorted
-    in place instead of a copy). :meth:`query` is exact:
-    it returns the ``k`` smallest Euclidean distances (``sqrt(dx*dx + dy*dy + dz*dz)`` in
-    float64, the sum in x, y, z order) with the points' indices; among points at the same
-    distance which ones come first is not defined.
+    63 of them) along the longest side of its box, down to leaves of at most ``leafsize``
+    points; the points are sorted into tree order, so a node's points are contiguous in
+    memory (``copy=False``: the caller's C-contiguous float64 array is sorted in place
+    instead of a copy). :meth:`query` is exact: it returns the ``k`` smallest Euclidean
+    distances (``sqrt(dx*dx + dy*dy + dz*dz)`` in float64, the sum in x, y, z order) with the
+    points' indices; among points at the same distance which ones come first is not defined.
     """
 
     def __init__(self, points: np.ndarray, leafsize: int = 16, *, copy: bool = True) -> None:

@@ -220,9 +220,10 @@ def _borrow(
     answer does not depend on how a KD-tree orders ties). Returns float32, one per taker,
     and the number of takers with such a tie.
 
-    With at most ``_SLAB_DONORS`` donors, one k-d tree (:class:`cubeseg.kernels.KDTree`: exact,
-    built and queried on the kernels' threads) over all of them answers every taker. Beyond, the scan is cut into slabs of x
-    holding at most ``_SLAB_DONORS`` donors each; a slab's
+    With at most ``_SLAB_DONORS`` donors, one k-d tree (:class:`cubeseg.kernels.KDTree`:
+    exact, built and queried on the kernels' threads) over all of them answers every taker.
+    Beyond, the scan is cut into slabs of x holding at most ``_SLAB_DONORS`` donors each; a
+    slab's
     takers are answered from a KD-tree of the donors within ``_BORROW_MARGIN`` of the slab.
     A taker whose k-th distance there is not below its distance to the margin's edge (a
     nearer donor could lie beyond) has its k nearest donors within that distance: all the
@@ -639,8 +640,8 @@ def label_scan(
     KD-trees (see there) and the output columns (``10 N``). The LAZ is then streamed in
     chunks of 1 M points. Up to 30 M points, up to 1.5 GB of freed memory is kept for the
     next arrays; Arrow's pool and the rest of the heap are given back between the steps
-    (:func:`cubeseg.memory.keep_freed`, :func:`cubeseg.memory.trim`). Measured: 2.3 GB
-    (``ru_maxrss``) for a 21.7 M-point scan, 5.55 GB (Snakemake's ``max_rss``; 5.67 GB
+    (:func:`cubeseg.memory.keep_freed`, :func:`cubeseg.memory.trim`). Measured: 2.38-2.40 GB
+    (``ru_maxrss``) for a 21.7 M-point scan, 5.20 GB (Snakemake's ``max_rss``; 5.55 GB
     ``ru_maxrss``) for a 99.4 M-point one, the peaks in the neighbour search and in the 3D
     refinement and completion (docs/performance.md).
     """
