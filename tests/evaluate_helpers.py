@@ -21,8 +21,14 @@ def write_labeled_laz(
     tree_id: np.ndarray | None = None,
     classification: np.ndarray | None = None,
     stem_instance: np.ndarray | None = None,
+    stem_prob: np.ndarray | None = None,
+    with_stem_prob: bool = True,
 ) -> Path:
-    """Write a labelled scan as the reproject rule would: LAS 1.4 point format 7, LAZ."""
+    """Write a labelled scan as the reproject rule would: LAS 1.4 point format 7, LAZ.
+
+    ``stem_prob`` defaults to 0.9 where ``stem_label`` is 1, else 0.1; ``with_stem_prob``
+    False writes no ``stem_prob`` dimension (a labelled scan from elsewhere).
+    """
     n = len(xyz)
     header = laspy.LasHeader(point_format=7, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
@@ -32,8 +38,9 @@ def write_labeled_laz(
         extra.append(laspy.ExtraBytesParams("gt_label", np.uint8))
     if tree_id is not None:
         extra.append(laspy.ExtraBytesParams("tree_id", np.int32))
+    if with_stem_prob:
+        extra.append(laspy.ExtraBytesParams("stem_prob", np.float32))
     extra += [
-        laspy.ExtraBytesParams("stem_prob", np.float32),
         laspy.ExtraBytesParams("stem_label", np.uint8),
         laspy.ExtraBytesParams("n_views", np.uint8),
     ]
@@ -50,7 +57,10 @@ def write_labeled_laz(
     if tree_id is not None:
         las.tree_id = tree_id.astype(np.int32)
     las.stem_label = stem_label.astype(np.uint8)
-    las.stem_prob = np.where(stem_label == 1, 0.9, 0.1).astype(np.float32)
+    if with_stem_prob:
+        if stem_prob is None:
+            stem_prob = np.where(stem_label == 1, 0.9, 0.1)
+        las.stem_prob = np.asarray(stem_prob, dtype=np.float32)
     las.n_views = np.ones(n, dtype=np.uint8)
     if stem_instance is not None:
         las.stem_instance = stem_instance.astype(np.uint32)

@@ -24,14 +24,17 @@ from cubeseg.errors import ConfigError, FormatError, ScanReadError
 from cubeseg.evaluation.clustering import cluster_points
 from cubeseg.evaluation.evaluate import evaluate_all, evaluate_scan, make_entries
 from cubeseg.evaluation.metrics import image_iou
-from cubeseg.evaluation.points import has_ground_truth
+from cubeseg.evaluation.points import has_ground_truth, read_stem_points
 from cubeseg.evaluation.tables import IMAGE_IOU_COLUMNS, METRICS_COLUMNS, write_tables
 
 SPEC_METRICS = (
     "dataset, scan, trees, tp, fp, fn, partial, precision, recall, f1, strict_tp, strict_fp, "
     "strict_fn, strict_f1, image_iou_min, image_iou_mean, image_iou_max, point_iou, "
-    "paper_fp, paper_precision, paper_f1"
+    "paper_fp, paper_precision, paper_f1, net_tp, net_fp, net_fn, net_partial, net_precision, "
+    "net_recall, net_f1, net_strict_tp, net_strict_fp, net_strict_fn, net_strict_f1, "
+    "net_point_iou, net_paper_fp, net_paper_precision, net_paper_f1"
 ).split(", ")
+NET_METRICS = [c for c in SPEC_METRICS if c.startswith("net_")]
 SPEC_IMAGE = ["dataset", "scan", "view", "face", "iou"]
 
 
@@ -569,3 +572,198 @@ def test_stem_instance_gives_the_predicted_instances(tmp_path, images):
     row2, _ = evaluate_scan(two, *images, dataset="d", scan="s")
     assert row1["instances"] == 1 and (row1["strict_tp"], row1["strict_fp"]) == (1, 0)
     assert row2["instances"] == 2 and (row2["strict_tp"], row2["strict_fp"]) == (1, 1)
+
+
+# ----------------------------------------------------------------- the network alone (net_)
+
+
+def _line(x, y, n=200, z0=-1.5, height=6.0):
+    return np.c_[np.full(n, x), np.full(n, y), np.linspace(z0, z0 + height, n)]
+
+
+def _net_scan(path, *, with_stem_prob=True):
+    """A scan whose network labels (stem_prob) differ from its final labels (stem_label).
+
+    - tree 1 at (5, 0): stem in both (prob 0.9), stem_instance 1;
+    - tree 2 at (0, -8): the final labels dropped it; the network labels its lowest 60 of
+      200 points (prob exactly the threshold, 0.5; the rest 0.3): a partial net TP;
+    - tree 3 at (-4, 6): stem in the final labels (stem_instance 2) but stem_prob NaN (no
+      view labelled it: the completion did): a net FN;
+    - tree 4 at (20, 0): out of range, stem in both (stem_instance 3): paper_fp in both;
+    - a 4 m pole at (-6, 2), prob 0.7, dropped by the refinement: a net FP;
+    - a flat 20 x 20 ground patch at (8, 3), prob 0.95, dropped by the ground rule: net
+      stem points in range, but no instance (flat);
+    - a pole at (3, 6) at prob 0.49 and background points (prob 0.1 or NaN): no one's stem.
+    """
+    rng = np.random.default_rng(3)
+    g = np.arange(20) * 0.05
+    patch = np.c_[8.0 + np.repeat(g, 20), 3.0 + np.tile(g, 20), np.full(400, -1.5)]
+    r, a = rng.uniform(10, 14, 300), rng.uniform(0, 2 * np.pi, 300)
+    background = np.c_[r * np.cos(a), r * np.sin(a), np.full(300, -1.5)]
+    lower = np.arange(200) < 60
+    # (xyz, gt_label, tree_id, stem_label, stem_prob, stem_instance)
+    parts = [
+        (_line(5.0, 0.0), 1, 1, 1, 0.9, 1),
+        (_line(0.0, -8.0), 1, 2, 0, np.where(lower, 0.5, 0.3), 0),
+        (_line(-4.0, 6.0), 1, 3, 1, np.nan, 2),
+        (_line(20.0, 0.0), 1, 4, 1, 0.9, 3),
+        (_line(-6.0, 2.0, n=100, height=4.0), 0, 0, 0, 0.7, 0),
+        (patch, 0, 0, 0, 0.95, 0),
+        (_line(3.0, 6.0, n=100, height=4.0), 0, 0, 0, 0.49, 0),
+        (background, 0, 0, 0, np.where(np.arange(300) < 150, 0.1, np.nan), 0),
+    ]
+
+    def column(k: int) -> np.ndarray:
+        return np.concatenate([np.broadcast_to(np.asarray(p[k], float), len(p[0])) for p in parts])
+
+    xyz = np.concatenate([p[0] for p in parts])
+    gt, tid, label, prob, inst = (column(k) for k in range(1, 6))
+    return write_labeled_laz(
+        path, xyz, label.astype(np.uint8), gt_label=gt, tree_id=tid,
+        stem_instance=inst.astype(np.uint32), stem_prob=prob.astype(np.float32),
+        with_stem_prob=with_stem_prob,
+    )  # fmt: skip
+
+
+#: Hand-counted answer of _net_scan at the default settings (15 m, 0.3 m, 10 points, 1 m).
+FINAL_ANSWER = {
+    "trees": 3, "tp": 2, "fp": 0, "fn": 1, "partial": 0, "strict_tp": 2, "strict_fp": 0,
+    "strict_fn": 1, "paper_fp": 1, "instances": 3, "point_intersection": 400,
+    "point_union": 600, "pred_points_in_range": 400, "gt_points_in_range": 600,
+    "precision": 1.0, "recall": 2 / 3, "f1": 4 / 5, "strict_f1": 4 / 5,
+    "point_iou": 400 / 600, "paper_precision": 2 / 3, "paper_f1": 4 / 6,
+}  # fmt: skip
+NET_ANSWER = {
+    "net_tp": 2, "net_fp": 1, "net_fn": 1, "net_partial": 1, "net_strict_tp": 2,
+    "net_strict_fp": 1, "net_strict_fn": 1, "net_paper_fp": 2, "net_instances": 4,
+    # in range: gt 600 (trees 1-3); net 200 + 60 + 100 (pole) + 400 (patch) = 760
+    "net_point_intersection": 260, "net_point_union": 1100, "net_pred_points_in_range": 760,
+    "net_precision": 2 / 3, "net_recall": 2 / 3, "net_f1": 4 / 6, "net_strict_f1": 4 / 6,
+    "net_point_iou": 260 / 1100, "net_paper_precision": 2 / 4, "net_paper_f1": 4 / 7,
+}  # fmt: skip
+
+
+def test_net_columns_score_the_network_alone(tmp_path, images, caplog):
+    laz = _net_scan(tmp_path / "net.laz")
+    with caplog.at_level(logging.INFO, logger="cubeseg.evaluation.evaluate"):
+        row, _ = evaluate_scan(laz, *images, dataset="ds", scan="s", threshold=0.5)
+    for key, want in {**FINAL_ANSWER, **NET_ANSWER}.items():
+        assert row[key] == pytest.approx(want), key
+    assert set(NET_METRICS) <= set(row)
+    msg = next(r.getMessage() for r in caplog.records if r.getMessage().startswith("ds/s:"))
+    assert "network alone: recall 0.667, strict F1 0.667, point IoU 0.236" in msg
+    # the threshold is the setting's: at 0.45 the 0.49 pole is a second net FP, the lower
+    # threshold does not touch the final columns
+    low, _ = evaluate_scan(laz, *images, dataset="ds", scan="s", threshold=0.45)
+    assert (low["net_fp"], low["net_strict_fp"], low["net_instances"]) == (2, 2, 5)
+    assert {k: low[k] for k in FINAL_ANSWER} == {k: row[k] for k in FINAL_ANSWER}
+
+
+def test_net_points_are_read_in_the_same_pass_and_kept_bounded(tmp_path):
+    laz = _net_scan(tmp_path / "net.laz")
+    one = read_stem_points(laz, detection_range_m=15.0, origin=(0, 0, 0), chunk_points=10**6)
+    many = read_stem_points(laz, detection_range_m=15.0, origin=(0, 0, 0), chunk_points=97)
+    # kept: stem in the truth (trees 1-4), the final labels or the network's labels; the
+    # 0.49 pole and the background are only counted
+    assert len(one.gt) == 4 * 200 + 100 + 400 and one.n_points == 1700
+    assert int(one.net.sum()) == 200 + 60 + 200 + 100 + 400
+    assert int(one.pred.sum()) == 600 and int((one.gt & ~one.pred & ~one.net).sum()) == 140
+    for name in ("xyz", "gt", "pred", "net", "instance", "tree_id"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(many, name), err_msg=name)
+    assert (many.net_point_intersection, many.net_point_union) == (260, 1100)
+    assert many.net_pred_points_in_range == 760
+
+
+def test_scan_without_stem_prob_has_nan_net_columns(tmp_path, images):
+    with_prob, _ = evaluate_scan(_net_scan(tmp_path / "a.laz"), *images, dataset="d", scan="s")
+    laz = _net_scan(tmp_path / "b.laz", with_stem_prob=False)
+    assert (
+        read_stem_points(laz, detection_range_m=15.0, origin=(0, 0, 0), chunk_points=99).net is None
+    )
+    row, _ = evaluate_scan(laz, *images, dataset="d", scan="s")
+    for key in [*NET_METRICS, *NET_ANSWER]:
+        assert math.isnan(row[key]), key
+    # the final columns do not depend on stem_prob
+    final = [c for c in SPEC_METRICS if not c.startswith("net_")] + list(FINAL_ANSWER)
+    assert {k: row[k] for k in final} == {k: with_prob[k] for k in final}
+
+
+def test_net_columns_equal_the_final_ones_when_both_are_clustered(tmp_path, images):
+    """Without stem_instance and with stem_prob = the label (as 3DFin's), net = final."""
+    row, _ = _eval(tmp_path, standard_scene(), images)
+    for col in NET_METRICS:
+        assert row[col] == row[col.removeprefix("net_")], col
+
+
+def test_net_all_row_sums_and_recomputes(tmp_path):
+    net_a = dict(net_tp=3, net_fp=0, net_fn=1, net_partial=1, net_strict_tp=2, net_strict_fp=1,
+                 net_strict_fn=2, net_paper_fp=1, net_point_intersection=10,
+                 net_point_union=40, net_pred_points_in_range=20, net_instances=4)  # fmt: skip
+    net_b = dict(net_tp=0, net_fp=3, net_fn=2, net_partial=0, net_strict_tp=0, net_strict_fp=3,
+                 net_strict_fn=2, net_paper_fp=4, net_point_intersection=30,
+                 net_point_union=40, net_pred_points_in_range=35, net_instances=3)  # fmt: skip
+    a = _row("d1", "s1", trees=4, tp=3, fn=1, strict_tp=3, strict_fn=1, **net_a)
+    b = _row("d1", "s2", trees=2, tp=1, fn=1, strict_tp=1, strict_fn=1, **net_b)
+    c = _row("d2", "s1", trees=1, tp=1, strict_tp=1, **net_a)
+    d = _row("d2", "s2", trees=1, tp=1, strict_tp=1)  # no stem_prob: no net counts
+    d.update(dict.fromkeys(net_a, math.nan))
+    results = [(r, _imgs(r["dataset"], r["scan"], [])) for r in (a, b, c, d)]
+    mcsv, icsv = tmp_path / "metrics.csv", tmp_path / "image_iou.csv"
+    frame = write_tables(results, mcsv, icsv)
+    assert frame["net_instances"].tolist()[:3] == [4, 3, 7]
+    m = pd.read_csv(mcsv)
+    assert list(m.columns) == SPEC_METRICS
+    tot = m.iloc[2]
+    assert (tot.scan, tot.net_tp, tot.net_fp, tot.net_fn, tot.net_partial) == ("all", 3, 3, 3, 1)
+    assert (tot.net_strict_tp, tot.net_strict_fp, tot.net_strict_fn) == (2, 4, 4)
+    assert tot.net_paper_fp == 5
+    assert tot.net_precision == pytest.approx(3 / 6)  # not the mean of 1.0 and 0.0
+    assert tot.net_recall == pytest.approx(3 / 6)
+    assert tot.net_f1 == pytest.approx(6 / (6 + 3 + 3))
+    assert tot.net_strict_f1 == pytest.approx(4 / (4 + 4 + 4))
+    assert tot.net_point_iou == pytest.approx(40 / 80)  # not the mean of 0.25 and 0.75
+    assert tot.net_paper_precision == pytest.approx(3 / 8)
+    assert tot.net_paper_f1 == pytest.approx(6 / (6 + 5 + 3))
+    # d2: one scan without stem_prob: its row and the dataset's all row are empty (NaN)
+    assert m.iloc[3].net_tp == 3  # (the hand-made per-scan rows carry no ratios)
+    assert m.iloc[4][NET_METRICS].isna().all() and m.iloc[5][NET_METRICS].isna().all()
+    assert m.iloc[5].tp == 2 and m.iloc[5].recall == 1.0  # the final columns are summed
+    # counts are written as integers, an absent one as an empty field
+    lines = mcsv.read_text().splitlines()
+    first, total = (
+        dict(zip(lines[0].split(","), lines[i].split(","), strict=True)) for i in (1, 3)
+    )
+    assert (first["net_tp"], first["net_fp"]) == ("3", "0")
+    assert (total["net_tp"], total["net_precision"]) == ("3", "0.5")
+    d2 = dict(zip(lines[0].split(","), lines[5].split(","), strict=True))
+    assert d2["net_tp"] == d2["net_point_iou"] == ""
+
+
+def test_evaluate_all_writes_net_columns_per_scan_and_dataset(tmp_path, images):
+    faces, pred = images
+    net = _net_scan(tmp_path / "net.laz")
+    std = standard_scene().write(tmp_path / "std.laz")
+    noprob = _net_scan(tmp_path / "noprob.laz", with_stem_prob=False)
+    entries = make_entries(
+        ["ds", "ds", "other", "other"], ["a", "b", "a", "c"], [net, std, net, noprob],
+        [faces] * 4, [pred] * 4,
+    )  # fmt: skip
+    mcsv, icsv = tmp_path / "metrics.csv", tmp_path / "image_iou.csv"
+    frame = evaluate_all(entries, mcsv, icsv, threshold=0.5).set_index(["dataset", "scan"])
+    m = pd.read_csv(mcsv).set_index(["dataset", "scan"])
+    assert list(m.reset_index().columns) == SPEC_METRICS
+    a, b, tot = m.loc[("ds", "a")], m.loc[("ds", "b")], m.loc[("ds", "all")]
+    for key in NET_METRICS:
+        if key in NET_ANSWER:
+            assert a[key] == pytest.approx(NET_ANSWER[key]), key
+    assert tot.net_tp == a.net_tp + b.net_tp == 2 + 2
+    assert tot.net_fp == 1 + b.net_fp and tot.net_paper_fp == 2 + b.net_paper_fp
+    raw = frame.loc[("ds", "b")]
+    assert tot.net_point_iou == pytest.approx(
+        (260 + raw.net_point_intersection) / (1100 + raw.net_point_union)
+    )
+    assert tot.point_iou == pytest.approx((400 + raw.point_intersection) / (600 + raw.point_union))
+    assert m.loc[("other", "a"), "net_f1"] == pytest.approx(4 / 6)
+    assert m.loc[("other", "c"), NET_METRICS].isna().all()
+    assert m.loc[("other", "all"), NET_METRICS].isna().all()
+    assert m.loc[("other", "all"), "tp"] == 4

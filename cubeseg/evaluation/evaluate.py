@@ -14,6 +14,11 @@ Two families of figures are computed for every (dataset, scan) pair:
   image (view x face) and the IoU of stem points in 3D within the detection
   range.
 
+Both are computed for the final labels (``stem_label``, ``stem_instance``) and, under the
+prefix ``net_``, for the network alone: ``stem_prob >= threshold``, the depth-tested
+reprojection of the face predictions before the ground rule, the refinement and the
+completion, its instances formed by the evaluation's clustering.
+
 The exact rules are in ``docs/evaluation.md``; the functions here are what the
 workflow's ``evaluate`` rule calls through :func:`evaluate_all`.
 """
@@ -21,6 +26,7 @@ workflow's ``evaluate`` rule calls through :func:`evaluate_all`.
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -31,7 +37,12 @@ import pandas as pd
 from cubeseg.errors import ConfigError
 from cubeseg.evaluation.metrics import count_trees, image_iou, summarize
 from cubeseg.evaluation.points import has_ground_truth, read_stem_points
-from cubeseg.evaluation.tables import IMAGE_IOU_COLUMNS, empty_image_table, write_tables
+from cubeseg.evaluation.tables import (
+    IMAGE_IOU_COLUMNS,
+    NET_SUMS,
+    empty_image_table,
+    write_tables,
+)
 from cubeseg.io.stores import invalid, open_faces, open_predictions
 
 __all__ = ["evaluate_all", "evaluate_scan", "make_entries"]
@@ -103,8 +114,10 @@ def evaluate_scan(
     ----------
     labeled_laz
         Labelled LAS/LAZ with dimensions ``gt_label`` and ``stem_label`` (and
-        ``tree_id`` for synthetic scans); only x, y, z and the extra
-        dimensions are decompressed, in chunks of ``chunk_points``.
+        ``tree_id`` for synthetic scans, ``stem_instance`` and ``stem_prob`` when the
+        reproject rule wrote it); only x, y, z and the extra dimensions are
+        decompressed, in chunks of ``chunk_points``. Without ``stem_prob`` the
+        ``net_`` columns are NaN.
     faces_zarr
         Faces store of the scan (``gt_mask``, ``point_index``, attribute ``faces``);
         not read (may be None) when ``predictions_zarr`` is None.
@@ -115,7 +128,8 @@ def evaluate_scan(
     dataset, scan
         Names written into the row and the image table.
     threshold
-        Stem probability threshold of the face images (``reprojection.threshold``).
+        Stem probability threshold (``reprojection.threshold``) of the face images and of
+        the network's point labels ``stem_prob >= threshold`` (the ``net_`` columns).
     detection_range_m
         Horizontal distance from the scanner of evaluated tree bases and points.
     cluster_distance_m, min_cluster_points
@@ -145,14 +159,16 @@ def evaluate_scan(
         ``row``: dict with every column of :data:`METRICS_COLUMNS` plus raw
         sums (``point_intersection``, ``point_union``, ``gt_points_in_range``,
         ``pred_points_in_range``, ``instances``, ``n_points``,
-        ``gt_stem_images``) used to aggregate scans.  ``image_iou``: one row
+        ``gt_stem_images``, and :data:`NET_SUMS`: NaN without ``stem_prob``) used to
+        aggregate scans.  ``image_iou``: one row
         per (view, face) with the columns of :data:`IMAGE_IOU_COLUMNS` plus
         the ``intersection``, ``union`` and ``gt_pixels`` pixel counts.
 
     Notes
     -----
-    Memory: the points that are stem in the ground truth or the prediction are
-    kept (about 40 bytes each, plus about 60 bytes each while clustering);
+    Memory: the points that are stem in the ground truth, the final labels or the
+    network's labels are kept (about 45 bytes each, plus about 60 bytes each while
+    clustering);
     every other point is only counted, one chunk of ``chunk_points`` (about
     30 bytes per point of working arrays) at a time.  The face images are read
     one (view, face) at a time.
@@ -179,6 +195,7 @@ def evaluate_scan(
         detection_range_m=detection_range_m,
         origin=origin,
         chunk_points=int(chunk_points),
+        threshold=float(threshold),
     )
     counts = count_trees(
         pts,
@@ -210,10 +227,19 @@ def evaluate_scan(
         n_points=pts.n_points,
         gt_stem_images=int((images["gt_pixels"] > 0).sum()),
     )
+    if pts.net is None:  # a labelled scan from elsewhere: no network probability
+        row.update(dict.fromkeys(NET_SUMS, math.nan))
+    else:
+        row.update(
+            net_point_intersection=pts.net_point_intersection,
+            net_point_union=pts.net_point_union,
+            net_pred_points_in_range=pts.net_pred_points_in_range,
+        )
     row.update(summarize(row, images["iou"]))
     log.info(
         "%s/%s: %d trees in range, TP %d, FP %d, FN %d, partial %d, strict TP %d; "
-        "F1 %.3f, point IoU %.3f, mean image IoU %.3f",
+        "F1 %.3f, point IoU %.3f, mean image IoU %.3f; network alone: recall %.3f, "
+        "strict F1 %.3f, point IoU %.3f",
         dataset,
         scan,
         row["trees"],
@@ -225,6 +251,9 @@ def evaluate_scan(
         row["f1"],
         row["point_iou"],
         row["image_iou_mean"],
+        row["net_recall"],
+        row["net_strict_f1"],
+        row["net_point_iou"],
     )
     return row, images
 

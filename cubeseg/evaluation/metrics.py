@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -16,7 +17,10 @@ from cubeseg.evaluation.clustering import base_distance, cluster_points, drop_sh
 from cubeseg.evaluation.iou import iou
 from cubeseg.evaluation.points import ScanPoints
 
-__all__ = ["count_trees", "f1", "image_iou", "ratio", "summarize"]
+__all__ = ["NET", "count_trees", "f1", "image_iou", "ratio", "summarize"]
+
+#: Prefix of the columns scoring the network's own labels (``stem_prob >= threshold``).
+NET = "net_"
 
 
 def ratio(num: float, den: float) -> float:
@@ -29,23 +33,21 @@ def f1(tp: float, fp: float, fn: float) -> float:
     return ratio(2 * tp, 2 * tp + fp + fn)
 
 
-def count_trees(
-    pts: ScanPoints,
-    *,
-    detection_range_m: float,
-    cluster_distance_m: float,
-    min_cluster_points: int,
-    partial_fraction: float,
-    fp_range_m: float | None,
-    min_instance_height_m: float = 0.0,
-) -> dict[str, int]:
-    """Paper counting and strict matching from the gt/pred stem points of one scan.
+@dataclass(frozen=True)
+class _Truth:
+    """The ground-truth trees of one scan's kept points."""
 
-    ``fp_range_m`` limits the FP candidates (``None``: ``detection_range_m``);
-    ``paper_fp`` counts every instance overlapping no in-range tree, wherever it is.
-    """
-    if fp_range_m is None:
-        fp_range_m = detection_range_m
+    gt_idx: np.ndarray  # kept points that are stem points of a tree
+    tree_of: np.ndarray  # tree (0..n_trees-1) of each gt_idx point
+    tree_idx: np.ndarray  # (M,) tree of every kept point, -1 = none
+    in_range: np.ndarray  # (n_trees,) bool: stem base within the detection range
+    n_stem: np.ndarray  # (n_trees,) stem points per tree
+
+
+def _truth_trees(
+    pts: ScanPoints, *, detection_range_m: float, cluster_distance_m: float, min_cluster_points: int
+) -> _Truth:
+    """The ground-truth trees: ``tree_id`` or, without it, clusters of the gt stem points."""
     m = len(pts.gt)
     # ground-truth tree of every kept point: index into the tree table, -1 = none
     gt_idx = np.flatnonzero(pts.gt)
@@ -59,23 +61,25 @@ def count_trees(
     n_trees = int(tree_of.max()) + 1 if len(tree_of) else 0
     tree_idx = np.full(m, -1, dtype=np.int64)
     tree_idx[gt_idx] = tree_of
-
     if n_trees:
         in_range = base_distance(pts.xyz[gt_idx], tree_of, n_trees) <= detection_range_m
         n_stem = np.bincount(tree_of, minlength=n_trees)
-        n_hit = np.bincount(tree_of, weights=pts.pred[gt_idx], minlength=n_trees)
     else:
         in_range = np.zeros(0, dtype=bool)
-        n_stem = n_hit = np.zeros(0)
-    detected = in_range & (n_hit > 0)
-    trees = int(in_range.sum())
-    tp = int(detected.sum())
-    partial = int((detected & (n_hit < partial_fraction * n_stem)).sum())
+        n_stem = np.zeros(0)
+    return _Truth(gt_idx, tree_of, tree_idx, in_range, n_stem)
 
-    # predicted instances: the scan's own (stem_instance, the refinement's) or clusters
-    pred_idx = np.flatnonzero(pts.pred)
-    if pts.instance is not None:
-        ids = pts.instance[pred_idx]
+
+def _instances(
+    xyz: np.ndarray,
+    ids: np.ndarray | None,
+    *,
+    cluster_distance_m: float,
+    min_cluster_points: int,
+    min_instance_height_m: float,
+) -> np.ndarray:
+    """Instance 0..K-1 (-1 none) of each predicted stem point: its ``ids`` or clusters."""
+    if ids is not None:
         _, inst = np.unique(ids, return_inverse=True)
         inst = inst.astype(np.int64) - (1 if (ids == 0).any() else 0)  # id 0 -> -1
         inst[ids == 0] = -1
@@ -86,8 +90,40 @@ def count_trees(
             _, inst2 = np.unique(inst, return_inverse=True)
             inst = inst2.astype(np.int64) - (1 if (inst < 0).any() else 0)
     else:
-        inst = cluster_points(pts.xyz[pred_idx], cluster_distance_m, min_cluster_points)
-    inst = drop_short_instances(inst, pts.xyz[pred_idx, 2], min_instance_height_m)
+        inst = cluster_points(xyz, cluster_distance_m, min_cluster_points)
+    return drop_short_instances(inst, xyz[:, 2], min_instance_height_m)
+
+
+def _score_labels(
+    xyz: np.ndarray,
+    truth: _Truth,
+    pred: np.ndarray,
+    instance: np.ndarray | None,
+    *,
+    cluster_distance_m: float,
+    min_cluster_points: int,
+    partial_fraction: float,
+    fp_range_m: float,
+    min_instance_height_m: float,
+) -> dict[str, int]:
+    """The counts of one labelling ``pred`` (kept points) against ``truth``."""
+    in_range, tree_idx = truth.in_range, truth.tree_idx
+    n_trees = len(in_range)
+    n_hit = np.bincount(truth.tree_of, weights=pred[truth.gt_idx], minlength=n_trees)
+    detected = in_range & (n_hit > 0)
+    trees = int(in_range.sum())
+    tp = int(detected.sum())
+    partial = int((detected & (n_hit < partial_fraction * truth.n_stem)).sum())
+
+    # predicted instances: the scan's own (stem_instance, the refinement's) or clusters
+    pred_idx = np.flatnonzero(pred)
+    inst = _instances(
+        xyz[pred_idx],
+        None if instance is None else instance[pred_idx],
+        cluster_distance_m=cluster_distance_m,
+        min_cluster_points=min_cluster_points,
+        min_instance_height_m=min_instance_height_m,
+    )
     n_inst = int(inst.max()) + 1 if len(inst) and inst.max() >= 0 else 0
     t = tree_idx[pred_idx]
     ok = (inst >= 0) & (t >= 0)
@@ -99,7 +135,7 @@ def count_trees(
     candidate = np.ones(n_inst, dtype=bool)
     if n_inst:
         kept = inst >= 0
-        candidate = base_distance(pts.xyz[pred_idx[kept]], inst[kept], n_inst) <= fp_range_m
+        candidate = base_distance(xyz[pred_idx[kept]], inst[kept], n_inst) <= fp_range_m
     not_overlapping = np.ones(n_inst, dtype=bool)
     not_overlapping[overlapping] = False
     fp = int((candidate & not_overlapping).sum())
@@ -121,7 +157,7 @@ def count_trees(
     return {
         "trees": trees,
         "tp": tp,
-        "fp": int(fp),
+        "fp": fp,
         "fn": trees - tp,
         "partial": partial,
         "strict_tp": strict_tp,
@@ -130,6 +166,61 @@ def count_trees(
         "paper_fp": paper_fp,
         "instances": n_inst,
     }
+
+
+def count_trees(
+    pts: ScanPoints,
+    *,
+    detection_range_m: float,
+    cluster_distance_m: float,
+    min_cluster_points: int,
+    partial_fraction: float,
+    fp_range_m: float | None,
+    min_instance_height_m: float = 0.0,
+) -> dict[str, int]:
+    """Paper counting and strict matching from the gt/pred stem points of one scan.
+
+    Parameters
+    ----------
+    pts
+        The scan's kept points (:func:`read_stem_points`).
+    detection_range_m, cluster_distance_m, min_cluster_points, partial_fraction
+        See :func:`cubeseg.evaluation.evaluate.evaluate_scan`.
+    fp_range_m
+        Limits the FP candidates (``None``: ``detection_range_m``); ``paper_fp`` counts
+        every instance overlapping no in-range tree, wherever it is.
+    min_instance_height_m
+        Shorter instances are dropped (0 keeps all).
+
+    Returns
+    -------
+    dict
+        ``trees, tp, fp, fn, partial, strict_tp, strict_fp, strict_fn, paper_fp,
+        instances`` of the final labels (``pts.pred``, instances ``pts.instance`` when
+        given, else clusters); when ``pts.net`` is not None also the same counts but
+        ``trees`` of the network's labels, prefixed ``net_``: its instances are always
+        clusters. The ground-truth trees are formed once for both.
+    """
+    if fp_range_m is None:
+        fp_range_m = detection_range_m
+    truth = _truth_trees(
+        pts,
+        detection_range_m=detection_range_m,
+        cluster_distance_m=cluster_distance_m,
+        min_cluster_points=min_cluster_points,
+    )
+    rules: dict[str, Any] = {
+        "cluster_distance_m": cluster_distance_m,
+        "min_cluster_points": min_cluster_points,
+        "partial_fraction": partial_fraction,
+        "fp_range_m": fp_range_m,
+        "min_instance_height_m": min_instance_height_m,
+    }
+    counts = _score_labels(pts.xyz, truth, pts.pred, pts.instance, **rules)
+    if pts.net is not None:
+        net = _score_labels(pts.xyz, truth, pts.net, None, **rules)
+        counts.update({f"{NET}{k}": v for k, v in net.items() if k != "trees"})
+    return counts
 
 
 def image_iou(
@@ -179,6 +270,29 @@ def iou_stats(ious: Iterable[float] | np.ndarray) -> tuple[float, float, float]:
     return float(vals.min()), float(vals.mean()), float(vals.max())
 
 
+def _ratios(counts: Mapping[str, Any], prefix: str) -> dict[str, float]:
+    """The ratio columns of the counts named ``prefix + name``; all NaN when any is missing."""
+    names = ("tp", "fp", "fn", "strict_tp", "strict_fp", "strict_fn", "paper_fp",
+             "point_intersection", "point_union")  # fmt: skip
+    values = [counts.get(prefix + k) for k in names]
+    if any(v is None or (isinstance(v, float | np.floating) and math.isnan(v)) for v in values):
+        return dict.fromkeys(
+            (prefix + k for k in ("precision", "recall", "f1", "strict_f1", "point_iou",
+                                  "paper_precision", "paper_f1")),
+            math.nan,
+        )  # fmt: skip
+    tp, fp, fn, s_tp, s_fp, s_fn, paper_fp, inter, union = values
+    return {
+        f"{prefix}precision": ratio(tp, tp + fp),
+        f"{prefix}recall": ratio(tp, tp + fn),
+        f"{prefix}f1": f1(tp, fp, fn),
+        f"{prefix}strict_f1": f1(s_tp, s_fp, s_fn),
+        f"{prefix}point_iou": iou(inter, union),
+        f"{prefix}paper_precision": ratio(tp, tp + paper_fp),
+        f"{prefix}paper_f1": f1(tp, paper_fp, fn),
+    }
+
+
 def summarize(counts: Mapping[str, Any], image_ious: Iterable[float]) -> dict[str, Any]:
     """Compute the metric columns from raw counts and per-image IoUs.
 
@@ -186,8 +300,9 @@ def summarize(counts: Mapping[str, Any], image_ious: Iterable[float]) -> dict[st
     ----------
     counts
         Mapping with the count columns (``trees, tp, fp, fn, partial,
-        strict_tp, strict_fp, strict_fn``) and ``point_intersection``,
-        ``point_union``.
+        strict_tp, strict_fp, strict_fn, paper_fp``) and ``point_intersection``,
+        ``point_union``; optionally the same with the prefix ``net_`` (the network's
+        own labels), NaN or absent when the scan has none.
     image_ious
         IoU of every image; NaN entries are ignored.
 
@@ -196,21 +311,13 @@ def summarize(counts: Mapping[str, Any], image_ious: Iterable[float]) -> dict[st
     dict
         ``precision, recall, f1, strict_f1, image_iou_min, image_iou_mean,
         image_iou_max, point_iou, paper_precision, paper_f1`` (the last two from
-        ``paper_fp``).  Ratios with a zero denominator are 0, except the IoUs, which
-        are NaN when their union is empty.
+        ``paper_fp``), and ``net_precision, net_recall, net_f1, net_strict_f1,
+        net_point_iou, net_paper_precision, net_paper_f1`` by the same rules from the
+        ``net_`` counts (all NaN when one of those is NaN or absent).  Ratios with a zero
+        denominator are 0, except the IoUs, which are NaN when their union is empty.
     """
-    tp, fp, fn = counts["tp"], counts["fp"], counts["fn"]
-    paper_fp = counts["paper_fp"]
     lo, mean, hi = iou_stats(np.fromiter(image_ious, dtype=np.float64))
-    return {
-        "precision": ratio(tp, tp + fp),
-        "recall": ratio(tp, tp + fn),
-        "f1": f1(tp, fp, fn),
-        "strict_f1": f1(counts["strict_tp"], counts["strict_fp"], counts["strict_fn"]),
-        "image_iou_min": lo,
-        "image_iou_mean": mean,
-        "image_iou_max": hi,
-        "point_iou": iou(counts["point_intersection"], counts["point_union"]),
-        "paper_precision": ratio(tp, tp + paper_fp),
-        "paper_f1": f1(tp, paper_fp, fn),
-    }
+    out: dict[str, Any] = {"image_iou_min": lo, "image_iou_mean": mean, "image_iou_max": hi}
+    out.update(_ratios(counts, ""))
+    out.update(_ratios(counts, NET))
+    return out

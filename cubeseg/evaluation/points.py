@@ -1,8 +1,10 @@
-"""The points of a labelled LAZ that the evaluation needs: stem in the truth or the prediction.
+"""The points of a labelled LAZ that the evaluation needs: stem in the truth or a prediction.
 
 The labelled LAZ itself (its dimensions, the writer) is owned by :mod:`cubeseg.io.lasout`;
 this module streams one through it, counting every point in range and keeping only the
-stem points.
+stem points. Two predictions are read: the final labels (``stem_label``, and the refined
+``stem_instance`` ids when present) and, when the file has ``stem_prob``, the network's own
+labels ``stem_prob >= threshold`` (NaN: not stem), before the ground rule and refinement.
 """
 
 from __future__ import annotations
@@ -47,7 +49,13 @@ def has_ground_truth(labeled_laz: str | os.PathLike[str]) -> bool:
 
 @dataclass
 class ScanPoints:
-    """Points of a labelled scan that are stem in the ground truth or the prediction."""
+    """Points of a labelled scan that are stem in the ground truth or a prediction.
+
+    ``pred`` is the final labelling (``stem_label``), ``net`` the network's own
+    (``stem_prob >= threshold``; None when the file has no ``stem_prob``). The in-range
+    counts (``point_*``, ``*_points_in_range``) are over every point read, not only the
+    kept ones; the ``net_`` ones are 0 when ``net`` is None.
+    """
 
     xyz: np.ndarray  # (M, 3) float64, relative to the scanner
     gt: np.ndarray  # (M,) bool
@@ -59,6 +67,18 @@ class ScanPoints:
     gt_points_in_range: int
     pred_points_in_range: int
     instance: np.ndarray | None = None  # (M,) int64 stem_instance (0 none) or None
+    net: np.ndarray | None = None  # (M,) bool stem_prob >= threshold, or None
+    net_point_intersection: int = 0
+    net_point_union: int = 0
+    net_pred_points_in_range: int = 0
+
+
+def _in_range_counts(gt: np.ndarray, pred: np.ndarray, in_range: np.ndarray) -> np.ndarray:
+    """``[|gt & pred|, |gt | pred|, |pred|]`` among the points ``in_range``, as int64."""
+    g, p = gt & in_range, pred & in_range
+    return np.array(
+        [np.count_nonzero(g & p), np.count_nonzero(g | p), np.count_nonzero(p)], dtype=np.int64
+    )
 
 
 def read_stem_points(
@@ -67,11 +87,39 @@ def read_stem_points(
     detection_range_m: float,
     origin: Sequence[float],
     chunk_points: int,
+    threshold: float = 0.5,
 ) -> ScanPoints:
-    """Stream a labelled LAZ: count the stem points in range, keep those stem in either."""
+    """Stream a labelled LAZ: count the stem points in range, keep those stem in any labelling.
+
+    Parameters
+    ----------
+    path
+        Labelled LAS/LAZ with ``gt_label`` and ``stem_label``; ``tree_id``,
+        ``stem_instance`` and ``stem_prob`` are read when present.
+    detection_range_m
+        Horizontal distance from ``origin`` of the points counted in range.
+    origin
+        Scanner position in the file's coordinates; the kept ``xyz`` are relative to it.
+    chunk_points
+        Points decompressed at a time.
+    threshold
+        The network's labels are ``stem_prob >= threshold`` (NaN: not stem).
+
+    Returns
+    -------
+    ScanPoints
+        The points stem in the ground truth, the final labels or the network's labels,
+        with the in-range counts of every point read.
+
+    Notes
+    -----
+    One pass over the file; only x, y, z and the extra dimensions are decompressed. Memory:
+    about 45 bytes per kept point plus one chunk's working arrays.
+    """
     names = require_dimensions(path, _REQUIRED_DIMS)
     has_tree = "tree_id" in names
     has_inst = "stem_instance" in names
+    has_prob = "stem_prob" in names
     sel = (
         laspy.DecompressionSelection.XY_RETURNS_CHANNEL
         | laspy.DecompressionSelection.Z
@@ -80,9 +128,11 @@ def read_stem_points(
     ox, oy, oz = (float(v) for v in origin)
     r2max = float(detection_range_m) ** 2
     parts: dict[str, list[np.ndarray]] = {
-        "x": [], "y": [], "z": [], "gt": [], "pred": [], "t": [], "i": []
+        "x": [], "y": [], "z": [], "gt": [], "pred": [], "net": [], "t": [], "i": []
     }  # fmt: skip
-    n = inter = union = gt_in = pred_in = 0
+    n = gt_in = 0
+    final_counts = np.zeros(3, dtype=np.int64)
+    net_counts = np.zeros(3, dtype=np.int64)
     try:
         with laspy.open(path, decompression_selection=sel) as reader:
             for chunk in reader.chunk_iterator(chunk_points):
@@ -92,11 +142,15 @@ def read_stem_points(
                 pred = np.asarray(chunk["stem_label"]) == 1
                 inr = x * x + y * y <= r2max
                 n += len(x)
-                inter += int(np.count_nonzero(gt & pred & inr))
-                union += int(np.count_nonzero((gt | pred) & inr))
                 gt_in += int(np.count_nonzero(gt & inr))
-                pred_in += int(np.count_nonzero(pred & inr))
+                final_counts += _in_range_counts(gt, pred, inr)
                 keep = gt | pred
+                net = None
+                if has_prob:
+                    with np.errstate(invalid="ignore"):
+                        net = np.asarray(chunk["stem_prob"]) >= threshold  # NaN -> False
+                    net_counts += _in_range_counts(gt, net, inr)
+                    keep |= net
                 if not keep.any():
                     continue
                 parts["x"].append(x[keep])
@@ -104,6 +158,8 @@ def read_stem_points(
                 parts["z"].append(np.asarray(chunk.z, dtype=np.float64)[keep] - oz)
                 parts["gt"].append(gt[keep])
                 parts["pred"].append(pred[keep])
+                if net is not None:
+                    parts["net"].append(net[keep])
                 if has_tree:
                     parts["t"].append(np.asarray(chunk["tree_id"]).astype(np.int64)[keep])
                 if has_inst:
@@ -118,6 +174,8 @@ def read_stem_points(
         return np.concatenate(parts[key]) if parts[key] else np.empty(0, dtype=dtype)
 
     xyz = np.column_stack([cat("x", np.float64), cat("y", np.float64), cat("z", np.float64)])
+    inter, union, pred_in = (int(v) for v in final_counts)
+    net_inter, net_union, net_in = (int(v) for v in net_counts)
     return ScanPoints(
         xyz=xyz,
         gt=cat("gt", bool),
@@ -129,4 +187,8 @@ def read_stem_points(
         gt_points_in_range=gt_in,
         pred_points_in_range=pred_in,
         instance=cat("i", np.int64) if has_inst else None,
+        net=cat("net", bool) if has_prob else None,
+        net_point_intersection=net_inter,
+        net_point_union=net_union,
+        net_pred_points_in_range=net_in,
     )

@@ -6,6 +6,7 @@ Their columns are defined here once; docs/evaluation.md describes each.
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -13,10 +14,16 @@ from typing import Any
 import pandas as pd
 
 from cubeseg.errors import ConfigError
-from cubeseg.evaluation.metrics import summarize
+from cubeseg.evaluation.metrics import NET, summarize
 from cubeseg.io.files import atomic_output
 
-__all__ = ["IMAGE_IOU_COLUMNS", "METRICS_COLUMNS", "empty_image_table", "write_tables"]
+__all__ = [
+    "IMAGE_IOU_COLUMNS",
+    "METRICS_COLUMNS",
+    "NET_SUMS",
+    "empty_image_table",
+    "write_tables",
+]
 
 log = logging.getLogger(__name__)
 
@@ -43,6 +50,22 @@ METRICS_COLUMNS: list[str] = [
     "paper_fp",
     "paper_precision",
     "paper_f1",
+    # the network alone (stem_prob >= threshold, instances clustered); NaN without stem_prob
+    "net_tp",
+    "net_fp",
+    "net_fn",
+    "net_partial",
+    "net_precision",
+    "net_recall",
+    "net_f1",
+    "net_strict_tp",
+    "net_strict_fp",
+    "net_strict_fn",
+    "net_strict_f1",
+    "net_point_iou",
+    "net_paper_fp",
+    "net_paper_precision",
+    "net_paper_f1",
 ]
 
 #: Columns of ``results/image_iou.csv``, in order.
@@ -68,6 +91,16 @@ _RAW_COLUMNS = [
     "instances",
     "n_points",
     "gt_stem_images",
+]
+#: The summed columns of the network's own labels: NaN in the row of a scan without
+#: ``stem_prob``, and in its dataset's ``all`` row (a sum over part of the scans would not
+#: compare with the final columns). Written as integers, empty for NaN.
+NET_SUMS = [
+    *(f"{NET}{c}" for c in _COUNT_COLUMNS if c != "trees"),
+    f"{NET}point_intersection",
+    f"{NET}point_union",
+    f"{NET}pred_points_in_range",
+    f"{NET}instances",
 ]
 
 #: The scan name of the per-dataset rows.
@@ -107,9 +140,14 @@ def _tables(
         total: dict[str, Any] = {"dataset": ds, "scan": ALL}
         for col in _COUNT_COLUMNS + _RAW_COLUMNS:
             total[col] = int(sum(int(r.get(col, 0)) for r in scan_rows))
+        for col in NET_SUMS:
+            values = [r.get(col, math.nan) for r in scan_rows]
+            total[col] = math.nan if any(pd.isna(values)) else int(sum(int(v) for v in values))
         total.update(summarize(total, images.loc[images["dataset"] == ds, "iou"]))
         rows.append(total)
-    metrics = pd.DataFrame.from_records(rows, columns=METRICS_COLUMNS + _RAW_COLUMNS)
+    columns = METRICS_COLUMNS + _RAW_COLUMNS + [c for c in NET_SUMS if c not in METRICS_COLUMNS]
+    metrics = pd.DataFrame.from_records(rows, columns=columns)
+    metrics = metrics.astype({c: "Int64" for c in NET_SUMS})
     return metrics, images
 
 
@@ -129,7 +167,9 @@ def write_tables(
         one row per dataset with scan ``all``: counts summed over its scans,
         precision/recall/F1 recomputed from the sums, image IoU min/mean/max
         over all its images, point IoU from the summed intersections and
-        unions.  Columns exactly :data:`METRICS_COLUMNS`.
+        unions; the ``net_`` columns the same way from the ``net_`` sums, NaN (empty)
+        when a scan of the dataset has none (:data:`NET_SUMS`).  Columns exactly
+        :data:`METRICS_COLUMNS`.
     image_iou_csv
         Output: columns :data:`IMAGE_IOU_COLUMNS`, one row per image.
 
