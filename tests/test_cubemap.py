@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+import re
 import warnings
 from pathlib import Path
 
@@ -16,8 +17,10 @@ import zarr
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from PIL import Image
+from spherical_fixtures import sphere_points, write_las
 
 from cubeseg.errors import ConfigError, EmptyScanError, FormatError
+from cubeseg.io.stores import open_faces
 from cubeseg.projection.cubemap import (
     FACE_BASES,
     FACE_NAMES,
@@ -386,7 +389,7 @@ def test_write_faces_store_contract(tmp_path):
         "rgb": ((V, F, S, S, 3), np.uint8), "depth": ((V, F, S, S), np.float32),
         "point_index": ((V, F, S, S), np.int64), "count": ((V, F, S, S), np.uint32),
         "point_face": ((V, n), np.int8), "point_pixel": ((V, n), np.int32),
-        "gt_mask": ((V, F, S, S), np.uint8),
+        "gt_mask": ((V, F, S, S), np.uint8), "intensity": ((V, F, S, S), np.float32),
     }  # fmt: skip
     for name, (shape, dt) in expect.items():
         assert g[name].shape == shape and g[name].dtype == dt, name
@@ -394,19 +397,24 @@ def test_write_faces_store_contract(tmp_path):
     assert at["faces"] == list(faces) and at["yaw_offsets_deg"] == [0.0, 45.0]
     assert at["face_size"] == S and at["scan"] == "plot7" and at["source_sha256"] == "ab" * 32
     assert "cubeseg_version" in at
+    assert at["has_intensity"] is True and summary["has_intensity"] is True
+    # no cubeseg.format and intensity in [0, 1): the values as stored
+    assert at["intensity_scaling"] == {"rule": "unit", "offset": 0.0, "divisor": 1.0}
+    assert g["intensity"].chunks == g["depth"].chunks == (1, 1, S, S)
 
     x, y, z = (table[c].to_numpy() for c in "xyz")
     valid = table["valid"].to_numpy(zero_copy_only=False)
     rng = table["range"].to_numpy()
     rgb_src = np.stack([table[c].to_numpy() for c in ("red", "green", "blue")], axis=1)
     gt_src = table["gt_label"].to_numpy()
+    inten_src = table["intensity"].to_numpy()
     face_all, pixel_all = g["point_face"][:], g["point_pixel"][:]
     for v, yaw in enumerate(yaws):
         f_ref, p_ref = project_to_faces(x, y, z, valid, faces=faces, face_size=S, yaw_deg=yaw)
         np.testing.assert_array_equal(face_all[v], f_ref)
         np.testing.assert_array_equal(pixel_all[v], p_ref)
         idx, cnt = g["point_index"][v], g["count"][v]
-        depth, rgb, gt = g["depth"][v], g["rgb"][v], g["gt_mask"][v]
+        depth, rgb, gt, inten = g["depth"][v], g["rgb"][v], g["gt_mask"][v], g["intensity"][v]
         on = f_ref >= 0
         assert int(cnt.sum()) == int(on.sum()) == summary["points_on_faces"][v]
         assert not on[~valid].any()
@@ -414,6 +422,7 @@ def test_write_faces_store_contract(tmp_path):
         assert empty.any() and (~empty).any()
         assert (cnt[empty] == 0).all() and (cnt[~empty] > 0).all()
         assert np.isnan(depth[empty]).all() and (rgb[empty] == 0).all() and (gt[empty] == 0).all()
+        assert np.isnan(inten[empty]).all()
         fi, ri, ci = np.nonzero(~empty)
         w = idx[fi, ri, ci]
         np.testing.assert_array_equal(f_ref[w], fi)  # winners' (face, pixel) agree
@@ -421,6 +430,7 @@ def test_write_faces_store_contract(tmp_path):
         np.testing.assert_array_equal(depth[fi, ri, ci], rng[w])
         np.testing.assert_array_equal(rgb[fi, ri, ci], rgb_src[w])
         np.testing.assert_array_equal(gt[fi, ri, ci], (gt_src[w] == 1).astype(np.uint8))
+        np.testing.assert_array_equal(inten[fi, ri, ci], inten_src[w])
         # every point on a face is no nearer than its pixel's winner
         k = np.nonzero(on)[0]
         r_, c_ = np.divmod(p_ref[k], S)
@@ -446,8 +456,92 @@ def test_write_faces_chunking_invariant_and_no_gt(tmp_path):
     ga, gb = zarr.open_group(str(a), mode="r"), zarr.open_group(str(b), mode="r")
     assert "gt_mask" not in ga and ga.attrs["faces"] == ["px", "py", "nx", "ny"]
     assert ga.attrs["scan"] == "plot7"
-    for name in ("rgb", "depth", "point_index", "count", "point_face", "point_pixel"):
+    names = ("rgb", "depth", "point_index", "count", "point_face", "point_pixel", "intensity")
+    for name in names:  # intensity: 333-point batches fill the pixels as one batch does
         np.testing.assert_array_equal(ga[name][:], gb[name][:])
+
+
+def _winners(g, v):
+    """(face, row, col) of the non-empty pixels of view ``v`` and their point indices."""
+    idx = g["point_index"][v]
+    fi, ri, ci = np.nonzero(idx >= 0)
+    return (fi, ri, ci), idx[fi, ri, ci], idx < 0
+
+
+def test_intensity_of_a_las_scan_is_its_nearest_points_over_65535(tmp_path):
+    """A real LAZ through the spherical and cubemap stages, on all six faces and two views:
+    each pixel holds its nearest point's LAS intensity / 65535, NaN where empty."""
+    from cubeseg.projection.spherical import write_spherical
+
+    n = 6000
+    rng = np.random.default_rng(11)
+    inten = rng.integers(0, 65536, n).astype(np.uint16)
+    inten[:2] = (0, 65535)
+    rgb = rng.integers(0, 256, (n, 3))
+    laz = write_las(tmp_path / "t.laz", sphere_points(n, seed=5), rgb=rgb, intensity=inten)
+    sph, out = tmp_path / "t.parquet", tmp_path / "t.zarr"
+    write_spherical(laz, sph, scan_name="t", chunk_size=1000)
+    S = 12  # small faces: many points share a pixel, so the nearest one must be picked
+    s = write_faces(sph, out, face_size=S, faces=FACE_NAMES, yaw_offsets_deg=(0, 30),
+                    chunk_size=700)  # fmt: skip
+    g = open_faces(out, ("intensity", "point_index", "depth"))
+    assert s["has_intensity"] and g.attrs["has_intensity"] is True
+    assert g.attrs["intensity_scaling"] == {"rule": "las_uint16", "offset": 0.0,
+                                            "divisor": 65535.0}  # fmt: skip
+    assert g["intensity"].shape == (2, 6, S, S) and g["intensity"].dtype == np.float32
+    t = pq.read_table(sph, columns=["range", "intensity"])
+    np.testing.assert_array_equal(t["intensity"].to_numpy(), inten)  # Parquet row = LAS point
+    rng_m = t["range"].to_numpy()
+    for v in range(2):
+        image = g["intensity"][v]
+        pix, w, empty = _winners(g, v)
+        assert empty.any() and (~empty).any()
+        np.testing.assert_array_equal(g["depth"][v][pix], rng_m[w])  # the nearest point
+        np.testing.assert_array_equal(image[pix], (inten[w] / 65535.0).astype(np.float32))
+        assert np.isnan(image[empty]).all()
+        assert image[pix].min() >= 0.0 and image[pix].max() <= 1.0
+    # the top and bottom faces are filled too
+    assert (g["point_index"][0][FACE_NAMES.index("pz")] >= 0).any()
+    assert (g["point_index"][0][FACE_NAMES.index("nz")] >= 0).any()
+
+
+def test_intensity_outside_unit_range_uses_the_scans_limits(tmp_path, caplog):
+    src = tmp_path / "s.parquet"
+    table = _write_parquet(src, n_side=40, gt=False, seed=6)
+    raw = 500.0 + 3000.0 * table["intensity"].to_numpy()
+    raw[~table["valid"].to_numpy(zero_copy_only=False)] = 1e6  # invalid: not in the limits
+    raw = raw.astype(np.float32)
+    i = table.schema.get_field_index("intensity")
+    pq.write_table(table.set_column(i, "intensity", pa.array(raw)), src, row_group_size=900)
+    out = tmp_path / "o.zarr"
+    with caplog.at_level("WARNING", logger="cubeseg.projection.cubemap"):
+        write_faces(src, out, face_size=16, faces=("px", "pz"), chunk_size=1000)
+    assert "rule scan_range" in caplog.text
+    g = open_faces(out, ("intensity",))
+    valid = table["valid"].to_numpy(zero_copy_only=False)
+    lo, hi = float(raw[valid].min()), float(raw[valid].max())
+    assert g.attrs["intensity_scaling"] == {"rule": "scan_range", "offset": lo, "divisor": hi - lo}
+    pix, w, empty = _winners(g, 0)
+    want = np.clip((raw[w] - np.float32(lo)) / np.float32(hi - lo), 0, 1)
+    np.testing.assert_array_equal(g["intensity"][0][pix], want)
+    assert np.isnan(g["intensity"][0][empty]).all()
+
+
+def test_scan_without_intensity_gets_no_intensity_array(tmp_path):
+    src = tmp_path / "s.parquet"
+    _write_parquet(src, n_side=30, drop="intensity")
+    out = tmp_path / "o.zarr"
+    s = write_faces(src, out, face_size=8, faces=("px", "pz", "nz"))
+    g = zarr.open_group(str(out), mode="r")
+    assert "intensity" not in g and not s["has_intensity"]
+    assert g.attrs["has_intensity"] is False and "intensity_scaling" not in g.attrs
+    assert "intensity" not in open_faces(out, ("rgb", "point_index", "depth"))
+    with pytest.raises(
+        FormatError,
+        match=rf"^{re.escape(str(out))}: array 'intensity' missing: its scan has no intensity "
+        r"\(the spherical Parquet had no 'intensity' column",
+    ):
+        open_faces(out, ("rgb", "intensity"))
 
 
 def test_panorama_tiles_are_equal_angle_steps():
@@ -553,4 +647,9 @@ def test_real_e57_scan(tmp_path):
     idx = g["point_index"][0]
     w = idx[idx >= 0]
     np.testing.assert_array_equal(g["depth"][0][idx >= 0], t["range"].to_numpy()[w])
+    # E57 intensity 0..1: the values as stored
+    assert g.attrs["intensity_scaling"]["rule"] == "unit"
+    inten = pq.read_table(sph, columns=["intensity"])["intensity"].to_numpy()
+    np.testing.assert_array_equal(g["intensity"][0][idx >= 0], inten[w])
+    assert np.isnan(g["intensity"][0][idx < 0]).all()
     assert (prev / "overview.png").exists() and max(s["filled_fraction"][0]) > 0.2

@@ -43,12 +43,14 @@ def _spherical(path: Path, n: int = 10, **override: pa.Array) -> Path:
     return path
 
 
-def _faces(path: Path, n_views=1, n_faces=2, size=4, n_points=10) -> stores.FacesStore:
+def _faces(path: Path, n_views=1, n_faces=2, size=4, n_points=10, **attrs) -> stores.FacesStore:
     writer = stores.create_faces(path, n_views, n_points, n_points)
-    writer.create_images(n_views, n_faces, size, gt=True)
+    writer.create_images(
+        n_views, n_faces, size, gt=True, intensity=bool(attrs.get("has_intensity"))
+    )
     writer.finish(
         {"faces": ["px", "py"][:n_faces], "yaw_offsets_deg": [0.0] * n_views,
-         "face_size": size, "scan": "s", "source_sha256": "ab" * 32}
+         "face_size": size, "scan": "s", "source_sha256": "ab" * 32, **attrs}
     )  # fmt: skip
     return stores.open_faces(path, ())
 
@@ -139,6 +141,40 @@ def test_faces_defects_have_the_one_wording(tmp_path):
         FormatError, match=wording(path, r"the image arrays disagree in shape \(.*\)", "faces")
     ):
         stores.open_faces(path)
+
+
+def test_faces_intensity_is_checked_like_the_other_images(tmp_path):
+    path = tmp_path / "i.zarr"
+    faces = _faces(path, n_views=2, has_intensity=True)
+    inten = faces["intensity"]
+    assert inten.shape == (2, 2, 4, 4) and inten.dtype == np.float32
+    assert inten.chunks == faces["depth"].chunks == (1, 1, 4, 4) and np.isnan(inten[...]).all()
+    assert stores.open_faces(path, ("intensity", "point_index"))["intensity"].shape == (2, 2, 4, 4)
+    g = zarr.open_group(str(path), mode="a")
+    g.create_array("intensity", shape=(2, 2, 8, 8), dtype="float32", overwrite=True)
+    problem = r"the image arrays disagree in shape \(.*intensity \(2, 2, 8, 8\)\)"
+    with pytest.raises(FormatError, match=wording(path, problem, "faces")):
+        stores.open_faces(path, ("intensity",))
+
+
+@pytest.mark.parametrize(
+    "attrs,problem",
+    [
+        (
+            {"has_intensity": False},
+            r"array 'intensity' missing: its scan has no intensity \(the spherical Parquet had no "
+            r"'intensity' column, so the cubemap rule wrote none\); a model that needs intensity "
+            r"cannot segment this scan",
+        ),
+        ({}, r"array 'intensity' missing \(a store of an older cubeseg, .*\)"),
+    ],
+)
+def test_faces_without_intensity_say_why_when_asked(tmp_path, attrs, problem):
+    path = tmp_path / "n.zarr"
+    faces = _faces(path, **attrs)
+    assert "intensity" not in faces
+    with pytest.raises(FormatError, match=wording(path, problem, "faces")):
+        stores.open_faces(path, ("rgb", "intensity"))
 
 
 def test_predictions_belong_to_their_faces(tmp_path):

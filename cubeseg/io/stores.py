@@ -521,6 +521,8 @@ READER_KEYS: dict[str, str] = {"face": "point_face", "pixel": "point_pixel"}
 #: Attribute ``format`` of a faces store (2: per-point arrays renamed, coordinate arrays).
 FACES_FORMAT = "cubeseg-faces-2"
 _IMAGE_DIMS = ("view", "face", "row", "col")
+#: The image arrays (V, F, S, S[, 3]) of a faces store, those that may be absent included.
+_IMAGE_ARRAYS = ("rgb", "point_index", "depth", "count", "gt_mask", "intensity")
 
 
 @dataclass
@@ -546,9 +548,12 @@ class FacesWriter:
         self.face[sl] = face
         self.pixel[sl] = pixel
 
-    def create_images(self, n_views: int, n_faces: int, size: int, *, gt: bool) -> dict[str, Any]:
+    def create_images(
+        self, n_views: int, n_faces: int, size: int, *, gt: bool, intensity: bool = False
+    ) -> dict[str, Any]:
         """Create the image arrays (V, F, S, S): ``rgb`` (with a channel axis), ``depth``,
-        ``point_index``, ``count`` and, with ``gt``, ``gt_mask``; one chunk per face image."""
+        ``point_index``, ``count``, with ``gt`` ``gt_mask`` and with ``intensity``
+        ``intensity`` (float32, NaN until written); one chunk per face image."""
         shape, chunks = (n_views, n_faces, size, size), (1, 1, size, size)
         spec = [
             ("rgb", "uint8", 0),
@@ -556,6 +561,7 @@ class FacesWriter:
             ("point_index", "int64", -1),
             ("count", "uint32", 0),
         ] + ([("gt_mask", "uint8", 0)] if gt else [])
+        spec += [("intensity", "float32", float("nan"))] if intensity else []
         arrays = {}
         for name, dtype, fill in spec:
             channel = name == "rgb"
@@ -628,28 +634,47 @@ class FacesStore(Mapping[str, Any]):
         return len(self._keys)
 
 
+def _no_intensity(group: Any) -> str:
+    """Why a faces store has no ``intensity`` array (the problem for :func:`invalid`)."""
+    if group.attrs.get("has_intensity") is False:
+        return (
+            "array 'intensity' missing: its scan has no intensity (the spherical Parquet had "
+            "no 'intensity' column, so the cubemap rule wrote none); a model that needs "
+            "intensity cannot segment this scan"
+        )
+    return (
+        "array 'intensity' missing (a store of an older cubeseg, written before faces stores "
+        "held the intensity of scans that have one)"
+    )
+
+
 def open_faces(
     path: str | os.PathLike[str], arrays: Sequence[str] = ("rgb", "point_index")
 ) -> FacesStore:
     """Open a faces store that holds ``arrays`` (keys of :class:`FacesStore`).
 
     The image arrays present among ``rgb`` (V, F, S, S, 3), ``point_index``, ``depth``,
-    ``count``, ``gt_mask`` (V, F, S, S) must agree in shape, and the per-point ``face`` and
-    ``pixel`` (V, N; on disk ``point_face``, ``point_pixel``) with each other. Raises
-    FormatError (see :func:`invalid`).
+    ``count``, ``gt_mask``, ``intensity`` (V, F, S, S) must agree in shape, and the
+    per-point ``face`` and ``pixel`` (V, N; on disk ``point_face``, ``point_pixel``) with
+    each other. ``intensity`` exists only for scans with intensity (attribute
+    ``has_intensity``); asking for it in a store without it says why. Raises FormatError
+    (see :func:`invalid`).
     """
     group = _open_group("faces", path)
     disk = set(group.array_keys())
     old = " (a store of an older cubeseg, whose per-point arrays were 'face' and 'pixel')"
     hint = old if "pixel" in disk and "point_pixel" not in disk else ""
-    _require("faces", group, path, [READER_KEYS.get(n, n) for n in arrays], hint)
+    wanted = [READER_KEYS.get(n, n) for n in arrays if n != "intensity"]
+    _require("faces", group, path, wanted, hint)
+    if "intensity" in arrays and "intensity" not in disk:
+        raise invalid("faces", path, _no_intensity(group))
     group = FacesStore(group)
     have = set(group)
     if "rgb" in have:
         rgb = group["rgb"]
         if rgb.ndim != 5 or rgb.shape[-1] != 3 or rgb.shape[2] != rgb.shape[3]:
             raise invalid("faces", path, f"'rgb' has shape {rgb.shape}, not (V, F, S, S, 3)")
-    images = [n for n in ("rgb", "point_index", "depth", "count", "gt_mask") if n in have]
+    images = [n for n in _IMAGE_ARRAYS if n in have]
     shapes = {n: tuple(group[n].shape[:4]) for n in images}
     if len(set(shapes.values())) > 1:
         listed = ", ".join(f"{n} {s}" for n, s in shapes.items())

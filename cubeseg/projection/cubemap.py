@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import functools
 import importlib
 import json
 import logging
@@ -43,7 +44,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -96,6 +97,9 @@ PANORAMA_TILES: tuple[str, ...] = ("az0", "az90", "az180", "az270")
 
 _REQUIRED_COLUMNS = ("x", "y", "z", "range", "valid", "red", "green", "blue")
 _POINT_CHUNK = 1_000_000
+#: Full scale of LAS intensity (uint16; the LAS 1.4 specification asks writers to scale
+#: the sensor's range to all 16 bits), the divisor of the ``las_uint16`` rule.
+_LAS_INTENSITY_MAX = 65535.0
 
 
 _EMPTY_KEY = np.uint64(0xFFFFFFFFFFFFFFFF)
@@ -609,15 +613,81 @@ def _store_points(store: Any, sl: tuple[int, slice], fc: Any, px: Any) -> None:
     store.result().write_points(sl, fc, px)  # the writer's first job: done by now
 
 
+def _intensity_scaling(
+    file_format: str | None, limits: tuple[float, float] | None
+) -> dict[str, Any]:
+    """How the Parquet's intensity (file units) becomes the ``intensity`` image in [0, 1].
+
+    ``image = clip((intensity - offset) / divisor, 0, 1)`` with, by ``rule``:
+    ``las_uint16`` (a LAS/LAZ scan, ``cubeseg.format`` ``las``): offset 0, divisor 65535;
+    ``unit`` (any other scan whose valid points' finite intensity ``limits`` lie in
+    [0, 1], as E57 and PTX exports store it): offset 0, divisor 1, the value as stored;
+    ``scan_range`` (otherwise): the scan's own limits, with a warning, since they differ
+    from scan to scan. Returned as the store's ``intensity_scaling`` attribute.
+    """
+    if file_format == "las":
+        return {"rule": "las_uint16", "offset": 0.0, "divisor": _LAS_INTENSITY_MAX}
+    if limits is None or (limits[0] >= 0.0 and limits[1] <= 1.0):
+        return {"rule": "unit", "offset": 0.0, "divisor": 1.0}
+    lo, hi = limits
+    logger.warning(
+        "cubemap: the scan's intensity spans %g..%g, outside [0, 1]: the intensity image is "
+        "scaled by this scan's own limits (rule scan_range), which are not those of other "
+        "scans of the scanner",
+        lo, hi,
+    )  # fmt: skip
+    return {"rule": "scan_range", "offset": lo, "divisor": (hi - lo) or 1.0}
+
+
+def _pixel_intensity(
+    sph: SphericalFile, rasters: list[FaceRaster], chunk_size: int
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The ``intensity`` image (V, F, S, S) of every view and its scaling.
+
+    One more pass over the Parquet that reads only ``intensity`` (and ``valid``, for the
+    limits of :func:`_intensity_scaling`, except for LAS): each batch fills the pixels whose
+    nearest point (``point_index``) is in it, so no per-point array is kept. NaN where a
+    pixel is empty.
+    """
+    t = time.perf_counter()
+    las = sph.metadata.get("cubeseg.format") == "las"
+    index = [r.point_index for r in rasters]
+    image = np.full((len(index), *index[0].shape), np.nan, dtype=np.float32)
+    lo, hi = math.inf, -math.inf
+    start = 0
+    for batch in sph.batches(["intensity"] if las else ["intensity", "valid"], chunk_size):
+        values = np.asarray(sph.to_numpy(batch.column("intensity"), "intensity"), np.float32)
+        stop = start + len(values)
+        for v, idx in enumerate(index):
+            sel = (idx >= start) & (idx < stop)
+            image[v][sel] = values[idx[sel] - start]
+        if not las:
+            ok = sph.to_numpy(batch.column("valid"), "valid") & np.isfinite(values)
+            lo = min(lo, float(values.min(where=ok, initial=math.inf)))
+            hi = max(hi, float(values.max(where=ok, initial=-math.inf)))
+        start = stop
+    scaling = _intensity_scaling(sph.metadata.get("cubeseg.format"), (lo, hi) if lo <= hi else None)
+    if scaling["rule"] != "unit":
+        image -= np.float32(scaling["offset"])
+        image /= np.float32(scaling["divisor"])
+        np.clip(image, 0.0, 1.0, out=image)  # NaN stays NaN
+    logger.info("cubemap: intensity image %s, %.3f s", scaling, time.perf_counter() - t)
+    return image, scaling
+
+
 def _write_images(
     job: FacesJob, passed: _PointPass, writer: FacesWriter, has_gt: bool,
     previews: tuple[Path, Any, Any] | None,
+    intensity: Callable[[], tuple[np.ndarray, dict[str, Any]]] | None = None,
 ) -> list[list[float]]:  # fmt: skip
     """Write every view's images (and PNG previews); return the filled share of each face.
 
-    ``previews`` is ``(folder, pool, PIL import future)`` or None.
+    ``previews`` is ``(folder, pool, PIL import future)`` or None; ``intensity`` None or
+    what waits for :func:`_pixel_intensity` (run in another thread meanwhile).
     """
-    arrays = writer.create_images(len(job.yaws), len(job.faces), job.size, gt=has_gt)
+    arrays = writer.create_images(
+        len(job.yaws), len(job.faces), job.size, gt=has_gt, intensity=intensity is not None
+    )
     filled: list[list[float]] = []
     tiles_of_views: list[list[Any]] = []
     pending: list[Any] = []
@@ -644,6 +714,8 @@ def _write_images(
         if has_gt:
             arrays["gt_mask"][v] = gt
         filled.append([float(1.0 - e.mean()) for e in empty])
+    if intensity is not None:
+        arrays["intensity"][...] = intensity()[0]
     if previews is not None:
         folder, pool, _ = previews
         overview = folder / "overview.png"
@@ -683,7 +755,8 @@ def write_faces(
     ----------
     spherical_path
         Spherical Parquet (columns ``x, y, z, range, valid, red, green, blue`` and
-        optionally ``gt_label``; :func:`cubeseg.io.stores.open_spherical`).
+        optionally ``gt_label`` and ``intensity``; :func:`cubeseg.io.stores.open_spherical`).
+        With ``intensity`` the store gets the ``intensity`` image (docs/projection.md).
     out_path
         Zarr v3 store to write (``results/faces/{scan}.zarr``, made by
         :func:`cubeseg.io.stores.create_faces`), written atomically.
@@ -709,7 +782,7 @@ def write_faces(
     dict
         Summary: ``scan``, ``n_points``, ``n_valid``, ``faces``, ``yaw_offsets_deg``,
         ``face_size``, ``points_on_faces`` (per view), ``filled_fraction`` (per view and
-        face), ``has_gt``.
+        face), ``has_gt``, ``has_intensity``.
 
     Raises
     ------
@@ -726,7 +799,9 @@ def write_faces(
     per point, 45 MB at 1 M; two batches are alive: the one being projected and the one
     read ahead), and up to ``max(2 * views, 8)`` batches of per-point results (5 bytes per
     point) wait for the writer thread; per view the rasteriser holds 15-16 bytes per
-    pixel (16 MB for 4 faces of 512 x 512). Nothing scales with the number of points: a
+    pixel (16 MB for 4 faces of 512 x 512). A scan with intensity costs one more pass over
+    its ``intensity`` column (a batch at a time) and 12 bytes per pixel and view while it
+    runs (point index and the float32 image). Nothing scales with the number of points: a
     20 M point scan peaks at 0.2-0.3 GB of anonymous memory, plus the pages of the
     memory-mapped Parquet it touches (benchmarks/bench_projection.py).
     """
@@ -737,6 +812,7 @@ def write_faces(
     # memory-mapped: measured a third of the CPU
     sph = open_spherical(spherical_path, columns=_REQUIRED_COLUMNS, memory_map=True)
     has_gt = "gt_label" in sph.names
+    has_intensity = "intensity" in sph.names
     scan = sph.metadata.get("cubeseg.scan", sph.path.stem)
     n = sph.n_points
     if n == 0:
@@ -768,7 +844,11 @@ def write_faces(
         )
         _check_points(sph, passed)
         writer = store.result()
-        filled = _write_images(job, passed, writer, has_gt, previews)
+        intensity = None
+        if has_intensity:  # the reader thread is free: read while the other images are written
+            pending = pools[0].submit(_pixel_intensity, sph, passed.rasters, job.chunk_size)
+            intensity = functools.partial(_result, pending, sph.path)
+        filled = _write_images(job, passed, writer, has_gt, previews, intensity)
         t_images = time.perf_counter()
         attrs: dict[str, Any] = {
             "faces": list(job.faces),
@@ -780,7 +860,10 @@ def write_faces(
             "n_points": n,
             "n_valid": passed.n_valid,
             "projection": job.projection,
+            "has_intensity": has_intensity,
         }
+        if intensity is not None:
+            attrs["intensity_scaling"] = intensity()[1]
         if job.projection == "cube":
             attrs["face_bases"] = {k: [list(b) for b in FACE_BASES[k]] for k in job.faces}
         writer.finish(attrs)  # attributes, coordinate arrays, consolidated metadata
@@ -795,6 +878,7 @@ def write_faces(
         "points_on_faces": passed.on_faces,
         "filled_fraction": filled,
         "has_gt": has_gt,
+        "has_intensity": has_intensity,
     }
     logger.info(
         "cubemap %s: images and previews %.3f s, store finished %.3f s",
