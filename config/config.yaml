@@ -35,9 +35,28 @@ model:
   val_fraction: 0.1
   seed: 0
 
+selftrain:
+  # The photo-trained teacher's 3D-checked labels of the scans, drawn onto their faces,
+  # fine-tune it into dataset2_self (docs/segmentation.md): each scan is labelled by a model
+  # trained on the other scans' pseudo-labels (held out); range as a fourth channel.
+  enabled: true
+  teachers: [dataset2]
+  regime: held_out
+  rounds: 1
+  channels: [rgb, depth]
+  steps: 300
+  batch_size: 8
+  crop: 192
+  learning_rate: 0.0003
+  border_px: 1
+  color_jitter: true
+  seed: 0
+
 inference:
   size: native
   batch_size: 4
+  # each face's colours gamma-corrected onto the photos' medians (docs/segmentation.md)
+  tone: photo
 
 reprojection:
   mode: depth

@@ -28,5 +28,12 @@ model:
   batch_size: 8
   learning_rate: 0.002
 
+selftrain:
+  # one scan: the held-out regime needs two
+  regime: transductive
+  steps: 6
+  batch_size: 4
+  crop: 64
+
 inference:
   size: native

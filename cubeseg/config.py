@@ -26,6 +26,7 @@ __all__ = [
     "ScanEntry",
     "PhotoSetEntry",
     "ResolvedConfig",
+    "SelfModel",
     "resolve_config",
     "NAME_PATTERN",
 ]
@@ -92,10 +93,27 @@ class PhotoSetEntry(InputEntry):
 
 
 @dataclass(frozen=True)
+class SelfModel:
+    """A self-trained model (config ``selftrain``, docs/segmentation.md).
+
+    ``teacher`` is the model whose labelled scans it learns from (a dataset's model, or the
+    previous round's self-trained model), ``regime`` ``held_out`` (one checkpoint per scan,
+    trained on the other scans' pseudo-labels) or ``transductive`` (one checkpoint, trained
+    on every scan's), ``round`` 1, 2, ...
+    """
+
+    name: str
+    teacher: str
+    regime: str
+    round: int
+
+
+@dataclass(frozen=True)
 class ResolvedConfig:
     scans: dict[str, ScanEntry]
     photos: dict[str, PhotoSetEntry]
     datasets: dict[str, dict[str, Any]]
+    self_models: dict[str, SelfModel] = field(default_factory=dict)
 
 
 def _count_scans_default(path: str) -> int:
@@ -145,7 +163,49 @@ def resolve_config(
             )
         datasets[name] = {"augment": False, "seed": 0, **entry}
     _check_names(scans, photos, datasets)
-    return ResolvedConfig(scans=scans, photos=photos, datasets=datasets)
+    self_models = _self_models(config.get("selftrain", {}), list(scans), datasets)
+    return ResolvedConfig(scans=scans, photos=photos, datasets=datasets, self_models=self_models)
+
+
+#: The name suffix of each self-training regime's models.
+_REGIME_SUFFIX: Mapping[str, str] = {"held_out": "_self", "transductive": "_self_td"}
+
+
+def _self_models(
+    selftrain: Mapping[str, Any], scans: list[str], datasets: Mapping[str, Any]
+) -> dict[str, SelfModel]:
+    """The self-trained models of config ``selftrain``: per teacher and regime, one model a
+    round, named ``TEACHER_self`` (held out) or ``TEACHER_self_td`` (transductive), with
+    the round number appended from round 2 on."""
+    if not selftrain.get("enabled", False):
+        return {}
+    regime = selftrain.get("regime", "held_out")
+    regimes = ["held_out", "transductive"] if regime == "both" else [regime]
+    if "held_out" in regimes and len(scans) < 2:
+        raise ConfigError(
+            f"selftrain.regime {regime!r}: the held-out regime labels each scan with a model "
+            f"trained on the other scans, but the config has {len(scans)} scan(s); add a "
+            "scan, use regime: transductive, or set selftrain.enabled: false"
+        )
+    models: dict[str, SelfModel] = {}
+    for teacher in selftrain.get("teachers", []):
+        if teacher not in datasets:
+            raise ConfigError(
+                f"selftrain.teachers: no dataset named {teacher!r}; defined datasets: "
+                f"{', '.join(sorted(datasets))}"
+            )
+        for kind in regimes:
+            previous = teacher
+            for r in range(1, int(selftrain.get("rounds", 1)) + 1):
+                name = f"{teacher}{_REGIME_SUFFIX[kind]}{r if r > 1 else ''}"
+                if name in datasets or name in RESERVED_NAMES:
+                    raise ConfigError(
+                        f"selftrain: the self-trained model {name!r} would take the name of "
+                        "a dataset or a reserved name; rename that dataset"
+                    )
+                models[name] = SelfModel(name, previous, kind, r)
+                previous = name
+    return models
 
 
 def _resolve_scans(

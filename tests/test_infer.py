@@ -13,6 +13,7 @@ from segmentation_helpers import write_faces_store, write_photo_set
 from cubeseg.errors import ConfigError, FormatError
 from cubeseg.segmentation.dataset import build_dataset
 from cubeseg.segmentation.infer import predict_faces, predict_images
+from cubeseg.segmentation.tone import match_tone
 from cubeseg.segmentation.train import load_model, train_model
 
 
@@ -64,12 +65,19 @@ def test_batches_do_not_change_probabilities(model_path: Path, tmp_path: Path) -
     np.testing.assert_allclose(a, b, atol=1e-5)
 
 
-def test_native_equals_direct_network_call(model_path: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("tone", ["none", "photo"])
+def test_native_equals_direct_network_call(model_path: Path, tmp_path: Path, tone: str) -> None:
+    """The network on the face as it is (tone none) or with the photos' tone (photo)."""
     faces = write_faces_store(tmp_path / "s.zarr", n_views=1, n_faces=1, size=64)
-    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "p.zarr")
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "p.zarr", tone=tone)
     prob = zarr.open_group(str(tmp_path / "p.zarr"), mode="r")["prob"][0, 0]
-    model, _ = load_model(model_path)
-    x = torch.from_numpy(faces["rgb"][0, :1]).permute(0, 3, 1, 2).float() / 255
+    model, settings = load_model(model_path)
+    rgb = faces["rgb"][0, :1]
+    if tone == "photo":
+        assert len(settings["photo_tone"]) == 3
+        rgb = match_tone(rgb, faces["point_index"][0, :1] < 0, settings["photo_tone"])
+        assert not np.array_equal(rgb, faces["rgb"][0, :1])
+    x = torch.from_numpy(rgb).permute(0, 3, 1, 2).float() / 255
     mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
     std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
     with torch.no_grad():
@@ -84,6 +92,8 @@ def test_unknown_size_lists_valid_ones(model_path: Path, tmp_path: Path) -> None
         predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "p.zarr", size="full")
     with pytest.raises(ConfigError, match="native"):
         predict_images(torch.nn.Identity(), np.zeros((1, 32, 32, 3), np.uint8), size="x")
+    with pytest.raises(ConfigError, match=r"inference.tone: unknown value 'auto'"):
+        predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "p.zarr", tone="auto")
     assert not (tmp_path / "p.zarr").exists()
 
 

@@ -22,6 +22,9 @@ METRIC_COLUMNS = [
     "strict_tp", "strict_fp", "strict_fn", "strict_f1",
     "image_iou_min", "image_iou_mean", "image_iou_max", "point_iou",
     "paper_fp", "paper_precision", "paper_f1",
+    "net_tp", "net_fp", "net_fn", "net_partial", "net_precision", "net_recall", "net_f1",
+    "net_strict_tp", "net_strict_fp", "net_strict_fn", "net_strict_f1", "net_point_iou",
+    "net_paper_fp", "net_paper_precision", "net_paper_f1",
 ]  # fmt: skip
 
 
@@ -102,7 +105,7 @@ def test_tiny_run_writes_complete_tables(tiny_run: Path) -> None:
     metrics = pd.read_csv(tiny_run / "results" / "metrics.csv")
     assert list(metrics.columns) == METRIC_COLUMNS
     rows = set(zip(metrics["dataset"], metrics["scan"], strict=True))
-    for model in ("dataset1", "dataset2", "color_baseline"):
+    for model in ("dataset1", "dataset2", "dataset2_self_td", "color_baseline"):
         assert (model, "tiny") in rows
         assert (model, "all") in rows
     numeric = metrics.drop(columns=["dataset", "scan"])
@@ -112,7 +115,7 @@ def test_tiny_run_writes_complete_tables(tiny_run: Path) -> None:
     iou = pd.read_csv(tiny_run / "results" / "image_iou.csv")
     assert list(iou.columns) == ["dataset", "scan", "view", "face", "iou"]
     # one row per model x view x face
-    assert len(iou) == 3 * 1 * 4
+    assert len(iou) == 4 * 1 * 4
 
 
 def test_tiny_run_learns_more_than_all_background(tiny_run: Path) -> None:
@@ -179,7 +182,8 @@ def test_tiny_run_is_cached_and_reruns_only_what_a_change_touches(tiny_run: Path
     text = test_cfg.read_text()
     changed.write_text(text + "\nreprojection: {threshold: 0.4}\n")
     proc = snakemake(tiny_run, "-n", "results/metrics.csv", configfile=changed)
-    assert planned_rules(proc) == {"reproject", "evaluate"}, proc.stdout
+    # the teacher's new labels retrain the self-trained model
+    assert planned_rules(proc) == {"reproject", "evaluate", "selftrain", "infer"}, proc.stdout
 
     proc = snakemake(
         tiny_run, "-n", "results/metrics.csv", "--forcerun", "cubemap", configfile=test_cfg
@@ -187,6 +191,36 @@ def test_tiny_run_is_cached_and_reruns_only_what_a_change_touches(tiny_run: Path
     rules = planned_rules(proc)
     assert {"cubemap", "infer", "reproject", "evaluate"} <= rules, proc.stdout
     assert not rules & {"train", "synthetic_scan", "spherical", "dataset"}, proc.stdout
+
+
+def test_self_training_never_reads_the_truth(tiny_run: Path, tmp_path: Path) -> None:
+    """The scan's gt_label and tree_id scrambled (and so the faces store's gt_mask): the
+    teacher's labels, the pseudo-labels and the self-trained model stay the same."""
+    import laspy
+    import torch
+
+    from cubeseg.segmentation.selftrain import pseudo_masks
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run, symlinks=True)
+    res = run / "results"
+    self_model = "results/models/dataset2_self_td/all.pt"
+    before = pseudo_masks(res / "labeled/dataset2/tiny.laz", res / "faces/tiny.zarr")
+    weights = torch.load(run / self_model, weights_only=True)["state_dict"]
+    gt_before = np.asarray(zarr.open_group(str(res / "faces/tiny.zarr"), mode="r")["gt_mask"])
+    las = laspy.read(res / "scans/tiny.laz")
+    rng = np.random.default_rng(0)
+    las.gt_label = rng.permutation(np.asarray(las.gt_label))
+    las.tree_id = rng.permutation(np.asarray(las.tree_id))
+    las.write(res / "scans/tiny.laz")
+    test_cfg = REPO / "config" / "test.yaml"
+    snakemake(run, "-c2", self_model, "results/labeled/dataset2/tiny.laz", configfile=test_cfg)
+    gt_after = np.asarray(zarr.open_group(str(res / "faces/tiny.zarr"), mode="r")["gt_mask"])
+    assert not np.array_equal(gt_after, gt_before)  # the truth the DAG saw did change
+    after = pseudo_masks(res / "labeled/dataset2/tiny.laz", res / "faces/tiny.zarr")
+    np.testing.assert_array_equal(after, before)
+    again = torch.load(run / self_model, weights_only=True)["state_dict"]
+    assert all(torch.equal(weights[k], again[k]) for k in weights)
 
 
 def test_real_e57_scan_runs_through_the_dag(tmp_path: Path) -> None:

@@ -20,17 +20,20 @@ import torch.nn.functional as F
 
 from cubeseg.errors import ConfigError
 from cubeseg.io.files import atomic_output
-from cubeseg.io.stores import create_predictions, open_face_images
+from cubeseg.io.stores import create_predictions, open_face_images, open_faces
 from cubeseg.progress import Progress
-from cubeseg.segmentation.model import normalize
+from cubeseg.segmentation.inputs import check_channels, face_inputs
+from cubeseg.segmentation.tone import match_tone
 from cubeseg.segmentation.train import load_model
 
-__all__ = ["INFERENCE_SIZES", "predict_faces", "predict_images"]
+__all__ = ["INFERENCE_SIZES", "predict_faces", "predict_images", "predict_inputs"]
 
 log = logging.getLogger(__name__)
 
 #: Valid values of ``inference.size``.
 INFERENCE_SIZES: tuple[str, ...] = ("native", "train")
+#: Valid values of ``inference.tone``.
+TONES: tuple[str, ...] = ("photo", "none")
 
 
 def predict_images(
@@ -61,13 +64,29 @@ def predict_images(
     numpy.ndarray
         (B, H, W) float32 probabilities in [0, 1].
     """
+    x = face_inputs(np.asarray(rgb, dtype=np.uint8), np.zeros(np.shape(rgb)[:3], np.int8))
+    return predict_inputs(
+        model, x, size=size, train_size=train_size, multiple=multiple, device=device
+    )
+
+
+def predict_inputs(
+    model: torch.nn.Module,
+    inputs: np.ndarray,
+    *,
+    size: str = "native",
+    train_size: int = 224,
+    multiple: int = 32,
+    device: torch.device | str = "cpu",
+) -> np.ndarray:
+    """Stem probabilities of a batch of network inputs (:func:`face_inputs`, (B, C, H, W)
+    float32); ``size``, ``train_size`` and ``multiple`` as in :func:`predict_images`."""
     if size not in INFERENCE_SIZES:
         raise ConfigError(
             f"inference.size: unknown value {size!r}; valid ones are {list(INFERENCE_SIZES)}."
         )
-    b, h, w = rgb.shape[:3]
-    x = torch.from_numpy(np.array(rgb, dtype=np.uint8)).to(device)  # a writable copy
-    x = normalize(x.permute(0, 3, 1, 2).float() / 255.0)
+    h, w = inputs.shape[2:]
+    x = torch.from_numpy(np.array(inputs, dtype=np.float32)).to(device)  # a writable copy
     with torch.no_grad():
         if size == "native":
             ph, pw = (-h) % multiple, (-w) % multiple
@@ -94,7 +113,8 @@ def _ground_flags(ground_parquet: str | os.PathLike[str], faces: Any) -> np.ndar
 @dataclass(frozen=True)
 class _FacePredictor:
     """Stem probabilities of a batch of faces: ground pixels blacked out, the mirrored faces
-    averaged in with ``flip``, NaN at empty pixels."""
+    averaged in with ``flip``, NaN at empty pixels. The network's input channels are the
+    checkpoint's (``settings["channels"]``; photo-trained models: RGB only)."""
 
     model: torch.nn.Module
     size: str
@@ -103,27 +123,33 @@ class _FacePredictor:
     device: torch.device
     flip: bool
     ground: np.ndarray | None  # (N,) bool per point of the scan, or None
+    channels: tuple[str, ...] = ("rgb",)
+    tone: tuple[float, float, float] | None = None  # the photos' medians to match, or None
 
-    def _images(self, rgb: np.ndarray) -> np.ndarray:
-        return predict_images(
+    def _images(self, x: np.ndarray) -> np.ndarray:
+        return predict_inputs(
             self.model,
-            rgb,
+            x,
             size=self.size,
             train_size=self.train_size,
             multiple=self.multiple,
             device=self.device,
         )
 
-    def __call__(self, rgb_faces: Any, idx_faces: Any) -> np.ndarray:
-        rgb = np.asarray(rgb_faces)
-        idx = np.asarray(idx_faces)
+    def __call__(self, faces: Any, v: int, f0: int, f1: int) -> np.ndarray:
+        rgb = np.asarray(faces["rgb"][v, f0:f1])
+        idx = np.asarray(faces["point_index"][v, f0:f1])
+        extra = {name: np.asarray(faces[name][v, f0:f1], np.float32) for name in self.channels[1:]}
         empty = idx < 0
+        if self.tone is not None:
+            rgb = match_tone(rgb, empty, self.tone)
         if self.ground is not None:
             rgb = rgb.copy()
             rgb[~empty & self.ground[np.maximum(idx, 0)]] = 0
-        prob = self._images(rgb)
+        x = face_inputs(rgb, idx, self.channels, **extra)
+        prob = self._images(x)
         if self.flip:  # test-time augmentation: mean with the mirrored faces
-            mirrored = self._images(np.ascontiguousarray(rgb[:, :, ::-1]))
+            mirrored = self._images(np.ascontiguousarray(x[:, :, :, ::-1]))
             prob = 0.5 * (prob + mirrored[:, :, ::-1])
         prob[empty] = np.nan
         return prob
@@ -139,6 +165,7 @@ def predict_faces(
     threads: int = 1,
     ground_parquet: str | os.PathLike[str] | None = None,
     flip: bool = False,
+    tone: str = "photo",
 ) -> dict[str, Any]:
     """Run a trained U-Net on every face of a faces store and write ``prob``.
 
@@ -168,6 +195,12 @@ def predict_faces(
     flip
         Test-time augmentation (config ``inference.flip``): each face is also predicted
         mirrored left-right, and ``prob`` is the mean of the two (twice the time).
+    tone
+        ``photo`` (config ``inference.tone``): each face's colour channels are
+        gamma-corrected onto the medians of the photos the network learnt from (the
+        checkpoint's ``photo_tone``; :func:`cubeseg.segmentation.tone.match_tone`), so that
+        the scanner's camera looks like the photos; a checkpoint without ``photo_tone``
+        sees the faces as they are. ``none``: always as they are.
 
     Returns
     -------
@@ -195,8 +228,10 @@ def predict_faces(
         )
     if int(batch_size) < 1:
         raise ConfigError(f"inference.batch_size: got {batch_size!r}; expected an integer >= 1.")
+    if tone not in TONES:
+        raise ConfigError(f"inference.tone: unknown value {tone!r}; valid ones are {list(TONES)}.")
     batch_size = int(batch_size)
-    src, rgb_arr, idx_arr = open_face_images(faces_zarr)
+    src, rgb_arr, _ = open_face_images(faces_zarr)
     n_views, n_faces, s = (int(v) for v in rgb_arr.shape[:3])
     ground = None if ground_parquet is None else _ground_flags(ground_parquet, src)
 
@@ -207,6 +242,9 @@ def predict_faces(
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
         model, settings = load_model(model_path, map_location=device)
         multiple = 2 ** len(settings["decoder_channels"])
+        channels = check_channels(settings.get("channels", ("rgb",)), "model channels")
+        if len(channels) > 1:
+            src = open_faces(faces_zarr, ["rgb", "point_index", *channels[1:]])
         with atomic_output(out_zarr, directory=True) as tmp:
             prob_arr = create_predictions(
                 tmp,
@@ -219,9 +257,11 @@ def predict_faces(
                 train_size=int(settings["train_size"]),
                 cubeseg_version=str(settings.get("cubeseg_version", "")),
             )
+            target = settings.get("photo_tone") if tone == "photo" else None
             predict = _FacePredictor(
-                model, size, int(settings["train_size"]), multiple, device, flip, ground
-            )
+                model, size, int(settings["train_size"]), multiple, device, flip, ground,
+                channels, None if target is None else tuple(float(t) for t in target),
+            )  # fmt: skip
             progress = Progress(
                 f"predicting {os.path.basename(os.fspath(faces_zarr))}",
                 n_views * n_faces,
@@ -231,7 +271,7 @@ def predict_faces(
             for v in range(n_views):
                 for f0 in range(0, n_faces, batch_size):
                     f1 = min(f0 + batch_size, n_faces)
-                    prob_arr[v, f0:f1] = predict(rgb_arr[v, f0:f1], idx_arr[v, f0:f1])
+                    prob_arr[v, f0:f1] = predict(src, v, f0, f1)
                     progress.update(f1 - f0)
             progress.close()
     finally:

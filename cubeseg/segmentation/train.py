@@ -43,6 +43,7 @@ from cubeseg.io.files import atomic_output
 from cubeseg.progress import Progress
 from cubeseg.segmentation.augment import check_scan_augment, scan_like_batch
 from cubeseg.segmentation.model import IMAGENET_MEAN, IMAGENET_STD, create_model, normalize
+from cubeseg.segmentation.tone import photo_tone
 
 __all__ = [
     "LOG_COLUMNS",
@@ -486,6 +487,7 @@ def _checkpoint_settings(
         "final_val_iou": float(fit.history[-1]["val_iou"]),
         "best_epoch": int(fit.best_epoch),
         "best_val_iou": fit.best_val_iou,
+        "photo_tone": photo_tone(data.images[data.train_idx].numpy()),
     }
 
 

@@ -21,8 +21,12 @@ SCANS = RESOLVED.scans
 PHOTOS = RESOLVED.photos
 DATASETS = RESOLVED.datasets
 BASELINE = "color_baseline"
-# The models evaluated: every dataset, plus the colour-only baseline when enabled.
-MODELS = list(DATASETS) + ([BASELINE] if config["evaluation"]["color_baseline"] else [])
+# Self-trained models (config selftrain, docs/segmentation.md): name -> SelfModel.
+SELF_MODELS = RESOLVED.self_models
+# The networks: a checkpoint and face predictions each (rule infer).
+NETWORKS = list(DATASETS) + list(SELF_MODELS)
+# The models evaluated: every network, plus the colour-only baseline when enabled.
+MODELS = NETWORKS + ([BASELINE] if config["evaluation"]["color_baseline"] else [])
 
 
 # Peers: other methods that label the scans' points (no faces, no predictions store); they
@@ -55,6 +59,9 @@ wildcard_constraints:
     photoset=_alternatives(PHOTOS),
     dataset=_alternatives(DATASETS),
     model=_alternatives(MODELS),
+    net=_alternatives(NETWORKS),
+    selfmodel=_alternatives(SELF_MODELS),
+    heldout=_alternatives([*SCANS, "all"]),
 
 
 def scan_source(wildcards):
@@ -98,6 +105,36 @@ def baseline_photos(wildcards):
 
 def model_predictions(wildcards):
     return f"results/predictions/{wildcards.model}/{wildcards.scan}.zarr"
+
+
+def network_checkpoint(wildcards):
+    """The checkpoint that labels a scan: a dataset's model, or a self-trained model's
+    checkpoint held out for that scan (or trained on all scans: transductive)."""
+    if wildcards.net in DATASETS:
+        return f"results/models/{wildcards.net}.pt"
+    held_out = SELF_MODELS[wildcards.net].regime == "held_out"
+    return f"results/models/{wildcards.net}/{wildcards.scan if held_out else 'all'}.pt"
+
+
+def selftrain_scans(wildcards):
+    """The scans a self-trained checkpoint learns from: every scan but the held-out one."""
+    return [s for s in SCANS if s != wildcards.heldout]
+
+
+def selftrain_inputs(wildcards):
+    """The teacher's checkpoint for the same held-out scan, and the training scans' faces
+    and labelled scans from the teacher."""
+    teacher = SELF_MODELS[wildcards.selfmodel].teacher
+    scans = selftrain_scans(wildcards)
+    return {
+        "teacher": (
+            f"results/models/{teacher}.pt"
+            if teacher in DATASETS
+            else f"results/models/{teacher}/{wildcards.heldout}.pt"
+        ),
+        "faces": [f"results/faces/{s}.zarr" for s in scans],
+        "labeled": [f"results/labeled/{teacher}/{s}.laz" for s in scans],
+    }
 
 
 def encoder_weights_file(wildcards):
@@ -221,7 +258,10 @@ def benchmark_files():
         for s in SCANS
     ]
     files += [f"{b}/{rule}/{d}.tsv" for rule in ("dataset", "train") for d in DATASETS]
-    files += [f"{b}/infer/{d}/{s}.tsv" for d in DATASETS for s in SCANS]
+    for name, model in SELF_MODELS.items():
+        parts = SCANS if model.regime == "held_out" else ["all"]
+        files += [f"{b}/selftrain/{name}/{h}.tsv" for h in parts]
+    files += [f"{b}/infer/{d}/{s}.tsv" for d in NETWORKS for s in SCANS]
     if BASELINE in MODELS:
         files += [f"{b}/color_baseline_train.tsv"]
         files += [f"{b}/color_baseline_predict/{s}.tsv" for s in SCANS]
@@ -254,6 +294,7 @@ COSTS = {
     "ground": Cost(410, 50, 3, 6),  # million points
     "dataset": Cost(100, 0, 2, 0.4),  # photos
     "train": Cost(4000, 0, 60, 0.1),  # training images x epochs, at 128 px
+    "selftrain": Cost(3000, 0, 30, 0.8),  # steps x batch, at 192 px
     "infer": Cost(1200, 100, 5, 10),  # million face pixels
     "color_baseline_train": Cost(150, 0, 5, 0.05),  # photos
     "color_baseline_predict": Cost(150, 50, 2, 2),  # million face pixels
@@ -407,3 +448,9 @@ def training_work(wildcards, input):
     images = len(read_photo_set(_present(input.dataset)))
     per_image = (m["train_size"] / 128) ** 2 * ENCODER_COST.get(m["encoder"], 3.0)
     return images * m["epochs"] * per_image
+
+
+def selftrain_work(wildcards, input):
+    """Crops of the job (steps x batch size), counted at 192 px."""
+    st = config["selftrain"]
+    return st["steps"] * st["batch_size"] * (st["crop"] / 192) ** 2 / 8

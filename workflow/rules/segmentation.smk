@@ -54,15 +54,15 @@ rule train:
 
 rule infer:
     input:
-        model="results/models/{dataset}.pt",
+        model=network_checkpoint,
         faces="results/faces/{scan}.zarr",
         ground=ground_for_infer,
     output:
-        predictions=directory("results/predictions/{dataset}/{scan}.zarr"),
+        predictions=directory("results/predictions/{net}/{scan}.zarr"),
     log:
-        "results/logs/infer/{dataset}/{scan}.log",
+        "results/logs/infer/{net}/{scan}.log",
     benchmark:
-        "results/benchmarks/infer/{dataset}/{scan}.tsv"
+        "results/benchmarks/infer/{net}/{scan}.tsv"
     conda:
         "../envs/segmentation.yaml"
     threads: 2
@@ -73,6 +73,32 @@ rule infer:
         settings=config["inference"],
     script:
         "../scripts/infer.py"
+
+
+rule selftrain:
+    input:
+        unpack(selftrain_inputs),
+    output:
+        model="results/models/{selfmodel}/{heldout}.pt",
+        log_csv="results/models/{selfmodel}/{heldout}.log.csv",
+    log:
+        "results/logs/selftrain/{selfmodel}/{heldout}.log",
+    benchmark:
+        "results/benchmarks/selftrain/{selfmodel}/{heldout}.tsv"
+    conda:
+        "../envs/segmentation.yaml"
+    threads: 2
+    resources:
+        mem_mb=mem_mb_for("selftrain"),
+        runtime=runtime_for("selftrain", selftrain_work),
+    params:
+        settings={
+            k: v
+            for k, v in config["selftrain"].items()
+            if k not in ("enabled", "teachers", "regime", "rounds")
+        },
+    script:
+        "../scripts/selftrain.py"
 
 
 rule color_baseline_train:

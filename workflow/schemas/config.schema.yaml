@@ -151,6 +151,25 @@ properties:
           sparse: {type: ["null", number], minimum: 0, maximum: 1, description: "default 0.3: probability of a band of randomly dropped pixels (the sparse far field)"}
           tone: {type: ["null", number], minimum: 0, maximum: 1, description: "default 0.5: probability of a darker, less saturated image with exposure seams (the scanner's camera)"}
           blur: {type: ["null", number], minimum: 0, maximum: 1, description: "default 0.3: probability of a Gaussian blur of 0.5-1.2 px"}
+  selftrain:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: "self-training on the scans' own faces from the 3D-checked labels (docs/segmentation.md)"
+    properties:
+      enabled: {type: boolean, default: true, description: "add the self-trained models (TEACHER_self) to every table"}
+      teachers: {type: array, items: {type: string}, default: [dataset2], description: "datasets whose models are the teachers; each gives a model TEACHER_self"}
+      regime: {type: string, enum: [held_out, transductive, both], default: held_out, description: "held_out: each scan is labelled by a model trained on the other scans' pseudo-labels (needs two scans or more); transductive: one model trained on every scan's (model TEACHER_self_td); both: the two"}
+      rounds: {type: integer, minimum: 1, default: 1, description: "rounds of self-training; round r > 1 learns from round r-1's labels and is the model TEACHER_self<r>"}
+      channels: {type: array, items: {type: string, enum: [rgb, depth, intensity]}, minItems: 1, default: [rgb, depth], description: "input channels, rgb first: depth is the face pixel's range, intensity the scan's (only for scans that have it)"}
+      steps: {type: integer, minimum: 1, default: 300, description: Adam steps}
+      batch_size: {type: integer, minimum: 2, default: 8, description: crops per step}
+      crop: {type: integer, minimum: 32, multipleOf: 32, default: 192, description: side of the random square crops of the faces}
+      learning_rate: {type: number, exclusiveMinimum: 0, default: 0.0003, description: Adam learning rate}
+      border_px: {type: integer, minimum: 0, default: 1, description: pixels on each side of a stem outline that the loss ignores}
+      tone: {type: boolean, default: true, description: "the training faces get the teacher's tone correction (inference.tone), which the self-trained model's inference then applies too"}
+      color_jitter: {type: boolean, default: true, description: "each crop gets a random tone (gamma, white balance, saturation), so the network does not learn one camera's colours"}
+      seed: {type: integer, minimum: 0, default: 0, description: seed of the crops, the jitter and the new weights}
   inference:
     type: object
     additionalProperties: false
@@ -158,6 +177,7 @@ properties:
     properties:
       size: {type: string, enum: [native, train], default: native, description: run on faces at their native size or resized to model.train_size}
       batch_size: {type: integer, minimum: 1, default: 4, description: faces per inference batch}
+      tone: {type: string, enum: [photo, none], default: photo, description: "photo: each face's colour channels are gamma-corrected onto the medians of the photos the network learnt from (the checkpoint's photo_tone), so another camera looks like the photos; none: the faces as they are"}
       flip: {type: boolean, default: false, description: "test-time augmentation: each face is also predicted mirrored left-right and the two probabilities are averaged (twice the time)"}
   reprojection:
     type: object

@@ -1,0 +1,191 @@
+"""Tests of cubeseg.segmentation.selftrain: pseudo-labels from real labelled LAZ files and
+real faces stores, and a real tiny U-Net fine-tuned on them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+import torch
+import zarr
+from segmentation_helpers import write_faces_store, write_photo_set
+
+from cubeseg.errors import ConfigError, FormatError
+from cubeseg.segmentation.dataset import build_dataset
+from cubeseg.segmentation.infer import predict_faces, predict_inputs
+from cubeseg.segmentation.inputs import face_inputs
+from cubeseg.segmentation.selftrain import (
+    IGNORE,
+    SelfTrainSettings,
+    _student,
+    masked_dice_bce_loss,
+    pseudo_masks,
+    train_selftrain,
+)
+from cubeseg.segmentation.train import load_model, train_model
+
+
+def write_labeled(path: Path, stem_label: np.ndarray, seed: int = 0) -> Path:
+    """A real LAZ with ``stem_label`` and the truth dimensions ``gt_label``, ``tree_id``."""
+    rng = np.random.default_rng(seed)
+    n = len(stem_label)
+    header = laspy.LasHeader(point_format=6, version="1.4")
+    header.scales = np.array([0.001, 0.001, 0.001])
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams("gt_label", np.uint8),
+            laspy.ExtraBytesParams("tree_id", np.uint32),
+            laspy.ExtraBytesParams("stem_label", np.uint8),
+        ]
+    )
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = (rng.uniform(-10, 10, n) for _ in range(3))
+    las.gt_label = rng.integers(0, 2, n).astype(np.uint8)
+    las.tree_id = rng.integers(0, 30, n).astype(np.uint32)
+    las.stem_label = stem_label.astype(np.uint8)
+    las.write(str(path))
+    return path
+
+
+def write_bar_faces(path: Path, size: int = 16) -> np.ndarray:
+    """A one-face store whose pixel (r, c) shows point r * size + c; row 0 is empty."""
+    index = np.arange(size * size, dtype=np.int64).reshape(1, 1, size, size)
+    index[0, 0, 0] = -1
+    g = zarr.open_group(str(path), mode="w", zarr_format=3)
+    g.create_array("point_index", data=index, chunks=(1, 1, size, size))
+    g.create_array("rgb", data=np.zeros((1, 1, size, size, 3), np.uint8))
+    g.attrs.update({"faces": ["px"], "n_points": size * size})
+    return index
+
+
+@pytest.fixture(scope="module")
+def teacher(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("teacher")
+    build_dataset(write_photo_set(root / "photos", n=4, seed=3), root / "dset")
+    train_model(
+        root / "dset", root / "teacher.pt", encoder="resnet18",
+        decoder_channels=(16, 8, 8, 4, 4), train_size=64, epochs=1, batch_size=4,
+        val_fraction=0.0, seed=0,
+    )  # fmt: skip
+    return root / "teacher.pt"
+
+
+def test_pseudo_masks_take_the_nearest_points_label(tmp_path: Path) -> None:
+    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=32)
+    index = arrays["point_index"]
+    labels = (np.random.default_rng(1).random(index.size) < 0.3).astype(np.uint8)
+    write_labeled(tmp_path / "l.laz", labels)
+    masks = pseudo_masks(tmp_path / "l.laz", tmp_path / "f.zarr", border_px=0)
+    seen = index >= 0
+    np.testing.assert_array_equal(masks[seen], labels[index[seen]])
+    assert (masks[~seen] == IGNORE).all()
+
+
+def test_stem_outlines_are_ignored_on_both_sides(tmp_path: Path) -> None:
+    index = write_bar_faces(tmp_path / "f.zarr")
+    labels = np.zeros(16 * 16, np.uint8)
+    labels.reshape(16, 16)[:, 6:10] = 1  # a stem four pixels wide
+    write_labeled(tmp_path / "l.laz", labels)
+    masks = pseudo_masks(tmp_path / "l.laz", tmp_path / "f.zarr", border_px=1)[0, 0]
+    assert (masks[0] == IGNORE).all()  # the empty row
+    rows = masks[2:14]
+    assert (rows[:, [5, 6, 9, 10]] == IGNORE).all()  # one pixel each side of each outline
+    assert (rows[:, 7:9] == 1).all() and (rows[:, :5] == 0).all() and (rows[:, 11:] == 0).all()
+    assert index[0, 0, 3, 7] == 3 * 16 + 7
+
+
+def test_pseudo_labels_never_read_the_truth(tmp_path: Path) -> None:
+    """The truth dimensions of the labelled scan and the faces store's gt_mask scrambled:
+    the same pseudo-labels (the DAG-level version is in test_workflow.py)."""
+    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=32)
+    labels = (np.random.default_rng(2).random(arrays["point_index"].size) < 0.3).astype(np.uint8)
+    write_labeled(tmp_path / "a.laz", labels, seed=0)
+    write_labeled(tmp_path / "b.laz", labels, seed=99)  # other gt_label and tree_id
+    first = pseudo_masks(tmp_path / "a.laz", tmp_path / "f.zarr")
+    g = zarr.open_group(str(tmp_path / "f.zarr"), mode="a")
+    g.create_array("gt_mask", data=np.random.default_rng(3).integers(0, 2, first.shape, np.uint8))
+    np.testing.assert_array_equal(first, pseudo_masks(tmp_path / "b.laz", tmp_path / "f.zarr"))
+
+
+def test_a_labelled_scan_of_another_scan_is_refused(tmp_path: Path) -> None:
+    write_bar_faces(tmp_path / "f.zarr")
+    write_labeled(tmp_path / "l.laz", np.zeros(100, np.uint8))
+    with pytest.raises(FormatError, match="different scans"):
+        pseudo_masks(tmp_path / "l.laz", tmp_path / "f.zarr")
+
+
+def test_the_loss_ignores_ignored_pixels() -> None:
+    gen = torch.Generator().manual_seed(0)
+    target = torch.randint(0, 2, (2, 1, 8, 8), generator=gen).to(torch.uint8)
+    target[:, :, :, :3] = IGNORE
+    logits = torch.randn(2, 1, 8, 8, generator=gen)
+    other = logits.clone()
+    other[:, :, :, :3] = 50.0
+    assert torch.isclose(masked_dice_bce_loss(logits, target), masked_dice_bce_loss(other, target))
+    moved = logits.clone()
+    moved[:, :, :, 5] += 3.0
+    assert not torch.isclose(
+        masked_dice_bce_loss(moved, target), masked_dice_bce_loss(logits, target)
+    )
+
+
+def test_the_student_starts_as_the_teacher(teacher: Path, tmp_path: Path) -> None:
+    """New channels' first-layer weights are zero: with depth added, the same prediction."""
+    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
+    depth = np.asarray(zarr.open_group(str(tmp_path / "f.zarr"))["depth"])
+    tmodel, _ = load_model(teacher)
+    student, _ = _student(teacher, ("rgb", "depth"))
+    student.eval()
+    rgb, idx = arrays["rgb"][0], arrays["point_index"][0]
+    want = predict_inputs(tmodel, face_inputs(rgb, idx))
+    got = predict_inputs(student, face_inputs(rgb, idx, ("rgb", "depth"), depth=depth[0]))
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    with pytest.raises(ConfigError, match="begin with the teacher"):
+        _student(teacher, ("depth", "rgb"))
+
+
+def test_a_self_trained_model_is_a_model_like_the_others(teacher: Path, tmp_path: Path) -> None:
+    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
+    labels = (np.random.default_rng(4).random(arrays["point_index"].size) < 0.3).astype(np.uint8)
+    write_labeled(tmp_path / "l.laz", labels)
+    out = train_selftrain(
+        teacher, [tmp_path / "f.zarr"], [tmp_path / "l.laz"], tmp_path / "self.pt",
+        settings={"steps": 3, "batch_size": 2, "crop": 32, "channels": ["rgb", "depth"]},
+        name="teacher_self", log_csv=tmp_path / "self.log.csv",
+    )  # fmt: skip
+    assert out["n_faces"] == 2 and out["steps"] == 3
+    assert out["stem_pixels"] > 0 and out["ignored_pixels"] > 0
+    model, settings = load_model(tmp_path / "self.pt")
+    assert settings["channels"] == ["rgb", "depth"] and settings["in_channels"] == 4
+    assert settings["dataset"] == "teacher_self"
+    assert settings["selftrain"]["teacher"] == str(teacher)
+    predict_faces(tmp_path / "self.pt", tmp_path / "f.zarr", tmp_path / "p.zarr")
+    prob = np.asarray(zarr.open_group(str(tmp_path / "p.zarr"))["prob"])
+    empty = arrays["point_index"] < 0
+    assert np.isnan(prob[empty]).all() and np.isfinite(prob[~empty]).all()
+    assert (tmp_path / "self.log.csv").read_text().startswith("epoch,train_loss")
+
+
+def test_a_model_needs_the_channels_it_was_trained_on(teacher: Path, tmp_path: Path) -> None:
+    write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
+    labels = np.zeros(2 * 64 * 64, np.uint8)
+    labels[::7] = 1
+    write_labeled(tmp_path / "l.laz", labels)
+    with pytest.raises(FormatError, match="intensity"):
+        train_selftrain(
+            teacher, [tmp_path / "f.zarr"], [tmp_path / "l.laz"], tmp_path / "s.pt",
+            settings={"steps": 1, "batch_size": 2, "crop": 32,
+                      "channels": ["rgb", "intensity"]},
+        )  # fmt: skip
+    assert not (tmp_path / "s.pt").exists()
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [{"steps": 0}, {"crop": 16}, {"channels": ["depth", "rgb"]}, {"channels": ["rgb", "x"]}],
+)
+def test_bad_settings_name_the_key(settings: dict) -> None:
+    with pytest.raises(ConfigError, match="selftrain"):
+        SelfTrainSettings.from_config(settings)
