@@ -38,17 +38,18 @@ model:
 selftrain:
   # The photo-trained teacher's 3D-checked labels of the scans, drawn onto their faces,
   # fine-tune it into dataset2_self (docs/segmentation.md): each scan is labelled by a model
-  # trained on the other scans' pseudo-labels (held out); range as a fourth channel.
+  # trained on the other scans' pseudo-labels (held out); range and, where the
+  # scans have it, intensity beside RGB.
   enabled: true
   teachers: [dataset2]
   regime: held_out
   rounds: 1
-  channels: [rgb, depth]
+  channels: [rgb, depth, intensity]
   steps: 300
   batch_size: 8
   crop: 192
-  learning_rate: 0.0003
-  border_px: 1
+  learning_rate: 0.001
+  border_px: 0
   color_jitter: true
   seed: 0
 

@@ -168,18 +168,41 @@ def test_a_self_trained_model_is_a_model_like_the_others(teacher: Path, tmp_path
     assert (tmp_path / "self.log.csv").read_text().startswith("epoch,train_loss")
 
 
-def test_a_model_needs_the_channels_it_was_trained_on(teacher: Path, tmp_path: Path) -> None:
+def test_intensity_is_left_out_when_a_scan_has_none(
+    teacher: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
     labels = np.zeros(2 * 64 * 64, np.uint8)
     labels[::7] = 1
     write_labeled(tmp_path / "l.laz", labels)
-    with pytest.raises(FormatError, match="intensity"):
-        train_selftrain(
-            teacher, [tmp_path / "f.zarr"], [tmp_path / "l.laz"], tmp_path / "s.pt",
-            settings={"steps": 1, "batch_size": 2, "crop": 32,
-                      "channels": ["rgb", "intensity"]},
-        )  # fmt: skip
-    assert not (tmp_path / "s.pt").exists()
+    train_selftrain(
+        teacher, [tmp_path / "f.zarr"], [tmp_path / "l.laz"], tmp_path / "s.pt",
+        settings={"steps": 1, "batch_size": 2, "crop": 32,
+                  "channels": ["rgb", "depth", "intensity"]},
+    )  # fmt: skip
+    assert load_model(tmp_path / "s.pt")[1]["channels"] == ["rgb", "depth"]
+    assert "has no intensity" in caplog.text
+
+
+def test_a_model_needs_the_channels_it_was_trained_on(teacher: Path, tmp_path: Path) -> None:
+    """A model that takes intensity refuses a scan without it, naming the file."""
+    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
+    g = zarr.open_group(str(tmp_path / "f.zarr"), mode="a")
+    shape = arrays["point_index"].shape
+    g.create_array("intensity", data=np.full(shape, 0.4, np.float32))
+    labels = np.zeros(2 * 64 * 64, np.uint8)
+    labels[::7] = 1
+    write_labeled(tmp_path / "l.laz", labels)
+    train_selftrain(
+        teacher, [tmp_path / "f.zarr"], [tmp_path / "l.laz"], tmp_path / "s.pt",
+        settings={"steps": 1, "batch_size": 2, "crop": 32,
+                  "channels": ["rgb", "depth", "intensity"]},
+    )  # fmt: skip
+    assert load_model(tmp_path / "s.pt")[1]["channels"] == ["rgb", "depth", "intensity"]
+    write_faces_store(tmp_path / "other.zarr", n_views=1, n_faces=2, size=64)
+    with pytest.raises(FormatError, match=r"other\.zarr.*intensity"):
+        predict_faces(tmp_path / "s.pt", tmp_path / "other.zarr", tmp_path / "p.zarr")
+    assert not (tmp_path / "p.zarr").exists()
 
 
 @pytest.mark.parametrize(

@@ -23,7 +23,7 @@ import math
 import os
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import laspy
@@ -85,7 +85,7 @@ def pseudo_masks(
     labeled_laz: str | os.PathLike[str],
     faces_zarr: str | os.PathLike[str],
     *,
-    border_px: int = 1,
+    border_px: int = 0,
 ) -> np.ndarray:
     """Face masks from a labelled scan's checked labels.
 
@@ -176,12 +176,12 @@ class SelfTrainSettings:
         Seeds the new input weights' order, the crops and the jitter.
     """
 
-    channels: tuple[str, ...] = ("rgb", "depth")
+    channels: tuple[str, ...] = ("rgb", "depth", "intensity")
     steps: int = 300
     batch_size: int = 8
     crop: int = 192
-    learning_rate: float = 3e-4
-    border_px: int = 1
+    learning_rate: float = 1e-3
+    border_px: int = 0
     tone: bool = True
     color_jitter: bool = True
     seed: int = 0
@@ -336,11 +336,16 @@ def train_selftrain(
     *,
     settings: Mapping[str, Any] | SelfTrainSettings | None = None,
     name: str = "",
+    label_faces: Sequence[str | os.PathLike[str]] = (),
     threads: int = 1,
     log_csv: str | os.PathLike[str] | None = None,
     curve_png: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Fine-tune a trained U-Net on the pseudo-labels of some scans; write a checkpoint.
+
+    ``intensity`` among the channels is taken only when every training scan and every scan
+    of ``label_faces`` has it (a warning says when it is left out), so the default runs on
+    scans without intensity.
 
     Parameters
     ----------
@@ -355,6 +360,8 @@ def train_selftrain(
         :class:`SelfTrainSettings` or config ``selftrain``; None: the defaults.
     name
         The model's name (its ``dataset`` in the checkpoint, e.g. ``dataset2_self``).
+    label_faces
+        The faces stores of the scans the model will label (held out: the one scan).
     threads
         ``torch.set_num_threads`` during the call (restored afterwards).
     log_csv, curve_png
@@ -373,6 +380,7 @@ def train_selftrain(
         if isinstance(settings, SelfTrainSettings)
         else SelfTrainSettings.from_config(settings or {})
     )
+    cfg = _available_channels(cfg, [*faces_zarrs, *label_faces])
     old_threads = torch.get_num_threads()
     torch.set_num_threads(max(1, int(threads)))
     t0 = time.perf_counter()
@@ -443,6 +451,23 @@ def train_selftrain(
         "seconds": seconds,
         "out_path": str(out_path),
     }
+
+
+def _available_channels(
+    cfg: SelfTrainSettings, faces_zarrs: Sequence[str | os.PathLike[str]]
+) -> SelfTrainSettings:
+    """``cfg`` without ``intensity`` when one of the scans has none (a warning says so)."""
+    if "intensity" not in cfg.channels:
+        return cfg
+    lacking = [str(p) for p in faces_zarrs if "intensity" not in open_faces(p, ())]
+    if not lacking:
+        return cfg
+    log.warning(
+        "selftrain: %s %s no intensity; the model takes %s without it",
+        ", ".join(lacking), "has" if len(lacking) == 1 else "have",
+        [c for c in cfg.channels if c != "intensity"],
+    )  # fmt: skip
+    return replace(cfg, channels=tuple(c for c in cfg.channels if c != "intensity"))
 
 
 def _fit(

@@ -134,6 +134,9 @@ def selftrain_inputs(wildcards):
         ),
         "faces": [f"results/faces/{s}.zarr" for s in scans],
         "labeled": [f"results/labeled/{teacher}/{s}.laz" for s in scans],
+        "label_faces": [
+            f"results/faces/{s}.zarr" for s in SCANS if wildcards.heldout in (s, "all")
+        ],
     }
 
 

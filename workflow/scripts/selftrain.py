@@ -14,6 +14,7 @@ train_selftrain(
     snakemake.output.model,
     settings=dict(snakemake.params.settings),
     name=snakemake.wildcards.selfmodel,
+    label_faces=list(snakemake.input.label_faces),
     threads=snakemake.threads,
     log_csv=snakemake.output.log_csv,
 )
