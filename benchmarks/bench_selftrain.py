@@ -20,6 +20,13 @@ Usage::
 
 A variant is ``NAME:key=value,...`` over the keys of config ``selftrain`` (``channels``
 takes ``+``-separated names, e.g. ``channels=rgb+depth``).
+
+``--tones`` only scores the teacher on the ``--test`` scans' faces as they are and
+re-coloured, each as it is, with ``inference.tone: photo`` (the checkpoint's
+``photo_tone``, or, for a checkpoint without one, the channel medians of its training set
+``results/datasets/TEACHER`` at its ``train_size``) and with a fixed gamma 0.55::
+
+    python benchmarks/bench_selftrain.py RUN --teacher dataset1 --test val101 val102 --tones
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ from cubeseg.io.stores import open_faces
 from cubeseg.segmentation.infer import predict_inputs
 from cubeseg.segmentation.inputs import face_inputs
 from cubeseg.segmentation.selftrain import IGNORE, pseudo_masks, train_selftrain
+from cubeseg.segmentation.tone import match_tone, photo_tone
 from cubeseg.segmentation.train import load_model
 
 #: Other cameras: name -> function of an (..., 3) uint8 image.
@@ -80,6 +88,42 @@ def face_ious(model_path: Path, faces_zarr: Path, recolour: Any = None) -> list[
     return out
 
 
+def _photo_target(res: Path, teacher: str) -> list[float]:
+    """The teacher's ``photo_tone``, or its training set's channel medians."""
+    from PIL import Image
+
+    settings = load_model(res / "models" / f"{teacher}.pt")[1]
+    if settings.get("photo_tone"):
+        return [float(t) for t in settings["photo_tone"]]
+    size = int(settings["train_size"])
+    paths = sorted((res / "datasets" / teacher / "images").glob("*.png"))
+    images = [np.asarray(Image.open(p).convert("RGB").resize((size, size))) for p in paths]
+    return photo_tone(np.stack(images).transpose(0, 3, 1, 2))
+
+
+def tone_table(res: Path, teacher: str, scans: list[str]) -> None:
+    """The teacher's face IoU for every camera x correction (printed as Markdown rows)."""
+    target = _photo_target(res, teacher)
+    corrections = {
+        "as they are": lambda x: x,
+        "tone: photo": lambda x: match_tone(x, x.sum(axis=-1) == 0, target),
+        "gamma 0.55": lambda x: _gamma(x, 0.55),
+    }
+    cameras = {"the scanner's camera": lambda x: x, **RECOLOUR}
+    print(f"photo tone {np.round(target, 3).tolist()}")
+    print("| faces | " + " | ".join(corrections) + " |")
+    for cname, cam in cameras.items():
+        cells = []
+        for fix in corrections.values():
+            ious = [
+                i for s in scans
+                for i in face_ious(res / "models" / f"{teacher}.pt", res / "faces" / f"{s}.zarr",
+                                   lambda x, cam=cam, fix=fix: fix(cam(x)))
+            ]  # fmt: skip
+            cells.append(f"{np.nanmean(ious):.3f} ({np.nanmin(ious):.3f})")
+        print(f"| {cname} | " + " | ".join(cells) + " |", flush=True)
+
+
 def pseudo_ious(labeled: Path, faces_zarr: Path) -> list[float]:
     """IoU of the pseudo-labels (ignored pixels left out) against the truth, per face."""
     masks = pseudo_masks(labeled, faces_zarr)
@@ -118,15 +162,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("run", type=Path)
     ap.add_argument("--teacher", default="dataset2")
-    ap.add_argument("--train", nargs="+", required=True)
+    ap.add_argument("--train", nargs="+", default=[])
     ap.add_argument("--test", nargs="+", required=True)
     ap.add_argument("--variant", action="append", default=[])
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--recolour", action="store_true", help="also score other cameras")
     ap.add_argument("--keep", type=Path, default=None, help="folder for the checkpoints")
+    ap.add_argument("--tones", action="store_true", help="only the teacher's tone table")
     args = ap.parse_args()
     res = args.run / "results"
+    if args.tones:
+        tone_table(res, args.teacher, args.test)
+        return
     faces = {s: res / "faces" / f"{s}.zarr" for s in args.train + args.test}
     teacher = res / "models" / f"{args.teacher}.pt"
     print(f"teacher {args.teacher}, train {args.train}, test {args.test}")

@@ -168,10 +168,8 @@ def test_a_self_trained_model_is_a_model_like_the_others(teacher: Path, tmp_path
     assert (tmp_path / "self.log.csv").read_text().startswith("epoch,train_loss")
 
 
-def test_intensity_is_left_out_when_a_scan_has_none(
-    teacher: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
-) -> None:
-    write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
+def _train_one_step(teacher: Path, tmp_path: Path) -> None:
+    """One step on tmp_path/f.zarr with every seventh point stem, asking for all channels."""
     labels = np.zeros(2 * 64 * 64, np.uint8)
     labels[::7] = 1
     write_labeled(tmp_path / "l.laz", labels)
@@ -180,6 +178,13 @@ def test_intensity_is_left_out_when_a_scan_has_none(
         settings={"steps": 1, "batch_size": 2, "crop": 32,
                   "channels": ["rgb", "depth", "intensity"]},
     )  # fmt: skip
+
+
+def test_intensity_is_left_out_when_a_scan_has_none(
+    teacher: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
+    _train_one_step(teacher, tmp_path)
     assert load_model(tmp_path / "s.pt")[1]["channels"] == ["rgb", "depth"]
     assert "has no intensity" in caplog.text
 
@@ -190,14 +195,7 @@ def test_a_model_needs_the_channels_it_was_trained_on(teacher: Path, tmp_path: P
     g = zarr.open_group(str(tmp_path / "f.zarr"), mode="a")
     shape = arrays["point_index"].shape
     g.create_array("intensity", data=np.full(shape, 0.4, np.float32))
-    labels = np.zeros(2 * 64 * 64, np.uint8)
-    labels[::7] = 1
-    write_labeled(tmp_path / "l.laz", labels)
-    train_selftrain(
-        teacher, [tmp_path / "f.zarr"], [tmp_path / "l.laz"], tmp_path / "s.pt",
-        settings={"steps": 1, "batch_size": 2, "crop": 32,
-                  "channels": ["rgb", "depth", "intensity"]},
-    )  # fmt: skip
+    _train_one_step(teacher, tmp_path)
     assert load_model(tmp_path / "s.pt")[1]["channels"] == ["rgb", "depth", "intensity"]
     write_faces_store(tmp_path / "other.zarr", n_views=1, n_faces=2, size=64)
     with pytest.raises(FormatError, match=r"other\.zarr.*intensity"):

@@ -38,9 +38,9 @@ from cubeseg.io.lasout import require_dimensions
 from cubeseg.io.stores import open_faces
 from cubeseg.progress import Progress
 from cubeseg.segmentation.inputs import check_channels, face_inputs, in_channels
-from cubeseg.segmentation.model import IMAGENET_MEAN, IMAGENET_STD, create_model
+from cubeseg.segmentation.model import create_model
 from cubeseg.segmentation.tone import match_tone
-from cubeseg.segmentation.train import _write_outputs, load_model
+from cubeseg.segmentation.train import _write_outputs, load_model, network_settings
 
 __all__ = [
     "IGNORE",
@@ -406,19 +406,13 @@ def train_selftrain(
     checkpoint = {
         "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
         "settings": {
-            "arch": "Unet",
-            "encoder": tset["encoder"],
-            "encoder_weights": tset.get("encoder_weights", ""),
-            "decoder_channels": list(tset["decoder_channels"]),
-            "train_size": cfg.crop,
-            "in_channels": in_channels(cfg.channels),
-            "channels": list(cfg.channels),
-            "classes": 1,
-            "normalization": {
-                "input_range": [0.0, 1.0],
-                "mean": [float(v) for v in IMAGENET_MEAN],
-                "std": [float(v) for v in IMAGENET_STD],
-            },
+            **network_settings(
+                tset["encoder"],
+                tset.get("encoder_weights") or None,
+                tset["decoder_channels"],
+                cfg.crop,
+                cfg.channels,
+            ),  # fmt: skip
             "loss": "bce+dice (ignore 255)",
             **({} if tone is None else {"photo_tone": [float(t) for t in tone]}),
             "dataset": name,

@@ -51,6 +51,7 @@ __all__ = [
     "dice_bce_loss",
     "load_model",
     "load_training_set",
+    "network_settings",
     "train_model",
 ]
 
@@ -455,23 +456,42 @@ def _fit(model: torch.nn.Module, data: _Data, cfg: TrainSettings, device: torch.
     return _Fit(history, best_state, best_epoch, float(best_iou), seconds)
 
 
-def _checkpoint_settings(
-    cfg: TrainSettings, data: _Data, fit: _Fit, dataset_name: str
+def network_settings(
+    encoder: str,
+    encoder_weights: str | None,
+    decoder_channels: tuple[int, ...] | list[int],
+    train_size: int,
+    channels: tuple[str, ...] | list[str],
 ) -> dict[str, Any]:
-    """The checkpoint's ``settings``: the recipe, the split and the chosen epoch."""
+    """The part of a checkpoint's ``settings`` that :func:`load_model` rebuilds the U-Net
+    and :func:`cubeseg.segmentation.infer.predict_faces` builds its input from."""
+    from cubeseg.segmentation.inputs import in_channels
+
     return {
         "arch": "Unet",
-        "encoder": cfg.encoder,
-        "encoder_weights": "" if cfg.encoder_weights is None else cfg.encoder_weights,
-        "decoder_channels": list(cfg.decoder_channels),
-        "train_size": cfg.train_size,
-        "in_channels": 3,
+        "encoder": encoder,
+        "encoder_weights": "" if encoder_weights is None else encoder_weights,
+        "decoder_channels": list(decoder_channels),
+        "train_size": int(train_size),
+        "in_channels": in_channels(channels),
+        "channels": list(channels),
         "classes": 1,
         "normalization": {
             "input_range": [0.0, 1.0],
             "mean": [float(v) for v in IMAGENET_MEAN],
             "std": [float(v) for v in IMAGENET_STD],
         },
+    }
+
+
+def _checkpoint_settings(
+    cfg: TrainSettings, data: _Data, fit: _Fit, dataset_name: str
+) -> dict[str, Any]:
+    """The checkpoint's ``settings``: the recipe, the split and the chosen epoch."""
+    return {
+        **network_settings(
+            cfg.encoder, cfg.encoder_weights, cfg.decoder_channels, cfg.train_size, ("rgb",)
+        ),
         "loss": "bce+dice",
         "epochs": cfg.epochs,
         "batch_size": cfg.batch_size,
