@@ -16,7 +16,7 @@ Usage::
 
     python benchmarks/bench_selftrain.py RUN --teacher dataset2 \\
         --train val101 val102 --test val103 val104 \\
-        --variant rgb:channels=rgb --variant rgbd:channels=rgb,depth --steps 300
+        --variant rgb:channels=rgb --variant rgbd:channels=rgb+depth --steps 300
 
 A variant is ``NAME:key=value,...`` over the keys of config ``selftrain`` (``channels``
 takes ``+``-separated names, e.g. ``channels=rgb+depth``).
@@ -170,6 +170,10 @@ def main() -> None:
     ap.add_argument("--recolour", action="store_true", help="also score other cameras")
     ap.add_argument("--keep", type=Path, default=None, help="folder for the checkpoints")
     ap.add_argument("--tones", action="store_true", help="only the teacher's tone table")
+    ap.add_argument(
+        "--also", nargs="+", type=Path, default=[],
+        help="faces stores (with gt_mask) also scored, e.g. a scene scanned with another camera",
+    )  # fmt: skip
     args = ap.parse_args()
     res = args.run / "results"
     if args.tones:
@@ -208,6 +212,8 @@ def main() -> None:
             for rname, fn in RECOLOUR.items():
                 r = [i for s in args.test for i in face_ious(out, faces[s], fn)]
                 line += f" {rname} {np.nanmean(r):.3f} |"
+        for extra in args.also:
+            line += f" {extra.name} {np.nanmean(face_ious(out, extra)):.3f} |"
         print(line, flush=True)
 
 
