@@ -176,19 +176,29 @@ def _self_models(
 ) -> dict[str, SelfModel]:
     """The self-trained models of config ``selftrain``: per teacher and regime, one model a
     round, named ``TEACHER_self`` (held out) or ``TEACHER_self_td`` (transductive), with
-    the round number appended from round 2 on."""
-    if not selftrain.get("enabled", False):
+    the round number appended from round 2 on.
+
+    ``teachers: null`` takes the datasets with ``augment: true`` (the first dataset when
+    none is). With fewer than two scans the held-out regime cannot be run: it is left out
+    with a warning (``both`` keeps the transductive model), so a one-scan config runs.
+    """
+    if not selftrain.get("enabled", False) or not datasets:
         return {}
     regime = selftrain.get("regime", "held_out")
     regimes = ["held_out", "transductive"] if regime == "both" else [regime]
     if "held_out" in regimes and len(scans) < 2:
-        raise ConfigError(
-            f"selftrain.regime {regime!r}: the held-out regime labels each scan with a model "
-            f"trained on the other scans, but the config has {len(scans)} scan(s); add a "
-            "scan, use regime: transductive, or set selftrain.enabled: false"
+        log.warning(
+            "selftrain: the held-out regime labels each scan with a model trained on the "
+            "other scans, but the config has %d scan; no held-out self-trained model (add a "
+            "scan, or set selftrain.regime: transductive)",
+            len(scans),
         )
+        regimes.remove("held_out")
+    teachers = selftrain.get("teachers")
+    if teachers is None:
+        teachers = [d for d, e in datasets.items() if e.get("augment")] or [next(iter(datasets))]
     models: dict[str, SelfModel] = {}
-    for teacher in selftrain.get("teachers", []):
+    for teacher in teachers:
         if teacher not in datasets:
             raise ConfigError(
                 f"selftrain.teachers: no dataset named {teacher!r}; defined datasets: "

@@ -187,3 +187,24 @@ def test_las_classes_defaults_are_filled() -> None:
     cfg = _validated(reprojection={"las_classes": {"stem": 100}})
     assert cfg["reprojection"]["las_classes"] == {"enabled": True, "stem": 100, "stem_legacy": 5}
     assert _validated()["reprojection"]["las_classes"]["stem"] == 64
+
+
+def test_self_trained_models_are_named_per_teacher_regime_and_round(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    two = {"a": {"synthetic": {"seed": 1}}, "b": {"synthetic": {"seed": 2}}}
+    sets = {"plain": {"photos": "s"}, "aug": {"photos": "s", "augment": True}}
+    cfg = _validated(scans=two, datasets=sets, selftrain={"regime": "both", "rounds": 2})
+    models = resolve_config(cfg).self_models
+    assert list(models) == ["aug_self", "aug_self2", "aug_self_td", "aug_self_td2"]
+    assert models["aug_self2"].teacher == "aug_self" and models["aug_self2"].round == 2
+    assert models["aug_self"].teacher == "aug" and models["aug_self_td"].regime == "transductive"
+    # one scan: no held-out model, and a warning says why; the transductive one stays
+    cfg = _validated(scans={"a": two["a"]}, datasets=sets, selftrain={"regime": "both"})
+    assert list(resolve_config(cfg).self_models) == ["aug_self_td"]
+    assert "held-out regime" in caplog.text
+    cfg = _validated(scans=two, datasets=sets, selftrain={"teachers": ["nope"]})
+    with pytest.raises(ConfigError, match="selftrain.teachers: no dataset named 'nope'"):
+        resolve_config(cfg)
+    cfg = _validated(scans=two, datasets={"plain": {"photos": "s"}})
+    assert list(resolve_config(cfg).self_models) == ["plain_self"]  # no augmented dataset

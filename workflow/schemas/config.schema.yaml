@@ -158,8 +158,8 @@ properties:
     description: "self-training on the scans' own faces from the 3D-checked labels (docs/segmentation.md)"
     properties:
       enabled: {type: boolean, default: true, description: "add the self-trained models (TEACHER_self) to every table"}
-      teachers: {type: array, items: {type: string}, default: [dataset2], description: "datasets whose models are the teachers; each gives a model TEACHER_self"}
-      regime: {type: string, enum: [held_out, transductive, both], default: held_out, description: "held_out: each scan is labelled by a model trained on the other scans' pseudo-labels (needs two scans or more); transductive: one model trained on every scan's (model TEACHER_self_td); both: the two"}
+      teachers: {type: ["null", array], items: {type: string}, default: null, description: "datasets whose models are the teachers; each gives a model TEACHER_self; null: the datasets with augment true (the first dataset when none is)"}
+      regime: {type: string, enum: [held_out, transductive, both], default: held_out, description: "held_out: each scan is labelled by a model trained on the other scans' pseudo-labels (needs two scans or more: left out with a warning otherwise); transductive: one model trained on every scan's (model TEACHER_self_td); both: the two"}
       rounds: {type: integer, minimum: 1, default: 1, description: "rounds of self-training; round r > 1 learns from round r-1's labels and is the model TEACHER_self<r>"}
       channels: {type: array, items: {type: string, enum: [rgb, depth, intensity]}, minItems: 1, default: [rgb, depth, intensity], description: "input channels, rgb first: depth is the face pixel's range, intensity the scan's (left out when a scan the model learns from or labels has none)"}
       steps: {type: integer, minimum: 1, default: 300, description: Adam steps}
