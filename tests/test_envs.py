@@ -27,8 +27,8 @@ CONDA_NAMES = {"pytorch": "torch", "matplotlib-base": "matplotlib", "lazrs-pytho
 #: Packages of an environment that are not cubeseg's dependencies: the interpreter and
 #: what builds cubeseg (the compiler, setuptools from [build-system]) and PDAL's engine.
 BUILD_AND_TOOLS = {"python", "c-compiler", "setuptools", "pip", "pdal", "python-pdal"}
-#: The rules whose scripts import PyTorch (cubeseg.segmentation.train and .infer).
-TORCH_RULES = {"train", "infer"}
+#: The rules whose scripts import PyTorch (cubeseg.segmentation.train, .infer and .selftrain).
+TORCH_RULES = {"train", "infer", "selftrain"}
 
 
 def _pyproject() -> dict:
