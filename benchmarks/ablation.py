@@ -91,6 +91,7 @@ VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, str, bool]] = {
 }
 DEFAULT_VARIANTS = [v for v in VARIANTS if v != "mask"] + ["3dfin"]
 BASELINE = "color_baseline"
+DEFAULT_MODELS = ["dataset1", "dataset2", BASELINE]
 
 
 def above45_counts(labeled_laz: Path, detection_range_m: float = 15.0) -> tuple[int, int]:
@@ -183,7 +184,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("run_dir", type=Path)
     ap.add_argument("--scans", nargs="+", required=True)
-    ap.add_argument("--models", nargs="+", default=["dataset1", "dataset2", "color_baseline"])
+    ap.add_argument("--models", nargs="+", default=DEFAULT_MODELS)
     ap.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=[*VARIANTS, "3dfin"])
     ap.add_argument("--out", type=Path, default=None, help="CSV of every row")
     ap.add_argument("--markdown", type=Path, default=None, help="Markdown file to update")
@@ -195,21 +196,34 @@ def main() -> None:
         table = run(args.run_dir, args.scans, args.models, args.variants, Path(tmp))
     if args.out:
         table.to_csv(args.out, index=False)
-    text = markdown_table(table, args.scans, args.run_label or str(args.run_dir))
+    text = markdown_table(
+        table, args.scans, args.run_label or str(args.run_dir),
+        None if args.models == DEFAULT_MODELS else args.models,
+        None if args.variants == DEFAULT_VARIANTS else args.variants,
+    )  # fmt: skip
     print(text)
     if args.markdown:
         update_section(args.markdown, args.section, text)
 
 
-def markdown_table(table: pd.DataFrame, scans: list[str], run_dir: str) -> str:
+def markdown_table(
+    table: pd.DataFrame,
+    scans: list[str],
+    run_dir: str,
+    models: list[str] | None = None,
+    variants: list[str] | None = None,
+) -> str:
     """The ``all`` rows of every (variant, model) as a Markdown table."""
     allrows = table[table["scan"] == "all"].copy()
     allrows["partial_share"] = allrows["partial"] / allrows["tp"].where(allrows["tp"] > 0)
     cols = ["variant", "dataset", "recall", "f1", "strict_f1", "point_iou", "partial_share",
-            "paper_f1", "above45_recall"]  # fmt: skip
+            "paper_f1", "above45_recall", "image_iou_mean"]  # fmt: skip
     lines = [
         f"Scans {', '.join(scans)} of {run_dir}, {datetime.date.today().isoformat()}, "
-        f"`python benchmarks/ablation.py RUN_DIR --scans {' '.join(scans)}`:",
+        f"`python benchmarks/ablation.py RUN_DIR --scans {' '.join(scans)}"
+        + (f" --models {' '.join(models)}" if models else "")
+        + (f" --variants {' '.join(variants)}" if variants else "")
+        + "`:",
         "",
         "| " + " | ".join(cols) + " |",
         "|" + "---|" * len(cols),
