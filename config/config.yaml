@@ -51,6 +51,7 @@ selftrain:
   learning_rate: 0.001
   border_px: 0
   color_jitter: true
+  precision: auto  # bfloat16 training where the CPU has it natively
   seed: 0
 
 inference:

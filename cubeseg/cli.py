@@ -150,6 +150,32 @@ def _require_file(path: Path, what: str) -> None:
         raise CliError(f"{what} {path}: no such file; check the path.")
 
 
+def _same_file(a: Path, b: Path) -> bool:
+    """The same path, or the same file through a link (symbolic or hard)."""
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist yet
+        return False
+
+
+def _refuse_overwriting_inputs(inputs: dict[str, Path], outputs: dict[str, Path]) -> None:
+    """Refuse, before anything is written, an output that is an input or another output."""
+    for oname, opath in outputs.items():
+        for iname, ipath in inputs.items():
+            if _same_file(opath, ipath):
+                raise CliError(
+                    f"{oname} {opath} is the {iname} {ipath}: writing it would destroy the "
+                    "input. Give the output another name (e.g. scan_labeled.laz)."
+                )
+    names = list(outputs)
+    for i, a in enumerate(names):
+        for b in names[i + 1 :]:
+            if _same_file(outputs[a], outputs[b]):
+                raise CliError(f"{a} and {b} are the same file {outputs[a]}; give each its own.")
+
+
 def segment(
     scan: str | os.PathLike[str],
     model: str | os.PathLike[str],
@@ -195,6 +221,14 @@ def segment(
     scan, model, out = Path(scan), Path(model), Path(out)
     _require_file(scan, "scan")
     _require_file(model, "model checkpoint")
+    _refuse_overwriting_inputs(
+        {"scan": scan, "model checkpoint": model},
+        {
+            "output": out,
+            **({} if inventory is None else {"inventory": Path(inventory)}),
+            **({} if inventory_gpkg is None else {"inventory GeoPackage": Path(inventory_gpkg)}),
+        },
+    )
     if inventory is not None and ground is None:
         ground = "csf"
     if ground == "none":

@@ -122,6 +122,24 @@ def _count_scans_default(path: str) -> int:
     return count_scans(path)
 
 
+#: The folder, relative to the working directory, that holds every output of the workflow.
+RESULTS_DIR = "results"
+
+
+def _refuse_own_output(key: str, path: str) -> None:
+    """An input inside the workflow's own ``results/`` (a link to it included) would be read
+    and rewritten by the same DAG: refuse it before any job runs."""
+    results = Path(RESULTS_DIR).resolve()
+    target = Path(path).resolve()
+    if target == results or results in target.parents:
+        raise ConfigError(
+            f"{key}: {path!r} lies in the workflow's own output folder {RESULTS_DIR}/ "
+            f"({target}); the workflow writes there and would overwrite or derive it from "
+            "itself. Copy the file out of results/ (or run in another working directory) "
+            "and point the config at the copy."
+        )
+
+
 def resolve_config(
     config: Mapping[str, Any],
     *,
@@ -144,8 +162,9 @@ def resolve_config(
     ------
     ConfigError
         Unknown scan file suffix, a dataset naming a photo set that does not exist, a
-        scan or dataset taking a reserved name (:data:`RESERVED_NAMES`), or two scans
-        resolving to the same name.
+        scan or dataset taking a reserved name (:data:`RESERVED_NAMES`), two scans
+        resolving to the same name, or a scan or photo folder inside the workflow's own
+        ``results/`` (:data:`RESULTS_DIR`).
     """
     scans = _resolve_scans(config["scans"], count_scans or _count_scans_default)
     photos: dict[str, PhotoSetEntry] = {}
@@ -153,6 +172,7 @@ def resolve_config(
         if "synthetic" in entry:
             photos[name] = PhotoSetEntry(name, "synthetic", None, dict(entry["synthetic"]))
         else:
+            _refuse_own_output(f"photos.{name}.dir", str(entry["dir"]))
             photos[name] = PhotoSetEntry(name, "dir", str(entry["dir"]))
     datasets: dict[str, dict[str, Any]] = {}
     for name, entry in config["datasets"].items():
@@ -237,6 +257,7 @@ def _resolve_scans(
             add(ScanEntry(name, "synthetic", None, dict(entry["synthetic"])))
             continue
         path = str(entry["path"])
+        _refuse_own_output(f"scans.{name}.path", path)
         suffix = Path(path).suffix.lower()
         if suffix not in SCAN_SUFFIXES:
             raise ConfigError(

@@ -187,6 +187,34 @@ def test_segment_errors_are_one_clear_line(
     assert not (tmp_path / "out.laz").exists()
 
 
+@pytest.mark.parametrize("how", ["same path", "symbolic link", "hard link", "inventory"])
+def test_segment_never_overwrites_its_input(
+    how: str, scan: Path, model: Path, tmp_path: Path
+) -> None:
+    """-o naming the scan itself (or the scan through a link) is refused before anything is
+    written; the scan keeps its bytes."""
+    copy = tmp_path / "scan.laz"
+    copy.write_bytes(scan.read_bytes())
+    before = copy.read_bytes()
+    out, extra = copy, []
+    if how == "symbolic link":
+        out = tmp_path / "link.laz"
+        out.symlink_to(copy)
+    elif how == "hard link":
+        out = tmp_path / "hard.laz"
+        os.link(copy, out)
+    elif how == "inventory":
+        out, extra = tmp_path / "out.laz", ["--inventory", str(model)]
+    proc = cubeseg("segment", str(copy), str(model), "-o", str(out), *extra, "--face-size", "64")
+    assert proc.returncode == 1
+    assert "writing it would destroy the input" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert copy.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        {"scan.laz", out.name} - ({"out.laz"} if how == "inventory" else set())
+    )
+
+
 # ------------------------------------------------------------------------------ describe
 
 

@@ -144,6 +144,49 @@ def test_reserved_scan_name_stops_the_workflow_before_any_job(tmp_path: Path) ->
     assert not (tmp_path / "results").exists()
 
 
+def test_an_input_in_the_workflows_own_results_is_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A scan inside results/, or a link elsewhere to one, would be overwritten or derived
+    from itself by the same DAG."""
+    monkeypatch.chdir(tmp_path)
+    labeled = tmp_path / "results" / "labeled" / "dataset2" / "plot1.laz"
+    labeled.parent.mkdir(parents=True)
+    labeled.write_bytes(b"")
+    (tmp_path / "mine.laz").symlink_to(labeled)
+    for path in ("results/labeled/dataset2/plot1.laz", "mine.laz", str(labeled)):
+        cfg = _validated(scans={"p": {"path": path}})
+        with pytest.raises(ConfigError, match=r"scans\.p\.path: .* own output folder results/"):
+            resolve_config(cfg)
+    cfg = _validated(photos={"s": {"dir": "results/photos/conifers"}})
+    with pytest.raises(ConfigError, match=r"photos\.s\.dir: .* own output folder"):
+        resolve_config(cfg)
+    (tmp_path / "elsewhere.laz").write_bytes(b"")
+    resolve_config(_validated(scans={"p": {"path": "elsewhere.laz"}}))
+
+
+def test_a_scan_in_results_stops_the_workflow_before_any_job(tmp_path: Path) -> None:
+    scan = tmp_path / "results" / "scans" / "plot1.laz"
+    scan.parent.mkdir(parents=True)
+    scan.write_bytes(b"")
+    cfg = tmp_path / "own.yaml"
+    cfg.write_text(
+        "scans: {p: {path: results/scans/plot1.laz}}\n"
+        "photos: {s: {synthetic: {seed: 2}}}\n"
+        "datasets: {d: {photos: s}}\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "snakemake", "-n", "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
+         "--configfile", str(cfg), "--replace-workflow-config"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode != 0
+    assert "scans.p.path: 'results/scans/plot1.laz' lies in the workflow's own output" in (
+        proc.stdout + proc.stderr
+    )
+    assert sorted(p.name for p in (tmp_path / "results").rglob("*")) == ["plot1.laz", "scans"]
+
+
 def test_resolve_reports_missing_multi_scan_file(tmp_path: Path) -> None:
     cfg = _validated(scans={"x": {"path": str(tmp_path / "absent.e57")}})
     with pytest.raises(ConfigError, match=r"does not exist"):

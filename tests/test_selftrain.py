@@ -21,8 +21,10 @@ from cubeseg.segmentation.selftrain import (
     SelfTrainSettings,
     _student,
     masked_dice_bce_loss,
+    native_bfloat16,
     pseudo_masks,
     train_selftrain,
+    training_dtype,
 )
 from cubeseg.segmentation.train import load_model, train_model
 
@@ -205,8 +207,40 @@ def test_a_model_needs_the_channels_it_was_trained_on(teacher: Path, tmp_path: P
 
 @pytest.mark.parametrize(
     "settings",
-    [{"steps": 0}, {"crop": 16}, {"channels": ["depth", "rgb"]}, {"channels": ["rgb", "x"]}],
+    [
+        {"steps": 0},
+        {"crop": 16},
+        {"channels": ["depth", "rgb"]},
+        {"channels": ["rgb", "x"]},
+        {"precision": "float16"},
+    ],
 )
 def test_bad_settings_name_the_key(settings: dict) -> None:
     with pytest.raises(ConfigError, match="selftrain"):
         SelfTrainSettings.from_config(settings)
+
+
+def test_precision_auto_is_bfloat16_only_where_the_processor_has_it() -> None:
+    cpu = torch.device("cpu")
+    assert training_dtype("float32", cpu) == torch.float32
+    assert training_dtype("bfloat16", cpu) == torch.bfloat16
+    native = torch.bfloat16 if native_bfloat16(cpu) else torch.float32
+    assert training_dtype("auto", cpu) == native
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_either_precision_trains_and_says_which(
+    precision: str, teacher: Path, tmp_path: Path
+) -> None:
+    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
+    labels = (np.random.default_rng(5).random(arrays["point_index"].size) < 0.3).astype(np.uint8)
+    write_labeled(tmp_path / "l.laz", labels)
+    out = train_selftrain(
+        teacher, [tmp_path / "f.zarr"], [tmp_path / "l.laz"], tmp_path / "s.pt",
+        settings={"steps": 2, "batch_size": 2, "crop": 32, "channels": ["rgb", "depth"],
+                  "precision": precision},
+    )  # fmt: skip
+    assert np.isfinite(out["final_loss"])
+    model, settings = load_model(tmp_path / "s.pt")
+    assert settings["selftrain"]["training_dtype"] == precision
+    assert all(p.dtype == torch.float32 for p in model.parameters())

@@ -44,17 +44,43 @@ from cubeseg.segmentation.train import _write_outputs, load_model, network_setti
 
 __all__ = [
     "IGNORE",
+    "PRECISIONS",
     "SelfTrainSettings",
     "masked_dice_bce_loss",
+    "native_bfloat16",
     "pseudo_masks",
     "read_point_labels",
     "train_selftrain",
+    "training_dtype",
 ]
 
 log = logging.getLogger(__name__)
 
 #: Mask value of a pixel the loss ignores (empty pixels, stem outlines).
 IGNORE = 255
+
+#: Values of ``selftrain.precision``.
+PRECISIONS = ("auto", "bfloat16", "float32")
+
+
+def native_bfloat16(device: torch.device) -> bool:
+    """Whether ``device`` computes bfloat16 natively (CUDA: ``is_bf16_supported``; CPU:
+    AVX512-BF16 or AMX, as PyTorch detects them), so that autocast speeds training up
+    rather than emulating it."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    for probe in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
+        fn = getattr(torch.cpu, probe, None)
+        if fn is not None and bool(fn()):
+            return True
+    return False
+
+
+def training_dtype(precision: str, device: torch.device) -> torch.dtype:
+    """The autocast dtype of ``selftrain.precision`` on ``device``."""
+    if precision == "bfloat16" or (precision == "auto" and native_bfloat16(device)):
+        return torch.bfloat16
+    return torch.float32
 
 
 def read_point_labels(
@@ -172,6 +198,11 @@ class SelfTrainSettings:
     color_jitter
         Each crop's RGB gets a random tone (gamma, white balance, saturation) so that the
         network does not learn one camera's colours.
+    precision
+        ``auto``: the training steps run in bfloat16 (``torch.autocast``, the weights and
+        the loss stay float32) where the processor computes it natively (a CUDA device
+        that supports it, or a CPU with AVX512-BF16 or AMX), else in float32;
+        ``bfloat16`` or ``float32`` force one. Inference is float32 either way.
     seed
         Seeds the new input weights' order, the crops and the jitter.
     """
@@ -184,6 +215,7 @@ class SelfTrainSettings:
     border_px: int = 0
     tone: bool = True
     color_jitter: bool = True
+    precision: str = "auto"
     seed: int = 0
 
     @classmethod
@@ -193,6 +225,11 @@ class SelfTrainSettings:
         if "channels" in known:
             known["channels"] = check_channels(known["channels"])
         cfg = cls(**known)
+        if cfg.precision not in PRECISIONS:
+            raise ConfigError(
+                f"selftrain.precision: got {cfg.precision!r}; expected one of "
+                f"{', '.join(PRECISIONS)}."
+            )
         for key, ok in (
             ("steps", cfg.steps >= 1),
             ("batch_size", cfg.batch_size >= 2),
@@ -426,6 +463,9 @@ def train_selftrain(
                 "stem_pixels": stem,
                 "ignored_pixels": ignored,
                 "final_loss": final,
+                "training_dtype": str(training_dtype(cfg.precision, _device())).removeprefix(
+                    "torch."
+                ),
             },
         },
         "cubeseg_version": str(cubeseg.__version__),
@@ -464,12 +504,18 @@ def _available_channels(
     return replace(cfg, channels=tuple(c for c in cfg.channels if c != "intensity"))
 
 
+def _device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
 def _fit(
     model: torch.nn.Module, data: _Faces, cfg: SelfTrainSettings
 ) -> tuple[list[dict[str, float]], float]:
     """``cfg.steps`` Adam steps on random crops; the log (one row per block) and last loss."""
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = _device()
     model.to(device).train()
+    dtype = training_dtype(cfg.precision, device)
+    log.info("self-training in %s on %s", str(dtype).removeprefix("torch."), device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     rng = np.random.default_rng([cfg.seed, 11])
     block = max(1, min(50, cfg.steps))
@@ -478,7 +524,9 @@ def _fit(
     progress = Progress("self-training", cfg.steps, unit="steps", logger=log)
     for step in range(1, cfg.steps + 1):
         x, y = _batch(data, cfg, rng)
-        loss = masked_dice_bce_loss(model(x.to(device)), y.to(device))
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype != torch.float32):
+            logits = model(x.to(device))
+        loss = masked_dice_bce_loss(logits.float(), y.to(device))
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

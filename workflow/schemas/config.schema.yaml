@@ -169,6 +169,7 @@ properties:
       border_px: {type: integer, minimum: 0, default: 0, description: pixels on each side of a stem outline that the loss ignores}
       tone: {type: boolean, default: true, description: "the training faces get the teacher's tone correction (inference.tone), which the self-trained model's inference then applies too"}
       color_jitter: {type: boolean, default: true, description: "each crop gets a random tone (gamma, white balance, saturation), so the network does not learn one camera's colours"}
+      precision: {type: string, enum: [auto, bfloat16, float32], default: auto, description: "auto: the training steps in bfloat16 (autocast; weights and loss float32) where the processor computes it natively (CUDA, or a CPU with AVX512-BF16 or AMX), else float32; bfloat16 or float32 force one"}
       seed: {type: integer, minimum: 0, default: 0, description: seed of the crops, the jitter and the new weights}
   inference:
     type: object
