@@ -23,6 +23,7 @@ from cubeseg.io.files import atomic_output
 from cubeseg.io.stores import create_predictions, open_face_images, open_faces
 from cubeseg.progress import Progress
 from cubeseg.segmentation.inputs import check_channels, face_inputs
+from cubeseg.segmentation.model import torch_compute
 from cubeseg.segmentation.tone import match_tone
 from cubeseg.segmentation.train import load_model
 
@@ -187,7 +188,7 @@ def predict_faces(
     batch_size
         Faces per forward pass.
     threads
-        ``torch.set_num_threads`` while predicting (restored afterwards).
+        CPU threads while predicting (:func:`~cubeseg.segmentation.model.torch_compute`).
     ground_parquet
         ``results/ground/{scan}.parquet`` (config ``ground.mask_faces``): pixels whose
         point is ground are set to black, the colour of a pixel without a return, before
@@ -235,10 +236,8 @@ def predict_faces(
     n_views, n_faces, s = (int(v) for v in rgb_arr.shape[:3])
     ground = None if ground_parquet is None else _ground_flags(ground_parquet, src)
 
-    old_threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(threads)))
     t0 = time.perf_counter()
-    try:
+    with torch_compute(threads):
         device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
         model, settings = load_model(model_path, map_location=device)
         multiple = 2 ** len(settings["decoder_channels"])
@@ -274,8 +273,6 @@ def predict_faces(
                     prob_arr[v, f0:f1] = predict(src, v, f0, f1)
                     progress.update(f1 - f0)
             progress.close()
-    finally:
-        torch.set_num_threads(old_threads)
     seconds = time.perf_counter() - t0
     total = n_views * n_faces
     log.info(

@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -39,6 +41,7 @@ __all__ = [
     "imagenet_weights_cache_path",
     "imagenet_weights_url",
     "normalize",
+    "torch_compute",
     "valid_encoders",
 ]
 
@@ -47,6 +50,27 @@ log = logging.getLogger(__name__)
 #: ImageNet channel means and standard deviations (RGB, inputs in [0, 1]).
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
+
+
+@contextmanager
+def torch_compute(threads: int) -> Iterator[None]:
+    """PyTorch on ``threads`` CPU threads, with denormal floats flushed to zero where the
+    CPU supports it (``torch.set_flush_denormal``), for the block; both restored after
+    (the flush to off, PyTorch's default).
+
+    A fine-tuned network's activations and gradients hold many denormal floats (new input
+    weights start at zero), which the CPU computes at a fraction of its speed: flushing them
+    made a self-training step 1.3-2x faster on the 2-core machine (docs/segmentation.md).
+    """
+    old = torch.get_num_threads()
+    torch.set_num_threads(max(1, int(threads)))
+    flushed = bool(torch.set_flush_denormal(True))
+    try:
+        yield
+    finally:
+        if flushed:
+            torch.set_flush_denormal(False)
+        torch.set_num_threads(old)
 
 
 def normalize(x: torch.Tensor) -> torch.Tensor:

@@ -38,7 +38,7 @@ from cubeseg.io.lasout import require_dimensions
 from cubeseg.io.stores import open_faces
 from cubeseg.progress import Progress
 from cubeseg.segmentation.inputs import check_channels, face_inputs, in_channels
-from cubeseg.segmentation.model import create_model
+from cubeseg.segmentation.model import create_model, torch_compute
 from cubeseg.segmentation.tone import match_tone
 from cubeseg.segmentation.train import _write_outputs, load_model, network_settings
 
@@ -400,7 +400,7 @@ def train_selftrain(
     label_faces
         The faces stores of the scans the model will label (held out: the one scan).
     threads
-        ``torch.set_num_threads`` during the call (restored afterwards).
+        CPU threads during the call (:func:`~cubeseg.segmentation.model.torch_compute`).
     log_csv, curve_png
         Optional training log (one row per block of steps, the columns of
         ``train.LOG_COLUMNS``: ``epoch`` is the block, validation columns NaN, since no
@@ -418,10 +418,8 @@ def train_selftrain(
         else SelfTrainSettings.from_config(settings or {})
     )
     cfg = _available_channels(cfg, [*faces_zarrs, *label_faces])
-    old_threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(threads)))
     t0 = time.perf_counter()
-    try:
+    with torch_compute(threads):
         torch.manual_seed(cfg.seed)
         model, tset = _student(teacher, cfg.channels)
         multiple = 2 ** len(tset["decoder_channels"])
@@ -435,8 +433,6 @@ def train_selftrain(
         if tone is not None:
             data.rgb = match_tone(data.rgb, data.index < 0, tone)
         history, final = _fit(model, data, cfg)
-    finally:
-        torch.set_num_threads(old_threads)
     seconds = time.perf_counter() - t0
     stem = int(np.count_nonzero(data.masks == 1))
     ignored = int(np.count_nonzero(data.masks == IGNORE))

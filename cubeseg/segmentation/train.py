@@ -42,7 +42,13 @@ from cubeseg.evaluation.iou import iou
 from cubeseg.io.files import atomic_output
 from cubeseg.progress import Progress
 from cubeseg.segmentation.augment import check_scan_augment, scan_like_batch
-from cubeseg.segmentation.model import IMAGENET_MEAN, IMAGENET_STD, create_model, normalize
+from cubeseg.segmentation.model import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    create_model,
+    normalize,
+    torch_compute,
+)
 from cubeseg.segmentation.tone import photo_tone
 
 __all__ = [
@@ -567,7 +573,7 @@ def train_model(
     encoder ... scan_augment
         The settings of config ``model``: see :class:`TrainSettings`.
     threads
-        ``torch.set_num_threads`` during training (restored afterwards).
+        CPU threads during training (:func:`~cubeseg.segmentation.model.torch_compute`).
     log_csv, curve_png
         Optional per-epoch log (columns ``epoch, train_loss, val_loss, val_iou, seconds``)
         and training-curve PNG, both written atomically.
@@ -608,15 +614,11 @@ def train_model(
         seed=seed,
         scan_augment=scan_augment,
     )
-    old_threads = torch.get_num_threads()
-    torch.set_num_threads(max(1, int(threads)))
-    try:
+    with torch_compute(threads):
         device = _seed_everything(cfg.seed)
         model = create_model(cfg.encoder, cfg.encoder_weights, cfg.decoder_channels)
         data = _load_split(dataset_dir, cfg, device)
         fit = _fit(model, data, cfg, device)
-    finally:
-        torch.set_num_threads(old_threads)
     dataset_name = Path(dataset_dir).name
     checkpoint = {
         "state_dict": fit.best_state,
