@@ -19,7 +19,10 @@ Usage::
         --variant rgb:channels=rgb --variant rgbd:channels=rgb+depth --steps 300
 
 A variant is ``NAME:key=value,...`` over the keys of config ``selftrain`` (``channels``
-takes ``+``-separated names, e.g. ``channels=rgb+depth``).
+takes ``+``-separated names, e.g. ``channels=rgb+depth``; ``precision=float32``). Each
+model, the teacher included, is scored with its checkpoint's ``photo_tone`` applied to the
+faces (after any re-colouring), as the workflow's default ``inference.tone: photo`` does;
+the line of each variant ends with its training time.
 
 ``--tones`` only scores the teacher on the ``--test`` scans' faces as they are and
 re-coloured, each as it is, with ``inference.tone: photo`` (the checkpoint's
@@ -67,8 +70,12 @@ def _desat_warm(rgb: np.ndarray) -> np.ndarray:
     return np.rint(255.0 * np.clip(x, 0, 1)).astype(np.uint8)
 
 
-def face_ious(model_path: Path, faces_zarr: Path, recolour: Any = None) -> list[float]:
-    """Face IoU of every face of a scan (the evaluation's rule), optionally re-coloured."""
+def face_ious(
+    model_path: Path, faces_zarr: Path, recolour: Any = None, tone: bool = True
+) -> list[float]:
+    """Face IoU of every face of a scan (the evaluation's rule), optionally re-coloured;
+    ``tone``: the checkpoint's ``photo_tone`` applied (after the re-colouring), as the
+    workflow's default ``inference.tone: photo`` does."""
     model, settings = load_model(model_path)
     channels = tuple(settings.get("channels", ("rgb",)))
     faces = open_faces(faces_zarr, ["rgb", "point_index", "gt_mask", *channels[1:]])
@@ -81,6 +88,8 @@ def face_ious(model_path: Path, faces_zarr: Path, recolour: Any = None) -> list[
             if recolour is not None:
                 rgb = recolour(rgb)
             idx = np.asarray(faces["point_index"][v, f : f + 1])
+            if tone and settings.get("photo_tone"):  # as the infer rule's inference.tone: photo
+                rgb = match_tone(rgb, idx < 0, [float(t) for t in settings["photo_tone"]])
             extra = {c: np.asarray(faces[c][v, f : f + 1], np.float32) for c in channels[1:]}
             x = face_inputs(rgb, idx, channels, **extra)
             prob = predict_inputs(model, x, multiple=multiple)[0]
@@ -118,7 +127,7 @@ def tone_table(res: Path, teacher: str, scans: list[str]) -> None:
             ious = [
                 i for s in scans
                 for i in face_ious(res / "models" / f"{teacher}.pt", res / "faces" / f"{s}.zarr",
-                                   lambda x, cam=cam, fix=fix: fix(cam(x)))
+                                   lambda x, cam=cam, fix=fix: fix(cam(x)), tone=False)
             ]  # fmt: skip
             cells.append(f"{np.nanmean(ious):.3f} ({np.nanmin(ious):.3f})")
         print(f"| {cname} | " + " | ".join(cells) + " |", flush=True)
@@ -149,8 +158,18 @@ def _variant(text: str) -> tuple[str, dict[str, Any]]:
         elif value.lower() in ("true", "false"):
             settings[key] = value.lower() == "true"
         else:
-            settings[key] = float(value) if "." in value or "e" in value else int(value)
+            settings[key] = _number_or_text(value)
     return name, settings
+
+
+def _number_or_text(value: str) -> int | float | str:
+    """``300`` -> 300, ``1e-3`` -> 0.001, ``bfloat16`` -> ``"bfloat16"``."""
+    for kind in (int, float):
+        try:
+            return kind(value)
+        except ValueError:
+            pass
+    return value
 
 
 def _summary(values: list[float]) -> str:
