@@ -106,6 +106,16 @@ def above45_counts(labeled_laz: Path, detection_range_m: float = 15.0) -> tuple[
     return int(np.count_nonzero(high & (np.asarray(las["stem_label"]) == 1))), int(high.sum())
 
 
+def checkpoint(res: Path, model: str, scan: str) -> Path:
+    """The checkpoint that labels ``scan``: ``models/MODEL.pt``, or a self-trained model's
+    held-out ``models/MODEL/SCAN.pt`` or transductive ``models/MODEL/all.pt``."""
+    for path in (res / "models" / f"{model}.pt", res / "models" / model / f"{scan}.pt",
+                 res / "models" / model / "all.pt"):  # fmt: skip
+        if path.exists():
+            return path
+    raise FileNotFoundError(f"no checkpoint of {model} for {scan} under {res / 'models'}")
+
+
 def run(
     run_dir: Path, scans: list[str], models: list[str], variants: list[str], scratch: Path
 ) -> pd.DataFrame:
@@ -145,7 +155,7 @@ def run(
                 if projection != "cube" or mask:
                     pred_v = scratch / variant / model / f"{scan}.zarr"
                     predict_faces(
-                        res / "models" / f"{model}.pt", faces_v, pred_v, threads=2,
+                        checkpoint(res, model, scan), faces_v, pred_v, threads=2,
                         ground_parquet=ground if mask else None, flip=projection == "flip",
                     )  # fmt: skip
                 out = scratch / variant / model / f"{scan}.laz"
