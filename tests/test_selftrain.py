@@ -85,6 +85,21 @@ def test_pseudo_masks_take_the_nearest_points_label(tmp_path: Path) -> None:
     assert (masks[~seen] == IGNORE).all()
 
 
+def test_far_pixels_are_ignored_with_max_range(tmp_path: Path) -> None:
+    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=32)
+    index = arrays["point_index"]
+    depth = np.asarray(zarr.open_group(str(tmp_path / "f.zarr"), mode="r")["depth"])
+    labels = np.zeros(index.size, np.uint8)
+    write_labeled(tmp_path / "l.laz", labels)
+    cut = float(np.nanmedian(depth[index >= 0]))
+    masks = pseudo_masks(tmp_path / "l.laz", tmp_path / "f.zarr", max_range_m=cut)
+    far = (index >= 0) & (depth > cut)
+    assert far.any() and (masks[far] == IGNORE).all()
+    assert (masks[(index >= 0) & (depth <= cut)] == 0).all()
+    with pytest.raises(ConfigError, match="max_range_m"):
+        pseudo_masks(tmp_path / "l.laz", tmp_path / "f.zarr", max_range_m=0)
+
+
 def test_stem_outlines_are_ignored_on_both_sides(tmp_path: Path) -> None:
     index = write_bar_faces(tmp_path / "f.zarr")
     labels = np.zeros(16 * 16, np.uint8)
@@ -213,6 +228,7 @@ def test_a_model_needs_the_channels_it_was_trained_on(teacher: Path, tmp_path: P
         {"channels": ["depth", "rgb"]},
         {"channels": ["rgb", "x"]},
         {"precision": "float16"},
+        {"max_range_m": 0},
     ],
 )
 def test_bad_settings_name_the_key(settings: dict) -> None:

@@ -112,6 +112,7 @@ def pseudo_masks(
     faces_zarr: str | os.PathLike[str],
     *,
     border_px: int = 0,
+    max_range_m: float | None = None,
 ) -> np.ndarray:
     """Face masks from a labelled scan's checked labels.
 
@@ -124,6 +125,10 @@ def pseudo_masks(
     border_px
         Pixels on each side of a stem outline (8-connected) that get :data:`IGNORE`
         (0: none).
+    max_range_m
+        Pixels whose point lies farther than this from the scanner (the store's ``depth``)
+        get :data:`IGNORE`: far off, the 3D steps find few of the stems, and a mask that
+        calls the rest background would teach the network to miss them (None: none).
 
     Returns
     -------
@@ -137,7 +142,9 @@ def pseudo_masks(
     """
     if int(border_px) < 0:
         raise ConfigError(f"selftrain.border_px must be >= 0, got {border_px!r}")
-    faces = open_faces(faces_zarr, ("point_index",))
+    if max_range_m is not None and not max_range_m > 0:
+        raise ConfigError(f"selftrain.max_range_m must be > 0 or null, got {max_range_m!r}")
+    faces = open_faces(faces_zarr, ("point_index",) + (() if max_range_m is None else ("depth",)))
     labels = read_point_labels(labeled_laz)
     n_points = faces.attrs.get("n_points")
     if n_points is not None and int(n_points) != len(labels):
@@ -164,6 +171,8 @@ def pseudo_masks(
         near_other = ndimage.binary_dilation(~stem & ~empty, structure=footprint)
         masks[near_stem & near_other] = IGNORE
     masks[empty] = IGNORE
+    if max_range_m is not None:
+        masks[np.asarray(faces["depth"][...]) > float(max_range_m)] = IGNORE
     return masks
 
 
@@ -191,6 +200,8 @@ class SelfTrainSettings:
         Adam steps, crops per step, crop side (a multiple of ``2 ** depth``), step size.
     border_px
         Ignored band on each side of a stem outline (:func:`pseudo_masks`).
+    max_range_m
+        Pixels farther than this from the scanner are ignored (:func:`pseudo_masks`).
     tone
         The training faces get the teacher's tone correction (its ``photo_tone``,
         :func:`cubeseg.segmentation.tone.match_tone`), which the student keeps for its
@@ -213,6 +224,7 @@ class SelfTrainSettings:
     crop: int = 192
     learning_rate: float = 1e-3
     border_px: int = 0
+    max_range_m: float | None = None
     tone: bool = True
     color_jitter: bool = True
     precision: str = "auto"
@@ -236,11 +248,13 @@ class SelfTrainSettings:
             ("crop", cfg.crop >= 32),
             ("learning_rate", cfg.learning_rate > 0),
             ("border_px", cfg.border_px >= 0),
+            ("max_range_m", cfg.max_range_m is None or cfg.max_range_m > 0),
         ):
             if not ok:
                 raise ConfigError(
                     f"selftrain.{key}: got {getattr(cfg, key)!r}; expected steps >= 1, "
-                    "batch_size >= 2, crop >= 32, learning_rate > 0, border_px >= 0."
+                    "batch_size >= 2, crop >= 32, learning_rate > 0, border_px >= 0, "
+                    "max_range_m > 0 or null."
                 )
         return cfg
 
@@ -261,6 +275,7 @@ def _load_faces(
     labeled: Sequence[str | os.PathLike[str]],
     channels: tuple[str, ...],
     border_px: int,
+    max_range_m: float | None = None,
 ) -> _Faces:
     if len(faces_zarrs) != len(labeled) or not faces_zarrs:
         raise ConfigError(
@@ -278,7 +293,9 @@ def _load_faces(
             parts["d"].append(np.asarray(faces["depth"][...], np.float32).reshape(v * f, s, s))
         if "intensity" in channels:
             parts["i"].append(np.asarray(faces["intensity"][...], np.float32).reshape(v * f, s, s))
-        parts["m"].append(pseudo_masks(lz, fz, border_px=border_px).reshape(v * f, s, s))
+        parts["m"].append(
+            pseudo_masks(lz, fz, border_px=border_px, max_range_m=max_range_m).reshape(v * f, s, s)
+        )
     sizes = {p.shape[1:] for p in parts["index"]}
     if len(sizes) > 1:
         raise ConfigError(
@@ -428,7 +445,7 @@ def train_selftrain(
                 f"selftrain.crop: {cfg.crop} is not a multiple of {multiple} "
                 "(2 ** number of decoder blocks); use e.g. 192."
             )
-        data = _load_faces(faces_zarrs, labeled, cfg.channels, cfg.border_px)
+        data = _load_faces(faces_zarrs, labeled, cfg.channels, cfg.border_px, cfg.max_range_m)
         tone = tset.get("photo_tone") if cfg.tone else None
         if tone is not None:
             data.rgb = match_tone(data.rgb, data.index < 0, tone)
