@@ -184,7 +184,7 @@ def main() -> None:
     ap.add_argument("--train", nargs="+", default=[])
     ap.add_argument("--test", nargs="+", required=True)
     ap.add_argument("--variant", action="append", default=[])
-    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--recolour", action="store_true", help="also score other cameras")
     ap.add_argument("--keep", type=Path, default=None, help="folder for the checkpoints")

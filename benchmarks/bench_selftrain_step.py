@@ -2,7 +2,7 @@
 
 Takes a workflow folder where the teacher has labelled a scan (``results/models/TEACHER.pt``,
 ``results/faces/SCAN.zarr``, ``results/labeled/TEACHER/SCAN.laz``), builds the student as
-``selftrain`` does and times ``--steps`` steps of its training loop with the default
+``selftrain`` does and times ``--steps`` steps of its training loop (``train_step``, channels-last) with the default
 settings (after ``--warmup`` untimed ones), in each combination of precision and flushing,
 each in a fresh process so that no combination warms another's caches. Ratios are against
 the first line (float32, denormals kept: PyTorch's defaults). Only the speed is measured;
@@ -43,7 +43,7 @@ def one(args: argparse.Namespace, precision: str, flush: bool) -> float:
         cfg.channels,
         cfg.border_px,
     )
-    model.train()
+    model.to(memory_format=torch.channels_last).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     rng = np.random.default_rng(0)
     dtype = st.training_dtype(precision, torch.device("cpu"))
@@ -52,12 +52,7 @@ def one(args: argparse.Namespace, precision: str, flush: bool) -> float:
         if step == args.warmup:
             t0 = time.perf_counter()
         x, y = st._batch(data, cfg, rng)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype != torch.float32):
-            logits = model(x)
-        loss = st.masked_dice_bce_loss(logits.float(), y)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        st.train_step(model, opt, x, y, dtype)
     return (time.perf_counter() - t0) / args.steps
 
 

@@ -45,7 +45,7 @@ selftrain:
   regime: held_out
   rounds: 1
   channels: [rgb, depth, intensity]
-  steps: 300
+  steps: 200
   batch_size: 8
   crop: 192
   learning_rate: 0.001

@@ -51,6 +51,7 @@ __all__ = [
     "pseudo_masks",
     "read_point_labels",
     "train_selftrain",
+    "train_step",
     "training_dtype",
 ]
 
@@ -219,7 +220,7 @@ class SelfTrainSettings:
     """
 
     channels: tuple[str, ...] = ("rgb", "depth", "intensity")
-    steps: int = 300
+    steps: int = 200
     batch_size: int = 8
     crop: int = 192
     learning_rate: float = 1e-3
@@ -521,12 +522,32 @@ def _device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+def train_step(
+    model: torch.nn.Module,
+    opt: torch.optim.Optimizer,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    dtype: torch.dtype,
+) -> float:
+    """One Adam step on a batch (inputs ``x`` in the channels-last layout, which oneDNN's
+    convolutions take without a copy), the forward pass autocast to ``dtype`` unless it is
+    float32, the loss in float32; returns the loss."""
+    x = x.contiguous(memory_format=torch.channels_last)
+    with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=dtype != torch.float32):
+        logits = model(x)
+    loss = masked_dice_bce_loss(logits.float(), y)
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return float(loss.item())
+
+
 def _fit(
     model: torch.nn.Module, data: _Faces, cfg: SelfTrainSettings
 ) -> tuple[list[dict[str, float]], float]:
     """``cfg.steps`` Adam steps on random crops; the log (one row per block) and last loss."""
     device = _device()
-    model.to(device).train()
+    model.to(device, memory_format=torch.channels_last).train()
     dtype = training_dtype(cfg.precision, device)
     log.info("self-training in %s on %s", str(dtype).removeprefix("torch."), device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
@@ -537,13 +558,8 @@ def _fit(
     progress = Progress("self-training", cfg.steps, unit="steps", logger=log)
     for step in range(1, cfg.steps + 1):
         x, y = _batch(data, cfg, rng)
-        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=dtype != torch.float32):
-            logits = model(x.to(device))
-        loss = masked_dice_bce_loss(logits.float(), y.to(device))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        running += float(loss.item())
+        loss = train_step(model, opt, x.to(device), y.to(device), dtype)
+        running += loss
         seen += 1
         progress.update(note=f"loss {running / seen:.4f}")
         if step % block == 0 or step == cfg.steps:
