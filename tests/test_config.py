@@ -127,18 +127,23 @@ def test_reserved_names_are_the_names_the_workflow_writes() -> None:
     assert set(RESERVED_NAMES) == {_ALL, BASELINE_DATASET, PEER_NAME}
 
 
-def test_reserved_scan_name_stops_the_workflow_before_any_job(tmp_path: Path) -> None:
-    cfg = tmp_path / "all.yaml"
+def _dry_run(tmp_path: Path, scans: str) -> subprocess.CompletedProcess:
+    """``snakemake -n`` in tmp_path with a config of these scans (YAML flow mapping)."""
+    cfg = tmp_path / "dry.yaml"
     cfg.write_text(
-        "scans: {all: {synthetic: {seed: 1}}}\n"
+        f"scans: {scans}\n"
         "photos: {s: {synthetic: {seed: 2}}}\n"
         "datasets: {d: {photos: s}}\n"
     )
-    proc = subprocess.run(
+    return subprocess.run(
         [sys.executable, "-m", "snakemake", "-n", "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
          "--configfile", str(cfg), "--replace-workflow-config"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
+
+
+def test_reserved_scan_name_stops_the_workflow_before_any_job(tmp_path: Path) -> None:
+    proc = _dry_run(tmp_path, "{all: {synthetic: {seed: 1}}}")
     assert proc.returncode != 0
     assert "scans.all: the name 'all' is reserved" in proc.stdout + proc.stderr
     assert not (tmp_path / "results").exists()
@@ -169,17 +174,7 @@ def test_a_scan_in_results_stops_the_workflow_before_any_job(tmp_path: Path) -> 
     scan = tmp_path / "results" / "scans" / "plot1.laz"
     scan.parent.mkdir(parents=True)
     scan.write_bytes(b"")
-    cfg = tmp_path / "own.yaml"
-    cfg.write_text(
-        "scans: {p: {path: results/scans/plot1.laz}}\n"
-        "photos: {s: {synthetic: {seed: 2}}}\n"
-        "datasets: {d: {photos: s}}\n"
-    )
-    proc = subprocess.run(
-        [sys.executable, "-m", "snakemake", "-n", "-s", str(REPO / "Snakefile"), "-d", str(tmp_path),
-         "--configfile", str(cfg), "--replace-workflow-config"],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
+    proc = _dry_run(tmp_path, "{p: {path: results/scans/plot1.laz}}")
     assert proc.returncode != 0
     assert "scans.p.path: 'results/scans/plot1.laz' lies in the workflow's own output" in (
         proc.stdout + proc.stderr
