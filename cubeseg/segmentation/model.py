@@ -58,9 +58,10 @@ def torch_compute(threads: int) -> Iterator[None]:
     CPU supports it (``torch.set_flush_denormal``), for the block; both restored after
     (the flush to off, PyTorch's default).
 
-    A fine-tuned network's activations and gradients hold many denormal floats (new input
-    weights start at zero), which the CPU computes at a fraction of its speed: flushing them
-    made a self-training step 1.3-2x faster on the 2-core machine (docs/segmentation.md).
+    Denormal floats are computed at a fraction of the CPU's speed. In the channels-last
+    self-training steps the flush gains 1.04x in bfloat16 and nothing in float32
+    (``benchmarks/bench_selftrain_step.py``, docs/segmentation.md); it changes no result
+    that a float32 value above 1e-38 can express.
     """
     old = torch.get_num_threads()
     torch.set_num_threads(max(1, int(threads)))
