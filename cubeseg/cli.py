@@ -467,7 +467,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"cubeseg {__version__}")
     parser.add_argument("-q", "--quiet", action="store_true", help="print warnings and errors only")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_run_parser(sub)
+    _add_segment_parser(sub)
+    _add_describe_parser(sub)
+    return parser
 
+
+def _add_run_parser(sub: Any) -> None:
     run = sub.add_parser(
         "run",
         help="run the Snakemake workflow with the default profile",
@@ -485,6 +491,8 @@ def build_parser() -> argparse.ArgumentParser:
         "else the checkout cubeseg was installed from)",
     )  # fmt: skip
 
+
+def _add_segment_parser(sub: Any) -> None:
     seg = sub.add_parser(
         "segment",
         help="label one scan with a trained model (labelled LAZ)",
@@ -551,6 +559,8 @@ def build_parser() -> argparse.ArgumentParser:
     seg.add_argument("--threads", type=int, default=os.cpu_count() or 1,
                      help="threads for reading and inference (default: all CPUs)")  # fmt: skip
 
+
+def _add_describe_parser(sub: Any) -> None:
     desc = sub.add_parser(
         "describe",
         help="print what a scan, Parquet, Zarr store or checkpoint holds",
@@ -561,7 +571,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     desc.add_argument("path", help="the file or store to describe")
     desc.add_argument("--json", action="store_true", help="print JSON instead of text")
-    return parser
 
 
 def _run_segment(args: argparse.Namespace) -> int:
