@@ -450,7 +450,7 @@ def train_selftrain(
         tone = tset.get("photo_tone") if cfg.tone else None
         if tone is not None:
             data.rgb = match_tone(data.rgb, data.index < 0, tone)
-        history, final = _fit(model, data, cfg)
+        history, final, dtype = _fit(model, data, cfg)
     seconds = time.perf_counter() - t0
     stem = int(np.count_nonzero(data.masks == 1))
     ignored = int(np.count_nonzero(data.masks == IGNORE))
@@ -477,9 +477,7 @@ def train_selftrain(
                 "stem_pixels": stem,
                 "ignored_pixels": ignored,
                 "final_loss": final,
-                "training_dtype": str(training_dtype(cfg.precision, _device())).removeprefix(
-                    "torch."
-                ),
+                "training_dtype": str(dtype).removeprefix("torch."),
             },
         },
         "cubeseg_version": str(cubeseg.__version__),
@@ -518,10 +516,6 @@ def _available_channels(
     return replace(cfg, channels=tuple(c for c in cfg.channels if c != "intensity"))
 
 
-def _device() -> torch.device:
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-
-
 def train_step(
     model: torch.nn.Module,
     opt: torch.optim.Optimizer,
@@ -544,9 +538,10 @@ def train_step(
 
 def _fit(
     model: torch.nn.Module, data: _Faces, cfg: SelfTrainSettings
-) -> tuple[list[dict[str, float]], float]:
-    """``cfg.steps`` Adam steps on random crops; the log (one row per block) and last loss."""
-    device = _device()
+) -> tuple[list[dict[str, float]], float, torch.dtype]:
+    """``cfg.steps`` Adam steps on random crops; the log (one row per block), the last loss
+    and the dtype the steps ran in."""
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
     model.to(device, memory_format=torch.channels_last).train()
     dtype = training_dtype(cfg.precision, device)
     log.info("self-training in %s on %s", str(dtype).removeprefix("torch."), device)
@@ -575,4 +570,4 @@ def _fit(
             running, seen, t_block = 0.0, 0, time.perf_counter()
     progress.close()
     model.cpu().eval()
-    return history, float(history[-1]["train_loss"])
+    return history, float(history[-1]["train_loss"]), dtype
