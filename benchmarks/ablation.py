@@ -65,7 +65,7 @@ from cubeseg.evaluation.tables import write_tables
 from cubeseg.pointcloud.ground import write_ground
 from cubeseg.pointcloud.refine import COMPLETE_DEFAULTS, REFINE_DEFAULTS
 from cubeseg.projection.cubemap import write_faces
-from cubeseg.projection.reproject import label_scan
+from cubeseg.projection.reproject import ReprojectSettings, label_scan
 from cubeseg.segmentation.infer import predict_faces
 
 _SHAPE = {**REFINE_DEFAULTS, "occluded_base": False, "open_top_share": None}
@@ -161,8 +161,9 @@ def run(
                 out = scratch / variant / model / f"{scan}.laz"
                 out.parent.mkdir(parents=True, exist_ok=True)
                 label_scan(
-                    parquet, faces_v, pred_v, laz, out, mode=mode,
-                    ground_parquet=ground if use_ground else None, refinement=refinement,
+                    parquet, faces_v, pred_v, laz, out,
+                    ReprojectSettings(mode=mode, refinement=refinement),
+                    ground_parquet=ground if use_ground else None,
                 )  # fmt: skip
                 row, images = evaluate_scan(out, faces_v, pred_v, dataset=model, scan=scan)
                 row["above45"] = above45_counts(out)

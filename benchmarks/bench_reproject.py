@@ -56,8 +56,11 @@ import cubeseg.pointcloud.refine as rf
 import cubeseg.projection.reproject as rp
 from cubeseg import kernels
 from cubeseg.io.stores import SphericalFile
-from cubeseg.projection.reproject import label_scan
+from cubeseg.projection.reproject import ReprojectSettings, label_scan
 args = json.loads(sys.argv[1])
+args["settings"] = ReprojectSettings.from_config(
+    args.pop("reprojection"), forbid_ground=args.pop("forbid_ground"),
+    refinement=args.pop("refinement"))
 steps = {}
 def timed(owner, name, label):  # wall and CPU seconds of each call, summed by label
     f = getattr(owner, name)
@@ -146,7 +149,7 @@ def rule_arguments(run: Path, configfiles: list[Path], scan: str, model: str) ->
         "ground_parquet": str(res / "ground" / f"{scan}.parquet") if use_ground else None,
         "forbid_ground": bool(g["forbid_stem"]),
         "refinement": {k: v for k, v in r.items() if k != "enabled"} if r["enabled"] else None,
-        **config["reprojection"],
+        "reprojection": dict(config["reprojection"]),
     }
 
 
@@ -179,7 +182,7 @@ def main() -> None:
     import laspy
 
     n = laspy.open(kwargs["scan_path"]).header.point_count
-    print(f"{args.scan} / {args.model}: {n:,} points, mode {kwargs['mode']}, refinement "
+    print(f"{args.scan} / {args.model}: {n:,} points, mode {kwargs['reprojection']['mode']}, refinement "
           f"{'on' if kwargs['refinement'] else 'off'}; load {os.getloadavg()[0]:.1f}")  # fmt: skip
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_reproject_") as tmp:

@@ -35,7 +35,7 @@ from PIL import Image  # noqa: E402
 from cubeseg.segmentation.dataset import build_dataset  # noqa: E402
 from cubeseg.segmentation.infer import predict_images  # noqa: E402
 from cubeseg.segmentation.model import create_model  # noqa: E402
-from cubeseg.segmentation.train import train_model  # noqa: E402
+from cubeseg.segmentation.train import TrainSettings, train_model  # noqa: E402
 
 WIDE = [256, 128, 64, 32, 16]
 SLIM = [128, 64, 32, 16, 8]
@@ -140,9 +140,13 @@ def main() -> None:
             train_log.propagate = False
             train_log.addHandler(clock)
             r = train_model(
-                root / "ds", root / "m.pt", **cfg, epochs=args.epochs,
-                batch_size=args.batch_size, val_fraction=0.0, threads=args.threads,
-            )  # fmt: skip
+                root / "ds",
+                root / "m.pt",
+                TrainSettings(
+                    **cfg, epochs=args.epochs, batch_size=args.batch_size, val_fraction=0.0
+                ),
+                threads=args.threads,
+            )
             train_log.removeHandler(clock)
             cpu_img = (clock.marks[-1] - clock.marks[0]) / ((len(clock.marks) - 1) * n)
             wall_img = min(h["seconds"] for h in r["history"][1:] or r["history"]) / n

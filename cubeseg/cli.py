@@ -31,6 +31,7 @@ import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -176,48 +177,63 @@ def _refuse_overwriting_inputs(inputs: dict[str, Path], outputs: dict[str, Path]
                 raise CliError(f"{a} and {b} are the same file {outputs[a]}; give each its own.")
 
 
+@dataclass(frozen=True)
+class SegmentSettings:
+    """The settings of :func:`segment`, its stages' settings (the config's defaults): the
+    scan's reading (``origin``, ``yaw_deg``, ``color``, ``scan_index``, ``min_range``), the
+    cube faces (``face_size``, ``faces``, ``yaw_offsets_deg``), the inference's
+    ``batch_size``, the reprojection's ``mode`` and ``threshold``, ``refine`` (the 3D
+    refinement), ``las_classes`` (the LAS classes of ``reprojection.las_classes``), the
+    ``ground`` method (None: none) and the CPU ``threads``."""
+
+    origin: Sequence[float] = (0.0, 0.0, 0.0)
+    yaw_deg: float = 0.0
+    color: str = "rgb"
+    scan_index: int | None = None
+    min_range: float = 0.1
+    face_size: int = 512
+    faces: Sequence[str] = _DEFAULT_FACES
+    yaw_offsets_deg: Sequence[float] = (0.0,)
+    batch_size: int = 4
+    mode: str = "depth"
+    threshold: float = 0.5
+    refine: bool = True
+    las_classes: bool = True
+    ground: str | None = None
+    threads: int = 1
+
+
 def segment(
     scan: str | os.PathLike[str],
     model: str | os.PathLike[str],
     out: str | os.PathLike[str],
+    settings: SegmentSettings | None = None,
     *,
     work_dir: str | os.PathLike[str] | None = None,
-    origin: Sequence[float] = (0.0, 0.0, 0.0),
-    yaw_deg: float = 0.0,
-    color: str = "rgb",
-    scan_index: int | None = None,
-    min_range: float = 0.1,
-    face_size: int = 512,
-    faces: Sequence[str] = _DEFAULT_FACES,
-    yaw_offsets_deg: Sequence[float] = (0.0,),
-    batch_size: int = 4,
-    mode: str = "depth",
-    threshold: float = 0.5,
-    refine: bool = True,
-    las_classes: bool = True,
-    ground: str | None = None,
     inventory: str | os.PathLike[str] | None = None,
     inventory_gpkg: str | os.PathLike[str] | None = None,
-    threads: int = 1,
 ) -> dict[str, Any]:
     """Label every point of one scan with a trained U-Net: the workflow's chain for one scan.
 
-    The stages are the rules' own functions, with the config's defaults unless given:
+    The stages are the rules' own functions, with ``settings`` (:class:`SegmentSettings`;
+    ``None``: the config's defaults):
     :func:`~cubeseg.projection.spherical.write_spherical`,
     :func:`~cubeseg.projection.cubemap.write_faces`,
-    :func:`~cubeseg.pointcloud.ground.write_ground` (only with ``ground``),
+    :func:`~cubeseg.pointcloud.ground.write_ground` (only with ``settings.ground``),
     :func:`~cubeseg.segmentation.infer.predict_faces`,
-    :func:`~cubeseg.projection.reproject.label_scan` (ground never stem when ``ground`` is
-    given; the 3D refinement unless ``refine`` is False; the LAS classes of
-    ``reprojection.las_classes``, on by default, unless ``las_classes`` is False) and
+    :func:`~cubeseg.projection.reproject.label_scan` (ground never stem when ``settings.ground`` is
+    given; the 3D refinement unless ``settings.refine`` is False; the LAS classes of
+    ``reprojection.las_classes``, on by default, unless ``settings.las_classes`` is False) and
     :func:`~cubeseg.inventory.inventory.write_inventory` (only with ``inventory``, which
-    needs a ground method: ``csf`` is used when ``ground`` is None).
+    needs a ground method: ``csf`` is used when ``settings.ground`` is None).
 
     The intermediate files (spherical Parquet, faces and predictions stores, ground
     Parquet) go to ``work_dir`` and stay there, or to a temporary folder removed at the end.
 
     Returns a summary: the path of each output and each stage's own summary.
     """
+    cfg = SegmentSettings() if settings is None else settings
+    ground = cfg.ground
     scan, model, out = Path(scan), Path(model), Path(out)
     _require_file(scan, "scan")
     _require_file(model, "model checkpoint")
@@ -238,8 +254,8 @@ def segment(
     from cubeseg.io.lasout import LAS_CLASSES
     from cubeseg.pointcloud.ground import write_ground
     from cubeseg.projection.cubemap import write_faces
-    from cubeseg.projection.reproject import label_scan
-    from cubeseg.projection.spherical import write_spherical
+    from cubeseg.projection.reproject import ReprojectSettings, label_scan
+    from cubeseg.projection.spherical import SphericalSettings, write_spherical
     from cubeseg.segmentation.infer import predict_faces
 
     summary: dict[str, Any] = {"scan": str(scan), "model": str(model), "out": str(out)}
@@ -251,13 +267,14 @@ def segment(
         pred_zarr = work / f"{name}.predictions.zarr"
         ground_parquet = work / f"{name}.ground.parquet" if ground else None
         summary["spherical"] = _step(
-            "spherical", write_spherical, scan, parquet, scan_name=name, origin=list(origin),
-            yaw_deg=yaw_deg, color=color, scan_index=scan_index, min_range=min_range,
-            threads=threads,
+            "spherical", write_spherical, scan, parquet,
+            SphericalSettings(origin=list(cfg.origin), yaw_deg=cfg.yaw_deg, color=cfg.color,
+                              scan_index=cfg.scan_index, min_range=cfg.min_range),
+            scan_name=name, threads=cfg.threads,
         )  # fmt: skip
         summary["cubemap"] = _step(
-            "cubemap", write_faces, parquet, faces_zarr, face_size=face_size,
-            faces=list(faces), yaw_offsets_deg=list(yaw_offsets_deg),
+            "cubemap", write_faces, parquet, faces_zarr, face_size=cfg.face_size,
+            faces=list(cfg.faces), yaw_offsets_deg=list(cfg.yaw_offsets_deg),
         )  # fmt: skip
         if ground_parquet is not None:
             summary["ground"] = _step(
@@ -265,14 +282,17 @@ def segment(
                 scan_path=scan if ground == "class2" else None, method=ground,
             )  # fmt: skip
         summary["infer"] = _step(
-            "infer", predict_faces, model, faces_zarr, pred_zarr, batch_size=batch_size,
-            threads=threads,
+            "infer", predict_faces, model, faces_zarr, pred_zarr, batch_size=cfg.batch_size,
+            threads=cfg.threads,
+        )  # fmt: skip
+        reprojection = ReprojectSettings(
+            mode=cfg.mode, threshold=cfg.threshold, forbid_ground=ground_parquet is not None,
+            refinement={} if cfg.refine else None,
+            las_classes=LAS_CLASSES if cfg.las_classes else None,
         )  # fmt: skip
         summary["reproject"] = _step(
-            "reproject", label_scan, parquet, faces_zarr, pred_zarr, scan, out, mode=mode,
-            threshold=threshold, scan_index=scan_index, ground_parquet=ground_parquet,
-            forbid_ground=ground_parquet is not None, refinement={} if refine else None,
-            las_classes=LAS_CLASSES if las_classes else None,
+            "reproject", label_scan, parquet, faces_zarr, pred_zarr, scan, out, reprojection,
+            scan_index=cfg.scan_index, ground_parquet=ground_parquet,
         )  # fmt: skip
         if inventory is not None:
             from cubeseg.inventory.inventory import write_inventory
@@ -574,14 +594,16 @@ def _add_describe_parser(sub: Any) -> None:
 
 
 def _run_segment(args: argparse.Namespace) -> int:
-    summary = segment(
-        args.scan, args.model, args.output, work_dir=args.work_dir, origin=args.origin,
-        yaw_deg=args.yaw_deg, color=args.color, scan_index=args.scan_index,
+    settings = SegmentSettings(
+        origin=args.origin, yaw_deg=args.yaw_deg, color=args.color, scan_index=args.scan_index,
         min_range=args.min_range, face_size=args.face_size, faces=args.faces,
         batch_size=args.batch_size, mode=args.mode, threshold=args.threshold,
-        refine=not args.no_refine, las_classes=not args.keep_classification,
-        ground=args.ground, inventory=args.inventory,
-        inventory_gpkg=args.inventory_gpkg, threads=args.threads,
+        refine=not args.no_refine, las_classes=not args.keep_classification, ground=args.ground,
+        threads=args.threads,
+    )  # fmt: skip
+    summary = segment(
+        args.scan, args.model, args.output, settings, work_dir=args.work_dir,
+        inventory=args.inventory, inventory_gpkg=args.inventory_gpkg,
     )  # fmt: skip
     rep = summary["reproject"]
     print(f"wrote {summary['out']}", *(f"{k}={v}" for k, v in rep.items() if k != "out"))

@@ -21,7 +21,7 @@ from segmentation_helpers import write_photo_set
 
 from cubeseg.cli import build_parser, main
 from cubeseg.segmentation.dataset import build_dataset
-from cubeseg.segmentation.train import train_model
+from cubeseg.segmentation.train import TrainSettings, train_model
 from cubeseg.synthetic import ScanSettings, write_synthetic_scan
 
 REPO = Path(__file__).resolve().parents[1]
@@ -50,9 +50,18 @@ def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("cli_model")
     build_dataset(write_photo_set(root / "photos", n=4, seed=2), root / "dset")
     train_model(
-        root / "dset", root / "dset.pt", encoder="resnet18", decoder_channels=(16, 8, 8, 4, 4),
-        train_size=64, epochs=1, batch_size=4, val_fraction=0.0, seed=0,
-    )  # fmt: skip
+        root / "dset",
+        root / "dset.pt",
+        TrainSettings(
+            encoder="resnet18",
+            decoder_channels=(16, 8, 8, 4, 4),
+            train_size=64,
+            epochs=1,
+            batch_size=4,
+            val_fraction=0.0,
+            seed=0,
+        ),
+    )
     return root / "dset.pt"
 
 

@@ -22,7 +22,7 @@ from hypothesis.extra.numpy import arrays
 
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
 from cubeseg.evaluation.clustering import cluster_points
-from cubeseg.evaluation.evaluate import evaluate_all, evaluate_scan, make_entries
+from cubeseg.evaluation.evaluate import EvalSettings, evaluate_all, evaluate_scan, make_entries
 from cubeseg.evaluation.metrics import image_iou
 from cubeseg.evaluation.points import has_ground_truth, read_stem_points
 from cubeseg.evaluation.tables import IMAGE_IOU_COLUMNS, METRICS_COLUMNS, write_tables
@@ -45,7 +45,7 @@ def images(tmp_path):
 
 def _eval(tmp_path, scene, images, name="scan", **kw):
     laz = scene.write(tmp_path / f"{name}.laz")
-    return evaluate_scan(laz, *images, dataset="ds", scan=name, **kw)
+    return evaluate_scan(laz, *images, EvalSettings(**kw), dataset="ds", scan=name)
 
 
 def _brute_point_iou(scene, r=15.0):
@@ -145,7 +145,7 @@ def test_chunked_reading_matches_single_chunk(tmp_path, images):
     sc = standard_scene()
     laz = sc.write(tmp_path / "s.laz")
     a, _ = evaluate_scan(laz, *images, dataset="ds", scan="s")
-    b, _ = evaluate_scan(laz, *images, dataset="ds", scan="s", chunk_points=777)
+    b, _ = evaluate_scan(laz, *images, EvalSettings(chunk_points=777), dataset="ds", scan="s")
     assert a == b
 
 
@@ -411,7 +411,9 @@ def test_evaluate_all_end_to_end_skips_scans_without_truth(tmp_path, images, cap
     )
     mcsv, icsv = tmp_path / "metrics.csv", tmp_path / "image_iou.csv"
     with caplog.at_level(logging.INFO, logger="cubeseg.evaluation.evaluate"):
-        frame = evaluate_all(entries, mcsv, icsv, threshold=0.5, detection_range_m=15.0)
+        frame = evaluate_all(
+            entries, mcsv, icsv, EvalSettings(threshold=0.5, detection_range_m=15.0)
+        )
     assert any("ds/user: skipped" in r.getMessage() for r in caplog.records)
     m = pd.read_csv(mcsv)
     assert list(m.columns) == SPEC_METRICS
@@ -431,7 +433,7 @@ def test_evaluate_all_with_no_truth_writes_headers(tmp_path, images):
 
 def test_bad_settings_and_entries(tmp_path, images):
     with pytest.raises(ConfigError, match="valid settings are"):
-        evaluate_all([], tmp_path / "m.csv", tmp_path / "i.csv", detection_range=3)
+        EvalSettings.from_config({"detection_range": 3})
     with pytest.raises(ConfigError, match="equal length"):
         make_entries(["a"], ["b", "c"], [], [], [])
     with pytest.raises(ConfigError, match="equal length"):
@@ -443,7 +445,7 @@ def test_bad_settings_and_entries(tmp_path, images):
     )
     truth = standard_scene().write(tmp_path / "t.laz")
     with pytest.raises(ConfigError, match="detection_range_m must be > 0"):
-        evaluate_scan(truth, *images, dataset="d", scan="s", detection_range_m=0)
+        evaluate_scan(truth, *images, EvalSettings(detection_range_m=0), dataset="d", scan="s")
 
 
 def test_unreadable_and_unlabelled_scans(tmp_path, images):
@@ -646,7 +648,7 @@ NET_ANSWER = {
 def test_net_columns_score_the_network_alone(tmp_path, images, caplog):
     laz = _net_scan(tmp_path / "net.laz")
     with caplog.at_level(logging.INFO, logger="cubeseg.evaluation.evaluate"):
-        row, _ = evaluate_scan(laz, *images, dataset="ds", scan="s", threshold=0.5)
+        row, _ = evaluate_scan(laz, *images, EvalSettings(threshold=0.5), dataset="ds", scan="s")
     for key, want in {**FINAL_ANSWER, **NET_ANSWER}.items():
         assert row[key] == pytest.approx(want), key
     assert set(NET_METRICS) <= set(row)
@@ -654,7 +656,7 @@ def test_net_columns_score_the_network_alone(tmp_path, images, caplog):
     assert "network alone: recall 0.667, strict F1 0.667, point IoU 0.236" in msg
     # the threshold is the setting's: at 0.45 the 0.49 pole is a second net FP, the lower
     # threshold does not touch the final columns
-    low, _ = evaluate_scan(laz, *images, dataset="ds", scan="s", threshold=0.45)
+    low, _ = evaluate_scan(laz, *images, EvalSettings(threshold=0.45), dataset="ds", scan="s")
     assert (low["net_fp"], low["net_strict_fp"], low["net_instances"]) == (2, 2, 5)
     assert {k: low[k] for k in FINAL_ANSWER} == {k: row[k] for k in FINAL_ANSWER}
 
@@ -749,7 +751,9 @@ def test_evaluate_all_writes_net_columns_per_scan_and_dataset(tmp_path, images):
         [faces] * 4, [pred] * 4,
     )  # fmt: skip
     mcsv, icsv = tmp_path / "metrics.csv", tmp_path / "image_iou.csv"
-    frame = evaluate_all(entries, mcsv, icsv, threshold=0.5).set_index(["dataset", "scan"])
+    frame = evaluate_all(entries, mcsv, icsv, EvalSettings(threshold=0.5)).set_index(
+        ["dataset", "scan"]
+    )
     m = pd.read_csv(mcsv).set_index(["dataset", "scan"])
     assert list(m.reset_index().columns) == SPEC_METRICS
     a, b, tot = m.loc[("ds", "a")], m.loc[("ds", "b")], m.loc[("ds", "all")]

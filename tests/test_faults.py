@@ -71,9 +71,9 @@ def run_stage(stage: str, inputs: dict[str, str], out: str) -> dict[str, Any]:
 
         return write_ground(inputs["spherical"], out)
     if stage == "train":
-        from cubeseg.segmentation.train import train_model
+        from cubeseg.segmentation.train import TrainSettings, train_model
 
-        return train_model(inputs["dataset"], out, **_settings_train())
+        return train_model(inputs["dataset"], out, TrainSettings(**_settings_train()))
     if stage == "infer":
         from cubeseg.segmentation.infer import predict_faces
 
@@ -443,7 +443,7 @@ def test_e57_points_outside_the_cartesian_bounds_are_refused_or_marked_invalid(
     from spherical_fixtures import sphere_points, write_e57
 
     from cubeseg.errors import ScanReadError
-    from cubeseg.projection.spherical import write_spherical
+    from cubeseg.projection.spherical import SphericalSettings, write_spherical
 
     xyz = sphere_points(5000)
     xyz = xyz[np.abs(xyz[:, 2] - 20.0) > 0.01]  # none within the slack of the box's top
@@ -458,7 +458,7 @@ def test_e57_points_outside_the_cartesian_bounds_are_refused_or_marked_invalid(
         write_spherical(path, out, scan_name="s")
     assert not out.exists()
     caplog.set_level("WARNING")
-    summary = write_spherical(path, out, scan_name="s", bad_points="invalid")
+    summary = write_spherical(path, out, SphericalSettings(bad_points="invalid"), scan_name="s")
     assert summary["n_points"] == n and summary["n_valid"] == n - n_out
     assert summary["n_damaged"]["outside_bounds"] == n_out
     assert f"{n_out} of {n} points are damaged" in caplog.text and "marked invalid" in caplog.text
@@ -561,7 +561,7 @@ def test_far_points_are_refused_or_marked_invalid_and_kept(
     from spherical_fixtures import sphere_points, write_las
 
     from cubeseg.errors import ScanReadError
-    from cubeseg.projection.spherical import write_spherical
+    from cubeseg.projection.spherical import SphericalSettings, write_spherical
 
     xyz = sphere_points(3000)
     xyz[[10, 20, 30]] = [[2.0e6, 0, 0], [0, -3.0e5, 5], [0, 0, 12_000.0]]  # 12 km up
@@ -571,9 +571,13 @@ def test_far_points_are_refused_or_marked_invalid_and_kept(
         write_spherical(path, tmp_path / "a.parquet", scan_name="s")
     # points 15 km from the file's origin around a scanner there are fine: ranges count
     moved = write_las(tmp_path / "moved.las", sphere_points(3000) + [15_000, 0, 0], rgb=_rgb(3000))
-    write_spherical(moved, tmp_path / "m.parquet", scan_name="m", origin=(15_000, 0, 0))
+    write_spherical(
+        moved, tmp_path / "m.parquet", SphericalSettings(origin=(15_000, 0, 0)), scan_name="m"
+    )
     caplog.set_level("WARNING")
-    summary = write_spherical(path, tmp_path / "b.parquet", scan_name="s", bad_points="invalid")
+    summary = write_spherical(
+        path, tmp_path / "b.parquet", SphericalSettings(bad_points="invalid"), scan_name="s"
+    )
     assert summary["n_points"] == 3000 and summary["n_valid"] == 2997
     assert summary["n_damaged"]["out_of_range"] == 3
     assert "3 of 3000 points are damaged" in caplog.text and "marked invalid" in caplog.text
@@ -588,13 +592,15 @@ def test_ptx_nan_and_huge_coordinates(tmp_path: Path) -> None:
 
     from cubeseg.errors import ScanReadError
     from cubeseg.io.lasout import write_labeled_las
-    from cubeseg.projection.spherical import write_spherical
+    from cubeseg.projection.spherical import SphericalSettings, write_spherical
 
     path = _ptx_with_lines(tmp_path, {0: "nan 1 2 0.5 1 2 3", 3: "1e300 0 0 0.5 1 2 3"})
     with pytest.raises(ScanReadError, match=r"2 of 12 points are damaged: 1 with a coordinate "
                        r"that is not a finite number; 1 farther than 10000 m"):  # fmt: skip
         write_spherical(path, tmp_path / "a.parquet", scan_name="p")
-    summary = write_spherical(path, tmp_path / "b.parquet", scan_name="p", bad_points="invalid")
+    summary = write_spherical(
+        path, tmp_path / "b.parquet", SphericalSettings(bad_points="invalid"), scan_name="p"
+    )
     assert summary["n_valid"] == 12 - 2 - 2  # and the fixture's two no-return points
     # the labelled LAZ keeps all 12 points, the damaged ones invalid (was laspy's OverflowError)
     out = tmp_path / "p.laz"
@@ -643,7 +649,7 @@ def test_a_colour_source_without_information_is_refused(
     from spherical_fixtures import sphere_points, write_las
 
     from cubeseg.errors import MissingColorError
-    from cubeseg.projection.spherical import write_spherical
+    from cubeseg.projection.spherical import SphericalSettings, write_spherical
 
     xyz = sphere_points(2000)
     if case == "rgb":  # one colour for every point (12 in 8-bit LAS values), intensity varies
@@ -656,7 +662,7 @@ def test_a_colour_source_without_information_is_refused(
     color = "intensity" if case == "intensity" else "rgb"
     out = tmp_path / "s.parquet"
     with pytest.raises(MissingColorError, match=rf"{path}: scan 0: {message}"):
-        write_spherical(path, out, scan_name="s", color=color)
+        write_spherical(path, out, SphericalSettings(color=color), scan_name="s")
     assert not out.exists()
 
 

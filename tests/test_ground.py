@@ -10,7 +10,7 @@ import pytest
 from cubeseg.errors import ConfigError, FormatError
 from cubeseg.io.stores import GROUND_SCHEMA, read_ground
 from cubeseg.pointcloud.ground import classify_ground, height_above_ground, write_ground
-from cubeseg.projection.spherical import write_spherical
+from cubeseg.projection.spherical import SphericalSettings, write_spherical
 from cubeseg.synthetic import scan_synthetic, write_synthetic_scan
 
 
@@ -140,7 +140,7 @@ def test_write_ground_with_csf_equals_classify_ground_on_the_parquet(tmp_path):
     laz = tmp_path / "s.laz"
     write_synthetic_scan(laz, seed=23, angular_step_deg=1.0)
     sph_path = tmp_path / "s.parquet"
-    write_spherical(laz, sph_path, scan_name="s", min_range=3.0)
+    write_spherical(laz, sph_path, SphericalSettings(min_range=3.0), scan_name="s")
     sph = open_spherical(sph_path, columns=("x", "y", "z", "valid"))
     cols = sph.read(("x", "y", "z", "valid"), xyz=True)
     assert 0 < int(np.count_nonzero(~cols["valid"]))

@@ -14,7 +14,7 @@ from cubeseg.errors import ConfigError, FormatError
 from cubeseg.segmentation.dataset import build_dataset
 from cubeseg.segmentation.infer import predict_faces, predict_images
 from cubeseg.segmentation.tone import match_tone
-from cubeseg.segmentation.train import load_model, train_model
+from cubeseg.segmentation.train import TrainSettings, load_model, train_model
 
 
 @pytest.fixture(scope="module")
@@ -24,13 +24,15 @@ def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
     train_model(
         root / "dset",
         root / "dset.pt",
-        encoder="resnet18",
-        decoder_channels=(16, 8, 8, 4, 4),
-        train_size=64,
-        epochs=1,
-        batch_size=4,
-        val_fraction=0.0,
-        seed=0,
+        TrainSettings(
+            encoder="resnet18",
+            decoder_channels=(16, 8, 8, 4, 4),
+            train_size=64,
+            epochs=1,
+            batch_size=4,
+            val_fraction=0.0,
+            seed=0,
+        ),
     )
     return root / "dset.pt"
 

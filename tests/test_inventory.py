@@ -31,7 +31,7 @@ from cubeseg.inventory.table import INVENTORY_COLUMNS, read_inventory
 from cubeseg.io.lasout import write_labeled_las
 from cubeseg.io.stores import read_ground
 from cubeseg.pointcloud.ground import write_ground
-from cubeseg.projection.spherical import write_spherical
+from cubeseg.projection.spherical import SphericalSettings, write_spherical
 from cubeseg.synthetic import write_synthetic_scan
 
 UTM54N_WKT = (
@@ -317,7 +317,7 @@ def small_scan(tmp_path_factory):
     reg.write(str(d / "reg.laz"))
     for name, src, origin in (("scan", scan, (0, 0, 0)), ("reg", d / "reg.laz", MAP_ORIGIN)):
         sph, gnd, lab = d / f"{name}.parquet", d / f"{name}.ground.parquet", d / f"{name}.lab.laz"
-        write_spherical(src, sph, scan_name=name, origin=tuple(origin))
+        write_spherical(src, sph, SphericalSettings(origin=tuple(origin)), scan_name=name)
         write_ground(sph, gnd)
         n = pq.read_metadata(sph).num_rows
         ground, _ = read_ground(gnd, n)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cubeseg.errors import ConfigError
-from cubeseg.pointcloud.refine import instance_features, refine_stems
+from cubeseg.pointcloud.refine import RefineSettings, instance_features, refine_stems
 
 # The shape tests alone: these scenes' stems have no crowns, so the open-top test
 # (tested below with one) would take them for poles.
@@ -44,7 +44,9 @@ def scene():
 def test_only_the_stem_survives(scene):
     xyz, which, height = scene
     label = np.ones(len(xyz), np.uint8)
-    out, inst, counts = refine_stems(xyz, label, height_m=height, band_m=None, **SHAPE_ONLY)
+    out, inst, counts = refine_stems(
+        xyz, label, RefineSettings(band_m=None, **SHAPE_ONLY), height_m=height
+    )
     assert out[which == "stem"].all()
     assert not out[which != "stem"].any()
     assert set(np.unique(inst[which == "stem"])) == {1}
@@ -60,7 +62,9 @@ def test_only_the_stem_survives(scene):
 
 def test_without_heights_the_base_test_is_skipped(scene):
     xyz, which, _ = scene
-    out, inst, counts = refine_stems(xyz, np.ones(len(xyz), np.uint8), band_m=None, **SHAPE_ONLY)
+    out, inst, counts = refine_stems(
+        xyz, np.ones(len(xyz), np.uint8), RefineSettings(band_m=None, **SHAPE_ONLY)
+    )
     assert out[which == "floating"].all() and counts["kept"] == 2
     assert set(np.unique(inst[out == 1])) == {1, 2}
 
@@ -70,7 +74,7 @@ def test_features_and_unlabelled_and_invalid_points(scene):
     label = (which == "stem").astype(np.uint8)
     xyz = xyz.copy()
     xyz[0] = np.nan  # an invalid point is never stem
-    out, inst, _ = refine_stems(xyz, label, height_m=height, **SHAPE_ONLY)
+    out, inst, _ = refine_stems(xyz, label, RefineSettings(**SHAPE_ONLY), height_m=height)
     assert out[0] == 0 and inst[0] == 0
     assert out.sum() == label.sum() - 1
     f = instance_features(xyz[1:600], np.zeros(599, np.int64), height[1:600])
@@ -78,7 +82,7 @@ def test_features_and_unlabelled_and_invalid_points(scene):
     assert f["tilt_deg"][0] < 2 and f["elongation"][0] > 10
     assert f["base_height_m"][0] == pytest.approx(0.0, abs=0.05)
     with pytest.raises(ConfigError, match="max_tilt_deg"):
-        refine_stems(xyz, label, max_tilt_deg=0)
+        refine_stems(xyz, label, RefineSettings(max_tilt_deg=0))
     empty, einst, counts = refine_stems(xyz, np.zeros(len(xyz), np.uint8))
     assert not empty.any() and not einst.any() and counts["instances"] == 0
 
@@ -92,7 +96,7 @@ def test_pieces_of_one_stem_are_joined(scene):
     which = np.r_[which, ["upper"] * len(upper)]
     height = np.r_[height, upper[:, 2]].astype(np.float32)
     out, inst, counts = refine_stems(
-        xyz, np.ones(len(xyz), np.uint8), height_m=height, band_m=None, **SHAPE_ONLY
+        xyz, np.ones(len(xyz), np.uint8), RefineSettings(band_m=None, **SHAPE_ONLY), height_m=height
     )
     assert out[which == "upper"].all() and out[which == "stem"].all()
     assert set(np.unique(inst[(which == "upper") | (which == "stem")])) == {1}
@@ -100,9 +104,11 @@ def test_pieces_of_one_stem_are_joined(scene):
     assert counts["kept"] == 1 and counts["joined"] == 1
     # Without joining, the upper piece is floating and dropped.
     out, _, counts = refine_stems(
-        xyz, np.ones(len(xyz), np.uint8), height_m=height, join_distance_m=None, band_m=None,
-        **SHAPE_ONLY,
-    )  # fmt: skip
+        xyz,
+        np.ones(len(xyz), np.uint8),
+        RefineSettings(join_distance_m=None, band_m=None, **SHAPE_ONLY),
+        height_m=height,
+    )
     assert not out[which == "upper"].any() and counts["joined"] == 0
 
 
@@ -115,14 +121,14 @@ def test_bands_save_a_stem_merged_with_its_crown():
     xyz = np.vstack([stem, crown])
     height = xyz[:, 2].astype(np.float32)
     label = np.ones(len(xyz), np.uint8)
-    whole, _, _ = refine_stems(xyz, label, height_m=height, band_m=None)
+    whole, _, _ = refine_stems(xyz, label, RefineSettings(band_m=None), height_m=height)
     assert not whole[:900].any()
-    out, inst, counts = refine_stems(xyz, label, height_m=height, band_m=3.0)
+    out, inst, counts = refine_stems(xyz, label, RefineSettings(band_m=3.0), height_m=height)
     assert out[:900][stem[:, 2] < 6.0].all()  # the stem below the crown's band
     assert set(np.unique(inst[:900][stem[:, 2] < 6.0])) == {1}
     assert out[900:].mean() < 0.2 and counts["kept"] == 1, (out[900:].mean(), counts)
     with pytest.raises(ConfigError, match="band_m"):
-        refine_stems(xyz, label, band_m=0)
+        refine_stems(xyz, label, RefineSettings(band_m=0))
 
 
 def test_completion_labels_the_stem_points_the_network_missed():
@@ -173,10 +179,10 @@ def test_a_pole_ends_in_free_space_and_a_stem_goes_on_into_its_crown():
     out, inst, counts = refine_stems(xyz, label, height_m=height)
     assert out[:1500].all() and not out[21500:22300].any(), counts
     assert counts["kept"] == 1 and counts["rejected_open_top"] == 1
-    kept, _, counts = refine_stems(xyz, label, height_m=height, open_top_share=None)
+    kept, _, counts = refine_stems(xyz, label, RefineSettings(open_top_share=None), height_m=height)
     assert kept[21500:22300].all() and counts["kept"] == 2
     with pytest.raises(ConfigError, match="open_top_share"):
-        refine_stems(xyz, label, open_top_share=0)
+        refine_stems(xyz, label, RefineSettings(open_top_share=0))
 
 
 def test_a_stem_seen_only_above_something_nearer_is_kept():
@@ -198,7 +204,7 @@ def test_a_stem_seen_only_above_something_nearer_is_kept():
     xyz2, label2 = np.vstack(base), np.concatenate(labels).astype(np.uint8)
     out2, _, counts2 = refine_stems(xyz2, label2, height_m=np.maximum(xyz2[:, 2], 0))
     assert not out2[:1000].any() and counts2["kept_occluded"] == 0
-    out3, _, _ = refine_stems(xyz, label, height_m=height, occluded_base=False)
+    out3, _, _ = refine_stems(xyz, label, RefineSettings(occluded_base=False), height_m=height)
     assert not out3[:1000].any()
 
 
@@ -288,7 +294,7 @@ def test_line_of_sight_is_the_brute_force_answer_whatever_the_batches(monkeypatc
     # direction cells and batches of samples (bounded memory): the answers of a test of
     # every point against every sample, for any batch size, also across the -pi/pi seam
     # and near the zenith (where a cone spans every azimuth)
-    import cubeseg.pointcloud.refine as rf
+    import cubeseg.pointcloud.sight as rf
 
     rng = np.random.default_rng(3)
     az = rng.uniform(-np.pi, np.pi, 20_000)
@@ -318,7 +324,7 @@ def test_line_of_sight_is_the_brute_force_answer_whatever_the_batches(monkeypatc
 def test_the_completion_grid_finds_what_a_kd_tree_ball_query_finds():
     from scipy.spatial import cKDTree
 
-    from cubeseg.pointcloud.refine import _DiskGrid
+    from cubeseg.pointcloud.complete import _DiskGrid
 
     rng = np.random.default_rng(8)
     xyz = np.c_[rng.uniform(-40, 40, (60_000, 2)), rng.uniform(-2, 20, 60_000)]

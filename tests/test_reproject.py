@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import laspy
@@ -15,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.projection.reproject import label_scan, reproject_probabilities
+from cubeseg.projection.reproject import ReprojectSettings, label_scan, reproject_probabilities
 
 # --------------------------------------------------------------------------- array level
 
@@ -324,10 +325,12 @@ def test_label_scan_end_to_end(tiny, mode):
         paths["pred"],
         paths["scan"],
         paths["out"],
-        mode=mode,
-        depth_tolerance=0.05,
-        threshold=0.5,
-        neighbours=1,
+        ReprojectSettings(
+            mode=mode,
+            depth_tolerance=0.05,
+            threshold=0.5,
+            neighbours=1,
+        ),
     )
     expect_p, expect_n = reproject_probabilities(
         face, pixel, rng, depth, prob, xyz=xyz, mode=mode, neighbours=1
@@ -358,10 +361,12 @@ def test_label_scan_threshold(tiny):
         paths["pred"],
         paths["scan"],
         paths["out"],
-        mode="pixel",
-        depth_tolerance=0.05,
-        threshold=0.2,
-        neighbours=8,
+        ReprojectSettings(
+            mode="pixel",
+            depth_tolerance=0.05,
+            threshold=0.2,
+            neighbours=8,
+        ),
     )
     got = laspy.read(str(paths["out"]))
     np.testing.assert_array_equal(got["stem_label"], [1, 1, 1, 0, 1, 0])  # 0.2 >= 0.2
@@ -388,10 +393,12 @@ def test_mismatched_stores_name_both_files(tiny, change, match):
             paths["pred"],
             paths["scan"],
             paths["out"],
-            mode="depth",
-            depth_tolerance=0.05,
-            threshold=0.5,
-            neighbours=8,
+            ReprojectSettings(
+                mode="depth",
+                depth_tolerance=0.05,
+                threshold=0.5,
+                neighbours=8,
+            ),
         )
     assert str(paths["faces"]) in str(info.value) and str(paths["pred"]) in str(info.value)
     assert not paths["out"].exists()
@@ -399,7 +406,7 @@ def test_mismatched_stores_name_both_files(tiny, change, match):
 
 def test_point_count_mismatches(tiny, tmp_path):
     paths, _, arrays = tiny
-    kwargs = dict(mode="depth", depth_tolerance=0.05, threshold=0.5, neighbours=8)
+    kwargs = ReprojectSettings(mode="depth", depth_tolerance=0.05, threshold=0.5, neighbours=8)
     # a Parquet of another length than the faces store
     xyz = np.ones((7, 3))
     other = tmp_path / "other.parquet"
@@ -408,20 +415,20 @@ def test_point_count_mismatches(tiny, tmp_path):
         FormatError,
         match=r"plot1\.zarr: its per-point arrays have shape \(1, 6\) but the spherical Parquet .*other\.parquet has 7 points",
     ) as info:
-        label_scan(other, paths["faces"], paths["pred"], paths["scan"], paths["out"], **kwargs)
+        label_scan(other, paths["faces"], paths["pred"], paths["scan"], paths["out"], kwargs)
     assert str(other) in str(info.value) and str(paths["faces"]) in str(info.value)
     # a source scan of another length than the Parquet
     _write_las(paths["scan"], 9)
     with pytest.raises(FormatError, match=r"has 9 points but 6 values"):
         label_scan(
-            paths["parquet"], paths["faces"], paths["pred"], paths["scan"], paths["out"], **kwargs
+            paths["parquet"], paths["faces"], paths["pred"], paths["scan"], paths["out"], kwargs
         )
     assert not paths["out"].exists()
 
 
 def test_missing_array_and_column(tiny, tmp_path):
     paths, _, _ = tiny
-    kwargs = dict(mode="depth", depth_tolerance=0.05, threshold=0.5, neighbours=8)
+    kwargs = ReprojectSettings(mode="depth", depth_tolerance=0.05, threshold=0.5, neighbours=8)
     g = zarr.open_group(str(paths["pred"]), mode="w", zarr_format=3)
     g.attrs.update({"faces": ["px"]})
     with pytest.raises(
@@ -429,7 +436,7 @@ def test_missing_array_and_column(tiny, tmp_path):
         match=r"array\(s\) 'prob' missing .*expected a predictions store \(Zarr v3\) written by the 'infer' rule",
     ):
         label_scan(
-            paths["parquet"], paths["faces"], paths["pred"], paths["scan"], paths["out"], **kwargs
+            paths["parquet"], paths["faces"], paths["pred"], paths["scan"], paths["out"], kwargs
         )
     bad = tmp_path / "bad.parquet"
     pq.write_table(pa.table({"x": pa.array([1.0])}), str(bad))
@@ -437,7 +444,7 @@ def test_missing_array_and_column(tiny, tmp_path):
         FormatError,
         match=r"bad\.parquet: column\(s\) range, y, z, valid missing \(found x\); expected the spherical Parquet",
     ):
-        label_scan(bad, paths["faces"], paths["pred"], paths["scan"], paths["out"], **kwargs)
+        label_scan(bad, paths["faces"], paths["pred"], paths["scan"], paths["out"], kwargs)
 
 
 def test_label_scan_unknown_mode(tiny):
@@ -449,10 +456,12 @@ def test_label_scan_unknown_mode(tiny):
             paths["pred"],
             paths["scan"],
             paths["out"],
-            mode="paper",
-            depth_tolerance=0.05,
-            threshold=0.5,
-            neighbours=8,
+            ReprojectSettings(
+                mode="paper",
+                depth_tolerance=0.05,
+                threshold=0.5,
+                neighbours=8,
+            ),
         )
 
 
@@ -504,10 +513,12 @@ def test_depth_mode_keeps_background_behind_a_stem_unlabelled(tmp_path):
             pred,
             scan,
             out,
-            mode=mode,
-            depth_tolerance=0.05,
-            threshold=0.5,
-            neighbours=8,
+            ReprojectSettings(
+                mode=mode,
+                depth_tolerance=0.05,
+                threshold=0.5,
+                neighbours=8,
+            ),
         )
         got = laspy.read(str(out))
         labels[mode] = np.asarray(got["stem_label"]).astype(bool)
@@ -531,12 +542,12 @@ def test_ground_points_are_never_stem(tiny, tmp_path):
         pa.table({"ground": flags, "height_m": np.zeros(6, np.float32)}, schema=GROUND_SCHEMA),
         ground,
     )
-    kw = dict(mode="pixel", depth_tolerance=0.05, threshold=0.2, neighbours=8)
+    kw = ReprojectSettings(mode="pixel", depth_tolerance=0.05, threshold=0.2, neighbours=8)
     plain = label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
-                       paths["out"], **kw)  # fmt: skip
+                       paths["out"], kw)  # fmt: skip
     before = laspy.read(str(paths["out"]))
     summary = label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
-                         paths["out"], ground_parquet=ground, **kw)  # fmt: skip
+                         paths["out"], kw, ground_parquet=ground)  # fmt: skip
     got = laspy.read(str(paths["out"]))
     np.testing.assert_array_equal(got["stem_label"], [0, 1, 1, 0, 1, 0])
     np.testing.assert_array_equal(np.asarray(got["stem_prob"]), np.asarray(before["stem_prob"]))
@@ -547,7 +558,7 @@ def test_ground_points_are_never_stem(tiny, tmp_path):
     )
     with pytest.raises(FormatError, match="out of step"):
         label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
-                   tmp_path / "x.laz", ground_parquet=ground, **kw)  # fmt: skip
+                   tmp_path / "x.laz", kw, ground_parquet=ground)  # fmt: skip
     assert not (tmp_path / "x.laz").exists()
 
 
@@ -566,9 +577,9 @@ def test_label_scan_writes_las_classes_with_its_ground(tiny, tmp_path):
         pa.table({"ground": flags, "height_m": np.zeros(6, np.float32)}, schema=GROUND_SCHEMA),
         ground,
     )
-    kw = dict(mode="pixel", depth_tolerance=0.05, threshold=0.2, neighbours=8)
+    kw = ReprojectSettings(mode="pixel", depth_tolerance=0.05, threshold=0.2, neighbours=8)
     label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"], paths["out"],
-               ground_parquet=ground, las_classes={"enabled": True}, **kw)  # fmt: skip
+               replace(kw, las_classes={"enabled": True}), ground_parquet=ground)  # fmt: skip
     got = las_independent.read(paths["out"])
     label = got.points["stem_label"]
     np.testing.assert_array_equal(label, [0, 1, 1, 0, 1, 0])

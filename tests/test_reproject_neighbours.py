@@ -1,12 +1,12 @@
 """Hidden points' labels from their nearest directly labelled neighbours, slab by slab
-(cubeseg.projection.reproject._borrow) against a test of every taker against every donor."""
+(cubeseg.projection.neighbours._borrow) against a test of every taker against every donor."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-import cubeseg.projection.reproject as rp
+import cubeseg.projection.neighbours as rp
 
 
 def _brute(xyz, donors, takers, prob, k):

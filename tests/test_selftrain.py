@@ -26,7 +26,7 @@ from cubeseg.segmentation.selftrain import (
     train_selftrain,
     training_dtype,
 )
-from cubeseg.segmentation.train import load_model, train_model
+from cubeseg.segmentation.train import TrainSettings, load_model, train_model
 
 
 def write_labeled(path: Path, stem_label: np.ndarray, seed: int = 0) -> Path:
@@ -67,10 +67,18 @@ def teacher(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("teacher")
     build_dataset(write_photo_set(root / "photos", n=4, seed=3), root / "dset")
     train_model(
-        root / "dset", root / "teacher.pt", encoder="resnet18",
-        decoder_channels=(16, 8, 8, 4, 4), train_size=64, epochs=1, batch_size=4,
-        val_fraction=0.0, seed=0,
-    )  # fmt: skip
+        root / "dset",
+        root / "teacher.pt",
+        TrainSettings(
+            encoder="resnet18",
+            decoder_channels=(16, 8, 8, 4, 4),
+            train_size=64,
+            epochs=1,
+            batch_size=4,
+            val_fraction=0.0,
+            seed=0,
+        ),
+    )
     return root / "teacher.pt"
 
 

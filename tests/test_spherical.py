@@ -23,10 +23,11 @@ from spherical_fixtures import (
 
 import cubeseg
 from cubeseg.errors import ConfigError, EmptyScanError, MissingColorError, ScanReadError
-from cubeseg.io import stores
+from cubeseg.io import spherical_store
 from cubeseg.io.files import sha256_file
 from cubeseg.projection import spherical
 from cubeseg.projection.spherical import (
+    SphericalSettings,
     cartesian_to_spherical,
     spherical_to_cartesian,
     to_scanner_frame,
@@ -121,7 +122,8 @@ def test_property_undo_origin_yaw_then_spherical_round_trip(p, origin, yaw):
 
 
 def test_parquet_schema_dtypes_metadata_row_order(tmp_path, monkeypatch):
-    monkeypatch.setattr(stores, "ROW_GROUP_SIZE", 1000)  # check row-group splitting cheaply
+    # check row-group splitting cheaply
+    monkeypatch.setattr(spherical_store, "ROW_GROUP_SIZE", 1000)
     xyz = sphere_points(2500, seed=5, r_min=0.0, r_max=5.0)
     xyz[:10] = [0.01, 0.0, 0.0]  # closer than min_range
     rgb8 = np.random.default_rng(1).integers(0, 256, (2500, 3))
@@ -181,7 +183,7 @@ def test_registered_las_origin_and_yaw(tmp_path):
         tmp_path / "reg.laz", p_file, rgb=np.full((3000, 3), 300) + np.arange(3000)[:, None]
     )
     out = tmp_path / "reg.parquet"
-    write_spherical(src, out, scan_name="reg", origin=tuple(origin), yaw_deg=yaw)
+    write_spherical(src, out, SphericalSettings(origin=tuple(origin), yaw_deg=yaw), scan_name="reg")
     t = pq.read_table(out).to_pydict()
     got = np.stack([t["x"], t["y"], t["z"]], 1)
     np.testing.assert_allclose(got, p_local, atol=1e-3)  # LAS scale 1 mm
@@ -207,7 +209,7 @@ def test_e57_pose_is_undone(tmp_path):
         [{"data": data, "rotation": q, "translation": np.array([5.0, 6.0, 7.0])}],
     )
     out = tmp_path / "posed.parquet"
-    write_spherical(src, out, scan_name="posed", origin=(1, 0, 0), yaw_deg=90)
+    write_spherical(src, out, SphericalSettings(origin=(1, 0, 0), yaw_deg=90), scan_name="posed")
     d = pq.read_table(out).to_pydict()
     # pose undone first (stored scanner coordinates), then the config origin/yaw on top
     expect = np.stack(to_scanner_frame(p[:, 0], p[:, 1], p[:, 2], (1, 0, 0), 90), 1)
@@ -232,7 +234,7 @@ def test_e57_and_ptx_outputs(tmp_path):
     # PTX scan 0: pose undone -> the stored scanner coordinates; zero points kept, invalid
     s0 = ptx_scan0()
     out = tmp_path / "ptx0.parquet"
-    summary = write_spherical(PTX_FIXTURE, out, scan_name="ptx_0", scan_index=0)
+    summary = write_spherical(PTX_FIXTURE, out, SphericalSettings(scan_index=0), scan_name="ptx_0")
     assert summary["n_points"] == 12 and summary["n_invalid"] == 2
     d = pq.read_table(out).to_pydict()
     np.testing.assert_allclose(np.stack([d["x"], d["y"], d["z"]], 1), s0["local"], atol=1e-9)
@@ -254,7 +256,7 @@ def test_intensity_mode(tmp_path):
     with pytest.raises(MissingColorError, match=r"i\.laz.*color: intensity"):
         write_spherical(src, out, scan_name="i")
     _nothing_left(out)
-    write_spherical(src, out, scan_name="i", color="intensity")
+    write_spherical(src, out, SphericalSettings(color="intensity"), scan_name="i")
     t = pq.read_table(out).to_pydict()
     assert t["red"] == t["green"] == t["blue"]
     assert np.corrcoef(t["red"], t["intensity"])[0, 1] > 0.99
@@ -310,13 +312,13 @@ def test_bad_inputs_leave_nothing(tmp_path):
     with pytest.raises(EmptyScanError, match=r"zeros\.ptx.*none of its 12 points is valid"):
         write_spherical(zeros, out, scan_name="x")
     with pytest.raises(ScanReadError, match=r"scan_index 3 is out of range"):
-        write_spherical(PTX_FIXTURE, out, scan_name="x", scan_index=3)
+        write_spherical(PTX_FIXTURE, out, SphericalSettings(scan_index=3), scan_name="x")
     with pytest.raises(ConfigError, match=r"color must be one of rgb, intensity"):
-        write_spherical(PUMP_E57, out, scan_name="x", color="grey")
+        write_spherical(PUMP_E57, out, SphericalSettings(color="grey"), scan_name="x")
     with pytest.raises(ConfigError, match=r"origin must be 3"):
-        write_spherical(PUMP_E57, out, scan_name="x", origin=(1, 2))
+        write_spherical(PUMP_E57, out, SphericalSettings(origin=(1, 2)), scan_name="x")
     with pytest.raises(ConfigError, match=r"min_range must be >= 0"):
-        write_spherical(PUMP_E57, out, scan_name="x", min_range=-1)
+        write_spherical(PUMP_E57, out, SphericalSettings(min_range=-1), scan_name="x")
     _nothing_left(out)
 
 

@@ -17,7 +17,7 @@ import pytest
 from evaluate_helpers import blank_images
 
 from cubeseg.errors import ConfigError
-from cubeseg.evaluation.evaluate import evaluate_all, make_entries
+from cubeseg.evaluation.evaluate import EvalSettings, evaluate_all, make_entries
 from cubeseg.inventory.table import INVENTORY_COLUMNS
 from cubeseg.io.pose import quaternion_to_matrix
 from cubeseg.io.stores import write_ground_file
@@ -194,7 +194,7 @@ def test_evaluation_scores_the_peer_beside_a_network(peer_run, tmp_path):
     )  # fmt: skip
     assert entries[1]["faces"] is None and entries[1]["predictions"] is None
     metrics_csv, images_csv = tmp_path / "metrics.csv", tmp_path / "image_iou.csv"
-    evaluate_all(entries, metrics_csv, images_csv, detection_range_m=15.0)
+    evaluate_all(entries, metrics_csv, images_csv, EvalSettings(detection_range_m=15.0))
     m = pd.read_csv(metrics_csv).set_index(["dataset", "scan"])
     peer = m.loc[("3dfin", "plot")]
     assert peer.trees == 4 and peer.tp == 4 and peer.fp == 0 and peer.strict_tp == 4

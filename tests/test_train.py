@@ -15,7 +15,7 @@ from segmentation_helpers import write_photo_set
 from cubeseg.errors import ConfigError, FormatError, WeightsUnavailableError
 from cubeseg.segmentation.dataset import build_dataset
 from cubeseg.segmentation.model import create_model, imagenet_weights_cache_path
-from cubeseg.segmentation.train import LOG_COLUMNS, load_model, train_model
+from cubeseg.segmentation.train import LOG_COLUMNS, TrainSettings, load_model, train_model
 
 TINY = {"encoder": "resnet18", "decoder_channels": (16, 8, 8, 4, 4), "train_size": 64}
 
@@ -51,12 +51,9 @@ def trained(tiny_dataset: Path) -> tuple[Path, dict]:
     result = train_model(
         tiny_dataset,
         out / "tiny.pt",
-        **TINY,
-        epochs=3,
-        batch_size=8,
-        learning_rate=0.01,
-        val_fraction=0.25,
-        seed=0,
+        TrainSettings(
+            **TINY, epochs=3, batch_size=8, learning_rate=0.01, val_fraction=0.25, seed=0
+        ),
         threads=2,
         log_csv=out / "tiny.log.csv",
         curve_png=out / "tiny.curve.png",
@@ -179,9 +176,9 @@ def test_checkpoint_round_trip(trained: tuple[Path, dict]) -> None:
 
 
 def test_training_is_deterministic_per_seed(tiny_dataset: Path, tmp_path: Path) -> None:
-    kw = dict(TINY, epochs=1, batch_size=16, learning_rate=0.01, val_fraction=0.25, threads=1)
-    a = train_model(tiny_dataset, tmp_path / "a.pt", seed=3, **kw)
-    b = train_model(tiny_dataset, tmp_path / "b.pt", seed=3, **kw)
+    kw = dict(TINY, epochs=1, batch_size=16, learning_rate=0.01, val_fraction=0.25)
+    a = train_model(tiny_dataset, tmp_path / "a.pt", TrainSettings(seed=3, **kw), threads=1)
+    b = train_model(tiny_dataset, tmp_path / "b.pt", TrainSettings(seed=3, **kw), threads=1)
     assert a["history"][0]["train_loss"] == b["history"][0]["train_loss"]
     sa = torch.load(tmp_path / "a.pt", weights_only=True)["state_dict"]
     sb = torch.load(tmp_path / "b.pt", weights_only=True)["state_dict"]
@@ -190,9 +187,9 @@ def test_training_is_deterministic_per_seed(tiny_dataset: Path, tmp_path: Path) 
 
 def test_bad_training_settings(tiny_dataset: Path, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="train_size: 100 is not a positive multiple of 32"):
-        train_model(tiny_dataset, tmp_path / "m.pt", train_size=100)
+        train_model(tiny_dataset, tmp_path / "m.pt", TrainSettings(train_size=100))
     with pytest.raises(ConfigError, match="epochs"):
-        train_model(tiny_dataset, tmp_path / "m.pt", epochs=0)
+        train_model(tiny_dataset, tmp_path / "m.pt", TrainSettings(epochs=0))
     assert not (tmp_path / "m.pt").exists()
 
 
@@ -212,17 +209,17 @@ def test_scan_like_training_is_seeded_and_recorded(tiny_dataset: Path, tmp_path:
     are in it; a bad key is refused before any training."""
     kw = dict(**TINY, epochs=1, batch_size=4, learning_rate=0.01, val_fraction=0.25, seed=3)
     aug = {"zoom": [0.5, 1.0], "sky": 1.0, "holes": 0.5}
-    a = train_model(tiny_dataset, tmp_path / "a.pt", **kw, scan_augment=aug)
-    b = train_model(tiny_dataset, tmp_path / "b.pt", **kw, scan_augment=aug)
+    a = train_model(tiny_dataset, tmp_path / "a.pt", TrainSettings(**kw, scan_augment=aug))
+    b = train_model(tiny_dataset, tmp_path / "b.pt", TrainSettings(**kw, scan_augment=aug))
     assert a["history"][0]["train_loss"] == b["history"][0]["train_loss"]
     ck = torch.load(tmp_path / "a.pt", weights_only=True)
     assert ck["settings"]["scan_augment"]["zoom"] == [0.5, 1.0]
     assert ck["settings"]["scan_augment"]["sky"] == 1.0
-    plain = train_model(tiny_dataset, tmp_path / "c.pt", **kw)
+    plain = train_model(tiny_dataset, tmp_path / "c.pt", TrainSettings(**kw))
     assert plain["history"][0]["train_loss"] != a["history"][0]["train_loss"]
     assert torch.load(tmp_path / "c.pt", weights_only=True)["settings"]["scan_augment"] is None
     with pytest.raises(ConfigError, match="scan_augment"):
-        train_model(tiny_dataset, tmp_path / "d.pt", **kw, scan_augment={"rain": 1})
+        train_model(tiny_dataset, tmp_path / "d.pt", TrainSettings(**kw, scan_augment={"rain": 1}))
     assert not (tmp_path / "d.pt").exists()
 
 

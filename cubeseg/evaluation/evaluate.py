@@ -29,6 +29,7 @@ import logging
 import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,11 +46,63 @@ from cubeseg.evaluation.tables import (
 )
 from cubeseg.io.stores import invalid, open_faces, open_predictions
 
-__all__ = ["evaluate_all", "evaluate_scan", "make_entries"]
+__all__ = ["EvalSettings", "evaluate_all", "evaluate_scan", "make_entries"]
 
 log = logging.getLogger(__name__)
 
 _DEFAULT_CHUNK_POINTS = 2_000_000
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """The settings of :func:`evaluate_scan` and :func:`evaluate_all` (config ``evaluation``
+    plus ``reprojection.threshold``).
+
+    Attributes
+    ----------
+    threshold
+        Stem probability threshold (``reprojection.threshold``) of the face images and of
+        the network's point labels ``stem_prob >= threshold`` (the ``net_`` columns).
+    detection_range_m
+        Horizontal distance from the scanner of evaluated tree bases and points.
+    cluster_distance_m, min_cluster_points
+        Voxel linking distance and smallest kept instance of predicted stem
+        instances (see :func:`cluster_points`).
+    partial_fraction
+        A TP with less than this share of its ground-truth stem points labelled
+        stem is counted as partial.
+    fp_range_m
+        Only instances overlapping no in-range tree that have a point within this
+        horizontal distance of the scanner are FPs, in both countings; ``None``: the
+        detection range (trees beyond it are not scored, so finding them is no
+        error). The paper's literal rule (every such instance, wherever it is)
+        is always reported as ``paper_fp``, ``paper_precision``, ``paper_f1``.
+    min_instance_height_m
+        Predicted instances spanning less than this vertically are dropped
+        (see :func:`drop_short_instances`); 0 keeps every instance.
+    chunk_points
+        Points decompressed at a time.
+    """
+
+    threshold: float = 0.5
+    detection_range_m: float = 15.0
+    cluster_distance_m: float = 0.3
+    min_cluster_points: int = 10
+    partial_fraction: float = 0.6
+    fp_range_m: float | None = None
+    min_instance_height_m: float = 1.0
+    chunk_points: int = _DEFAULT_CHUNK_POINTS
+
+    @classmethod
+    def from_config(cls, settings: Mapping[str, Any]) -> EvalSettings:
+        """The settings of a mapping of them; an unknown key raises :class:`ConfigError`."""
+        valid = set(asdict(cls()))
+        unknown = sorted(set(settings) - valid)
+        if unknown:
+            raise ConfigError(
+                f"evaluate: unknown setting(s) {unknown}; valid settings are {sorted(valid)}."
+            )
+        return cls(**settings)
 
 
 def _image_table(
@@ -95,18 +148,11 @@ def evaluate_scan(
     labeled_laz: str | os.PathLike[str],
     faces_zarr: str | os.PathLike[str] | None,
     predictions_zarr: str | os.PathLike[str] | None,
+    settings: EvalSettings | None = None,
     *,
     dataset: str,
     scan: str,
-    threshold: float = 0.5,
-    detection_range_m: float = 15.0,
-    cluster_distance_m: float = 0.3,
-    min_cluster_points: int = 10,
-    partial_fraction: float = 0.6,
-    fp_range_m: float | None = None,
-    min_instance_height_m: float = 1.0,
     origin: Sequence[float] = (0.0, 0.0, 0.0),
-    chunk_points: int = _DEFAULT_CHUNK_POINTS,
 ) -> tuple[dict[str, Any], pd.DataFrame]:
     """Evaluate one labelled scan against its ground truth.
 
@@ -116,7 +162,7 @@ def evaluate_scan(
         Labelled LAS/LAZ with dimensions ``gt_label`` and ``stem_label`` (and
         ``tree_id`` for synthetic scans, ``stem_instance`` and ``stem_prob`` when the
         reproject rule wrote it); only x, y, z and the extra dimensions are
-        decompressed, in chunks of ``chunk_points``. Without ``stem_prob`` the
+        decompressed, in chunks of ``settings.chunk_points``. Without ``stem_prob`` the
         ``net_`` columns are NaN.
     faces_zarr
         Faces store of the scan (``gt_mask``, ``point_index``, attribute ``faces``);
@@ -127,31 +173,12 @@ def evaluate_scan(
         no image table and the image IoU columns are NaN.
     dataset, scan
         Names written into the row and the image table.
-    threshold
-        Stem probability threshold (``reprojection.threshold``) of the face images and of
-        the network's point labels ``stem_prob >= threshold`` (the ``net_`` columns).
-    detection_range_m
-        Horizontal distance from the scanner of evaluated tree bases and points.
-    cluster_distance_m, min_cluster_points
-        Voxel linking distance and smallest kept instance of predicted stem
-        instances (see :func:`cluster_points`).
-    partial_fraction
-        A TP with less than this share of its ground-truth stem points labelled
-        stem is counted as partial.
-    min_instance_height_m
-        Predicted instances spanning less than this vertically are dropped
-        (see :func:`drop_short_instances`); 0 keeps every instance.
-    fp_range_m
-        Only instances overlapping no in-range tree that have a point within this
-        horizontal distance of the scanner are FPs, in both countings; ``None``: the
-        detection range (trees beyond it are not scored, so finding them is no
-        error). The paper's literal rule (every such instance, wherever it is)
-        is always reported as ``paper_fp``, ``paper_precision``, ``paper_f1``.
+    settings
+        :class:`EvalSettings` (threshold, detection range, clustering, partial share, FP
+        range, shortest instance, chunk size); ``None``: the defaults.
     origin
         Scanner position in the file's coordinates (0, 0, 0 for scanner-centred
         scans such as the synthetic ones); ranges are measured from its x, y.
-    chunk_points
-        Points decompressed at a time.
 
     Returns
     -------
@@ -173,38 +200,43 @@ def evaluate_scan(
     30 bytes per point of working arrays) at a time.  The face images are read
     one (view, face) at a time.
     """
-    if not detection_range_m > 0:
-        raise ConfigError(f"evaluation.detection_range_m must be > 0, got {detection_range_m!r}")
-    if not 0 <= partial_fraction <= 1:
+    cfg = EvalSettings() if settings is None else settings
+    if not cfg.detection_range_m > 0:
         raise ConfigError(
-            f"evaluation.partial_fraction must be in [0, 1], got {partial_fraction!r}"
+            f"evaluation.detection_range_m must be > 0, got {cfg.detection_range_m!r}"
         )
-    if fp_range_m is not None and not fp_range_m > 0:
+    if not 0 <= cfg.partial_fraction <= 1:
+        raise ConfigError(
+            f"evaluation.partial_fraction must be in [0, 1], got {cfg.partial_fraction!r}"
+        )
+    if cfg.fp_range_m is not None and not cfg.fp_range_m > 0:
         raise ConfigError(
             f"evaluation.fp_range_m must be > 0, or null for the detection range; got "
-            f"{fp_range_m!r}"
+            f"{cfg.fp_range_m!r}"
         )
-    if not min_instance_height_m >= 0:
+    if not cfg.min_instance_height_m >= 0:
         raise ConfigError(
-            f"evaluation.min_instance_height_m must be >= 0, got {min_instance_height_m!r}"
+            f"evaluation.min_instance_height_m must be >= 0, got {cfg.min_instance_height_m!r}"
         )
-    if int(min_cluster_points) < 1:
-        raise ConfigError(f"evaluation.min_cluster_points must be >= 1, got {min_cluster_points!r}")
+    if int(cfg.min_cluster_points) < 1:
+        raise ConfigError(
+            f"evaluation.min_cluster_points must be >= 1, got {cfg.min_cluster_points!r}"
+        )
     pts = read_stem_points(
         labeled_laz,
-        detection_range_m=detection_range_m,
+        detection_range_m=cfg.detection_range_m,
         origin=origin,
-        chunk_points=int(chunk_points),
-        threshold=float(threshold),
+        chunk_points=int(cfg.chunk_points),
+        threshold=float(cfg.threshold),
     )
     counts = count_trees(
         pts,
-        detection_range_m=detection_range_m,
-        cluster_distance_m=cluster_distance_m,
-        min_cluster_points=int(min_cluster_points),
-        partial_fraction=partial_fraction,
-        fp_range_m=fp_range_m,
-        min_instance_height_m=float(min_instance_height_m),
+        detection_range_m=cfg.detection_range_m,
+        cluster_distance_m=cfg.cluster_distance_m,
+        min_cluster_points=int(cfg.min_cluster_points),
+        partial_fraction=cfg.partial_fraction,
+        fp_range_m=cfg.fp_range_m,
+        min_instance_height_m=float(cfg.min_instance_height_m),
     )
     if predictions_zarr is None:
         images = empty_image_table()
@@ -215,7 +247,7 @@ def evaluate_scan(
                 "no faces store; the image IoU needs both (pass the scan's faces Zarr)."
             )
         images = _image_table(
-            faces_zarr, predictions_zarr, dataset=dataset, scan=scan, threshold=threshold
+            faces_zarr, predictions_zarr, dataset=dataset, scan=scan, threshold=cfg.threshold
         )
     row: dict[str, Any] = {"dataset": dataset, "scan": scan}
     row.update(counts)
@@ -316,7 +348,7 @@ def evaluate_all(
     entries: Iterable[Mapping[str, Any]],
     metrics_csv: str | os.PathLike[str],
     image_iou_csv: str | os.PathLike[str],
-    **settings: Any,
+    settings: EvalSettings | None = None,
 ) -> pd.DataFrame:
     """Evaluate every (dataset, scan) entry and write the two tables.
 
@@ -330,11 +362,10 @@ def evaluate_all(
         a peer's: its image IoU columns are NaN).
     metrics_csv, image_iou_csv
         Outputs, see :func:`write_tables`.
-    **settings
-        Keyword arguments of :func:`evaluate_scan`: ``threshold``,
-        ``detection_range_m``, ``cluster_distance_m``, ``min_cluster_points``,
-        ``partial_fraction``, ``fp_range_m`` (the config's ``evaluation`` section plus
-        ``reprojection.threshold``).
+    settings
+        :class:`EvalSettings` of every :func:`evaluate_scan` (the config's ``evaluation``
+        section plus ``reprojection.threshold``: :meth:`EvalSettings.from_config`);
+        ``None``: the defaults.
 
     Returns
     -------
@@ -347,21 +378,6 @@ def evaluate_all(
     logged line; when none has ground truth both tables are written with
     their header only.  Memory is that of one :func:`evaluate_scan` at a time.
     """
-    valid = {
-        "threshold",
-        "detection_range_m",
-        "cluster_distance_m",
-        "min_cluster_points",
-        "partial_fraction",
-        "fp_range_m",
-        "min_instance_height_m",
-        "chunk_points",
-    }
-    unknown = sorted(set(settings) - valid)
-    if unknown:
-        raise ConfigError(
-            f"evaluate: unknown setting(s) {unknown}; valid settings are {sorted(valid)}."
-        )
     results = []
     for entry in entries:
         missing = [k for k in _ENTRY_KEYS if k not in entry]
@@ -384,10 +400,10 @@ def evaluate_all(
                 Path(entry["labeled"]),
                 None if entry["faces"] is None else Path(entry["faces"]),
                 None if entry["predictions"] is None else Path(entry["predictions"]),
+                settings,
                 dataset=str(entry["dataset"]),
                 scan=str(entry["scan"]),
                 origin=entry.get("origin", (0.0, 0.0, 0.0)),
-                **settings,
             )
         )
     if not results:

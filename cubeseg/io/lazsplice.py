@@ -241,15 +241,7 @@ def write(
     stand_layers = _LAYERS[_POINT14] + p.new_bytes
     stand_size = _POINT14_SIZE + p.new_bytes
 
-    hdr = copy.deepcopy(out)
-    for v in [v for v in hdr.vlrs if isinstance(v, LasZipVlr)]:
-        hdr.vlrs.remove(v)
-    hdr.partial_reset()
-    hdr.are_points_compressed = True
-    hdr.vlrs.append(LasZipVlr(p.out_vlr))
-    hdr.write_to(fh)
-    table_offset_at = fh.tell()
-    fh.write(struct.pack("<q", -1))
+    hdr, table_offset_at = _start(fh, out, p)
     table: list[tuple[int, int]] = []
     kept_lo, kept_hi = 255, -1
 
@@ -307,41 +299,91 @@ def write(
             kernels.copy_columns(sb, columns)
             coded = memoryview(_stand_in_chunks(sb, stand_vlr, cs))
             block = memoryview(raw.read(sum(b for _, b in src_table[c0:c1])))
-            parts: list[Any] = []
-            at = at_stand = 0
-            for c in range(c0, c1):
-                points = min(cs, n - c * cs)
-                size = src_table[c][1]
-                where = f"{src}: chunk {c}"
-                first, count, layers, _ = _chunk_parts(
-                    block[at:], src_size, src_layers, points, where, size
-                )
-                at += size
-                _, _, stand_parts, stand_len = _chunk_parts(
-                    coded[at_stand:], stand_size, stand_layers, points, f"{where} (stand-in)"
-                )
-                at_stand += stand_len
-                # the first point raw: the source's record (its new class), then the new bytes
-                row = bytearray(first)
-                if codes is not None:
-                    row[_CLASS] = sb[c * cs - p0, _CLASS]
-                    layers[_CLASS_LAYER] = stand_parts[_CLASS_LAYER]
-                row += sb[c * cs - p0, _POINT14_SIZE:].tobytes()
-                layers += stand_parts[_LAYERS[_POINT14] :]
-                chunk = [row, count, struct.pack(f"<{len(layers)}I", *map(len, layers)), *layers]
-                parts += chunk
-                table.append((points, sum(map(len, chunk))))
-            if at != len(block) or at_stand != len(coded):
-                raise Unspliceable(f"{src}: chunks {c0}-{c1 - 1} do not add up to their bytes")
+            parts = _splice_block(
+                src, block, coded, src_table, range(c0, c1), (n, cs, p0), sb,
+                (src_size, src_layers, stand_size, stand_layers), codes is not None, table,
+            )  # fmt: skip
             for f in pending:  # at most one block waits to be written
                 f.result()
             pending = [writer.submit(fh.write, b"".join(parts))]
         for f in pending:
             f.result()
+    _write_table(fh, table, p, table_offset_at)
+    return hdr, ((kept_lo, kept_hi) if codes is not None and kept_hi >= 0 else None)
+
+
+def _splice_block(
+    src: Path,
+    block: memoryview,
+    coded: memoryview,
+    src_table: Any,
+    chunks: range,
+    at_points: tuple[int, int, int],
+    sb: np.ndarray,
+    layout: tuple[int, Any, int, Any],
+    with_codes: bool,
+    table: list[tuple[int, int]],
+) -> list[Any]:
+    """The output chunks of one block of source chunks (``chunks``), spliced from the
+    source's compressed bytes ``block`` and the stand-in's ``coded`` ones; appends each
+    chunk's (points, bytes) to ``table``. ``at_points``: the scan's points, the chunk size
+    and the block's first point; ``sb``: the block's stand-in records; ``layout``: the
+    source's record size and layers, the stand-in's record size and layers."""
+    n, cs, p0 = at_points
+    src_size, src_layers, stand_size, stand_layers = layout
+    parts: list[Any] = []
+    at = at_stand = 0
+    for c in chunks:
+        points = min(cs, n - c * cs)
+        size = src_table[c][1]
+        where = f"{src}: chunk {c}"
+        first, count, layers, _ = _chunk_parts(
+            block[at:], src_size, src_layers, points, where, size
+        )
+        at += size
+        _, _, stand_parts, stand_len = _chunk_parts(
+            coded[at_stand:], stand_size, stand_layers, points, f"{where} (stand-in)"
+        )
+        at_stand += stand_len
+        # the first point raw: the source's record (its new class), then the new bytes
+        row = bytearray(first)
+        if with_codes:
+            row[_CLASS] = sb[c * cs - p0, _CLASS]
+            layers[_CLASS_LAYER] = stand_parts[_CLASS_LAYER]
+        row += sb[c * cs - p0, _POINT14_SIZE:].tobytes()
+        layers += stand_parts[_LAYERS[_POINT14] :]
+        chunk = [row, count, struct.pack(f"<{len(layers)}I", *map(len, layers)), *layers]
+        parts += chunk
+        table.append((points, sum(map(len, chunk))))
+    if at != len(block) or at_stand != len(coded):
+        raise Unspliceable(
+            f"{src}: chunks {chunks.start}-{chunks.stop - 1} do not add up to their bytes"
+        )
+    return parts
+
+
+def _start(fh: IO[bytes], out: laspy.LasHeader, p: Plan) -> tuple[laspy.LasHeader, int]:
+    """Write the copy's header (``out`` with the plan's LAZ VLR, counts reset) and a place
+    for the chunk table's offset; the header and where that offset goes."""
+    hdr = copy.deepcopy(out)
+    for v in [v for v in hdr.vlrs if isinstance(v, LasZipVlr)]:
+        hdr.vlrs.remove(v)
+    hdr.partial_reset()
+    hdr.are_points_compressed = True
+    hdr.vlrs.append(LasZipVlr(p.out_vlr))
+    hdr.write_to(fh)
+    table_offset_at = fh.tell()
+    fh.write(struct.pack("<q", -1))
+    return hdr, table_offset_at
+
+
+def _write_table(
+    fh: IO[bytes], table: list[tuple[int, int]], p: Plan, table_offset_at: int
+) -> None:
+    """Write the chunk table after the points and its offset where :func:`_start` left room."""
     table_at = fh.tell()
     lazrs.write_chunk_table(fh, table, lazrs.LazVlr(p.out_vlr))
     end = fh.tell()
     fh.seek(table_offset_at)
     fh.write(struct.pack("<q", table_at))
     fh.seek(end)
-    return hdr, ((kept_lo, kept_hi) if codes is not None and kept_hi >= 0 else None)

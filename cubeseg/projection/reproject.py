@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,23 +46,17 @@ from cubeseg.io.stores import (
     read_ground,
 )
 from cubeseg.memory import keep_freed, trim
-from cubeseg.pointcloud.arrays import finite_rows, grouped
+from cubeseg.pointcloud.arrays import finite_rows
 from cubeseg.progress import Progress
+from cubeseg.projection.neighbours import _borrow
 
-__all__ = ["MODES", "reproject_probabilities", "label_scan"]
+__all__ = ["MODES", "ReprojectSettings", "reproject_probabilities", "label_scan"]
 
 logger = logging.getLogger(__name__)
 
 #: Valid values of ``reprojection.mode``.
 MODES: tuple[str, ...] = ("pixel", "depth")
 
-#: Hidden points queried against the KD-tree per block (bounds the query's memory).
-_QUERY_BLOCK = 1 << 20
-#: Donors (directly labelled points) per slab of the hidden points' neighbour search (bounds
-#: the memory of its k-d tree: about 36 bytes per donor, 0.7 GB for a slab).
-_SLAB_DONORS = 20_000_000
-#: Margin (m) of a slab's donors around it.
-_BORROW_MARGIN = 0.5
 #: Points per block of a view's face/pixel arrays (bounds the per-view temporaries); a
 #: multiple of the faces store's chunks of 1 M points.
 _VIEW_BLOCK = 4_000_000
@@ -82,6 +77,56 @@ def _check_mode(mode: str) -> None:
             f"reprojection.mode is {mode!r}; expected one of {', '.join(MODES)}. "
             "Set reprojection: {mode: depth} (ours) or {mode: pixel} (the paper's) in the config."
         )
+
+
+@dataclass(frozen=True)
+class ReprojectSettings:
+    """The settings of :func:`label_scan` (config ``reprojection``, ``ground.forbid_stem`` and
+    ``refinement``).
+
+    Attributes
+    ----------
+    mode, depth_tolerance, neighbours
+        See :func:`reproject_probabilities`.
+    threshold
+        ``stem_label = stem_prob >= threshold`` (NaN -> 0).
+    engine
+        ``"auto"``, ``"laspy"`` or ``"pdal"``, see :func:`cubeseg.io.lasout.write_labeled_las`.
+    forbid_ground
+        Config ``ground.forbid_stem``: the ground file's ground points get ``stem_label = 0``
+        whatever their probability (``stem_prob`` keeps the network's value).
+    refinement
+        Settings of :func:`cubeseg.pointcloud.refine.refine_stems` and, with ``complete``
+        (default true), of :func:`cubeseg.pointcloud.refine.complete_stems` (config
+        ``refinement``, without ``enabled``), or ``None``: then every cluster of stem points
+        is an instance and nothing is completed. Either way the instances are written as
+        ``stem_instance`` (uint32, 0 = not stem).
+    las_classes
+        Config ``reprojection.las_classes``: the LAS classes written (ground from the ground
+        file), see :func:`cubeseg.io.lasout.write_labeled_las`; None leaves
+        ``classification`` as in the source.
+    """
+
+    mode: str = "depth"
+    depth_tolerance: float = 0.05
+    threshold: float = 0.5
+    neighbours: int = 8
+    engine: str = "auto"
+    forbid_ground: bool = True
+    refinement: Mapping[str, Any] | None = None
+    las_classes: Mapping[str, Any] | None = None
+
+    @classmethod
+    def from_config(
+        cls,
+        reprojection: Mapping[str, Any],
+        *,
+        forbid_ground: bool = True,
+        refinement: Mapping[str, Any] | None = None,
+    ) -> ReprojectSettings:
+        """The settings of config ``reprojection`` (an unknown key raises TypeError), with
+        ``ground.forbid_stem`` and ``refinement`` (or None)."""
+        return cls(**reprojection, forbid_ground=forbid_ground, refinement=refinement)
 
 
 def _as_int(values: Any, dtype: type[np.integer], name: str) -> np.ndarray:
@@ -124,25 +169,8 @@ def _reproject(
         )
     neighbours = int(neighbours)
 
-    n_v, n = (int(s) for s in face.shape)
-    if tuple(pixel.shape) != (n_v, n):
-        raise ValueError(f"face has shape {face.shape} but pixel has shape {pixel.shape}")
+    n_v, n = _check_shapes(face, pixel, rng, depth, prob, xyz, mode)
     rng = np.asarray(rng)
-    if rng.shape != (n,):
-        raise ValueError(f"rng has shape {rng.shape}; expected ({n},) like face's second axis")
-    if tuple(depth.shape) != tuple(prob.shape) or len(depth.shape) != 4:
-        raise ValueError(
-            f"depth {depth.shape} and prob {prob.shape} must both be (V, F, S, S) and equal"
-        )
-    if int(depth.shape[0]) != n_v:
-        raise ValueError(f"depth has {depth.shape[0]} views but face has {n_v}")
-    if mode == "depth" and xyz is None:
-        raise ValueError("depth mode needs xyz (N, 3) to label hidden points by 3D neighbours")
-    if xyz is not None and np.shape(xyz) != (n, 3):
-        raise ValueError(f"xyz has shape {np.shape(xyz)}; expected ({n}, 3)")
-    if n_v > 255:
-        raise ValueError(f"{n_v} views do not fit n_views (uint8); at most 255 are supported")
-
     _, n_f, s, s2 = (int(x) for x in depth.shape)
     face_pixels = s * s2
     factor = 1.0 + float(depth_tolerance)
@@ -212,187 +240,31 @@ def _reproject(
     return stem_prob, n_views, counts
 
 
-def _borrow(
-    xyz: np.ndarray, is_donor: np.ndarray, takers: np.ndarray, stem_prob: np.ndarray, k: int
-) -> tuple[np.ndarray, int]:
-    """The mean ``stem_prob`` of each taker's ``k`` nearest donors (the points ``is_donor``;
-    3D, Euclidean); where donors tie at the k-th distance, the mean over all of them (so the
-    answer does not depend on how a KD-tree orders ties). Returns float32, one per taker,
-    and the number of takers with such a tie.
+def _check_shapes(
+    face: Any, pixel: Any, rng: Any, depth: Any, prob: Any, xyz: np.ndarray | None, mode: str
+) -> tuple[int, int]:
+    """The number of views and of points of :func:`_reproject`'s arrays; ValueError when their
+    shapes do not fit together."""
+    n_v, n = (int(s) for s in face.shape)
+    if tuple(pixel.shape) != (n_v, n):
+        raise ValueError(f"face has shape {face.shape} but pixel has shape {pixel.shape}")
+    rng = np.asarray(rng)
+    if rng.shape != (n,):
+        raise ValueError(f"rng has shape {rng.shape}; expected ({n},) like face's second axis")
+    if tuple(depth.shape) != tuple(prob.shape) or len(depth.shape) != 4:
+        raise ValueError(
+            f"depth {depth.shape} and prob {prob.shape} must both be (V, F, S, S) and equal"
+        )
+    if int(depth.shape[0]) != n_v:
+        raise ValueError(f"depth has {depth.shape[0]} views but face has {n_v}")
+    if mode == "depth" and xyz is None:
+        raise ValueError("depth mode needs xyz (N, 3) to label hidden points by 3D neighbours")
+    if xyz is not None and np.shape(xyz) != (n, 3):
+        raise ValueError(f"xyz has shape {np.shape(xyz)}; expected ({n}, 3)")
+    if n_v > 255:
+        raise ValueError(f"{n_v} views do not fit n_views (uint8); at most 255 are supported")
 
-    With at most ``_SLAB_DONORS`` donors, one k-d tree (:class:`cubeseg.kernels.KDTree`:
-    exact, built and queried on the kernels' threads) over all of them answers every taker.
-    Beyond, the scan is cut into slabs of x holding at most ``_SLAB_DONORS`` donors each; a
-    slab's
-    takers are answered from a KD-tree of the donors within ``_BORROW_MARGIN`` of the slab.
-    A taker whose k-th distance there is not below its distance to the margin's edge (a
-    nearer donor could lie beyond) has its k nearest donors within that distance: all the
-    takers left over are answered from one more tree, of the donors in the cubes of that
-    size around them. The answer is the one of a single tree over all donors; the memory
-    is that of one slab's tree (and of the leftovers' cubes) and 4 bytes per donor."""
-    n = xyz.shape[0]
-    out = np.empty(takers.size, dtype=np.float32)
-    tied = np.zeros(takers.size, dtype=bool)
-    n_donors = int(np.count_nonzero(is_donor))
-    k = min(k, n_donors)
-    if n_donors <= _SLAB_DONORS:  # one tree over every donor
-        donors = np.flatnonzero(is_donor)
-        everyone = np.arange(takers.size)
-        _borrow_from(xyz, donors, stem_prob[donors], takers, everyone, k, out, tied, None)
-        return out, int(np.count_nonzero(tied))
-    step = max(1, n // 400_000)
-    sample = np.flatnonzero(is_donor[::step]) * step
-    n_slabs = max(1, -(-n_donors // _SLAB_DONORS))
-    edges = np.quantile(xyz[sample, 0], np.arange(1, n_slabs) / n_slabs)
-    edges = np.r_[-np.inf, np.unique(edges), np.inf]
-    d_order, d_start = _donors_by_slab(xyz, is_donor, edges)
-    t_slab = np.searchsorted(edges, xyz[takers, 0], side="right") - 1
-    left: list[np.ndarray] = []
-    bound: list[np.ndarray] = []
-    for s in range(edges.size - 1):
-        todo = np.flatnonzero(t_slab == s)
-        if todo.size == 0:
-            continue
-        lo, hi = edges[s] - _BORROW_MARGIN, edges[s + 1] + _BORROW_MARGIN
-        first = max(int(np.searchsorted(edges, lo, side="right")) - 1, 0)
-        last = min(int(np.searchsorted(edges, hi, side="right")), edges.size - 1)
-        cand = d_order[d_start[first] : d_start[last]]
-        x = xyz[cand, 0]
-        cand = cand[(x >= lo) & (x <= hi)]
-        del x
-        reach = _borrow_from(xyz, cand, stem_prob[cand], takers, todo, k, out, tied, (lo, hi))
-        left.append(todo[reach >= 0])
-        bound.append(reach[reach >= 0])
-        del cand
-    rest = np.concatenate(left) if left else np.empty(0, dtype=np.int64)
-    if rest.size:
-        r = np.concatenate(bound)
-        near = _in_cubes(xyz, d_order, xyz[takers[rest]], r)
-        del d_order
-        logger.info(
-            "%d hidden points have a neighbour beyond their slab's margin: %d donors near them",
-            rest.size, near.size,
-        )  # fmt: skip
-        reach = _borrow_from(xyz, near, stem_prob[near], takers, rest, k, out, tied, None)
-        assert not (reach >= 0).any()
-    return out, int(np.count_nonzero(tied))
-
-
-def _donors_by_slab(
-    xyz: np.ndarray, is_donor: np.ndarray, edges: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The donors' point indices by slab of x (``edges[s] <= x < edges[s + 1]``), in point
-    order within a slab (:func:`cubeseg.pointcloud.arrays.grouped`), and each slab's first
-    position."""
-    n = xyz.shape[0]
-
-    def blocks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        for s in range(0, n, _QUERY_BLOCK):
-            idx = s + np.flatnonzero(is_donor[s : s + _QUERY_BLOCK])
-            yield idx, np.searchsorted(edges, xyz[idx, 0], side="right") - 1
-
-    return grouped(blocks, edges.size - 1, np.int32 if n < 2**31 else np.int64)
-
-
-def _borrow_from(
-    xyz: np.ndarray,
-    donors: np.ndarray,
-    donor_prob: np.ndarray,
-    takers: np.ndarray,
-    which: np.ndarray,
-    k: int,
-    out: np.ndarray,
-    tied: np.ndarray,
-    slab: tuple[float, float] | None,
-) -> np.ndarray:
-    """:func:`_borrow` for ``takers[which]`` from ``donors``: all donors within x of ``slab``
-    (``None``: all that can be nearest). Writes ``out[which]`` and ``tied[which]`` where the
-    answer is sure; returns, per taker, -1 there and elsewhere the radius that holds its
-    k nearest donors (inf when fewer than k donors were given)."""
-    reach = np.full(which.size, -1.0)
-    if donors.size < k:
-        reach[:] = np.inf
-        return reach
-    tree = kernels.KDTree(xyz[donors], copy=False)  # a fresh array, sorted in place
-    kq = min(k + 1, donors.size)  # one more, to see a tie at the k-th distance
-    for start in range(0, which.size, _QUERY_BLOCK):
-        block = which[start : start + _QUERY_BLOCK]
-        p = np.ascontiguousarray(xyz[takers[block]])
-        dist, nn = tree.query(p, kq)
-        dist, nn = dist.reshape(p.shape[0], kq), nn.reshape(p.shape[0], kq)
-        if slab is None:
-            good = np.ones(p.shape[0], dtype=bool)
-        else:
-            good = dist[:, k - 1] < np.minimum(p[:, 0] - slab[0], slab[1] - p[:, 0])
-        reach[start : start + block.size][~good] = dist[~good, k - 1]
-        prob = _mean_of(donor_prob[nn[:, :k]], None)
-        if kq > k:  # ties at the k-th distance: the mean over every donor at that distance
-            tie = np.flatnonzero(good & (dist[:, k] == dist[:, k - 1]))
-            tied[block[tie]] = True
-            prob[tie] = _tied_means(tree, donors.size, donor_prob, p[tie], dist[tie, k - 1], kq)
-        out[block[good]] = prob[good].astype(np.float32)
-    return reach
-
-
-def _in_cubes(
-    xyz: np.ndarray, donors: np.ndarray, centre: np.ndarray, half: np.ndarray
-) -> np.ndarray:
-    """The donors (point indices) within the cube of half side ``half[i]`` around some
-    ``centre[i]`` (all of them where a half side is infinite), found through a grid of the
-    cells the cubes overlap."""
-    if not np.isfinite(half).all():
-        return donors.copy()
-    lo = (centre - half[:, None]).min(axis=0)
-    hi = (centre + half[:, None]).max(axis=0)
-    cell = max(float(np.cbrt((hi - lo).prod() / (1 << 24))), 2 * float(np.median(half)), 1e-3)
-    shape = (np.floor((hi - lo) / cell) + 1).astype(np.int64)
-    mark = np.zeros(tuple(shape), dtype=bool)
-    c0 = np.floor((centre - half[:, None] - lo) / cell).astype(np.int64)
-    c1 = np.floor((centre + half[:, None] - lo) / cell).astype(np.int64)
-    for a, b in zip(c0, c1, strict=True):
-        mark[a[0] : b[0] + 1, a[1] : b[1] + 1, a[2] : b[2] + 1] = True
-    keep = np.zeros(donors.size, dtype=bool)
-    for s in range(0, donors.size, _QUERY_BLOCK):
-        c = np.floor((xyz[donors[s : s + _QUERY_BLOCK]] - lo) / cell)
-        inside = ((c >= 0) & (c < shape)).all(axis=1)
-        ci = np.where(inside[:, None], c, 0).astype(np.int64)
-        keep[s : s + _QUERY_BLOCK] = inside & mark[ci[:, 0], ci[:, 1], ci[:, 2]]
-    return donors[keep]
-
-
-def _tied_means(
-    tree: kernels.KDTree,
-    n_donors: int,
-    donor_prob: np.ndarray,
-    p: np.ndarray,
-    dk: np.ndarray,
-    k: int,
-) -> np.ndarray:
-    """Per point ``p[i]``, the mean ``donor_prob`` of every donor at distance ``<= dk[i]``
-    (``dk`` the k-th distance a query gave), so the k nearest and every donor tied with the
-    k-th are taken, however many: queries for 4 times more neighbours until the farthest
-    returned lies beyond ``dk`` (or every donor was returned)."""
-    means = np.empty(p.shape[0], dtype=np.float64)
-    todo = np.arange(p.shape[0])
-    while todo.size:
-        k = min(4 * k, n_donors)
-        dist, nn = tree.query(p[todo], k)
-        dist, nn = dist.reshape(todo.size, k), nn.reshape(todo.size, k)
-        use = dist <= dk[todo, None]
-        done = ~use[:, -1] | (k == n_donors)
-        means[todo[done]] = _mean_of(donor_prob[nn[done]], use[done])
-        todo = todo[~done]
-    return means
-
-
-def _mean_of(values: np.ndarray, use: np.ndarray | None) -> np.ndarray:
-    """Per row, the mean of ``values[use]`` (all of a row with ``use`` None) in float64,
-    summed in sorted order: the same whatever order a KD-tree returned equally distant
-    neighbours in. Sorted in the values' own dtype (float32: the same order as in float64,
-    to which it converts exactly)."""
-    v = values if use is None else np.where(use, values, values.dtype.type(0))
-    v = np.sort(v, axis=1).astype(np.float64)
-    return v.sum(axis=1) / (v.shape[1] if use is None else use.sum(axis=1))
+    return n_v, n
 
 
 def reproject_probabilities(
@@ -518,22 +390,19 @@ def _refine(
     """
     from cubeseg.pointcloud.refine import (
         COMPLETE_DEFAULTS,
-        REFINE_DEFAULTS,
+        RefineSettings,
         complete_stems,
         refine_stems,
     )
 
-    if refinement is None:
-        settings = {"min_points": 1, "min_height_m": 0.0, "max_tilt_deg": 90.0,
-                    "min_elongation": 1.0, "max_base_height_m": None,
-                    "join_distance_m": None, "band_m": None, "occluded_base": False,
-                    "open_top_share": None}  # fmt: skip
-    else:
-        settings = dict(refinement)
+    settings = {} if refinement is None else dict(refinement)
     complete = bool(settings.pop("complete", refinement is not None))
     completion = {k: settings.pop(k, v) for k, v in COMPLETE_DEFAULTS.items()}
+    tests = (
+        RefineSettings.unrefined() if refinement is None else RefineSettings.from_config(settings)
+    )
     stem_label, stem_instance, counts = refine_stems(
-        xyz, stem_label, height_m=height, finite=finite, **settings
+        xyz, stem_label, tests, height_m=height, finite=finite
     )
     counts["completed"] = 0
     if complete:
@@ -544,7 +413,7 @@ def _refine(
             stem_instance,
             ground=ground,
             height_m=height,
-            band_m=settings.get("band_m", REFINE_DEFAULTS["band_m"]),
+            band_m=tests.band_m,
             in_place=True,  # refine_stems' own arrays: no copies
             finite=finite,
             **completion,
@@ -558,17 +427,10 @@ def label_scan(
     predictions_zarr: str | os.PathLike[str],
     scan_path: str | os.PathLike[str],
     out_path: str | os.PathLike[str],
+    settings: ReprojectSettings | None = None,
     *,
-    mode: str = "depth",
-    depth_tolerance: float = 0.05,
-    threshold: float = 0.5,
-    neighbours: int = 8,
-    engine: str = "auto",
     scan_index: int | None = None,
     ground_parquet: str | os.PathLike[str] | None = None,
-    forbid_ground: bool = True,
-    refinement: Mapping[str, Any] | None = None,
-    las_classes: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Label every point of a scan from its face predictions and write the labelled LAZ.
 
@@ -584,34 +446,19 @@ def label_scan(
         The source scan (LAS/LAZ, E57 or PTX) whose points are copied to the output.
     out_path
         Labelled LAZ (``results/labeled/{dataset}/{scan}.laz``), written atomically.
-    mode, depth_tolerance, neighbours
-        See :func:`reproject_probabilities` (config ``reprojection``).
-    threshold
-        ``stem_label = stem_prob >= threshold`` (NaN -> 0).
-    engine
-        ``"auto"``, ``"laspy"`` or ``"pdal"``, see :func:`cubeseg.io.lasout.write_labeled_las`.
+    settings
+        :class:`ReprojectSettings` (mode, threshold, refinement, LAS classes, ...); ``None``:
+        the defaults.
     scan_index
         Which scan of a multi-scan E57/PTX source (config ``scans.NAME.scan_index``);
         unused for LAS/LAZ. The LAS intensity of an E57/PTX source is scaled with the
         min/max of the Parquet's ``intensity`` column (see
         :func:`cubeseg.io.lasout.intensity_to_u16`).
     ground_parquet
-        ``results/ground/{scan}.parquet``: with ``forbid_ground`` (config
+        ``results/ground/{scan}.parquet``: with ``settings.forbid_ground`` (config
         ``ground.forbid_stem``) its ground points get ``stem_label = 0`` whatever their
         probability (``stem_prob`` keeps the network's value); its heights above ground
         feed the refinement's base test.
-    forbid_ground
-        See ``ground_parquet``.
-    refinement
-        Settings of :func:`cubeseg.pointcloud.refine.refine_stems` and, with ``complete`` (default
-        true), of :func:`cubeseg.pointcloud.refine.complete_stems` (config ``refinement``, without
-        ``enabled``), or ``None``: then every cluster of stem points is an instance and
-        nothing is completed. Either way the instances are written as ``stem_instance``
-        (uint32, 0 = not stem).
-    las_classes
-        Config ``reprojection.las_classes``: the LAS classes written (ground from
-        ``ground_parquet``), see :func:`cubeseg.io.lasout.write_labeled_las`; None leaves
-        ``classification`` as in the source.
 
     Returns
     -------
@@ -645,10 +492,11 @@ def label_scan(
     ``ru_maxrss``) for a 99.4 M-point one, the peaks in the neighbour search and in the 3D
     refinement and completion (docs/performance.md).
     """
-    _check_mode(mode)
-    if not 0.0 <= float(threshold) <= 1.0:
+    cfg = ReprojectSettings() if settings is None else settings
+    _check_mode(cfg.mode)
+    if not 0.0 <= float(cfg.threshold) <= 1.0:
         raise ConfigError(
-            f"reprojection.threshold is {threshold!r}; expected a number in [0, 1] (e.g. 0.5)."
+            f"reprojection.threshold is {cfg.threshold!r}; expected a number in [0, 1] (e.g. 0.5)."
         )
     sph = open_spherical(spherical_parquet, columns=_COLUMNS)
     with keep_freed(_KEEP_FREED if sph.n_points <= _KEEP_FREED_POINTS else 0):
@@ -670,9 +518,9 @@ def label_scan(
             faces["depth"][...],
             pred["prob"][...],
             xyz=xyz,
-            mode=mode,
-            depth_tolerance=depth_tolerance,
-            neighbours=neighbours,
+            mode=cfg.mode,
+            depth_tolerance=cfg.depth_tolerance,
+            neighbours=cfg.neighbours,
             finite=finite,
         )
         del rng
@@ -685,42 +533,20 @@ def label_scan(
                 "marks invalid (out of step)",
             )  # fmt: skip
         with np.errstate(invalid="ignore"):
-            stem_label = (stem_prob >= float(threshold)).astype(np.uint8)  # NaN -> 0
+            stem_label = (stem_prob >= float(cfg.threshold)).astype(np.uint8)  # NaN -> 0
         stem_label[n_views == 0] = 0
-        counts["n_ground_unlabelled"] = 0
-        height = None
-        ground = None
-        if ground_parquet is not None:
-            ground, height = read_ground(ground_parquet, sph.n_points)
-            trim()  # what the Parquet read left in Arrow's pool and the heap
-            if forbid_ground:
-                counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
-                stem_label[ground] = 0
-        keep_off = ground if (ground_parquet is not None and forbid_ground) else None
+        ground, height, keep_off = _ground_rule(
+            ground_parquet, cfg, sph.n_points, stem_label, counts
+        )
         steps.update(1, note="the 3D refinement")
         stem_label, stem_instance, refine_counts = _refine(
-            xyz, stem_label, height, keep_off, refinement, finite
+            xyz, stem_label, height, keep_off, cfg.refinement, finite
         )
         del xyz, height, finite
         counts.update({f"refine_{k}": v for k, v in refine_counts.items()})
         counts["n_instances"] = refine_counts["kept"]
         counts["n_stem"] = int(np.count_nonzero(stem_label))
-        logger.info(
-            "%s: %d points, %d seen, %d directly labelled, %d hidden (%d from neighbours, %d of "
-            "them with neighbours tied at the k-th distance), %d stem at threshold %.3g (mode %s), "
-            "%d more were ground",
-            Path(scan_path).name,
-            counts["n_points"],
-            counts["n_seen"],
-            counts["n_direct"],
-            counts["n_hidden"],
-            counts["n_filled"],
-            counts["n_tied"],
-            counts["n_stem"],
-            threshold,
-            mode,
-            counts["n_ground_unlabelled"],
-        )
+        _log_counts(scan_path, counts, cfg)
         limits = None
         if SCAN_SUFFIXES.get(Path(scan_path).suffix.lower()) in GRID_FORMATS:
             limits = sph.intensity_limits()
@@ -734,17 +560,62 @@ def label_scan(
                 "n_views": n_views,
                 "stem_instance": stem_instance,
             },
-            engine=engine,
+            engine=cfg.engine,
             scan_index=scan_index,
             intensity_limits=limits,
-            las_classes=las_classes,
+            las_classes=cfg.las_classes,
             ground=ground,
         )
         steps.update(1)
         steps.close()
         return {
             "out": str(out_path),
-            "mode": mode,
-            "threshold": float(threshold),
+            "mode": cfg.mode,
+            "threshold": float(cfg.threshold),
             **counts,
         }
+
+
+def _ground_rule(
+    ground_parquet: str | os.PathLike[str] | None,
+    cfg: ReprojectSettings,
+    n_points: int,
+    stem_label: np.ndarray,
+    counts: dict[str, Any],
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """The ground file's flags and heights (None, None without one) and the points the
+    refinement must not label (the ground with ``forbid_ground``, else None); with
+    ``forbid_ground`` the ground points lose their stem label here (counted in
+    ``counts["n_ground_unlabelled"]``)."""
+    counts["n_ground_unlabelled"] = 0
+    if ground_parquet is None:
+        return None, None, None
+    ground, height = read_ground(ground_parquet, n_points)
+    trim()  # what the Parquet read left in Arrow's pool and the heap
+    if not cfg.forbid_ground:
+        return ground, height, None
+    counts["n_ground_unlabelled"] = int(np.count_nonzero(stem_label[ground]))
+    stem_label[ground] = 0
+    return ground, height, ground
+
+
+def _log_counts(
+    scan_path: str | os.PathLike[str], counts: Mapping[str, Any], cfg: ReprojectSettings
+) -> None:
+    """The log line of one labelled scan."""
+    logger.info(
+        "%s: %d points, %d seen, %d directly labelled, %d hidden (%d from neighbours, %d of "
+        "them with neighbours tied at the k-th distance), %d stem at threshold %.3g (mode %s), "
+        "%d more were ground",
+        Path(scan_path).name,
+        counts["n_points"],
+        counts["n_seen"],
+        counts["n_direct"],
+        counts["n_hidden"],
+        counts["n_filled"],
+        counts["n_tied"],
+        counts["n_stem"],
+        cfg.threshold,
+        cfg.mode,
+        counts["n_ground_unlabelled"],
+    )

@@ -18,14 +18,14 @@ import logging
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from cubeseg import kernels
 from cubeseg.errors import ConfigError, EmptyScanError, MissingColorError
@@ -34,6 +34,7 @@ from cubeseg.io.source import COLOR_MODES, ColorDepthChanged, ScanSource, open_s
 from cubeseg.io.stores import (
     PARQUET_COMPRESSION,
     SphericalWriter,
+    parquet_row_groups,
     spherical_metadata,
     spherical_schema,
     to_arrow,
@@ -41,6 +42,7 @@ from cubeseg.io.stores import (
 from cubeseg.progress import Progress
 
 __all__ = [
+    "SphericalSettings",
     "to_scanner_frame",
     "cartesian_to_spherical",
     "spherical_to_cartesian",
@@ -273,20 +275,54 @@ def _write_pass(
     return n_total, n_valid
 
 
+@dataclass(frozen=True)
+class SphericalSettings:
+    """The settings of :func:`write_spherical`: how one scan is read (config
+    ``scans.NAME``: ``origin``, ``yaw_deg``, ``color``, ``scan_index``, ``bad_points``) and
+    ``projection.min_range``.
+
+    Attributes
+    ----------
+    origin
+        Scanner position in the scan's coordinates (after undoing an E57/PTX pose).
+    yaw_deg
+        Scanner heading in the scan's coordinates (degrees).
+    color
+        ``"rgb"`` or ``"intensity"`` (see :func:`cubeseg.io.source.open_scan`).
+    scan_index
+        Scan of a multi-scan E57/PTX file.
+    min_range
+        Points closer than this (m) are flagged ``valid=False``.
+    bad_points
+        ``"error"``: damaged points (a coordinate not finite, farther than
+        :data:`cubeseg.io.source.MAX_RANGE_M` from the scanner, outside a LAS header's
+        bounding box or an E57 scan's bounds) stop the stage; ``"invalid"``: they are marked
+        ``valid=False`` and counted (``n_damaged``, and a warning in the log). See
+        docs/spherical.md.
+    """
+
+    origin: Sequence[float] = (0, 0, 0)
+    yaw_deg: float = 0.0
+    color: str = "rgb"
+    scan_index: int | None = None
+    min_range: float = 0.1
+    bad_points: str = "error"
+
+    @classmethod
+    def from_config(cls, settings: Mapping[str, Any]) -> SphericalSettings:
+        """The settings of a mapping of them (an unknown key raises TypeError)."""
+        return cls(**settings)
+
+
 def write_spherical(
     scan_path: str | os.PathLike[str],
     out_path: str | os.PathLike[str],
+    settings: SphericalSettings | None = None,
     *,
     scan_name: str,
-    origin: Sequence[float] = (0, 0, 0),
-    yaw_deg: float = 0.0,
-    color: str = "rgb",
-    scan_index: int | None = None,
-    min_range: float = 0.1,
     chunk_size: int = 1_000_000,
     compression: str = PARQUET_COMPRESSION,
     threads: int | None = None,
-    bad_points: str = "error",
 ) -> dict[str, Any]:
     """Convert one scan to the spherical Parquet file (paper Eq. 1-3), streaming.
 
@@ -298,27 +334,15 @@ def write_spherical(
         Output ``.parquet``; written atomically (nothing is left there on failure).
     scan_name
         Name of the scan in the config (stored as ``cubeseg.scan``).
-    origin
-        Scanner position in the scan's coordinates (after undoing an E57/PTX pose).
-    yaw_deg
-        Scanner heading in the scan's coordinates (degrees).
-    color
-        ``"rgb"`` or ``"intensity"`` (see :func:`cubeseg.io.source.open_scan`).
-    scan_index
-        Scan of a multi-scan E57/PTX file.
-    min_range
-        Points closer than this (m) are flagged ``valid=False``.
+    settings
+        How the scan is read, :class:`SphericalSettings` (origin, heading, colour, scan of a
+        multi-scan file, minimum range, damaged points); ``None``: the defaults.
     chunk_size
         Points read per chunk.
     compression
         Parquet codec (``"none"``, ``"snappy"``, ``"lz4"``, ``"zstd"``).
     threads
         Decompression threads of the LAZ worker (the rule's ``threads``); None: every CPU.
-    bad_points
-        ``"error"``: damaged points (a coordinate not finite, farther than
-        :data:`cubeseg.io.source.MAX_RANGE_M` from the scanner, outside a LAS header's
-        bounding box or an E57 scan's bounds) stop the stage; ``"invalid"``: they are marked ``valid=False`` and
-        counted (``n_damaged``, and a warning in the log). See docs/spherical.md.
 
     Returns
     -------
@@ -358,6 +382,8 @@ def write_spherical(
     the file.
     """
     t0 = time.perf_counter()
+    cfg = SphericalSettings() if settings is None else settings
+    origin, yaw_deg, color, min_range = cfg.origin, cfg.yaw_deg, cfg.color, cfg.min_range
     if color not in COLOR_MODES:
         raise ConfigError(f"color must be one of {', '.join(COLOR_MODES)}; got {color!r}")
     try:
@@ -375,8 +401,8 @@ def write_spherical(
         raise ConfigError(f"compression must be one of {', '.join(codecs)}; got {compression!r}")
 
     source = open_scan(
-        scan_path, color=color, scan_index=scan_index, chunk_size=chunk_size, threads=threads,
-        bad_points=bad_points, origin=origin_f,
+        scan_path, color=color, scan_index=cfg.scan_index, chunk_size=chunk_size,
+        threads=threads, bad_points=cfg.bad_points, origin=origin_f,
     )  # fmt: skip
     from cubeseg import __version__
 
@@ -384,9 +410,8 @@ def write_spherical(
         digest = pool.submit(sha256_file, source.path)
         with atomic_output(out_path) as tmp:
             base = spherical_metadata(
-                scan=scan_name, source=source.path, origin=origin_f, yaw_deg=yaw_deg,
-                pose=source.pose, color=color, version=__version__, format=source.format,
-                scan_index=source.scan_index, min_range=min_range,
+                scan_name, source, origin=origin_f, yaw_deg=yaw_deg, color=color,
+                version=__version__, min_range=min_range,
             )  # fmt: skip
             kwargs: dict[str, Any] = {
                 "origin": origin_f,
@@ -405,7 +430,6 @@ def write_spherical(
                 tmp.unlink(missing_ok=True)
                 n_points, n_valid = _write_pass(source, tmp, metadata=base, sha256=digest, **kwargs)
             sha = digest.result()
-    meta = pq.read_metadata(out_path)
     summary = {
         "scan": str(scan_name),
         "source": str(source.path),
@@ -417,7 +441,7 @@ def write_spherical(
         "n_valid": n_valid,
         "n_invalid": n_points - n_valid,
         "n_damaged": dict(source.damaged),
-        "row_groups": meta.num_row_groups,
+        "row_groups": parquet_row_groups(out_path),
         "source_sha256": sha,
         "pose": source.pose,
         "seconds": round(time.perf_counter() - t0, 3),

@@ -27,7 +27,7 @@ import os
 import random
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -226,7 +226,8 @@ def _evaluate(
 
 @dataclass(frozen=True)
 class TrainSettings:
-    """The checked settings of one training (config ``model``; see :func:`train_model`).
+    """The settings of one training (config ``model``; see :func:`train_model`):
+    :meth:`from_config` checks them.
 
     Attributes
     ----------
@@ -247,16 +248,23 @@ class TrainSettings:
         keep their detail; validation always sees the plain images at ``train_size``.
     """
 
-    encoder: str
-    encoder_weights: str | None
-    decoder_channels: tuple[int, ...]
-    train_size: int
-    epochs: int
-    batch_size: int
-    learning_rate: float
-    val_fraction: float
-    seed: int
-    scan_augment: dict[str, Any] | None
+    encoder: str = "resnet18"
+    encoder_weights: str | None = None
+    decoder_channels: tuple[int, ...] = (256, 128, 64, 32, 16)
+    train_size: int = 224
+    epochs: int = 4
+    batch_size: int = 8
+    learning_rate: float = 0.001
+    val_fraction: float = 0.1
+    seed: int = 0
+    scan_augment: dict[str, Any] | None = None
+
+    @classmethod
+    def from_config(cls, settings: Mapping[str, Any]) -> TrainSettings:
+        """The settings of config ``model`` (the defaults where a key is missing; an unknown
+        key raises TypeError), checked (:class:`ConfigError` naming the key), their types
+        fixed."""
+        return _check_settings(**{**asdict(cls()), **settings})
 
     @property
     def load_size(self) -> int:
@@ -547,20 +555,11 @@ def _write_outputs(
 def train_model(
     dataset_dir: str | os.PathLike[str],
     out_path: str | os.PathLike[str],
+    settings: TrainSettings | None = None,
     *,
-    encoder: str = "resnet18",
-    encoder_weights: str | None = None,
-    decoder_channels: tuple[int, ...] | list[int] = (256, 128, 64, 32, 16),
-    train_size: int = 224,
-    epochs: int = 4,
-    batch_size: int = 8,
-    learning_rate: float = 0.001,
-    val_fraction: float = 0.1,
-    seed: int = 0,
     threads: int = 1,
     log_csv: str | os.PathLike[str] | None = None,
     curve_png: str | os.PathLike[str] | None = None,
-    scan_augment: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train a U-Net on a training set and write its checkpoint.
 
@@ -570,8 +569,9 @@ def train_model(
         Training set folder (``images/``, ``masks/``, ``manifest.csv``).
     out_path
         Checkpoint file (``.pt``), written atomically; see docs/segmentation.md.
-    encoder ... scan_augment
-        The settings of config ``model``: see :class:`TrainSettings`.
+    settings
+        The settings of config ``model``, :class:`TrainSettings` (checked here again);
+        ``None``: the defaults.
     threads
         CPU threads during training (:func:`~cubeseg.segmentation.model.torch_compute`).
     log_csv, curve_png
@@ -602,18 +602,7 @@ def train_model(
     resnet18 U-Net: 14 M params, 290 MB).
     Device: CUDA when available, else CPU.
     """
-    cfg = _check_settings(
-        encoder=encoder,
-        encoder_weights=encoder_weights,
-        decoder_channels=decoder_channels,
-        train_size=train_size,
-        epochs=epochs,
-        batch_size=batch_size,
-        learning_rate=learning_rate,
-        val_fraction=val_fraction,
-        seed=seed,
-        scan_augment=scan_augment,
-    )
+    cfg = TrainSettings.from_config(asdict(TrainSettings() if settings is None else settings))
     with torch_compute(threads):
         device = _seed_everything(cfg.seed)
         model = create_model(cfg.encoder, cfg.encoder_weights, cfg.decoder_channels)

@@ -14,7 +14,7 @@ from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
 
-from cubeseg.evaluation.evaluate import evaluate_all, make_entries  # noqa: E402
+from cubeseg.evaluation.evaluate import EvalSettings, evaluate_all, make_entries  # noqa: E402
 
 entries = make_entries(
     list(snakemake.params.datasets),
@@ -26,5 +26,8 @@ entries = make_entries(
     snakemake.params.get("with_images"),
 )
 evaluate_all(
-    entries, snakemake.output.metrics, snakemake.output.image_iou, **snakemake.params.settings
+    entries,
+    snakemake.output.metrics,
+    snakemake.output.image_iou,
+    EvalSettings.from_config(snakemake.params.settings),
 )

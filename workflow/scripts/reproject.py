@@ -14,7 +14,7 @@ from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
 
-from cubeseg.projection.reproject import label_scan  # noqa: E402
+from cubeseg.projection.reproject import ReprojectSettings, label_scan  # noqa: E402
 
 label_scan(
     snakemake.input.parquet,
@@ -22,9 +22,11 @@ label_scan(
     snakemake.input.predictions,
     snakemake.input.scan,
     snakemake.output.laz,
+    ReprojectSettings.from_config(
+        snakemake.params.settings,
+        forbid_ground=snakemake.params.forbid_ground,
+        refinement=snakemake.params.refinement,
+    ),
     scan_index=dict(snakemake.params.read).get("scan_index"),
     ground_parquet=snakemake.input.get("ground") or None,
-    forbid_ground=snakemake.params.forbid_ground,
-    refinement=snakemake.params.refinement,
-    **snakemake.params.settings,
 )

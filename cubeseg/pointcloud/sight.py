@@ -1,0 +1,338 @@
+"""Line-of-sight tests of the 3D refinement (:mod:`cubeseg.pointcloud.refine`).
+
+A scan's valid points binned by direction from the scanner (:class:`_SightIndex`, built once
+per scan) answer two questions about a stem's axis: how much of the line of sight to it
+below its lowest piece is hidden by nearer points (:func:`occluded_below`: a foot behind
+something), and how much of it above its highest piece was seen through
+(:func:`open_above`: a pole's top in free space). :func:`line_of_sight` is the shared count.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from cubeseg import kernels
+from cubeseg.memory import trim
+from cubeseg.pointcloud.arrays import finite_rows, grouped, in_threads
+
+__all__ = ["line_of_sight", "occluded_below", "open_above"]
+
+#: Points per block where a whole-scan pass needs temporaries (bounds their memory).
+_BLOCK = 1 << 20
+#: Candidate points (estimated) per batch of samples of the line-of-sight test (bounds its
+#: memory: about 100 bytes each).
+_SIGHT_POINTS = 1 << 21
+#: Size (radians of azimuth and of elevation) of the direction cells of the line-of-sight
+#: index: about a quarter of a degree.
+_SIGHT_CELL = 2 * np.pi / 1440
+
+
+def _axis_samples(
+    centroid: np.ndarray, axis: np.ndarray, z_from: np.ndarray, z_to: np.ndarray, step_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points every ``step_m`` of height along each piece's axis, from ``z_from`` to ``z_to``.
+
+    Returns ``(S, 3)`` sample points and ``(S,)`` the index of the piece of each."""
+    samples: list[np.ndarray] = []
+    owner: list[np.ndarray] = []
+    for i in range(centroid.shape[0]):
+        lo, hi = z_from[i], z_to[i]
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            continue
+        n = int(np.floor(abs(hi - lo) / step_m + 1e-9)) + 1
+        z = lo + np.sign(hi - lo) * step_m * np.arange(n)
+        a = axis[i] / max(axis[i][2], 1e-6)
+        samples.append(centroid[i] + np.outer(z - centroid[i][2], a))
+        owner.append(np.full(n, i))
+    if not samples:
+        return np.empty((0, 3)), np.empty(0, dtype=np.int64)
+    return np.concatenate(samples), np.concatenate(owner)
+
+
+@dataclass(frozen=True)
+class _SightIndex:
+    """A scan's valid points binned by direction from the scanner (built once per scan for the
+    line-of-sight tests), and the elevation of its highest return.
+
+    The directions are cut into cells of ``cell`` radians of azimuth by ``cell`` of
+    elevation; ``order`` lists the valid points cell by cell (azimuth cell major, elevation
+    cell minor, scan order within a cell), so the points of one azimuth cell and a range of
+    elevation cells are one contiguous run of ``order``. The points themselves are not
+    copied: ``order`` indexes the scan's ``xyz``."""
+
+    origin: np.ndarray
+    xyz: np.ndarray  # (N, 3) the scan's points (not a copy)
+    order: np.ndarray  # (M,) indices into xyz of its M valid points, by cell
+    start: np.ndarray  # (n_az * n_el + 1,) position in order of each cell's first point
+    n_az: int
+    n_el: int
+    top_elevation: float  # radians; 0 for an empty scan
+
+    @property
+    def cell(self) -> float:
+        return 2 * np.pi / self.n_az
+
+    @classmethod
+    def build(cls, xyz: np.ndarray, origin: Any, finite: np.ndarray | None = None) -> _SightIndex:
+        """The index of ``xyz``'s points with finite coordinates (``finite``, when known:
+        :func:`cubeseg.pointcloud.arrays.finite_rows` of ``xyz``)."""
+        o = np.asarray(origin, dtype=np.float64)
+        n = xyz.shape[0]
+        n_az = int(round(2 * np.pi / _SIGHT_CELL))
+        n_el = n_az // 2 + 1
+        cell = 2 * np.pi / n_az
+        top = -np.inf
+
+        def blocks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+            nonlocal top  # the highest elevation, on the way
+            for idx, key, el in cls._cells(xyz, o, cell, n_az, n_el, finite):
+                top = max(top, float(np.max(el)))
+                yield idx, key
+
+        # cell by cell, scan order within a cell; 4 bytes per point (the cells not kept)
+        order, start = grouped(blocks, n_az * n_el, np.int32 if n < 2**31 else np.int64)
+        return cls(o, xyz, order, start, n_az, n_el, float(top) if order.size else 0.0)
+
+    @classmethod
+    def _cells(
+        cls,
+        xyz: np.ndarray,
+        origin: np.ndarray,
+        cell: float,
+        n_az: int,
+        n_el: int,
+        finite: np.ndarray | None,
+    ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """Per block of the scan: its points with finite coordinates (indices), their
+        direction cells and their elevations; blocks computed on the kernels' threads."""
+
+        def one(s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            ok = finite_rows(xyz[s : s + _BLOCK]) if finite is None else finite[s : s + _BLOCK]
+            idx = s + np.flatnonzero(ok)
+            a, e = _directions(cls._relative(xyz, idx, origin))
+            return idx, _cell_of(a, e, cell, n_az, n_el), e
+
+        starts = range(0, xyz.shape[0], _BLOCK)
+        for idx, key, e in in_threads(one, starts, kernels.get_num_threads()):
+            if idx.size:
+                yield idx, key, e
+
+    @staticmethod
+    def _relative(xyz: np.ndarray, idx: np.ndarray, origin: np.ndarray) -> np.ndarray:
+        rel = xyz[idx]
+        if np.any(origin != 0):  # x - 0.0 is x (also -0.0): skip the subtraction then
+            rel -= origin
+        return rel
+
+    def runs(
+        self, az: np.ndarray, el: np.ndarray, az_half: np.ndarray, el_half: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points in the cells that the box of each direction ``(az, el)`` +-
+        ``(az_half, el_half)`` overlaps (azimuth wrapping around; ``az_half >= pi``: all of
+        it), as runs of ``order``: ``(query, first, length)`` per run."""
+        cell, n_az, n_el = self.cell, self.n_az, self.n_el
+        full = az_half >= np.pi
+        a0 = np.where(full, 0, np.floor((az - az_half + np.pi) / cell)).astype(np.int64)
+        a1 = np.where(full, n_az - 1, np.floor((az + az_half + np.pi) / cell)).astype(np.int64)
+        n_a = np.minimum(a1 - a0 + 1, n_az)
+        e0 = np.clip(np.floor((el - el_half + np.pi / 2) / cell), 0, n_el - 1).astype(np.int64)
+        e1 = np.clip(np.floor((el + el_half + np.pi / 2) / cell), 0, n_el - 1).astype(np.int64)
+        q = np.repeat(np.arange(az.size), n_a)  # one run per (query, azimuth cell)
+        first = np.repeat(np.cumsum(n_a) - n_a, n_a)
+        a = (np.repeat(a0, n_a) + np.arange(q.size) - first) % n_az
+        lo = self.start[a * n_el + e0[q]]
+        length = self.start[a * n_el + e1[q] + 1] - lo
+        keep = length > 0
+        return q[keep], lo[keep], length[keep]
+
+    def points_of(self, lo: np.ndarray, length: np.ndarray) -> np.ndarray:
+        """The indices into ``xyz`` of the points of the runs ``(lo, length)`` of ``order``."""
+        run_first = np.repeat(np.cumsum(length) - length, length)
+        return self.order[np.repeat(lo, length) + (np.arange(int(length.sum())) - run_first)]
+
+
+def _directions(rel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Azimuth and elevation (radians) of points relative to the scanner."""
+    return np.arctan2(rel[:, 1], rel[:, 0]), np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))
+
+
+def _cell_of(az: np.ndarray, el: np.ndarray, cell: float, n_az: int, n_el: int) -> np.ndarray:
+    """The direction cell of each azimuth / elevation (``az_cell * n_el + el_cell``)."""
+    a = np.clip(np.floor((az + np.pi) / cell), 0, n_az - 1).astype(np.int32)
+    e = np.clip(np.floor((el + np.pi / 2) / cell), 0, n_el - 1).astype(np.int32)
+    return a * np.int32(n_el) + e
+
+
+def line_of_sight(
+    xyz: np.ndarray | _SightIndex,
+    samples: np.ndarray,
+    *,
+    origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    half_width_m: float = 0.1,
+    margin_m: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """What the scanner saw along its line of sight to each sample point.
+
+    Scan points within ``half_width_m`` of the line (at the sample's range) are looked
+    at: those whose direction from the scanner lies within ``theta = half_width_m / range``
+    of the sample's (chord of the unit directions at most ``2 sin(theta / 2)``). Returns two
+    ``(S,)`` bool arrays: ``hidden`` (such a point lies at least ``margin_m`` nearer than
+    the sample: something in front hides it) and ``surface`` (one lies within ``margin_m``
+    of the sample's range: there is a surface there). A sample that is neither was seen
+    through: the ray passed it (or returned nothing).
+
+    Cost and memory: the points are binned by direction once per scan (``_SightIndex``: 12
+    bytes per point, one sort that is fast on a scan's column order; pass a prebuilt index
+    as ``xyz``, then ``origin`` is the index's); each sample then looks only at the points
+    of the direction cells its cone overlaps, in batches of samples of at most
+    ``_SIGHT_POINTS`` candidates (one sample at least), so memory is bounded whatever the
+    scan's size.
+    """
+    index = xyz if isinstance(xyz, _SightIndex) else _SightIndex.build(xyz, origin)
+    s = samples - index.origin
+    hidden = np.zeros(s.shape[0], dtype=bool)
+    surface = np.zeros(s.shape[0], dtype=bool)
+    if s.shape[0] == 0 or index.order.size == 0:
+        return hidden, surface
+    rng = np.linalg.norm(s, axis=1)
+    theta = half_width_m / np.maximum(rng, 1e-6)
+    az_s, el_s = _directions(s)
+    # The cone's azimuth span: theta / cos(elevation) at most (twice that is taken), all
+    # azimuths where the cone reaches a pole.
+    cos_el = np.hypot(s[:, 0], s[:, 1]) / np.maximum(rng, 1e-9)
+    az_half = np.minimum(2.0 * theta / np.maximum(cos_el, 1e-3), np.pi)
+    az_half[np.abs(el_s) + 2.0 * theta >= np.pi / 2] = np.pi
+    el_half = theta * (1.0 + 1e-6) + 1e-12  # elevations differ by at most the angle
+    unit = s / np.maximum(rng, 1e-9)[:, None]
+    r2 = (2 * np.sin(theta / 2)) ** 2
+    # Batches of samples (by azimuth) of at most _SIGHT_POINTS candidates (one at least).
+    q, _, length = index.runs(az_s, el_s, az_half, el_half)
+    size = np.bincount(q, weights=length, minlength=s.shape[0]).astype(np.int64)
+    by_az = np.argsort(az_s, kind="stable")
+    for group in _batches(by_az, size[by_az], _SIGHT_POINTS):
+        q, lo, length = index.runs(az_s[group], el_s[group], az_half[group], el_half[group])
+        if q.size == 0:
+            continue
+        owner, point = np.repeat(q, length), index.points_of(lo, length)
+        rel = index._relative(index.xyz, point, index.origin)
+        prange = np.linalg.norm(rel, axis=1)
+        d = rel / np.maximum(prange, 1e-9)[:, None]
+        d -= unit[group][owner]
+        d *= d
+        hit = (d[:, 0] + d[:, 1]) + d[:, 2] <= r2[group][owner]
+        del d, rel
+        who, r = owner[hit], prange[hit]
+        rg = rng[group][who]
+        hidden[group] = np.bincount(who[r < rg - margin_m], minlength=group.size) > 0
+        surface[group] = np.bincount(who[np.abs(r - rg) <= margin_m], minlength=group.size) > 0
+    return hidden, surface
+
+
+def _batches(by_az: np.ndarray, size: np.ndarray, budget: int) -> Iterator[np.ndarray]:
+    """Consecutive runs of ``by_az`` whose ``size`` sums to at most ``budget`` (one at least)."""
+    total = np.cumsum(size)
+    start = 0
+    while start < by_az.size:
+        base = int(total[start - 1]) if start else 0
+        stop = max(int(np.searchsorted(total, base + budget, side="right")), start + 1)
+        yield by_az[start:stop]
+        start = stop
+
+
+def occluded_below(
+    xyz: np.ndarray | _SightIndex,
+    centroid: np.ndarray,
+    axis: np.ndarray,
+    z_min: np.ndarray,
+    base_height_m: np.ndarray,
+    *,
+    origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    step_m: float = 0.5,
+    min_height_m: float = 0.5,
+) -> np.ndarray:
+    """Share of each stem piece's unseen lower part that something nearer hides.
+
+    A stem seen only from some height up is a stem when the scanner could not see its
+    lower part: every ``step_m`` along the piece's axis, from ``step_m`` below its lowest
+    point down to ``min_height_m`` above the ground (which lies ``base_height_m`` below
+    ``z_min``), the line of sight from ``origin`` is tested (:func:`line_of_sight`).
+    Returns ``(K,)`` shares in [0, 1]; NaN for a piece with no sample (its base is
+    already near the ground, or its height above ground is unknown).
+    """
+    k = centroid.shape[0]
+    share = np.full(k, np.nan)
+    top = z_min - step_m
+    bottom = z_min - base_height_m + min_height_m
+    ok = np.isfinite(top) & np.isfinite(bottom) & (top >= bottom)
+    if not ok.any():
+        return share
+    idx = np.flatnonzero(ok)
+    samples, who = _axis_samples(centroid[idx], axis[idx], top[idx], bottom[idx], step_m)
+    hidden, _ = line_of_sight(xyz, samples, origin=origin)
+    n_s = np.bincount(who, minlength=idx.size)
+    n_h = np.bincount(who, weights=hidden, minlength=idx.size)
+    share[idx] = n_h / np.maximum(n_s, 1)
+    return share
+
+
+def open_above(
+    xyz: np.ndarray | _SightIndex,
+    centroid: np.ndarray,
+    axis: np.ndarray,
+    z_max: np.ndarray,
+    *,
+    origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    step_m: float = 0.5,
+    reach_m: float = 2.0,
+    half_width_m: float = 0.15,
+) -> np.ndarray:
+    """Share of each piece's axis above its top that the scanner saw through.
+
+    A tree's stem goes on above what the network labelled (its upper stem, its crown);
+    a pole, a post or a stump ends in free space. Every ``step_m`` along the axis, from
+    ``step_m`` to ``reach_m`` above ``z_max``, the line of sight is tested
+    (:func:`line_of_sight`, points within ``half_width_m`` of it); a sample neither
+    hidden nor on a surface was seen through. The width covers a stem's cross-section
+    around an axis that is off by up to a stem radius: where a nearer stem hides part of
+    a stem, its visible part, and so its axis, lies to one side, and a narrower line of
+    sight passes beside both stems (docs/refinement.md).
+    Samples above the scan's highest return (beyond the scanner's field of view, less
+    1 degree) are not counted. Returns ``(K,)`` shares in [0, 1], NaN where fewer than
+    two samples, or fewer than half of them, are within the field of view (such a stem
+    is kept: too little of it can be judged).
+    """
+    index = xyz if isinstance(xyz, _SightIndex) else _SightIndex.build(xyz, origin)
+    samples, who = _axis_samples(centroid, axis, z_max + step_m, z_max + reach_m, step_m)
+    hidden, surface = line_of_sight(index, samples, half_width_m=half_width_m)
+    # Above the scan's highest return no ray was sent (the scanner's field of view ends):
+    # there nothing was seen through, nothing is known.
+    s = samples - index.origin
+    known = np.arctan2(s[:, 2], np.hypot(s[:, 0], s[:, 1])) < index.top_elevation - np.radians(1.0)
+    k = centroid.shape[0]
+    n_s = np.bincount(who, weights=known, minlength=k)
+    n_t = np.bincount(who, weights=known & ~hidden & ~surface, minlength=k)
+    share = np.full(k, np.nan)
+    # Judge only where at least half of the samples, and two, lie within the field of view.
+    n_all = np.bincount(who, minlength=k)
+    has = (n_s >= 2) & (2 * n_s >= n_all)
+    share[has] = n_t[has] / n_s[has]
+    return share
+
+
+class _LazySight:
+    """The scan's :class:`_SightIndex`, built on first use (by either line-of-sight test)."""
+
+    def __init__(self, xyz: np.ndarray, origin: Any, finite: np.ndarray | None) -> None:
+        self._xyz, self._origin, self._finite = xyz, origin, finite
+        self._index: _SightIndex | None = None
+
+    @property
+    def index(self) -> _SightIndex:
+        if self._index is None:
+            trim()  # the clustering's freed temporaries, before 9 bytes per point more
+            self._index = _SightIndex.build(self._xyz, self._origin, self._finite)
+        return self._index
