@@ -363,41 +363,24 @@ def _describe_parquet(path: Path) -> dict[str, Any]:
 
 
 def _describe_zarr(path: Path) -> dict[str, Any]:
-    import zarr
+    from cubeseg.io.stores import open_faces, open_predictions, zarr_contents
 
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=_SNAKEMAKE_MARKER)
         try:
-            group = zarr.open_group(str(path), mode="r")
+            store = zarr_contents(path, show_values=_SHOW_VALUES, ignore_warning=_SNAKEMAKE_MARKER)
         except Exception as exc:  # noqa: BLE001 - zarr raises several kinds
             raise CliError(f"{path}: cannot be opened as a Zarr group ({exc})") from exc
-        names = sorted(group.array_keys())
-        if "prob" in names:
-            from cubeseg.io.stores import open_predictions
-
+        if "prob" in store["names"]:
             kind = "predictions"
             open_predictions(path)  # validates; FormatError names the problem
-        elif "rgb" in names:
-            from cubeseg.io.stores import open_faces
-
+        elif "rgb" in store["names"]:
             kind = "faces"
             open_faces(path, arrays=("rgb",))
         else:
             kind = "zarr"
-        arrays = {}
-        for n in names:
-            a = group[n]
-            arrays[n] = {
-                "shape": list(a.shape),
-                "dtype": str(a.dtype),
-                "chunks": list(a.chunks),
-                "dimensions": list(getattr(a.metadata, "dimension_names", None) or []),
-            }
-            if a.ndim == 1 and a.shape[0] <= _SHOW_VALUES:  # a coordinate: face names, views
-                arrays[n]["values"] = [v.item() if hasattr(v, "item") else v for v in a[:]]
-        attrs = {k: v for k, v in group.attrs.asdict().items()}
-    return {"kind": kind, "zarr_format": group.metadata.zarr_format, "arrays": arrays,
-            "attributes": attrs}  # fmt: skip
+    return {"kind": kind, "zarr_format": store["zarr_format"], "arrays": store["arrays"],
+            "attributes": store["attributes"]}  # fmt: skip
 
 
 def _describe_checkpoint(path: Path) -> dict[str, Any]:

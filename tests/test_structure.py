@@ -23,15 +23,6 @@ MAX_MODULE_LINES = 800
 IO_PACKAGE = PACKAGE / "io"
 STORAGE_MODULES = ("pyarrow.parquet", "zarr")
 
-#: Modules still over the limit (issue 31; to be split): name -> lines at most.
-LARGE_MODULES = {"cubeseg.io.lasout": 894, "cubeseg.projection.cubemap": 888}
-#: Modules that still read Parquet or Zarr themselves (issue 31; to move into cubeseg/io).
-STORAGE_READERS = {
-    "cubeseg.cli",
-    "cubeseg.inventory.inventory",
-    "cubeseg.peers.threedfin",
-}
-
 Function = ast.FunctionDef | ast.AsyncFunctionDef
 
 
@@ -103,9 +94,7 @@ def test_functions_are_short():
 
 def test_modules_are_small():
     offenders = {
-        _name(p): n
-        for p in _modules()
-        if (n := len(p.read_text().splitlines())) > LARGE_MODULES.get(_name(p), MAX_MODULE_LINES)
+        _name(p): n for p in _modules() if (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES
     }
     assert not offenders, f"modules over {MAX_MODULE_LINES} lines: {offenders}"
 
@@ -122,7 +111,7 @@ def _imports(tree: ast.AST) -> Iterator[str]:
 def test_storage_formats_only_through_io():
     offenders = {}
     for path in _modules():
-        if IO_PACKAGE in path.parents or _name(path) in STORAGE_READERS:
+        if IO_PACKAGE in path.parents:
             continue
         found = sorted(
             {

@@ -141,18 +141,16 @@ def scanner_position(spherical_parquet: str | os.PathLike[str]) -> np.ndarray:
     """
     import json
 
-    import pyarrow.parquet as pq
-
     from cubeseg.io.pose import quaternion_to_matrix
+    from cubeseg.io.stores import parquet_metadata
 
     try:
-        raw = pq.read_schema(str(spherical_parquet)).metadata or {}
+        meta = parquet_metadata(spherical_parquet)
     except Exception as exc:
         raise FormatError(
             f"{spherical_parquet}: cannot read the spherical Parquet ({exc}); re-run the "
             "spherical rule."
         ) from exc
-    meta = {k.decode(): v.decode() for k, v in raw.items()}
     if "cubeseg.origin" not in meta:
         raise FormatError(
             f"{spherical_parquet}: no cubeseg.origin in the Parquet metadata; expected a file "
@@ -271,11 +269,11 @@ def _same_scan_points(
     labeled_laz: str | os.PathLike[str], spherical_parquet: str | os.PathLike[str]
 ) -> int:
     """The labelled LAZ's number of points, checked to be the spherical Parquet's."""
-    import pyarrow.parquet as pq
+    from cubeseg.io.stores import parquet_num_rows
 
     n = _point_count(labeled_laz)
     try:
-        n_sph = pq.read_metadata(str(spherical_parquet)).num_rows
+        n_sph = parquet_num_rows(spherical_parquet)
     except Exception as exc:
         raise FormatError(
             f"{spherical_parquet}: cannot read the spherical Parquet ({exc}); re-run the "

@@ -374,3 +374,28 @@ def open_spherical(
         if key.startswith("cubeseg."):
             meta[key] = v.decode("utf-8", "replace")
     return SphericalFile(path=path, parquet=pf, metadata=meta, n_points=int(pf.metadata.num_rows))
+
+
+def parquet_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
+    """A Parquet file's key-value metadata, decoded (Arrow's own ``ARROW:*`` keys left out),
+    from its footer. Raises what pyarrow raises for a missing or corrupt file."""
+    raw = pq.read_schema(str(path)).metadata or {}
+    return {k.decode(): v.decode() for k, v in raw.items() if not k.startswith(b"ARROW")}
+
+
+def parquet_num_rows(path: str | os.PathLike[str]) -> int:
+    """A Parquet file's number of rows, from its footer (pyarrow's errors as they are)."""
+    return int(pq.read_metadata(str(path)).num_rows)
+
+
+def parquet_columns(path: str | os.PathLike[str]) -> list[str]:
+    """A Parquet file's column names, from its footer (pyarrow's errors as they are)."""
+    return list(pq.read_schema(str(path)).names)
+
+
+def read_parquet_columns(
+    path: str | os.PathLike[str], columns: Sequence[str]
+) -> dict[str, np.ndarray]:
+    """The ``columns`` of a Parquet file as numpy arrays (Arrow's ``to_numpy``)."""
+    table = pq.ParquetFile(str(path)).read(columns=list(columns))
+    return {c: table.column(c).to_numpy() for c in columns}

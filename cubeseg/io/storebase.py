@@ -132,3 +132,36 @@ def arrow_to_numpy(arr: Any, kind: str, path: str | os.PathLike[str], name: str)
         return np.unpackbits(bits, bitorder="little")[off : off + n].view(np.bool_)
     dtype = _numpy_dtype(arr.type)
     return np.frombuffer(buf, dtype=dtype, count=n, offset=off * dtype.itemsize)
+
+
+def zarr_contents(
+    path: str | os.PathLike[str], *, show_values: int, ignore_warning: str | None = None
+) -> dict[str, Any]:
+    """What a Zarr group holds: ``names`` (its arrays, sorted), ``arrays`` (per array its
+    ``shape``, ``dtype``, ``chunks``, ``dimensions`` and, for a 1-D array of at most
+    ``show_values`` values, a coordinate, its ``values``), ``attributes`` and
+    ``zarr_format``. Warnings matching ``ignore_warning`` are ignored; a group that cannot
+    be opened raises what zarr raises."""
+    import warnings
+
+    import zarr
+
+    with warnings.catch_warnings():
+        if ignore_warning is not None:
+            warnings.filterwarnings("ignore", message=ignore_warning)
+        group = zarr.open_group(str(path), mode="r")
+        names = sorted(group.array_keys())
+        arrays = {}
+        for n in names:
+            a = group[n]
+            arrays[n] = {
+                "shape": list(a.shape),
+                "dtype": str(a.dtype),
+                "chunks": list(a.chunks),
+                "dimensions": list(getattr(a.metadata, "dimension_names", None) or []),
+            }
+            if a.ndim == 1 and a.shape[0] <= show_values:  # a coordinate: face names, views
+                arrays[n]["values"] = [v.item() if hasattr(v, "item") else v for v in a[:]]
+        attrs = {k: v for k, v in group.attrs.asdict().items()}
+    return {"names": names, "arrays": arrays, "attributes": attrs,
+            "zarr_format": group.metadata.zarr_format}  # fmt: skip

@@ -56,7 +56,12 @@ __all__ = [
     "open_faces",
     "open_predictions",
     "open_spherical",
+    "parquet_columns",
+    "parquet_metadata",
+    "parquet_num_rows",
     "parquet_row_groups",
+    "read_parquet_columns",
+    "zarr_contents",
     "read_ground",
     "spherical_metadata",
     "spherical_schema",
@@ -71,7 +76,11 @@ from cubeseg.io.spherical_store import (
     SphericalFile,
     SphericalWriter,
     open_spherical,
+    parquet_columns,
+    parquet_metadata,
+    parquet_num_rows,
     parquet_row_groups,
+    read_parquet_columns,
     spherical_metadata,
     spherical_schema,
     to_arrow,
@@ -84,6 +93,7 @@ from cubeseg.io.storebase import (
     arrow_to_numpy,
     finish_store,
     invalid,
+    zarr_contents,
 )
 
 # --------------------------------------------------------------------------------------------
