@@ -4,32 +4,12 @@ from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
 
-from cubeseg.errors import (
-    ConfigError,
-    CubesegError,
-    EmptyScanError,
-    FormatError,
-    MissingColorError,
-    OutputWriteError,
-    PhotoSetError,
-    ScanReadError,
-    WeightsUnavailableError,
-)
+from cubeseg.errors import *  # noqa: F403 - the errors, importable from cubeseg
+from cubeseg.errors import __all__ as _errors
 
 try:
     __version__ = version("cubeseg")
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
-__all__ = [
-    "__version__",
-    "CubesegError",
-    "ConfigError",
-    "ScanReadError",
-    "EmptyScanError",
-    "MissingColorError",
-    "PhotoSetError",
-    "WeightsUnavailableError",
-    "FormatError",
-    "OutputWriteError",
-]
+__all__ = ["__version__", *_errors]

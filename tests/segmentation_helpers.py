@@ -71,3 +71,25 @@ def write_faces_store(
         }
     )
     return {"rgb": rgb, "point_index": point_index}
+
+
+#: The smallest U-Net the tests train: one epoch over four photos at 64 px.
+TINY_TRAIN = {
+    "encoder": "resnet18",
+    "decoder_channels": (16, 8, 8, 4, 4),
+    "train_size": 64,
+    "epochs": 1,
+    "batch_size": 4,
+    "val_fraction": 0.0,
+    "seed": 0,
+}
+
+
+def train_tiny_model(root: Path, name: str, *, photo_seed: int) -> Path:
+    """A checkpoint ``root/name`` of :data:`TINY_TRAIN` trained on four synthetic photos."""
+    from cubeseg.segmentation.dataset import build_dataset
+    from cubeseg.segmentation.train import TrainSettings, train_model
+
+    build_dataset(write_photo_set(root / "photos", n=4, seed=photo_seed), root / "dset")
+    train_model(root / "dset", root / name, TrainSettings(**TINY_TRAIN))
+    return root / name

@@ -17,11 +17,9 @@ import laspy
 import numpy as np
 import pandas as pd
 import pytest
-from segmentation_helpers import write_photo_set
+from segmentation_helpers import train_tiny_model
 
 from cubeseg.cli import build_parser, main
-from cubeseg.segmentation.dataset import build_dataset
-from cubeseg.segmentation.train import TrainSettings, train_model
 from cubeseg.synthetic import ScanSettings, write_synthetic_scan
 
 REPO = Path(__file__).resolve().parents[1]
@@ -47,22 +45,7 @@ def scan(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("cli_model")
-    build_dataset(write_photo_set(root / "photos", n=4, seed=2), root / "dset")
-    train_model(
-        root / "dset",
-        root / "dset.pt",
-        TrainSettings(
-            encoder="resnet18",
-            decoder_channels=(16, 8, 8, 4, 4),
-            train_size=64,
-            epochs=1,
-            batch_size=4,
-            val_fraction=0.0,
-            seed=0,
-        ),
-    )
-    return root / "dset.pt"
+    return train_tiny_model(tmp_path_factory.mktemp("cli_model"), "dset.pt", photo_seed=2)
 
 
 @pytest.fixture(scope="module")
@@ -303,12 +286,18 @@ def test_describe_errors(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------------- run
 
 
-def test_run_dry_runs_the_workflow_with_the_default_profile(tmp_path: Path) -> None:
+def _run_tiny(workdir: Path, *args: str) -> subprocess.CompletedProcess:
+    """``cubeseg run`` of the tiny config in ``workdir``, checked to succeed."""
     proc = cubeseg(
-        "run", "-n", "-d", str(tmp_path), "--configfile", str(REPO / "config" / "test.yaml"),
-        "--replace-workflow-config", "results/metrics.csv", cwd=REPO,
+        "run", "-d", str(workdir), "--configfile", str(REPO / "config" / "test.yaml"),
+        "--replace-workflow-config", *args, cwd=REPO,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc
+
+
+def test_run_dry_runs_the_workflow_with_the_default_profile(tmp_path: Path) -> None:
+    proc = _run_tiny(tmp_path, "-n", "results/metrics.csv")
     out = proc.stdout + proc.stderr
     assert "profiles/default" in out  # Snakemake names the workflow profile it reads
     assert "synthetic_scan" in out and "reproject" in out
@@ -316,12 +305,7 @@ def test_run_dry_runs_the_workflow_with_the_default_profile(tmp_path: Path) -> N
 
 
 def test_run_leaves_another_workflow_profile_to_snakemake(tmp_path: Path) -> None:
-    proc = cubeseg(
-        "run", "-n", "-d", str(tmp_path), "--workflow-profile", "profiles/slurm",
-        "--configfile", str(REPO / "config" / "test.yaml"), "--replace-workflow-config",
-        "results/metrics.csv", cwd=REPO,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    proc = _run_tiny(tmp_path, "-n", "--workflow-profile", "profiles/slurm", "results/metrics.csv")
     out = proc.stdout + proc.stderr
     assert "workflow specific profile profiles/slurm" in out
     assert "profiles/default" not in out
@@ -329,11 +313,7 @@ def test_run_leaves_another_workflow_profile_to_snakemake(tmp_path: Path) -> Non
 
 def test_run_builds_a_target(tmp_path: Path) -> None:
     """One job for real: the tiny config's synthetic scan, from another folder."""
-    proc = cubeseg(
-        "run", "-c1", "-d", str(tmp_path), "--configfile", str(REPO / "config" / "test.yaml"),
-        "--replace-workflow-config", "results/scans/tiny.laz", cwd=REPO,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    _run_tiny(tmp_path, "-c1", "results/scans/tiny.laz")
     las = laspy.read(tmp_path / "results" / "scans" / "tiny.laz")
     assert las.header.point_count > 0
     assert (tmp_path / "results" / "logs" / "synthetic_scan" / "tiny.log").is_file()

@@ -21,6 +21,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from cubeseg.errors import ConfigError, FormatError, ScanReadError
+from cubeseg.evaluation import tables
 from cubeseg.evaluation.clustering import cluster_points
 from cubeseg.evaluation.evaluate import EvalSettings, evaluate_all, evaluate_scan, make_entries
 from cubeseg.evaluation.metrics import image_iou
@@ -231,25 +232,29 @@ def test_image_table_rows_and_names(tmp_path):
     assert row["gt_stem_images"] == 1
 
 
-def test_shape_mismatch_is_a_format_error(tmp_path):
-    faces, _ = blank_images(tmp_path / "f.zarr", tmp_path / "p.zarr")
-    pred = write_predictions(tmp_path / "p2.zarr", np.zeros((1, 1, 4, 4)))
+@pytest.mark.parametrize(
+    ("stores", "match"),
+    [
+        (
+            "other predictions",
+            r"p2\.zarr: it does not belong to the faces store .*f\.zarr: .prob. has shape "
+            r"\(1, 1, 4, 4\).*the .infer. rule",
+        ),
+        (
+            "faces without gt_mask",
+            r"f\.zarr: array 'gt_mask' missing: the scan was projected without gt_label",
+        ),
+    ],
+)
+def test_stores_that_do_not_fit_are_format_errors(tmp_path, stores, match):
+    if stores == "other predictions":  # a shape mismatch
+        faces, _ = blank_images(tmp_path / "f.zarr", tmp_path / "p.zarr")
+        pred = write_predictions(tmp_path / "p2.zarr", np.zeros((1, 1, 4, 4)))
+    else:
+        faces = write_faces(tmp_path / "f.zarr", np.zeros((1, 1, 4, 4), dtype=np.int64))
+        pred = write_predictions(tmp_path / "p.zarr", np.zeros((1, 1, 4, 4)))
     laz = standard_scene().write(tmp_path / "s.laz")
-    with pytest.raises(
-        FormatError,
-        match=r"p2\.zarr: it does not belong to the faces store .*f\.zarr: .prob. has shape \(1, 1, 4, 4\).*the .infer. rule",
-    ):
-        evaluate_scan(laz, faces, pred, dataset="d", scan="s")
-
-
-def test_faces_without_gt_mask_is_a_format_error(tmp_path):
-    faces = write_faces(tmp_path / "f.zarr", np.zeros((1, 1, 4, 4), dtype=np.int64))
-    pred = write_predictions(tmp_path / "p.zarr", np.zeros((1, 1, 4, 4)))
-    laz = standard_scene().write(tmp_path / "s.laz")
-    with pytest.raises(
-        FormatError,
-        match=r"f\.zarr: array 'gt_mask' missing: the scan was projected without gt_label",
-    ):
+    with pytest.raises(FormatError, match=match):
         evaluate_scan(laz, faces, pred, dataset="d", scan="s")
 
 
@@ -319,26 +324,9 @@ def test_cluster_points_rejects_bad_distance():
 
 
 def _row(dataset, scan, **counts):
-    base = dict.fromkeys(
-        [
-            "trees",
-            "tp",
-            "fp",
-            "fn",
-            "partial",
-            "strict_tp",
-            "strict_fp",
-            "strict_fn",
-            "point_intersection",
-            "point_union",
-            "gt_points_in_range",
-            "pred_points_in_range",
-            "instances",
-            "n_points",
-            "gt_stem_images",
-        ],
-        0,
-    )
+    # the counts and raw sums a scan's row carries (paper_fp left out: it is optional)
+    names = [c for c in tables._COUNT_COLUMNS if c != "paper_fp"] + tables._RAW_COLUMNS
+    base = dict.fromkeys(names, 0)
     base.update(counts, dataset=dataset, scan=scan)
     return base
 

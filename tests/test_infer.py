@@ -8,33 +8,17 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from segmentation_helpers import write_faces_store, write_photo_set
+from segmentation_helpers import train_tiny_model, write_faces_store
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.segmentation.dataset import build_dataset
 from cubeseg.segmentation.infer import predict_faces, predict_images
 from cubeseg.segmentation.tone import match_tone
-from cubeseg.segmentation.train import TrainSettings, load_model, train_model
+from cubeseg.segmentation.train import load_model
 
 
 @pytest.fixture(scope="module")
 def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("infer")
-    build_dataset(write_photo_set(root / "photos", n=4, seed=2), root / "dset")
-    train_model(
-        root / "dset",
-        root / "dset.pt",
-        TrainSettings(
-            encoder="resnet18",
-            decoder_channels=(16, 8, 8, 4, 4),
-            train_size=64,
-            epochs=1,
-            batch_size=4,
-            val_fraction=0.0,
-            seed=0,
-        ),
-    )
-    return root / "dset.pt"
+    return train_tiny_model(tmp_path_factory.mktemp("infer"), "dset.pt", photo_seed=2)
 
 
 @pytest.mark.parametrize(("size", "face"), [("native", 64), ("native", 40), ("train", 48)])

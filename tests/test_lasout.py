@@ -305,15 +305,23 @@ def _reader_points(path: Path, color: str) -> dict[str, np.ndarray]:
     return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
 
 
-@pytest.mark.parametrize("kind", ["e57", "ptx"])
-def test_grid_sources_become_point_format_7(tmp_path, kind):
+def _grid_source(tmp_path: Path, kind: str) -> Path:
+    """A small E57 (skipped without pye57) or PTX scan."""
     src = tmp_path / f"scan.{kind}"
     if kind == "e57":
         pytest.importorskip("pye57")
         _write_e57(src)
-        ref = _reader_points(src, "rgb")
     else:
         _write_ptx(src)
+    return src
+
+
+@pytest.mark.parametrize("kind", ["e57", "ptx"])
+def test_grid_sources_become_point_format_7(tmp_path, kind):
+    src = _grid_source(tmp_path, kind)
+    if kind == "e57":
+        ref = _reader_points(src, "rgb")
+    else:
         ref = _reader_points(src, "intensity")
     n = len(ref["x"])
     extra = _extra(n)
@@ -473,12 +481,7 @@ def test_las_classes_refuse_a_source_with_that_dimension(tmp_path):
 
 @pytest.mark.parametrize("kind", ["e57", "ptx"])
 def test_grid_source_las_classes(tmp_path, kind):
-    src = tmp_path / f"scan.{kind}"
-    if kind == "e57":
-        pytest.importorskip("pye57")
-        _write_e57(src)
-    else:
-        _write_ptx(src)
+    src = _grid_source(tmp_path, kind)
     n = 12 if kind == "e57" else 6
     extra = _extra(n)
     ground = np.arange(n) % 3 == 0

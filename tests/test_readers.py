@@ -288,18 +288,16 @@ def test_truncated_and_corrupt_ptx(tmp_path):
     cut.write_text("\n".join(lines[:16]) + "\n")  # header + 6 of 12 points
     with pytest.raises(ScanReadError, match=r"cut\.ptx.*truncated.*12 point lines"):
         open_scan(cut)
-    bad = tmp_path / "bad.ptx"
-    bad_lines = list(lines)
-    bad_lines[13] = "1.0 2.0 oops 0.5 1 2 3"
-    bad.write_text("\n".join(bad_lines) + "\n")
-    with pytest.raises(ScanReadError, match=r"bad\.ptx"):
-        list(open_scan(bad, scan_index=0).chunks())
-    ragged = tmp_path / "ragged.ptx"
-    bad_lines = list(lines)
-    bad_lines[14] = "1.0 2.0 3.0 0.5"
-    ragged.write_text("\n".join(bad_lines) + "\n")
-    with pytest.raises(ScanReadError, match=r"ragged\.ptx.*7 numbers"):
-        list(open_scan(ragged, scan_index=0).chunks())
+    for name, row, line, match in [
+        ("bad", 13, "1.0 2.0 oops 0.5 1 2 3", r"bad\.ptx"),
+        ("ragged", 14, "1.0 2.0 3.0 0.5", r"ragged\.ptx.*7 numbers"),
+    ]:
+        path = tmp_path / f"{name}.ptx"
+        bad_lines = list(lines)
+        bad_lines[row] = line
+        path.write_text("\n".join(bad_lines) + "\n")
+        with pytest.raises(ScanReadError, match=match):
+            list(open_scan(path, scan_index=0).chunks())
 
 
 def test_empty_scans(tmp_path):

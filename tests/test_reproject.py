@@ -16,6 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cubeseg.errors import ConfigError, FormatError
+from cubeseg.io.stores import GROUND_SCHEMA
 from cubeseg.projection.reproject import ReprojectSettings, label_scan, reproject_probabilities
 
 # --------------------------------------------------------------------------- array level
@@ -315,22 +316,18 @@ def tiny(tmp_path):
     return paths, src, (face, pixel, rng, depth, prob, xyz)
 
 
+def _label(paths, settings, out=None, **kw):
+    """label_scan of the tiny scan's files (into ``paths["out"]`` or ``out``)."""
+    return label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
+                      out or paths["out"], settings, **kw)  # fmt: skip
+
+
 @pytest.mark.parametrize("mode", ["pixel", "depth"])
 def test_label_scan_end_to_end(tiny, mode):
     paths, src, arrays = tiny
     face, pixel, rng, depth, prob, xyz = arrays
-    summary = label_scan(
-        paths["parquet"],
-        paths["faces"],
-        paths["pred"],
-        paths["scan"],
-        paths["out"],
-        ReprojectSettings(
-            mode=mode,
-            depth_tolerance=0.05,
-            threshold=0.5,
-            neighbours=1,
-        ),
+    summary = _label(
+        paths, ReprojectSettings(mode=mode, depth_tolerance=0.05, threshold=0.5, neighbours=1)
     )
     expect_p, expect_n = reproject_probabilities(
         face, pixel, rng, depth, prob, xyz=xyz, mode=mode, neighbours=1
@@ -355,18 +352,8 @@ def test_label_scan_end_to_end(tiny, mode):
 
 def test_label_scan_threshold(tiny):
     paths, _, _ = tiny
-    label_scan(
-        paths["parquet"],
-        paths["faces"],
-        paths["pred"],
-        paths["scan"],
-        paths["out"],
-        ReprojectSettings(
-            mode="pixel",
-            depth_tolerance=0.05,
-            threshold=0.2,
-            neighbours=8,
-        ),
+    _label(
+        paths, ReprojectSettings(mode="pixel", depth_tolerance=0.05, threshold=0.2, neighbours=8)
     )
     got = laspy.read(str(paths["out"]))
     np.testing.assert_array_equal(got["stem_label"], [1, 1, 1, 0, 1, 0])  # 0.2 >= 0.2
@@ -387,18 +374,9 @@ def test_mismatched_stores_name_both_files(tiny, change, match):
     kw = {"faces": ["px"], "yaws": [0.0], "scan": "plot1"} | change
     _write_pred(paths["pred"], prob, **kw)
     with pytest.raises(FormatError, match=match) as info:
-        label_scan(
-            paths["parquet"],
-            paths["faces"],
-            paths["pred"],
-            paths["scan"],
-            paths["out"],
-            ReprojectSettings(
-                mode="depth",
-                depth_tolerance=0.05,
-                threshold=0.5,
-                neighbours=8,
-            ),
+        _label(
+            paths,
+            ReprojectSettings(mode="depth", depth_tolerance=0.05, threshold=0.5, neighbours=8),
         )
     assert str(paths["faces"]) in str(info.value) and str(paths["pred"]) in str(info.value)
     assert not paths["out"].exists()
@@ -420,9 +398,7 @@ def test_point_count_mismatches(tiny, tmp_path):
     # a source scan of another length than the Parquet
     _write_las(paths["scan"], 9)
     with pytest.raises(FormatError, match=r"has 9 points but 6 values"):
-        label_scan(
-            paths["parquet"], paths["faces"], paths["pred"], paths["scan"], paths["out"], kwargs
-        )
+        _label(paths, kwargs)
     assert not paths["out"].exists()
 
 
@@ -435,9 +411,7 @@ def test_missing_array_and_column(tiny, tmp_path):
         FormatError,
         match=r"array\(s\) 'prob' missing .*expected a predictions store \(Zarr v3\) written by the 'infer' rule",
     ):
-        label_scan(
-            paths["parquet"], paths["faces"], paths["pred"], paths["scan"], paths["out"], kwargs
-        )
+        _label(paths, kwargs)
     bad = tmp_path / "bad.parquet"
     pq.write_table(pa.table({"x": pa.array([1.0])}), str(bad))
     with pytest.raises(
@@ -450,18 +424,9 @@ def test_missing_array_and_column(tiny, tmp_path):
 def test_label_scan_unknown_mode(tiny):
     paths, _, _ = tiny
     with pytest.raises(ConfigError, match="pixel, depth"):
-        label_scan(
-            paths["parquet"],
-            paths["faces"],
-            paths["pred"],
-            paths["scan"],
-            paths["out"],
-            ReprojectSettings(
-                mode="paper",
-                depth_tolerance=0.05,
-                threshold=0.5,
-                neighbours=8,
-            ),
+        _label(
+            paths,
+            ReprojectSettings(mode="paper", depth_tolerance=0.05, threshold=0.5, neighbours=8),
         )
 
 
@@ -528,58 +493,45 @@ def test_depth_mode_keeps_background_behind_a_stem_unlabelled(tmp_path):
     assert labels["depth"][~is_stem].sum() == 0
 
 
+def _write_ground(path, flags):
+    """A ground Parquet of these ground flags (heights 0)."""
+    table = pa.table(
+        {"ground": flags, "height_m": np.zeros(len(flags), np.float32)}, schema=GROUND_SCHEMA
+    )
+    pq.write_table(table, path)
+
+
+#: label_scan's settings of the ground tests: every pixel of probability 0.2 or more is stem.
+_LOW = ReprojectSettings(mode="pixel", depth_tolerance=0.05, threshold=0.2, neighbours=8)
+
+
 def test_ground_points_are_never_stem(tiny, tmp_path):
     """With a ground file, ground points get stem_label 0; stem_prob keeps the network's."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from cubeseg.io.stores import GROUND_SCHEMA
-
     paths, _, _ = tiny
     ground = tmp_path / "ground.parquet"
     flags = np.array([True, False, False, False, False, False])
-    pq.write_table(
-        pa.table({"ground": flags, "height_m": np.zeros(6, np.float32)}, schema=GROUND_SCHEMA),
-        ground,
-    )
-    kw = ReprojectSettings(mode="pixel", depth_tolerance=0.05, threshold=0.2, neighbours=8)
-    plain = label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
-                       paths["out"], kw)  # fmt: skip
+    _write_ground(ground, flags)
+    plain = _label(paths, _LOW)
     before = laspy.read(str(paths["out"]))
-    summary = label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
-                         paths["out"], kw, ground_parquet=ground)  # fmt: skip
+    summary = _label(paths, _LOW, ground_parquet=ground)
     got = laspy.read(str(paths["out"]))
     np.testing.assert_array_equal(got["stem_label"], [0, 1, 1, 0, 1, 0])
     np.testing.assert_array_equal(np.asarray(got["stem_prob"]), np.asarray(before["stem_prob"]))
     assert summary["n_ground_unlabelled"] == 1 and summary["n_stem"] == plain["n_stem"] - 1
-    pq.write_table(
-        pa.table({"ground": flags[:5], "height_m": np.zeros(5, np.float32)}, schema=GROUND_SCHEMA),
-        ground,
-    )
+    _write_ground(ground, flags[:5])
     with pytest.raises(FormatError, match="out of step"):
-        label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"],
-                   tmp_path / "x.laz", kw, ground_parquet=ground)  # fmt: skip
+        _label(paths, _LOW, tmp_path / "x.laz", ground_parquet=ground)
     assert not (tmp_path / "x.laz").exists()
 
 
 def test_label_scan_writes_las_classes_with_its_ground(tiny, tmp_path):
     """reprojection.las_classes reaches the writer with the ground file's flags."""
     import las_independent
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from cubeseg.io.stores import GROUND_SCHEMA
 
     paths, src, _ = tiny
     ground = tmp_path / "ground.parquet"
-    flags = np.array([True, False, False, True, False, False])
-    pq.write_table(
-        pa.table({"ground": flags, "height_m": np.zeros(6, np.float32)}, schema=GROUND_SCHEMA),
-        ground,
-    )
-    kw = ReprojectSettings(mode="pixel", depth_tolerance=0.05, threshold=0.2, neighbours=8)
-    label_scan(paths["parquet"], paths["faces"], paths["pred"], paths["scan"], paths["out"],
-               replace(kw, las_classes={"enabled": True}), ground_parquet=ground)  # fmt: skip
+    _write_ground(ground, np.array([True, False, False, True, False, False]))
+    _label(paths, replace(_LOW, las_classes={"enabled": True}), ground_parquet=ground)
     got = las_independent.read(paths["out"])
     label = got.points["stem_label"]
     np.testing.assert_array_equal(label, [0, 1, 1, 0, 1, 0])

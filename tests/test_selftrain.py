@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from segmentation_helpers import write_faces_store, write_photo_set
+from segmentation_helpers import train_tiny_model, write_faces_store
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.segmentation.dataset import build_dataset
 from cubeseg.segmentation.infer import predict_faces, predict_inputs
 from cubeseg.segmentation.inputs import face_inputs
 from cubeseg.segmentation.selftrain import (
@@ -26,7 +25,7 @@ from cubeseg.segmentation.selftrain import (
     train_selftrain,
     training_dtype,
 )
-from cubeseg.segmentation.train import TrainSettings, load_model, train_model
+from cubeseg.segmentation.train import load_model
 
 
 def write_labeled(path: Path, stem_label: np.ndarray, seed: int = 0) -> Path:
@@ -64,22 +63,7 @@ def write_bar_faces(path: Path, size: int = 16) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def teacher(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("teacher")
-    build_dataset(write_photo_set(root / "photos", n=4, seed=3), root / "dset")
-    train_model(
-        root / "dset",
-        root / "teacher.pt",
-        TrainSettings(
-            encoder="resnet18",
-            decoder_channels=(16, 8, 8, 4, 4),
-            train_size=64,
-            epochs=1,
-            batch_size=4,
-            val_fraction=0.0,
-            seed=0,
-        ),
-    )
-    return root / "teacher.pt"
+    return train_tiny_model(tmp_path_factory.mktemp("teacher"), "teacher.pt", photo_seed=3)
 
 
 def test_pseudo_masks_take_the_nearest_points_label(tmp_path: Path) -> None:

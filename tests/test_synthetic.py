@@ -131,36 +131,32 @@ def test_max_range_drops_far_returns():
     assert full["x"].size > s["x"].size
 
 
-def test_no_sky_returns():
-    """A flat empty plot scanned above the horizon gives no point at all."""
-    s = scan_synthetic(
-        seed=0,
+def _bare_plot(seed: int, vertical_fov_deg: tuple[float, float], **kw):
+    """A coarse scan of a flat plot with nothing on it."""
+    return scan_synthetic(
+        seed=seed,
         angular_step_deg=COARSE,
         tree_density_per_ha=0,
         shrub_density_per_ha=0,
         n_poles=0,
         slope_deg=0,
         terrain_noise_m=0,
-        vertical_fov_deg=(5, 60),
+        vertical_fov_deg=vertical_fov_deg,
+        **kw,
     )
+
+
+def test_no_sky_returns():
+    """A flat empty plot scanned above the horizon gives no point at all."""
+    s = _bare_plot(0, (5, 60))
     assert s["x"].size == 0
     assert s["summary"]["n_points"] == 0
 
 
 def test_range_noise_is_gaussian_like():
     """Ground points of a flat bare plot scatter around the plane by about range_noise_m."""
-    kw = dict(
-        seed=2,
-        angular_step_deg=COARSE,
-        tree_density_per_ha=0,
-        shrub_density_per_ha=0,
-        n_poles=0,
-        slope_deg=0,
-        terrain_noise_m=0,
-        vertical_fov_deg=(-40, -20),
-    )
-    quiet = scan_synthetic(range_noise_m=0.0, **kw)
-    noisy = scan_synthetic(range_noise_m=0.05, **kw)
+    quiet = _bare_plot(2, (-40, -20), range_noise_m=0.0)
+    noisy = _bare_plot(2, (-40, -20), range_noise_m=0.05)
     np.testing.assert_allclose(quiet["z"], -1.5, atol=1e-6)
     r = np.sqrt(noisy["x"] ** 2 + noisy["y"] ** 2 + noisy["z"] ** 2)
     r0 = np.sqrt(quiet["x"] ** 2 + quiet["y"] ** 2 + quiet["z"] ** 2)
