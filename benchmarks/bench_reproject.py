@@ -182,7 +182,8 @@ def main() -> None:
     import laspy
 
     n = laspy.open(kwargs["scan_path"]).header.point_count
-    print(f"{args.scan} / {args.model}: {n:,} points, mode {kwargs['reprojection']['mode']}, refinement "
+    mode = kwargs["reprojection"]["mode"]
+    print(f"{args.scan} / {args.model}: {n:,} points, mode {mode}, refinement "
           f"{'on' if kwargs['refinement'] else 'off'}; load {os.getloadavg()[0]:.1f}")  # fmt: skip
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench_reproject_") as tmp:

@@ -221,9 +221,10 @@ def segment(
     :func:`~cubeseg.projection.cubemap.write_faces`,
     :func:`~cubeseg.pointcloud.ground.write_ground` (only with ``settings.ground``),
     :func:`~cubeseg.segmentation.infer.predict_faces`,
-    :func:`~cubeseg.projection.reproject.label_scan` (ground never stem when ``settings.ground`` is
-    given; the 3D refinement unless ``settings.refine`` is False; the LAS classes of
-    ``reprojection.las_classes``, on by default, unless ``settings.las_classes`` is False) and
+    :func:`~cubeseg.projection.reproject.label_scan` (ground never stem when
+    ``settings.ground`` is given; the 3D refinement unless ``settings.refine`` is False; the
+    LAS classes of ``reprojection.las_classes``, on by default, unless
+    ``settings.las_classes`` is False) and
     :func:`~cubeseg.inventory.inventory.write_inventory` (only with ``inventory``, which
     needs a ground method: ``csf`` is used when ``settings.ground`` is None).
 

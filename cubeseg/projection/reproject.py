@@ -348,8 +348,8 @@ def reproject_probabilities(
     36 bytes per donor it holds): over all of them up to 20 M, else over a slab of at most
     20 M and its margin, and once over those in the cubes around the hidden points that
     need more (see ``cubeseg.projection.neighbours._borrow``; this second tree grows with
-    the scan's isolated hidden points). Time is dominated by the trees' builds and the hidden points' queries (both on
-    the kernels' threads).
+    the scan's isolated hidden points). Time is dominated by the trees' builds and the
+    hidden points' queries (both on the kernels' threads).
     """
     stem_prob, n_views, _ = _reproject(
         face,
