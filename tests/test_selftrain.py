@@ -92,24 +92,6 @@ def test_far_pixels_are_ignored_with_max_range(tmp_path: Path) -> None:
         pseudo_masks(tmp_path / "l.laz", tmp_path / "f.zarr", max_range_m=0)
 
 
-def test_far_background_is_ignored_and_far_stems_kept(tmp_path: Path) -> None:
-    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=32)
-    index = arrays["point_index"]
-    depth = np.asarray(zarr.open_group(str(tmp_path / "f.zarr"), mode="r")["depth"])
-    labels = (np.random.default_rng(2).random(index.size) < 0.3).astype(np.uint8)
-    write_labeled(tmp_path / "l.laz", labels)
-    cut = float(np.nanmedian(depth[index >= 0]))
-    masks = pseudo_masks(tmp_path / "l.laz", tmp_path / "f.zarr", far_background_m=cut)
-    seen = index >= 0
-    label = np.where(seen, labels[np.maximum(index, 0)], 0)
-    far, near = seen & (depth > cut), seen & (depth <= cut)
-    assert (far & (label == 0)).any() and (masks[far & (label == 0)] == IGNORE).all()
-    assert (far & (label == 1)).any() and (masks[far & (label == 1)] == 1).all()
-    np.testing.assert_array_equal(masks[near], label[near])
-    with pytest.raises(ConfigError, match="far_background_m"):
-        pseudo_masks(tmp_path / "l.laz", tmp_path / "f.zarr", far_background_m=-1.0)
-
-
 def test_stem_outlines_are_ignored_on_both_sides(tmp_path: Path) -> None:
     index = write_bar_faces(tmp_path / "f.zarr")
     labels = np.zeros(16 * 16, np.uint8)
@@ -239,7 +221,6 @@ def test_a_model_needs_the_channels_it_was_trained_on(teacher: Path, tmp_path: P
         {"channels": ["rgb", "x"]},
         {"precision": "float16"},
         {"max_range_m": 0},
-        {"far_background_m": 0},
     ],
 )
 def test_bad_settings_name_the_key(settings: dict) -> None:

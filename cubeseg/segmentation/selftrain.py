@@ -114,7 +114,6 @@ def pseudo_masks(
     *,
     border_px: int = 0,
     max_range_m: float | None = None,
-    far_background_m: float | None = None,
 ) -> np.ndarray:
     """Face masks from a labelled scan's checked labels.
 
@@ -144,11 +143,9 @@ def pseudo_masks(
     """
     if int(border_px) < 0:
         raise ConfigError(f"selftrain.border_px must be >= 0, got {border_px!r}")
-    for key, value in (("max_range_m", max_range_m), ("far_background_m", far_background_m)):
-        if value is not None and not value > 0:
-            raise ConfigError(f"selftrain.{key} must be > 0 or null, got {value!r}")
-    need_depth = max_range_m is not None or far_background_m is not None
-    faces = open_faces(faces_zarr, ("point_index",) + (("depth",) if need_depth else ()))
+    if max_range_m is not None and not max_range_m > 0:
+        raise ConfigError(f"selftrain.max_range_m must be > 0 or null, got {max_range_m!r}")
+    faces = open_faces(faces_zarr, ("point_index",) + (() if max_range_m is None else ("depth",)))
     labels = read_point_labels(labeled_laz)
     n_points = faces.attrs.get("n_points")
     if n_points is not None and int(n_points) != len(labels):
@@ -175,12 +172,8 @@ def pseudo_masks(
         near_other = ndimage.binary_dilation(~stem & ~empty, structure=footprint)
         masks[near_stem & near_other] = IGNORE
     masks[empty] = IGNORE
-    if need_depth:
-        depth = np.asarray(faces["depth"][...])
-        if far_background_m is not None:
-            masks[(masks == 0) & (depth > float(far_background_m))] = IGNORE
-        if max_range_m is not None:
-            masks[depth > float(max_range_m)] = IGNORE
+    if max_range_m is not None:
+        masks[np.asarray(faces["depth"][...]) > float(max_range_m)] = IGNORE
     return masks
 
 
@@ -210,8 +203,6 @@ class SelfTrainSettings:
         Ignored band on each side of a stem outline (:func:`pseudo_masks`).
     max_range_m
         Pixels farther than this from the scanner are ignored (:func:`pseudo_masks`).
-    far_background_m
-        Background pixels farther than this are ignored (:func:`pseudo_masks`).
     tone
         The training faces get the teacher's tone correction (its ``photo_tone``,
         :func:`cubeseg.segmentation.tone.match_tone`), which the student keeps for its
@@ -235,7 +226,6 @@ class SelfTrainSettings:
     learning_rate: float = 1e-3
     border_px: int = 0
     max_range_m: float | None = None
-    far_background_m: float | None = None
     tone: bool = True
     color_jitter: bool = True
     precision: str = "auto"
@@ -260,13 +250,12 @@ class SelfTrainSettings:
             ("learning_rate", cfg.learning_rate > 0),
             ("border_px", cfg.border_px >= 0),
             ("max_range_m", cfg.max_range_m is None or cfg.max_range_m > 0),
-            ("far_background_m", cfg.far_background_m is None or cfg.far_background_m > 0),
         ):
             if not ok:
                 raise ConfigError(
                     f"selftrain.{key}: got {getattr(cfg, key)!r}; expected steps >= 1, "
                     "batch_size >= 2, crop >= 32, learning_rate > 0, border_px >= 0, "
-                    "max_range_m and far_background_m > 0 or null."
+                    "max_range_m > 0 or null."
                 )
         return cfg
 
@@ -288,7 +277,6 @@ def _load_faces(
     channels: tuple[str, ...],
     border_px: int,
     max_range_m: float | None = None,
-    far_background_m: float | None = None,
 ) -> _Faces:
     if len(faces_zarrs) != len(labeled) or not faces_zarrs:
         raise ConfigError(
@@ -307,13 +295,7 @@ def _load_faces(
         if "intensity" in channels:
             parts["i"].append(np.asarray(faces["intensity"][...], np.float32).reshape(v * f, s, s))
         parts["m"].append(
-            pseudo_masks(
-                lz,
-                fz,
-                border_px=border_px,
-                max_range_m=max_range_m,
-                far_background_m=far_background_m,
-            ).reshape(v * f, s, s)  # fmt: skip
+            pseudo_masks(lz, fz, border_px=border_px, max_range_m=max_range_m).reshape(v * f, s, s)
         )
     sizes = {p.shape[1:] for p in parts["index"]}
     if len(sizes) > 1:
@@ -464,10 +446,7 @@ def train_selftrain(
                 f"selftrain.crop: {cfg.crop} is not a multiple of {multiple} "
                 "(2 ** number of decoder blocks); use e.g. 192."
             )
-        data = _load_faces(
-            faces_zarrs, labeled, cfg.channels, cfg.border_px, cfg.max_range_m,
-            cfg.far_background_m,
-        )  # fmt: skip
+        data = _load_faces(faces_zarrs, labeled, cfg.channels, cfg.border_px, cfg.max_range_m)
         tone = tset.get("photo_tone") if cfg.tone else None
         if tone is not None:
             data.rgb = match_tone(data.rgb, data.index < 0, tone)

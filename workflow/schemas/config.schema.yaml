@@ -168,7 +168,6 @@ properties:
       learning_rate: {type: number, exclusiveMinimum: 0, default: 0.001, description: Adam learning rate}
       border_px: {type: integer, minimum: 0, default: 0, description: pixels on each side of a stem outline that the loss ignores}
       max_range_m: {type: ["null", number], exclusiveMinimum: 0, default: null, description: "pixels whose point is farther from the scanner than this are ignored by the loss (null: none)"}
-      far_background_m: {type: ["null", number], exclusiveMinimum: 0, default: null, description: "pseudo-background pixels farther from the scanner than this are ignored by the loss, stem pixels kept (null: none)"}
       tone: {type: boolean, default: true, description: "the training faces get the teacher's tone correction (inference.tone), which the self-trained model's inference then applies too"}
       color_jitter: {type: boolean, default: true, description: "each crop gets a random tone (gamma, white balance, saturation), so the network does not learn one camera's colours"}
       precision: {type: string, enum: [auto, bfloat16, float32], default: auto, description: "auto: the training steps in bfloat16 (autocast; weights and loss float32) where the processor computes it natively (CUDA, or a CPU with AVX512-BF16 or AMX), else float32; bfloat16 or float32 force one"}
