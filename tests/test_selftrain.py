@@ -19,7 +19,6 @@ from cubeseg.segmentation.selftrain import (
     IGNORE,
     SelfTrainSettings,
     _student,
-    hard_negatives,
     masked_dice_bce_loss,
     native_bfloat16,
     pseudo_masks,
@@ -29,25 +28,24 @@ from cubeseg.segmentation.selftrain import (
 from cubeseg.segmentation.train import load_model
 
 
-def write_labeled(
-    path: Path, stem_label: np.ndarray, seed: int = 0, stem_prob: np.ndarray | None = None
-) -> Path:
-    """A real LAZ with ``stem_label`` (and ``stem_prob`` if given) and the truth dimensions
-    ``gt_label``, ``tree_id``."""
+def write_labeled(path: Path, stem_label: np.ndarray, seed: int = 0) -> Path:
+    """A real LAZ with ``stem_label`` and the truth dimensions ``gt_label``, ``tree_id``."""
     rng = np.random.default_rng(seed)
     n = len(stem_label)
     header = laspy.LasHeader(point_format=6, version="1.4")
     header.scales = np.array([0.001, 0.001, 0.001])
-    dims = [("gt_label", np.uint8), ("tree_id", np.uint32), ("stem_label", np.uint8)]
-    dims += [] if stem_prob is None else [("stem_prob", np.float32)]
-    header.add_extra_dims([laspy.ExtraBytesParams(k, t) for k, t in dims])
+    header.add_extra_dims(
+        [
+            laspy.ExtraBytesParams("gt_label", np.uint8),
+            laspy.ExtraBytesParams("tree_id", np.uint32),
+            laspy.ExtraBytesParams("stem_label", np.uint8),
+        ]
+    )
     las = laspy.LasData(header)
     las.x, las.y, las.z = (rng.uniform(-10, 10, n) for _ in range(3))
     las.gt_label = rng.integers(0, 2, n).astype(np.uint8)
     las.tree_id = rng.integers(0, 30, n).astype(np.uint32)
     las.stem_label = stem_label.astype(np.uint8)
-    if stem_prob is not None:
-        las.stem_prob = stem_prob.astype(np.float32)
     las.write(str(path))
     return path
 
@@ -214,41 +212,6 @@ def test_a_model_needs_the_channels_it_was_trained_on(teacher: Path, tmp_path: P
     assert not (tmp_path / "p.zarr").exists()
 
 
-def test_hard_negatives_are_what_the_teachers_network_alone_called_stem(tmp_path: Path) -> None:
-    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=32)
-    index = arrays["point_index"]
-    rng = np.random.default_rng(4)
-    labels = (rng.random(index.size) < 0.3).astype(np.uint8)
-    prob = rng.random(index.size).astype(np.float32)
-    prob[::7] = np.nan  # points no face saw directly
-    write_labeled(tmp_path / "l.laz", labels, stem_prob=prob)
-    hard = hard_negatives(tmp_path / "l.laz", tmp_path / "f.zarr", 0.5)
-    seen = index >= 0
-    point = np.maximum(index, 0)
-    expected = seen & (np.nan_to_num(prob, nan=0.0)[point] >= 0.5) & (labels[point] == 0)
-    assert expected.any() and not expected.all()
-    np.testing.assert_array_equal(hard, expected)
-
-
-def test_hard_crops_train_and_are_recorded(teacher: Path, tmp_path: Path) -> None:
-    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
-    n = int(arrays["point_index"].max()) + 1
-    rng = np.random.default_rng(5)
-    write_labeled(
-        tmp_path / "l.laz", (rng.random(n) < 0.3).astype(np.uint8),
-        stem_prob=rng.random(n).astype(np.float32),
-    )  # fmt: skip
-    cfg = SelfTrainSettings.from_config(
-        {"steps": 2, "batch_size": 4, "crop": 32, "hard_crops": 0.5, "channels": ["rgb"]}
-    )
-    out = train_selftrain(
-        teacher, [tmp_path / "f.zarr"], [tmp_path / "l.laz"], tmp_path / "s.pt", settings=cfg
-    )
-    assert out["steps"] == 2
-    _, settings = load_model(tmp_path / "s.pt")
-    assert settings["selftrain"]["hard_crops"] == 0.5
-
-
 @pytest.mark.parametrize(
     "settings",
     [
@@ -258,7 +221,6 @@ def test_hard_crops_train_and_are_recorded(teacher: Path, tmp_path: Path) -> Non
         {"channels": ["rgb", "x"]},
         {"precision": "float16"},
         {"max_range_m": 0},
-        {"hard_crops": 1.5},
     ],
 )
 def test_bad_settings_name_the_key(settings: dict) -> None:

@@ -49,7 +49,6 @@ __all__ = [
     "masked_dice_bce_loss",
     "native_bfloat16",
     "pseudo_masks",
-    "hard_negatives",
     "read_point_labels",
     "train_selftrain",
     "train_step",
@@ -92,15 +91,7 @@ def read_point_labels(
 
     Only the extra bytes are decompressed; ``gt_label`` and ``tree_id`` are never read.
     """
-    return _read_extra(labeled_laz, "stem_label", np.uint8, chunk_points)
-
-
-def _read_extra(
-    labeled_laz: str | os.PathLike[str], name: str, dtype: type, chunk_points: int = 2_000_000
-) -> np.ndarray:
-    """One extra dimension of every point of a labelled LAZ (only the extra bytes are
-    decompressed)."""
-    require_dimensions(labeled_laz, (name,))
+    require_dimensions(labeled_laz, ("stem_label",))
     sel = laspy.DecompressionSelection.XY_RETURNS_CHANNEL | (
         laspy.DecompressionSelection.ALL_EXTRA_BYTES
     )
@@ -108,26 +99,13 @@ def _read_extra(
     try:
         with laspy.open(labeled_laz, decompression_selection=sel) as reader:
             for chunk in reader.chunk_iterator(chunk_points):
-                parts.append(np.asarray(chunk[name], dtype=dtype))
+                parts.append(np.asarray(chunk["stem_label"], dtype=np.uint8))
     except (laspy.errors.LaspyException, ValueError, OSError) as exc:
         raise ScanReadError(
             f"{labeled_laz}: reading the labelled scan failed ({exc}); the file may be "
             "truncated. Delete it and rerun the reproject rule."
         ) from exc
-    return np.concatenate(parts) if parts else np.empty(0, dtype)
-
-
-def hard_negatives(
-    labeled_laz: str | os.PathLike[str], faces_zarr: str | os.PathLike[str], threshold: float
-) -> np.ndarray:
-    """(V, F, S, S) bool: pixels whose point the teacher's network called stem
-    (``stem_prob >= threshold``) and its 3D steps did not (``stem_label`` 0): the poles,
-    shrubs and crown pieces that look like stems. Reads the teacher's own outputs only."""
-    index = np.asarray(open_faces(faces_zarr, ("point_index",))["point_index"][...])
-    labels = read_point_labels(labeled_laz)
-    with np.errstate(invalid="ignore"):
-        hard = (_read_extra(labeled_laz, "stem_prob", np.float32) >= threshold) & (labels == 0)
-    return (index >= 0) & hard[np.maximum(index, 0)]
+    return np.concatenate(parts) if parts else np.empty(0, np.uint8)
 
 
 def pseudo_masks(
@@ -225,10 +203,6 @@ class SelfTrainSettings:
         Ignored band on each side of a stem outline (:func:`pseudo_masks`).
     max_range_m
         Pixels farther than this from the scanner are ignored (:func:`pseudo_masks`).
-    hard_crops
-        Share of each batch's crops centred on a random hard negative
-        (:func:`hard_negatives` at the reprojection threshold 0.5); the others are drawn
-        anywhere. 0: none.
     tone
         The training faces get the teacher's tone correction (its ``photo_tone``,
         :func:`cubeseg.segmentation.tone.match_tone`), which the student keeps for its
@@ -252,7 +226,6 @@ class SelfTrainSettings:
     learning_rate: float = 1e-3
     border_px: int = 0
     max_range_m: float | None = None
-    hard_crops: float = 0.0
     tone: bool = True
     color_jitter: bool = True
     precision: str = "auto"
@@ -277,13 +250,12 @@ class SelfTrainSettings:
             ("learning_rate", cfg.learning_rate > 0),
             ("border_px", cfg.border_px >= 0),
             ("max_range_m", cfg.max_range_m is None or cfg.max_range_m > 0),
-            ("hard_crops", 0.0 <= cfg.hard_crops <= 1.0),
         ):
             if not ok:
                 raise ConfigError(
                     f"selftrain.{key}: got {getattr(cfg, key)!r}; expected steps >= 1, "
                     "batch_size >= 2, crop >= 32, learning_rate > 0, border_px >= 0, "
-                    "max_range_m > 0 or null, hard_crops in [0, 1]."
+                    "max_range_m > 0 or null."
                 )
         return cfg
 
@@ -297,7 +269,6 @@ class _Faces:
     depth: np.ndarray | None  # (N, S, S) float32
     intensity: np.ndarray | None
     masks: np.ndarray  # (N, S, S) uint8 in {0, 1, IGNORE}
-    hard: np.ndarray | None = None  # flat indices into (N, S, S) of the hard negatives
 
 
 def _load_faces(
@@ -363,12 +334,6 @@ def _batch(
     rows = rng.integers(0, s - c + 1, cfg.batch_size)
     cols = rng.integers(0, s - c + 1, cfg.batch_size)
     flips = rng.random(cfg.batch_size) < 0.5
-    n_hard = int(round(cfg.hard_crops * cfg.batch_size))
-    if n_hard and data.hard is not None and data.hard.size:
-        k, r, q = np.unravel_index(rng.choice(data.hard, n_hard), (n, s, s))
-        pick[:n_hard] = k
-        rows[:n_hard] = np.clip(r - c // 2, 0, s - c)
-        cols[:n_hard] = np.clip(q - c // 2, 0, s - c)
 
     def crops(arr: np.ndarray | None) -> np.ndarray | None:
         if arr is None:
@@ -482,11 +447,6 @@ def train_selftrain(
                 "(2 ** number of decoder blocks); use e.g. 192."
             )
         data = _load_faces(faces_zarrs, labeled, cfg.channels, cfg.border_px, cfg.max_range_m)
-        if cfg.hard_crops > 0:
-            hard = [
-                hard_negatives(lz, fz, 0.5) for fz, lz in zip(faces_zarrs, labeled, strict=True)
-            ]
-            data.hard = np.flatnonzero(np.concatenate([h.reshape(-1) for h in hard]))
         tone = tset.get("photo_tone") if cfg.tone else None
         if tone is not None:
             data.rgb = match_tone(data.rgb, data.index < 0, tone)
