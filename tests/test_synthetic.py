@@ -606,3 +606,57 @@ def test_photo_settings_are_checked(tmp_path):
     with pytest.raises(ConfigError, match="count"):
         write_synthetic_photos(tmp_path / "p", PhotoSettings(seed=1, count=2), count=0)
     assert not (tmp_path / "p").exists()
+
+
+def _to_scene(xy: np.ndarray, summary: dict) -> np.ndarray:
+    """Scanner-frame (x, y) of a scan -> the scene frame, by the summary's pose."""
+    h = np.radians(summary["heading_deg"])
+    rot = np.array([[np.cos(h), -np.sin(h)], [np.sin(h), np.cos(h)]])
+    return xy @ rot.T + np.asarray(summary["scanner_origin_scene"][:2])
+
+
+def test_stations_of_one_seed_see_one_forest():
+    """Two stations of one seed: one scene, each scan in its own frame, the pose given."""
+    centre = scan_synthetic(seed=3, angular_step_deg=COARSE)
+    trees = centre["trees"]
+    # a clear spot 8 m from the centre, away from every stem
+    station = next(
+        (float(x), float(y))
+        for x, y in ((8, 0), (0, 8), (-8, 0), (0, -8), (6, 6))
+        if np.min(np.hypot(*(_to_scene(np.c_[trees["base_x"], trees["base_y"]], centre["summary"]) - (x, y)).T)) > 2.0
+    )  # fmt: skip
+    other = scan_synthetic(seed=3, angular_step_deg=COARSE, station_xy_m=station)
+    origin = other["summary"]["scanner_origin_scene"]
+    assert origin[:2] == pytest.approx(list(station))
+    assert other["summary"]["heading_deg"] == centre["summary"]["heading_deg"]
+    # the same trees, at the same scene positions, at other distances
+    a, b = centre["trees"], other["trees"]
+    np.testing.assert_array_equal(a["tree_id"], b["tree_id"])
+    pa = _to_scene(np.c_[a["base_x"], a["base_y"]], centre["summary"])
+    pb = _to_scene(np.c_[b["base_x"], b["base_y"]], other["summary"])
+    np.testing.assert_allclose(pa, pb, atol=1e-9)
+    breast = _to_scene(np.c_[b["x"], b["y"]], other["summary"])
+    np.testing.assert_allclose(b["distance_m"], np.hypot(*(breast - station).T), atol=1e-6)
+    # a tree's stem points from both stations lie on the same stem in the scene frame
+    seen = [t for t in np.unique(centre["tree_id"][centre["gt_label"] == 1]) if t > 0]
+    both = [t for t in seen if np.sum((other["tree_id"] == t) & (other["gt_label"] == 1)) > 20]
+    t = both[0]
+    ma = (centre["tree_id"] == t) & (centre["gt_label"] == 1) & (np.abs(centre["z"]) < 3)
+    mb = (other["tree_id"] == t) & (other["gt_label"] == 1) & (np.abs(other["z"]) < 3)
+    ca = _to_scene(np.c_[centre["x"][ma], centre["y"][ma]], centre["summary"]).mean(axis=0)
+    cb = _to_scene(np.c_[other["x"][mb], other["y"][mb]], other["summary"]).mean(axis=0)
+    i = int(np.flatnonzero(a["tree_id"] == t)[0])
+    assert np.hypot(*(ca - cb)) < a["dbh_m"][i] + 0.05  # the near sides of one stem
+
+
+def test_a_station_must_stand_on_free_ground_in_the_plot():
+    s = scan_synthetic(seed=3, angular_step_deg=COARSE)
+    trees = s["trees"]
+    i = int(np.argmin(trees["distance_m"]))
+    stem = _to_scene(np.c_[trees["base_x"][i : i + 1], trees["base_y"][i : i + 1]], s["summary"])
+    with pytest.raises(ConfigError, match=r"station_xy_m.*stem of tree .*move the station"):
+        scan_synthetic(seed=3, angular_step_deg=COARSE, station_xy_m=stem[0].tolist())
+    with pytest.raises(ConfigError, match=r"station_xy_m.*within plot_radius_m"):
+        scan_synthetic(seed=3, angular_step_deg=COARSE, station_xy_m=[100.0, 0.0])
+    with pytest.raises(ConfigError, match="station_xy_m"):
+        scan_synthetic(seed=3, angular_step_deg=COARSE, station_xy_m="centre")

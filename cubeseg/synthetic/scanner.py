@@ -1,6 +1,7 @@
 """A simulated single-station tripod TLS (RIEGL VZ-400-like) scanning a procedural forest.
 
-The scanner stands ``scanner_height_m`` above the terrain at the plot centre, turns
+The scanner stands ``scanner_height_m`` above the terrain at the plot centre (or at
+``station_xy_m``), turns
 through 360 deg in azimuth in columns ``angular_step_deg`` apart and, per column, fires
 rays from the lowest to the highest elevation of ``vertical_fov_deg`` in the same step.
 Only rays that hit something within ``max_range_m`` give a point (no sky points).
@@ -104,8 +105,13 @@ class ScanSettings:
         ``outer_radius_m: None`` becomes ``max_range_m``: the forest reaches as far as
         the scanner sees.
     scanner_height_m, heading_deg
-        The station above the terrain at the plot centre; scene-frame azimuth of the
-        scanner's x axis (``None`` draws it from the seed).
+        The station above the terrain; scene-frame azimuth of the scanner's x axis
+        (``None`` draws it from the seed).
+    station_xy_m
+        Where the station stands, in the scene frame (m from the plot centre, within
+        ``plot_radius_m``): scans of one seed from several stations see one forest, each
+        in its own scanner frame (the summary's ``scanner_origin_scene`` and
+        ``heading_deg`` give the pose).
     vertical_fov_deg, range_noise_m, max_range_m
         Elevations scanned; Gaussian range noise; rays with no hit closer give no point.
     camera
@@ -117,6 +123,7 @@ class ScanSettings:
     scene: SceneSettings = field(default_factory=SceneSettings)
     scanner_height_m: float = 1.5
     heading_deg: float | None = None
+    station_xy_m: tuple[float, float] = (0.0, 0.0)
     vertical_fov_deg: tuple[float, float] = (-40, 60)
     range_noise_m: float = 0.005
     max_range_m: float = 100.0
@@ -133,7 +140,14 @@ class ScanSettings:
             raise ConfigError(
                 f"synthetic setting scanner_height_m={self.scanner_height_m!r}: expected > 0"
             )
+        station = number_pair("synthetic setting", "station_xy_m", self.station_xy_m,
+                              "two numbers [x, y] (m)")  # fmt: skip
         scene = self.scene
+        if not (np.all(np.isfinite(station)) and np.hypot(*station) <= scene.plot_radius_m):
+            raise ConfigError(
+                f"synthetic setting station_xy_m={list(self.station_xy_m)!r}: expected a "
+                f"point within plot_radius_m ({scene.plot_radius_m} m) of the plot centre"
+            )
         if scene.outer_radius_m is None:
             outer = max(float(self.max_range_m), scene.plot_radius_m)
             scene = replace(scene, outer_radius_m=outer)
@@ -143,6 +157,7 @@ class ScanSettings:
             "scene": scene,
             "scanner_height_m": float(self.scanner_height_m),
             "heading_deg": None if self.heading_deg is None else float(self.heading_deg),
+            "station_xy_m": station,
             "vertical_fov_deg": _check_fov(self.vertical_fov_deg),
             "range_noise_m": float(self.range_noise_m),
             "max_range_m": float(self.max_range_m),
@@ -217,12 +232,39 @@ def scan_geometry(angular_step_deg: float, vertical_fov_deg) -> tuple[np.ndarray
 
 
 def _scanner_pose(scene: Scene, s: ScanSettings) -> tuple[np.ndarray, float]:
-    origin = np.array([0.0, 0.0, float(terrain_height(scene, 0.0, 0.0)) + s.scanner_height_m])
+    x, y = s.station_xy_m
+    origin = np.array([x, y, float(terrain_height(scene, x, y)) + s.scanner_height_m])
     heading_deg = s.heading_deg
     if heading_deg is None:
         rng = np.random.default_rng(np.random.SeedSequence([int(s.seed), 0x4EAD]))
         heading_deg = float(rng.random() * 360.0)
     return origin, float(heading_deg)
+
+
+#: Free space (m) a station needs around the tripod, beyond the radius of what stands there.
+_STATION_CLEARANCE_M = 0.5
+
+
+def _check_station_clear(scene: Scene, station_xy: tuple[float, float]) -> None:
+    """ConfigError when the station stands inside or next to a stem, pole or shrub."""
+    xy = np.asarray(station_xy, dtype=np.float64)
+    for what, centres, radius in (
+        ("the stem of tree", scene.tree_xy, scene.tree_dbh_m / 2),
+        ("pole", scene.pole_xy, scene.pole_radius_m),
+        ("shrub", scene.shrub_xyz[:, :2], scene.shrub_radius_m),
+    ):
+        if not len(centres):
+            continue
+        gap = np.hypot(*(centres - xy).T) - radius
+        i = int(np.argmin(gap))
+        if gap[i] < _STATION_CLEARANCE_M:
+            number = int(scene.tree_id[i]) if what.endswith("tree") else i
+            raise ConfigError(
+                f"synthetic setting station_xy_m={xy.tolist()!r}: the station stands "
+                f"{max(gap[i], 0.0):.2f} m from {what} {number} (at "
+                f"{np.round(centres[i], 2).tolist()}); a tripod needs "
+                f"{_STATION_CLEARANCE_M} m of free ground: move the station"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -242,6 +284,7 @@ class _Station:
     def set_up(cls, s: ScanSettings) -> _Station:
         az_deg, el_deg = scan_geometry(s.angular_step_deg, s.vertical_fov_deg)
         scene = make_scene(s.seed, s.scene)
+        _check_station_clear(scene, s.station_xy_m)
         origin, heading = _scanner_pose(scene, s)
         packed = pack_scene(scene)
         return cls(s, scene, packed, cull_table(packed, origin), origin, heading, az_deg, el_deg)

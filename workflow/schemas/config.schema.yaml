@@ -29,6 +29,7 @@ $defs:
       terrain_noise_m: {type: number, minimum: 0, default: 0.3, description: amplitude of terrain roughness}
       scanner_height_m: {type: number, exclusiveMinimum: 0, default: 1.5, description: scanner height above the ground}
       heading_deg: {type: [number, "null"], default: null, description: scanner heading; null draws one from the seed}
+      station_xy_m: {type: array, items: {type: number}, minItems: 2, maxItems: 2, default: [0.0, 0.0], description: "where the station stands in the scene (m from the plot centre, within plot_radius_m, on free ground); scans of one seed from several stations see one forest, each in its own scanner frame"}
       vertical_fov_deg: {type: array, items: {type: number, minimum: -90, maximum: 90}, minItems: 2, maxItems: 2, default: [-40, 60], description: lowest and highest elevation scanned}
       range_noise_m: {type: number, minimum: 0, default: 0.005, description: standard deviation of range noise}
       max_range_m: {type: number, exclusiveMinimum: 0, default: 100.0, description: returns beyond this range are dropped}
