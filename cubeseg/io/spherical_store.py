@@ -386,16 +386,3 @@ def parquet_metadata(path: str | os.PathLike[str]) -> dict[str, str]:
 def parquet_num_rows(path: str | os.PathLike[str]) -> int:
     """A Parquet file's number of rows, from its footer (pyarrow's errors as they are)."""
     return int(pq.read_metadata(str(path)).num_rows)
-
-
-def parquet_columns(path: str | os.PathLike[str]) -> list[str]:
-    """A Parquet file's column names, from its footer (pyarrow's errors as they are)."""
-    return list(pq.read_schema(str(path)).names)
-
-
-def read_parquet_columns(
-    path: str | os.PathLike[str], columns: Sequence[str]
-) -> dict[str, np.ndarray]:
-    """The ``columns`` of a Parquet file as numpy arrays (Arrow's ``to_numpy``)."""
-    table = pq.ParquetFile(str(path)).read(columns=list(columns))
-    return {c: table.column(c).to_numpy() for c in columns}

@@ -44,7 +44,7 @@ from cubeseg.inventory.table import INVENTORY_COLUMNS
 from cubeseg.io.files import atomic_output
 from cubeseg.io.lasout import write_labeled_las
 from cubeseg.io.pose import quaternion_to_matrix
-from cubeseg.io.stores import parquet_columns, parquet_metadata, read_parquet_columns
+from cubeseg.io.stores import open_spherical
 from cubeseg.peers import threedfin_runner as runner
 
 __all__ = [
@@ -522,24 +522,14 @@ def threedfin_tree_table(
 
 
 def _read_points(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
-    """x, y, z (scanner frame), valid and the transform metadata of a spherical Parquet."""
-    try:
-        names = parquet_columns(path)
-    except Exception as exc:  # pyarrow raises several types for a missing/corrupt file
-        raise FormatError(
-            f"{path}: cannot open the spherical Parquet ({exc}); re-run the spherical rule."
-        ) from exc
+    """x, y, z (scanner frame), valid and the transform metadata of a spherical Parquet
+    (opened and checked once by :func:`cubeseg.io.stores.open_spherical`)."""
     need = ("x", "y", "z", "valid")
-    missing = [c for c in need if c not in names]
-    if missing:
-        raise FormatError(
-            f"{path}: spherical Parquet lacks column(s) {', '.join(missing)}; expected "
-            f"{', '.join(need)}. Re-run the spherical rule."
-        )
-    meta = parquet_metadata(path)
-    cols = read_parquet_columns(path, need)
-    xyz = np.column_stack([cols[c] for c in ("x", "y", "z")])
-    valid = cols["valid"].astype(bool)
+    sph = open_spherical(path, columns=need)
+    table = sph.parquet.read(columns=list(need))
+    xyz = np.column_stack([table.column(c).to_numpy() for c in ("x", "y", "z")])
+    valid = table.column("valid").to_numpy().astype(bool)
+    meta = sph.metadata
     frame = {
         "origin": json.loads(meta.get("cubeseg.origin", "[0, 0, 0]")),
         "yaw_deg": float(meta.get("cubeseg.yaw_deg", "0.0")),
