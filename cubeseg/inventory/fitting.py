@@ -5,7 +5,10 @@
 least-squares fit on its inliers, repeated until the inliers settle. :func:`fit_cylinder`
 fits a tapered, leaning cylinder to the points of several slices at once, started from a
 slice's circle. A single station sees at most half of a stem's circumference: both fits
-take the scanner's position, so that points on the far side are never inliers.
+take the scanner's position, so that points on the far side are never inliers. A plot of
+several registered stations gives each point its own station's position (an (N, 2)
+``viewpoint``): a point can then be an inlier on the side of the stem that faces the station
+that saw it, and the stations together can cover the whole circle.
 """
 
 from __future__ import annotations
@@ -108,12 +111,19 @@ def _radius_se(jac: np.ndarray, res: np.ndarray, radius_column: int = 2) -> floa
         return float("inf")
 
 
-def arc_coverage_deg(xy: np.ndarray, centre: Sequence[float]) -> float:
+def arc_coverage_deg(
+    xy: np.ndarray, centre: Sequence[float], groups: np.ndarray | None = None
+) -> float:
     """Angle (degrees) of the circumference around ``centre`` that the points cover.
 
     The points' directions from the centre are sorted; the covered arc is 360 degrees
     minus the largest gap between neighbouring directions (the wrap-around included).
     One point covers 0 degrees; points all round cover nearly 360.
+
+    With ``groups`` (the station of each point, a plot of several stations) each
+    station's points cover their own arc so, and the coverage is the angle of the union of
+    those arcs: two stations' slivers on either side of a stem cover the slivers, not the
+    circumference between them. One group gives the same angle as none.
 
     Parameters
     ----------
@@ -121,6 +131,8 @@ def arc_coverage_deg(xy: np.ndarray, centre: Sequence[float]) -> float:
         (N, 2) points.
     centre
         (cx, cy).
+    groups
+        (N,) integer label of each point's station, or None.
 
     Examples
     --------
@@ -129,11 +141,37 @@ def arc_coverage_deg(xy: np.ndarray, centre: Sequence[float]) -> float:
     180.0
     """
     xy = np.asarray(xy, dtype=np.float64)
+    if groups is not None and len(np.unique(groups)) > 1:
+        return _union_arc_deg(xy, centre, np.asarray(groups))
     if len(xy) < 2:
         return 0.0
     ang = np.sort(np.arctan2(xy[:, 1] - centre[1], xy[:, 0] - centre[0]))
     gaps = np.diff(np.concatenate([ang, ang[:1] + 2 * np.pi]))
     return float(np.degrees(2 * np.pi - gaps.max()))
+
+
+def _union_arc_deg(xy: np.ndarray, centre: Sequence[float], groups: np.ndarray) -> float:
+    """The angle of the union of each group's arc (:func:`arc_coverage_deg` of one group:
+    its directions from the end of its largest gap round to the start of it)."""
+    spans = []  # (start, end) in radians, start in [0, 2 pi), end > start
+    for g in np.unique(groups):
+        q = xy[groups == g]
+        if len(q) < 2:
+            continue
+        ang = np.sort(np.mod(np.arctan2(q[:, 1] - centre[1], q[:, 0] - centre[0]), 2 * np.pi))
+        gaps = np.diff(np.concatenate([ang, ang[:1] + 2 * np.pi]))
+        k = int(np.argmax(gaps))
+        start = ang[(k + 1) % len(ang)]
+        end = start + 2 * np.pi - gaps[k]
+        spans += [(start, min(end, 2 * np.pi))] + (
+            [(0.0, end - 2 * np.pi)] if end > 2 * np.pi else []
+        )
+    total, reach = 0.0, 0.0
+    for a, b in sorted(spans):
+        if b > reach:
+            total += b - max(a, reach)
+            reach = b
+    return float(np.degrees(total))
 
 
 def _circumcircles(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -228,13 +266,46 @@ def _facing(dx: np.ndarray, dy: np.ndarray, view: np.ndarray | None) -> np.ndarr
     return (dx * vx + dy * vy) / norm > _COS_VISIBLE
 
 
+def _towards(
+    viewpoint: np.ndarray, cx: float | np.ndarray, cy: float | np.ndarray
+) -> tuple[np.ndarray, np.ndarray] | np.ndarray:
+    """The direction from a centre to the scanner: of a (2,) viewpoint, or per point of an
+    (N, 2) one (each point's own station)."""
+    if viewpoint.ndim == 1:
+        return viewpoint - np.asarray((cx, cy))
+    return viewpoint[:, 0] - cx, viewpoint[:, 1] - cy
+
+
+def _viewpoints(
+    viewpoint: Sequence[float] | np.ndarray | None, n: int, mean: np.ndarray
+) -> np.ndarray | None:
+    """The viewpoint, (2,) or (N, 2) per point, checked and moved by the points' ``mean``."""
+    if viewpoint is None:
+        return None
+    vp = np.asarray(viewpoint, dtype=np.float64)
+    if vp.ndim == 2 and (vp.shape[0] != n or vp.shape[1] < 2):
+        raise ValueError(
+            f"viewpoint has shape {vp.shape}; expected (2,), one scanner, or ({n}, 2), the "
+            "station of each of the points"
+        )
+    return vp[..., :2] - mean
+
+
+def _station_groups(vp: np.ndarray | None, inliers: np.ndarray) -> np.ndarray | None:
+    """The station of each inlier (a label per distinct per-point viewpoint), or None for
+    one scanner."""
+    if vp is None or vp.ndim == 1:
+        return None
+    return np.unique(vp[inliers], axis=0, return_inverse=True)[1].ravel()
+
+
 def _connected(
     p: np.ndarray, circle: tuple[float, float, float], thr: float, viewpoint: np.ndarray | None
 ) -> np.ndarray:
     """Points within ``thr`` of the circle on its visible side, without the strays of
     :func:`_isolated`."""
     dx, dy = p[:, 0] - circle[0], p[:, 1] - circle[1]
-    view = None if viewpoint is None else viewpoint - np.asarray(circle[:2])
+    view = None if viewpoint is None else _towards(viewpoint, circle[0], circle[1])
     inl = (np.abs(np.hypot(dx, dy) - circle[2]) < thr) & _facing(dx, dy, view)
     idx = np.flatnonzero(inl)
     inl[idx[_isolated(np.arctan2(dy[idx], dx[idx]))]] = False
@@ -267,8 +338,11 @@ def _ransac_circle(
     dx, dy = ps[None, :, 0] - ux[:, None], ps[None, :, 1] - uy[:, None]
     dist = np.abs(np.hypot(dx, dy) - r[:, None])
     inl = dist < thr
-    if vp is not None:
+    if vp is not None and vp.ndim == 1:
         inl &= _facing(dx, dy, ((vp[0] - ux)[:, None], (vp[1] - uy)[:, None]))
+    elif vp is not None:  # each point's own station
+        vs = vp if score_idx is None else vp[score_idx]
+        inl &= _facing(dx, dy, (vs[None, :, 0] - ux[:, None], vs[None, :, 1] - uy[:, None]))
     count = inl.sum(axis=1)
     # most inliers; among equals the smallest summed inlier residual
     cost = np.where(inl, dist, 0.0).sum(axis=1)
@@ -300,7 +374,7 @@ def fit_circle(
     inlier_threshold: float = 0.015,
     iterations: int = 300,
     max_radius: float = float("inf"),
-    viewpoint: Sequence[float] | None = None,
+    viewpoint: Sequence[float] | np.ndarray | None = None,
     seed: int = 0,
 ) -> CircleFit | None:
     """Fit a circle to 2D points robustly (RANSAC, then geometric least squares).
@@ -322,7 +396,10 @@ def fit_circle(
         faces it: with a viewpoint, points more than :data:`VISIBLE_DEG` around the circle
         from the direction to the scanner cannot be the stem's and are never inliers (the
         points of another object behind or beside the stem that happen to lie on the
-        circle's far side).
+        circle's far side). An (N, 2) array gives each point its own scanner (a plot of
+        several registered stations): a point can be an inlier only on the side of the
+        circle that faces the station that saw it, so that stations on several sides
+        together give the whole circle.
     seed
         Seed of the draws (the result is deterministic for given points and seed).
 
@@ -356,7 +433,7 @@ def fit_circle(
     thr = float(inlier_threshold)
     mean = xy.mean(axis=0)
     p = xy - mean  # centred: better conditioned sums
-    vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)[:2] - mean
+    vp = _viewpoints(viewpoint, n, mean)
     circle = _ransac_circle(p, thr, int(iterations), max_radius, vp, seed)
     if circle is None:
         return None
@@ -375,7 +452,7 @@ def fit_circle(
         residual=float(np.sqrt(np.mean(res * res))),
         n_inliers=int(inliers.sum()),
         n_points=n,
-        arc_deg=arc_coverage_deg(q, circle[:2]),
+        arc_deg=arc_coverage_deg(q, circle[:2], _station_groups(vp, inliers)),
         r_se=_radius_se(jac, res),
         inliers=inliers,
     )
@@ -407,7 +484,7 @@ def fit_cylinder(
     *,
     inlier_threshold: float = 0.015,
     taper: bool = True,
-    viewpoint: Sequence[float] | None = None,
+    viewpoint: Sequence[float] | np.ndarray | None = None,
 ) -> CylinderFit | None:
     """Fit a tapered, leaning cylinder to points by geometric least squares on its inliers.
 
@@ -422,8 +499,9 @@ def fit_cylinder(
     taper
         Fit the taper (else a straight cylinder, ``taper = 0``).
     viewpoint
-        The scanner's (x, y), or None: as in :func:`fit_circle`, only points on the side of
-        the axis that faces it can be inliers.
+        The scanner's (x, y), (N, 2) each point's own station, or None: as in
+        :func:`fit_circle`, only points on the side of the axis that faces their scanner can
+        be inliers.
 
     Returns
     -------
@@ -445,14 +523,16 @@ def fit_cylinder(
     cx, cy, r, lx, ly = (float(v) for v in start)
     p = np.array([cx - mean[0], cy - mean[1], r] + ([0.0] if taper else []) + [lx, ly])
     thr = float(inlier_threshold)
-    vp = None if viewpoint is None else np.asarray(viewpoint, dtype=np.float64)[:2] - mean
+    vp = _viewpoints(viewpoint, len(q), mean)
+    if vp is not None:
+        vx, vy = (vp[0], vp[1]) if vp.ndim == 1 else (vp[:, 0], vp[:, 1])
 
     def select(p: np.ndarray, width: float) -> np.ndarray:
         res, u, v, _ = _cyl_residuals(p, q, taper)
         if vp is None:
             return np.abs(res) < width
         # direction from the axis (at each point's height) to the scanner
-        view = (vp[0] - p[0] - p[-2] * q[:, 2], vp[1] - p[1] - p[-1] * q[:, 2])
+        view = (vx - p[0] - p[-2] * q[:, 2], vy - p[1] - p[-1] * q[:, 2])
         return (np.abs(res) < width) & _facing(u, v, view)
 
     inliers = select(p, 2 * thr)
@@ -485,7 +565,7 @@ def fit_cylinder(
         residual=float(np.sqrt(np.mean(res * res))),
         n_inliers=int(inliers.sum()),
         n_points=len(q),
-        arc_deg=arc_coverage_deg(np.column_stack([u, v]), (0.0, 0.0)),
+        arc_deg=arc_coverage_deg(np.column_stack([u, v]), (0.0, 0.0), _station_groups(vp, inliers)),
         r_se=_radius_se(jac, res),
         inliers=inliers,
     )
