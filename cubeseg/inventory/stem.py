@@ -6,6 +6,10 @@ above the ground) and at the check heights, fits each with
 (:func:`cubeseg.inventory.fitting.fit_cylinder`) and checks the fit (:data:`REASONS`): a DBH
 is given only where it can be trusted. The settings and their defaults are
 :data:`INVENTORY_DEFAULTS` (config ``inventory``), checked by :func:`check_settings`.
+
+The scanner's position ``sxy`` is (2,) for a stem seen from one station, or (N, 2), each
+point's own station, for a stem seen from several stations of a plot; every step that uses
+it takes each point's own (:func:`_at` cuts it along with the points).
 """
 
 from __future__ import annotations
@@ -113,6 +117,17 @@ def check_settings(settings: Mapping[str, Any]) -> dict[str, Any]:
     return s
 
 
+def _at(sxy: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """The scanner position(s) of the points ``sel``: the one (2,) scanner, or theirs."""
+    return sxy if sxy.ndim == 1 else sxy[sel]
+
+
+def _stations(sxy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct scanner positions (K, 2) of (N, 2) per-point ones, and each point's."""
+    views, which = np.unique(sxy, axis=0, return_inverse=True)
+    return views, which.ravel()
+
+
 def _lean(xyz: np.ndarray, h: np.ndarray) -> np.ndarray:
     """Horizontal offset of the stem axis per metre of height (2,), from the lower stem's PCA.
 
@@ -160,11 +175,12 @@ def _slice_fit(
         inlier_threshold=float(s["inlier_threshold_m"]),
         iterations=int(s["ransac_iterations"]),
         max_radius=max(4.0 * float(s["dbh_range_m"][1]), 1.0),
-        viewpoint=sxy,
+        viewpoint=_at(sxy, sel),
         seed=seed,
     )
     if out["fit"] is not None:
         out["xy"] = xy
+        out["view"] = _at(sxy, sel)
     return out
 
 
@@ -186,9 +202,7 @@ def _problems(
         out.append("small_arc")
     if 2 * fit.r_se > float(s["max_dbh_se_m"]):
         out.append("uncertain")
-    centre_d = math.hypot(fit.cx - scanner_xy[0], fit.cy - scanner_xy[1])
-    point_d = float(np.median(np.hypot(*(xy_inliers - scanner_xy).T)))
-    if centre_d <= point_d:
+    if _centre_in_front(fit, xy_inliers, scanner_xy):
         out.append("centre_in_front")
     lo, hi = (float(v) for v in s["dbh_range_m"])
     if not lo <= 2 * fit.r <= hi:
@@ -196,6 +210,19 @@ def _problems(
     if isinstance(fit, CylinderFit) and abs(fit.taper) > float(s["max_taper"]):
         out.append("implausible_taper")
     return out
+
+
+def _centre_in_front(fit: CircleFit | CylinderFit, xy_inliers: np.ndarray, sxy: np.ndarray) -> bool:
+    """Whether the centre is no farther from the scanner than the median inlier; with
+    per-point stations, whether the median over the inliers of (the centre's distance from
+    the point's station less the point's) is <= 0: one station, the same test."""
+    if sxy.ndim == 1:
+        centre_d = math.hypot(fit.cx - sxy[0], fit.cy - sxy[1])
+        point_d = float(np.median(np.hypot(*(xy_inliers - sxy).T)))
+        return centre_d <= point_d
+    centre_d = np.hypot(fit.cx - sxy[:, 0], fit.cy - sxy[:, 1])
+    point_d = np.hypot(*(xy_inliers - sxy).T)
+    return float(np.median(centre_d - point_d)) <= 0
 
 
 def _agree(d1: float, d2: float, tolerance: float) -> bool:
@@ -216,7 +243,9 @@ def _measure(
         f["problems"] = (
             ["too_few_points" if f["n"] < int(s["min_points"]) else "no_circle"]
             if f["fit"] is None
-            else _problems(f["fit"], f["xy"][f["fit"].inliers], f["n"], sxy, s)
+            else _problems(
+                f["fit"], f["xy"][f["fit"].inliers], f["n"], _at(f["view"], f["fit"].inliers), s
+            )
         )
         fits.append(f)
     result: dict[str, Any] = {"lean": lean, "fits": fits, "main": fits[0], "dbh": None}
@@ -279,12 +308,12 @@ def _cylinder_result(
         (c0[0], c0[1], start["fit"].r, lean[0], lean[1]),
         inlier_threshold=float(s["inlier_threshold_m"]),
         taper=bool(span_ok),
-        viewpoint=sxy,
+        viewpoint=_at(sxy, sel),
     )
     if fit is None:
         return {"fit": None, "problems": ["no_circle"], "centre": None}
     out: dict[str, Any] = {"fit": fit, "centre": np.array([fit.cx, fit.cy])}
-    out["problems"] = _cylinder_problems(fit, q, sxy, passing, s)
+    out["problems"] = _cylinder_problems(fit, q, _at(sxy, sel), passing, s)
     if np.hypot(*fit.lean) < _TAN_MAX_TILT:
         out["lean"] = fit.lean
     return out
@@ -302,7 +331,7 @@ def _cylinder_problems(
     bh = float(s["breast_height_m"])
     qi = q[fit.inliers]
     xy_axis = qi[:, :2] - np.outer(qi[:, 2], fit.lean)
-    problems = _problems(fit, xy_axis, len(q), sxy, s)
+    problems = _problems(fit, xy_axis, len(q), _at(sxy, fit.inliers), s)
     third = max(int(s["min_points"]) // 3, 1)
     near = np.count_nonzero(np.abs(qi[:, 2]) <= float(s["max_slice_half_width_m"]))
     below, above = np.count_nonzero(qi[:, 2] < 0), np.count_nonzero(qi[:, 2] > 0)
@@ -318,7 +347,7 @@ def _cylinder_problems(
     return problems
 
 
-def surface_centre(xy: np.ndarray, scanner_xy: Sequence[float]) -> np.ndarray:
+def surface_centre(xy: np.ndarray, scanner_xy: Sequence[float] | np.ndarray) -> np.ndarray:
     """The axis of a stem estimated from the points of its visible side alone (no circle).
 
     A single station sees the near half of a stem; its points, spread evenly across the
@@ -333,9 +362,16 @@ def surface_centre(xy: np.ndarray, scanner_xy: Sequence[float]) -> np.ndarray:
     xy
         (N, 2) points of one stem's slice.
     scanner_xy
-        Scanner position.
+        Scanner position (2,), or (N, 2) each point's own station: then each station's
+        points give their estimate and the estimates are averaged, weighted by the points.
     """
     xy = np.asarray(xy, dtype=np.float64)
+    sxy = np.asarray(scanner_xy, dtype=np.float64)
+    if sxy.ndim == 2:
+        views, which = _stations(sxy[:, :2])
+        counts = np.bincount(which, minlength=len(views))
+        est = [surface_centre(xy[which == k], views[k]) for k in range(len(views))]
+        return np.average(np.asarray(est), axis=0, weights=counts)
     c = xy.mean(axis=0)
     u = c - np.asarray(scanner_xy, dtype=np.float64)[:2]
     norm = math.hypot(*u)
@@ -344,8 +380,13 @@ def surface_centre(xy: np.ndarray, scanner_xy: Sequence[float]) -> np.ndarray:
     return c + u / norm * (math.pi / 4) * _half_width(xy, scanner_xy)
 
 
-def _half_width(xy: np.ndarray, scanner_xy: Sequence[float]) -> float:
-    """Half the width of the points across the line of sight (2nd to 98th percentile)."""
+def _half_width(xy: np.ndarray, scanner_xy: Sequence[float] | np.ndarray) -> float:
+    """Half the width of the points across the line of sight (2nd to 98th percentile); with
+    per-point stations the largest of the stations'."""
+    sxy = np.asarray(scanner_xy, dtype=np.float64)
+    if sxy.ndim == 2:
+        views, which = _stations(sxy[:, :2])
+        return max(_half_width(xy[which == k], views[k]) for k in range(len(views)))
     c = xy.mean(axis=0)
     u = c - np.asarray(scanner_xy, dtype=np.float64)[:2]
     norm = math.hypot(*u)
@@ -415,8 +456,8 @@ def _local_base(
     if not sel.any():
         sel = h <= float(h.min()) + 1.0
     pts = xyz[sel, :2] - np.outer(h[sel] - bh, lean0)
-    base_xy = surface_centre(pts, sxy) - lean0 * bh
-    inner = min(_half_width(pts, sxy), 1.0) + 0.15
+    base_xy = surface_centre(pts, _at(sxy, sel)) - lean0 * bh
+    inner = min(_half_width(pts, _at(sxy, sel)), 1.0) + 0.15
     local = _local_ground(ground_xyz, ground_tree, base_xy, inner)
     if local is not None and abs(local - base_z) <= _MAX_GROUND_SHIFT_M:
         return local
@@ -439,10 +480,10 @@ def _breast_height_centre(
     if "centroid" in result["main"]:
         sel = np.abs(h - bh) <= float(s["max_slice_half_width_m"])
         pts = xyz[sel, :2] - np.outer(h[sel] - bh, lean)
-        return surface_centre(pts, sxy)
+        return surface_centre(pts, _at(sxy, sel))
     # nothing at breast height: the lower stem's points, along the lean
     sel = h <= max(float(h.min()) + 1.0, bh)
-    c_low = surface_centre(xyz[sel, :2] - np.outer(h[sel] - h[sel].mean(), lean), sxy)
+    c_low = surface_centre(xyz[sel, :2] - np.outer(h[sel] - h[sel].mean(), lean), _at(sxy, sel))
     return c_low + lean * (bh - h[sel].mean())
 
 
@@ -450,7 +491,7 @@ def measure_stem(
     xyz: np.ndarray,
     height_m: np.ndarray,
     *,
-    scanner_xy: Sequence[float] = (0.0, 0.0),
+    scanner_xy: Sequence[float] | np.ndarray = (0.0, 0.0),
     ground_xyz: np.ndarray | None = None,
     ground_tree: Any = None,
     seed: int = 0,
@@ -465,8 +506,12 @@ def measure_stem(
     height_m
         (N,) height above ground of each point (NaN where unknown), from the ground rule.
     scanner_xy
-        Horizontal scanner position in the same coordinates (for ``distance_m`` and the
-        check that the fitted centre lies behind the visible surface).
+        Horizontal scanner position in the same coordinates (for the visible-side rule of
+        the fits, the check that the fitted centre lies behind the visible surface, the
+        position without a fit and ``distance_m``); or (N, 2), the position of each point's
+        own station, for a stem seen from several stations of a plot: each of those steps
+        then takes each point's own station, and ``distance_m`` is from the nearest of
+        them. Points all of one station give exactly the row of that station's (2,).
     ground_xyz, ground_tree
         The scan's ground points (G, 3) and a ``scipy.spatial.cKDTree`` of their ``x, y``:
         with ``local_ground`` the stem's base elevation comes from the ground around it
@@ -502,7 +547,7 @@ def measure_stem(
     s = check_settings(settings)
     xyz = np.asarray(xyz, dtype=np.float64)
     h = np.asarray(height_m, dtype=np.float64)
-    sxy = np.asarray(scanner_xy, dtype=np.float64)[:2]
+    sxy = _scanner_views(scanner_xy, len(xyz))
     bh = float(s["breast_height_m"])
     row: dict[str, Any] = {
         "dbh_m": np.nan,
@@ -519,9 +564,9 @@ def measure_stem(
         c = xyz[:, :2].mean(axis=0)
         row.update(x=c[0], y=c[1], z=zmin + bh, base_x=c[0], base_y=c[1], base_z=zmin)
         row.update(dbh_reason="no_height", seen_height_m=float(np.ptp(xyz[:, 2])))
-        row["distance_m"] = float(math.hypot(c[0] - sxy[0], c[1] - sxy[1]))
+        row["distance_m"] = _distance(c, sxy)
         return row
-    xyz, h = xyz[finite], h[finite]
+    xyz, h, sxy = xyz[finite], h[finite], _at(sxy, finite)
     terrain = xyz[:, 2] - h  # the ground rule's terrain model under each point
     base_z = float(np.median(terrain[h <= max(float(h.min()), bh) + 0.5]))
     local = _local_base(xyz, h, sxy, base_z, ground_xyz, ground_tree, s)
@@ -549,6 +594,30 @@ def measure_stem(
         base_y=float(base[1]),
         base_z=base_z,
         seen_height_m=float(h.max()),
-        distance_m=float(math.hypot(c_bh[0] - sxy[0], c_bh[1] - sxy[1])),
+        distance_m=_distance(c_bh, sxy),
     )
     return row
+
+
+def _scanner_views(scanner_xy: Sequence[float] | np.ndarray, n: int) -> np.ndarray:
+    """``scanner_xy`` as (2,), or (N, 2) per point when the points are of several stations."""
+    sxy = np.asarray(scanner_xy, dtype=np.float64)
+    if sxy.ndim == 1:
+        return sxy[:2]
+    if sxy.ndim != 2 or sxy.shape[0] != n or sxy.shape[1] < 2:
+        raise ValueError(
+            f"scanner_xy has shape {sxy.shape}; expected (2,), the scanner, or ({n}, 2), "
+            "the station of each of the stem's points"
+        )
+    sxy = sxy[:, :2]
+    if n and (sxy == sxy[0]).all():
+        return sxy[0].copy()  # one station: exactly its single-scan measurement
+    return sxy
+
+
+def _distance(c: np.ndarray, sxy: np.ndarray) -> float:
+    """Horizontal distance of ``c`` from the scanner, or from the nearest of the stations."""
+    if sxy.ndim == 1:
+        return float(math.hypot(c[0] - sxy[0], c[1] - sxy[1]))
+    views, _ = _stations(sxy)
+    return float(np.hypot(views[:, 0] - c[0], views[:, 1] - c[1]).min())
