@@ -52,11 +52,13 @@ def tree_inventory(
     instance: np.ndarray,
     stem_prob: np.ndarray | None = None,
     *,
-    scanner_xy: Sequence[float] = (0.0, 0.0),
+    scanner_xy: Sequence[float] | None = None,
     ground_xyz: np.ndarray | None = None,
+    stations: np.ndarray | None = None,
+    scanners_xy: np.ndarray | None = None,
     **settings: Any,
 ) -> pd.DataFrame:
-    """The inventory table of one scan's stem points (one row per instance).
+    """The inventory table of one scan's, or one plot's, stem points (one row per instance).
 
     Parameters
     ----------
@@ -69,10 +71,17 @@ def tree_inventory(
     stem_prob
         (M,) stem probability of each, or None (``mean_stem_prob`` empty).
     scanner_xy
-        Horizontal scanner position in the points' coordinates.
+        Horizontal scanner position in the points' coordinates; None: (0, 0). Not with
+        ``stations``.
     ground_xyz
         (G, 3) the scan's ground points, for the stems' local ground elevation
         (``local_ground``); None: the heights' terrain model.
+    stations, scanners_xy
+        A plot of several registered stations: (M,) the index of each point's station and
+        (S, 2) the stations' horizontal positions (or (S, 3); z is not used). Each stem is
+        measured from every station that saw it, each point with its own station's
+        position (:func:`cubeseg.inventory.stem.measure_stem`); a stem seen from one station
+        gets exactly the row that station's scan alone gives. None: one scanner.
     **settings
         See :data:`INVENTORY_DEFAULTS`.
 
@@ -96,6 +105,16 @@ def tree_inventory(
             "(M,) and (M,) for the same M points"
         )
     prob = None if stem_prob is None else np.asarray(stem_prob, dtype=np.float64)
+    if stations is None:
+        if scanners_xy is not None:
+            raise ValueError("scanners_xy needs stations, the station of each point")
+        scanner_xy = (0.0, 0.0) if scanner_xy is None else scanner_xy
+    else:
+        if scanner_xy is not None:
+            raise ValueError(
+                "give scanner_xy (one scanner) or stations and scanners_xy (a plot), not both"
+            )
+        stations, scanners_xy = _check_stations(stations, scanners_xy, len(inst))
     keep = inst > 0
     order = np.argsort(inst[keep], kind="stable")
     idx = np.flatnonzero(keep)[order]
@@ -114,7 +133,7 @@ def tree_inventory(
         row = measure_stem(
             xyz[pts],
             h[pts],
-            scanner_xy=scanner_xy,
+            scanner_xy=scanner_xy if stations is None else scanners_xy[stations[pts]],
             ground_xyz=ground_xyz,
             ground_tree=gtree,
             seed=int(tid),
@@ -130,6 +149,33 @@ def tree_inventory(
         progress.update(1)
     progress.close()
     return inventory_frame(rows)
+
+
+def _check_stations(
+    stations: np.ndarray, scanners_xy: np.ndarray | None, n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``stations`` as (M,) int64 indices into ``scanners_xy`` (S, 2), both checked."""
+    if scanners_xy is None:
+        raise ValueError("stations needs scanners_xy, the (S, 2) positions of the stations")
+    xy = np.asarray(scanners_xy, dtype=np.float64)
+    if xy.ndim != 2 or xy.shape[1] not in (2, 3) or not len(xy) or not np.isfinite(xy).all():
+        raise ValueError(
+            f"scanners_xy has shape {xy.shape} (or values that are not finite); expected "
+            "(S, 2) finite positions, one row per station"
+        )
+    st = np.asarray(stations)
+    if st.shape != (n,) or (st.size and not np.issubdtype(st.dtype, np.integer)):
+        raise ValueError(
+            f"stations has shape {st.shape} and dtype {st.dtype}; expected ({n},) integers, "
+            "the station of each point"
+        )
+    st = st.astype(np.int64)
+    if st.size and (st.min() < 0 or st.max() >= len(xy)):
+        raise ValueError(
+            f"stations run from {st.min()} to {st.max()}, but scanners_xy holds {len(xy)} "
+            f"stations; expected indices 0..{len(xy) - 1}"
+        )
+    return st, xy[:, :2]
 
 
 def scanner_position(spherical_parquet: str | os.PathLike[str]) -> np.ndarray:
