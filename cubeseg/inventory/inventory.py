@@ -11,10 +11,19 @@ summary = write_inventory("results/labeled/dataset1/plot1.laz", "results/ground/
                           "results/spherical/plot1.parquet", "results/inventory/dataset1/plot1.csv")
 ```
 
+A plot of several registered stations, concatenated into one labelled LAZ with a
+``station`` dimension, is measured with every station's view of each stem:
+
+```python
+from cubeseg.inventory.inventory import write_plot_inventory
+summary = write_plot_inventory("plot.laz", ["st0.ground.parquet", "st1.ground.parquet"],
+                               ["st0.parquet", "st1.parquet"], "plot.csv", "plot.gpkg")
+```
+
 The package by step: :mod:`cubeseg.inventory.fitting` (circle and cylinder fits),
 :mod:`cubeseg.inventory.stem` (one stem: slices, fits, checks, position),
 :mod:`cubeseg.inventory.table` (the CSV's columns, reading it), this module (one scan:
-reading the labelled LAZ, writing the CSV and GeoPackage),
+or one plot of several stations: reading the labelled LAZ, writing the CSV and GeoPackage),
 :mod:`cubeseg.inventory.inventory_metrics` (scoring against the truth) and
 :mod:`cubeseg.inventory.gpkg` (the GeoPackage writer).
 """
@@ -39,7 +48,7 @@ from cubeseg.inventory.table import inventory_frame
 from cubeseg.io.files import atomic_output
 from cubeseg.progress import Progress
 
-__all__ = ["scanner_position", "tree_inventory", "write_inventory"]
+__all__ = ["scanner_position", "tree_inventory", "write_inventory", "write_plot_inventory"]
 
 log = logging.getLogger(__name__)
 
@@ -229,16 +238,26 @@ class _StemPoints:
     ground_xyz: np.ndarray  # (G, 3) float64 ground points (empty without a ground mask)
     n_points: int
     header: laspy.LasHeader
+    station: np.ndarray | None = None  # (M,) uint8 station of each (plots only)
 
 
-def _read_stem_points(
-    path: str | os.PathLike[str], ground: np.ndarray | None = None
-) -> _StemPoints:
-    """The stem points (``stem_instance > 0``) of a labelled LAZ, and its ground points.
+@dataclass(frozen=True)
+class _PlotStations:
+    """A plot's stations: where each one's points end in the plot LAZ, and their files."""
 
-    ``ground`` is the (N,) ground flag of every point in the LAZ's order (the ground file);
-    the points it flags are returned as ``ground_xyz``.
-    """
+    ends: np.ndarray  # (S,) int64 cumulative point counts (station i: ends[i-1]..ends[i])
+    scanners_xy: np.ndarray  # (S, 2) float64 horizontal scanner positions
+    labels: tuple[str, ...]  # "station i (ground file, spherical file)", for messages
+
+    def start(self, i: int) -> int:
+        return 0 if i == 0 else int(self.ends[i - 1])
+
+
+def _labelled_header(
+    path: str | os.PathLike[str], plot: _PlotStations | None
+) -> tuple[laspy.LasHeader, set[str]]:
+    """The labelled LAZ's header and dimension names, checked to hold ``stem_instance``
+    (and ``station`` for a plot)."""
     try:
         reader = laspy.open(str(path))
     except Exception as exc:
@@ -247,20 +266,65 @@ def _read_stem_points(
         ) from exc
     with reader:
         names = set(reader.header.point_format.dimension_names)
-        if "stem_instance" not in names:
-            raise FormatError(
-                f"{path}: the labelled scan has no stem_instance dimension (found "
-                f"{', '.join(sorted(names))}); expected a file written by the reproject rule. "
-                "Re-run it."
-            )
         header = reader.header
+    if "stem_instance" not in names:
+        raise FormatError(
+            f"{path}: the labelled scan has no stem_instance dimension (found "
+            f"{', '.join(sorted(names))}); expected a file written by the reproject rule. "
+            "Re-run it."
+        )
+    if plot is not None and "station" not in names:
+        raise FormatError(
+            f"{path}: the plot's labelled scan has no station dimension (found "
+            f"{', '.join(sorted(names))}); expected the {len(plot.ends)} stations' points "
+            "concatenated in station order with an extra dimension station (uint8, the "
+            "index of each point's station: 0 for the first). Add it, or measure each "
+            "station's scan alone with write_inventory."
+        )
+    return header, names
+
+
+def _check_station_rows(
+    station: np.ndarray, first_row: int, plot: _PlotStations, path: str | os.PathLike[str]
+) -> None:
+    """Each point's ``station`` must be the station whose files hold its row."""
+    end = first_row + len(station)
+    i = int(np.searchsorted(plot.ends, first_row, side="right"))
+    lo = first_row
+    while lo < end and i < len(plot.ends):
+        hi = min(int(plot.ends[i]), end)
+        part = station[lo - first_row : hi - first_row]
+        bad = np.flatnonzero(part != i)
+        if bad.size:
+            j = lo + int(bad[0])
+            raise FormatError(
+                f"{path}: point {j} has station {int(part[bad[0]])}, but it is point "
+                f"{j - plot.start(i)} of {plot.labels[i]}; expected the stations' points "
+                "concatenated in station order (station 0's first), each with its index in "
+                "the station list. Check the order of the ground and spherical files."
+            )
+        lo, i = hi, i + 1
+
+
+def _read_stem_points(
+    path: str | os.PathLike[str],
+    ground: np.ndarray | None = None,
+    plot: _PlotStations | None = None,
+) -> _StemPoints:
+    """The stem points (``stem_instance > 0``) of a labelled LAZ, and its ground points.
+
+    ``ground`` is the (N,) ground flag of every point in the LAZ's order (the ground file);
+    the points it flags are returned as ``ground_xyz``. With ``plot`` the LAZ is a plot's
+    (its ``station`` dimension checked against the stations' rows, returned as ``station``).
+    """
+    header, names = _labelled_header(path, plot)
     has_prob = "stem_prob" in names
     sel = (
         laspy.DecompressionSelection.XY_RETURNS_CHANNEL
         | laspy.DecompressionSelection.Z
         | laspy.DecompressionSelection.ALL_EXTRA_BYTES
     )
-    parts: dict[str, list[np.ndarray]] = {"xyz": [], "i": [], "p": [], "idx": [], "g": []}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("xyz", "i", "p", "idx", "g", "s")}
     n = 0
     progress = Progress(f"reading {Path(path).name}", int(header.point_count), logger=log)
     try:
@@ -274,6 +338,10 @@ def _read_stem_points(
                         "are not of the same scan. Re-run the reproject rule."
                     )
                 keep = np.flatnonzero(inst > 0)
+                if plot is not None:
+                    station = np.asarray(chunk["station"])
+                    _check_station_rows(station, n, plot, path)
+                    parts["s"].append(station[keep])
                 gmask = None if ground is None else ground[n : n + m]
                 if keep.size or (gmask is not None and gmask.any()):
                     xyz_all = np.column_stack(
@@ -291,6 +359,8 @@ def _read_stem_points(
                 progress.update(m)
         progress.close()
     except (laspy.errors.LaspyException, ValueError, OSError) as exc:
+        if isinstance(exc, FormatError):
+            raise
         raise ScanReadError(
             f"{path}: reading the labelled scan failed ({exc}); the file may be truncated. "
             "Delete it and re-run the reproject rule."
@@ -308,6 +378,7 @@ def _read_stem_points(
         ground_xyz=cat("g", (0, 3), np.float64),
         n_points=n,
         header=header,
+        station=cat("s", (0,), np.uint8) if plot is not None else None,
     )
 
 
@@ -446,6 +517,160 @@ def write_inventory(
         summary["with_dbh"],
         summary["n_stem_points"],
         n,
+        summary["seconds"],
+    )
+    return summary
+
+
+def _plot_stations(
+    labeled_laz: str | os.PathLike[str],
+    ground_parquets: Sequence[str | os.PathLike[str]],
+    spherical_parquets: Sequence[str | os.PathLike[str]],
+) -> _PlotStations:
+    """The plot's stations from their files, checked against the plot LAZ's point count."""
+    from cubeseg.io.stores import parquet_num_rows
+
+    grounds, sphericals = list(ground_parquets), list(spherical_parquets)
+    if not grounds or len(grounds) != len(sphericals) or len(grounds) > 256:
+        raise ValueError(
+            f"{len(grounds)} ground files and {len(sphericals)} spherical Parquets; expected "
+            "one of each per station of the plot, 1 to 256 stations, in station order"
+        )
+    labels = tuple(
+        f"station {i} ({g}, {p})" for i, (g, p) in enumerate(zip(grounds, sphericals, strict=True))
+    )
+    counts = []
+    for path in sphericals:
+        try:
+            counts.append(parquet_num_rows(path))
+        except Exception as exc:
+            raise FormatError(
+                f"{path}: cannot read the spherical Parquet ({exc}); re-run the spherical rule."
+            ) from exc
+    n = _point_count(labeled_laz)
+    if n != sum(counts):
+        per = ", ".join(f"{c} in {p}" for c, p in zip(counts, sphericals, strict=True))
+        raise FormatError(
+            f"the plot's labelled scan {labeled_laz} has {n} points but its stations' "
+            f"spherical Parquets {sum(counts)} ({per}); expected the stations' points "
+            "concatenated in station order, every point of each. Re-run the reproject rule "
+            "and the plot's concatenation."
+        )
+    scanners = np.array([scanner_position(p)[:2] for p in sphericals], dtype=np.float64)
+    return _PlotStations(
+        ends=np.cumsum(counts, dtype=np.int64), scanners_xy=scanners, labels=labels
+    )
+
+
+def _read_plot_ground(
+    ground_parquets: Sequence[str | os.PathLike[str]], plot: _PlotStations
+) -> tuple[np.ndarray, np.ndarray]:
+    """The stations' ground flags and heights, concatenated in station order (each file
+    checked to hold its station's points)."""
+    from cubeseg.io.stores import read_ground
+
+    ground, height = zip(
+        *(
+            read_ground(path, int(plot.ends[i]) - plot.start(i))
+            for i, path in enumerate(ground_parquets)
+        ),
+        strict=True,
+    )
+    return np.concatenate(ground), np.concatenate(height)
+
+
+def write_plot_inventory(
+    labeled_laz: str | os.PathLike[str],
+    ground_parquets: Sequence[str | os.PathLike[str]],
+    spherical_parquets: Sequence[str | os.PathLike[str]],
+    out_csv: str | os.PathLike[str],
+    out_gpkg: str | os.PathLike[str] | None = None,
+    *,
+    layer: str = "trees",
+    **settings: Any,
+) -> dict[str, Any]:
+    """Write the inventory of a plot of several registered stations as CSV (and GeoPackage).
+
+    The plot's stem instances are measured from every station that saw them
+    (:func:`tree_inventory` with ``stations``); the CSV and GeoPackage have the columns of
+    :func:`write_inventory`'s (``docs/inventory.md``, "Plots of several stations").
+
+    Parameters
+    ----------
+    labeled_laz
+        The plot's labelled LAZ, in the plot's frame: the stations' points concatenated in
+        station order (station 0's points first, each station's in its own order), with
+        ``x, y, z``, ``stem_instance``, ``stem_prob`` and the extra dimension ``station``
+        (uint8, each point's index in the station list).
+    ground_parquets
+        Station ``i``'s ground file, one row per point of that station in its order
+        (``ground``, ``height_m``).
+    spherical_parquets
+        Station ``i``'s spherical Parquet: its number of points and, from its metadata, the
+        scanner's position (:func:`scanner_position`), which must be in the plot's frame
+        (the station's scan file registered into it).
+    out_csv, out_gpkg, layer, **settings
+        As for :func:`write_inventory`.
+
+    Returns
+    -------
+    dict
+        :func:`write_inventory`'s summary, and ``stations`` (their number) and
+        ``trees_seen_by_several`` (rows whose points come from two stations or more).
+
+    Raises
+    ------
+    FormatError
+        The LAZ lacks ``stem_instance`` or ``station``; it does not hold as many points as
+        the stations' spherical Parquets together; a ground file does not hold its
+        station's points; or a point's ``station`` is not that of the files its row belongs
+        to (the points are not in station order). The message names the files.
+    ValueError
+        Not one ground file and one spherical Parquet per station.
+
+    Notes
+    -----
+    Memory: as :func:`write_inventory`, plus one byte per stem point (its station).
+    """
+    t0 = time.perf_counter()
+    s = check_settings(settings)
+    plot = _plot_stations(labeled_laz, ground_parquets, spherical_parquets)
+    ground, height = _read_plot_ground(ground_parquets, plot)
+    pts = _read_stem_points(labeled_laz, ground if s["local_ground"] else None, plot)
+    del ground
+    df = tree_inventory(
+        pts.xyz,
+        height[pts.index],
+        pts.instance,
+        pts.prob,
+        ground_xyz=pts.ground_xyz,
+        stations=pts.station,
+        scanners_xy=plot.scanners_xy,
+        **s,
+    )
+    crs = _write_tables(df, pts.header, out_csv, out_gpkg, layer)
+    pairs = np.unique(np.column_stack([pts.instance, pts.station]), axis=0)
+    _, per_tree = np.unique(pairs[:, 0], return_counts=True)
+    summary = {
+        "csv": str(out_csv),
+        "gpkg": None if out_gpkg is None else str(out_gpkg),
+        "rows": int(len(df)),
+        "with_dbh": int(np.isfinite(df["dbh_m"]).sum()),
+        "n_points": int(pts.n_points),
+        "n_stem_points": int(len(pts.instance)),
+        "n_ground_points": int(len(pts.ground_xyz)),
+        "crs": None if crs is None else crs.epsg,
+        "stations": len(plot.ends),
+        "trees_seen_by_several": int(np.count_nonzero(per_tree > 1)),
+        "seconds": time.perf_counter() - t0,
+    }
+    log.info(
+        "%s: %d trees (%d with a DBH, %d seen from several of its %d stations), %.1f s",
+        labeled_laz,
+        summary["rows"],
+        summary["with_dbh"],
+        summary["trees_seen_by_several"],
+        summary["stations"],
         summary["seconds"],
     )
     return summary
