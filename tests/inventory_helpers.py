@@ -46,22 +46,28 @@ def _scan_stem(
     step_deg: float,
     noise_m: float,
     keep: tuple[float, float],
+    ellipse: tuple[float, float] | None = None,
 ) -> np.ndarray:
     """Points (K, 3) of one stem (0.5-3 m above the ground) as one station's rays meet it.
 
     ``keep`` is the part of the stem's width the station sees, as fractions from its left
     to its right silhouette ((0, 1): all of it; (0.8, 1): a sliver beside an occluder).
+    ``ellipse`` (e, angle): an elliptic cross-section of semi-axes ``r (1 + e / 2)`` along
+    ``angle`` (radians) and ``r (1 - e / 2)`` across it (mean diameter ``2 r``).
     """
     to_c = centre - station
     d = math.hypot(*to_c)
-    half = math.asin(min(r / d, 1.0))
     az0 = math.atan2(to_c[1], to_c[0])
     step = math.radians(step_deg)
-    az = np.arange(-half, half, step) + rng.uniform(0, step)
-    frac = (az + half) / (2 * half)
-    az = az[(frac >= keep[0]) & (frac <= keep[1])]
-    # range of the near surface along each ray: d cos(a) - sqrt(r^2 - d^2 sin^2(a))
-    rng_m = d * np.cos(az) - np.sqrt(np.maximum(r * r - (d * np.sin(az)) ** 2, 0.0))
+    if ellipse is None:
+        half = math.asin(min(r / d, 1.0))
+        az = np.arange(-half, half, step) + rng.uniform(0, step)
+        frac = (az + half) / (2 * half)
+        az = az[(frac >= keep[0]) & (frac <= keep[1])]
+        # range of the near surface along each ray: d cos(a) - sqrt(r^2 - d^2 sin^2(a))
+        rng_m = d * np.cos(az) - np.sqrt(np.maximum(r * r - (d * np.sin(az)) ** 2, 0.0))
+    else:
+        az, rng_m = _ellipse_hits(rng, station, centre, r, ellipse, az0, step, keep)
     # vertical: the same angular step at the stem's distance
     rows = np.arange(0.5, 3.0, d * step) + rng.uniform(0, d * step)
     n = len(az) * len(rows)
@@ -69,6 +75,39 @@ def _scan_stem(
     dist = np.repeat(rng_m, len(rows)) + rng.normal(0, noise_m, n)
     xy = station + dist[:, None] * np.column_stack([np.cos(ray), np.sin(ray)])
     return np.column_stack([xy, np.tile(rows, len(az))])
+
+
+def _ellipse_hits(
+    rng: np.random.Generator,
+    station: np.ndarray,
+    centre: np.ndarray,
+    r: float,
+    ellipse: tuple[float, float],
+    az0: float,
+    step: float,
+    keep: tuple[float, float],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Azimuths (relative to ``az0``) of the rays that meet an elliptic stem, and ranges."""
+    e, angle = ellipse
+    a, b = r * (1 + e / 2), r * (1 - e / 2)
+    d = math.hypot(*(centre - station))
+    half = math.asin(min(a / d, 1.0))
+    az = np.arange(-half, half, step) + rng.uniform(0, step)
+    ca, sa = math.cos(angle), math.sin(angle)
+    px, py = (station - centre) @ np.array([[ca, -sa], [sa, ca]])  # in the ellipse's axes
+    ux, uy = (
+        np.cos(az0 + az) * ca + np.sin(az0 + az) * sa,
+        -np.cos(az0 + az) * sa + np.sin(az0 + az) * ca,
+    )
+    qa = ux**2 / a**2 + uy**2 / b**2
+    qb = 2 * (px * ux / a**2 + py * uy / b**2)
+    qc = px**2 / a**2 + py**2 / b**2 - 1
+    disc = qb**2 - 4 * qa * qc
+    hit = disc >= 0
+    az, t = az[hit], (-qb[hit] - np.sqrt(disc[hit])) / (2 * qa[hit])
+    frac = (az - az.min()) / max(np.ptp(az), 1e-12) if len(az) else az
+    sel = (frac >= keep[0]) & (frac <= keep[1])
+    return az[sel], t[sel]
 
 
 def _register(
@@ -96,12 +135,14 @@ def station_plot(
     noise_m: float = 0.004,
     registration: tuple[float, float] = (0.003, 0.003),
     hidden: float = 0.0,
+    ellipticity: float = 0.0,
 ) -> StationPlot:
     """Stems within ``spread_m`` of the origin, seen from every station of ``stations_xy``.
 
     ``registration`` is each station's (shift in m, turn in degrees); ``hidden`` the chance
     that a station sees a stem only as a sliver (the last 15 % of its width, beside an
-    occluder in front of it). The stems do not hide each other: they stand at least 1 m
+    occluder in front of it); ``ellipticity`` e > 0 gives each stem an elliptic
+    cross-section (axes ``(1 +- e / 2) dbh``, turned at random; ``dbh`` their mean). The stems do not hide each other: they stand at least 1 m
     apart, and each station's rays are cast at each stem alone.
     """
     centres: list[np.ndarray] = []
@@ -110,11 +151,15 @@ def station_plot(
         if all(math.hypot(*(c - o)) >= 1.0 for o in centres):
             centres.append(c)
     dbh = rng.uniform(*dbh_range, n_stems)
+    turns = rng.uniform(0, np.pi, n_stems) if ellipticity > 0 else np.zeros(n_stems)
     parts: dict[str, list[np.ndarray]] = {"xyz": [], "inst": [], "st": []}
     for k, station in enumerate(np.asarray(stations_xy, dtype=np.float64)):
         for t, (c, dd) in enumerate(zip(centres, dbh, strict=True)):
             keep = (0.85, 1.0) if rng.random() < hidden else (0.0, 1.0)
-            p = _scan_stem(rng, station, c, dd / 2, step_deg=step_deg, noise_m=noise_m, keep=keep)
+            ell = (ellipticity, turns[t]) if ellipticity > 0 else None
+            p = _scan_stem(
+                rng, station, c, dd / 2, step_deg=step_deg, noise_m=noise_m, keep=keep, ellipse=ell
+            )
             p = _register(rng, p, station, *registration)
             parts["xyz"].append(p)
             parts["inst"].append(np.full(len(p), t + 1, np.int64))
