@@ -43,6 +43,7 @@ from cubeseg.pointcloud.complete import complete_stems
 from cubeseg.pointcloud.features import instance_features
 from cubeseg.pointcloud.refine_settings import COMPLETE_DEFAULTS, REFINE_DEFAULTS, RefineSettings
 from cubeseg.pointcloud.sight import (
+    Stations,
     _LazySight,
     _SightIndex,  # noqa: F401 - where benchmarks and tests find it
     line_of_sight,
@@ -50,9 +51,9 @@ from cubeseg.pointcloud.sight import (
     open_above,
 )
 
-__all__ = ["COMPLETE_DEFAULTS", "REFINE_DEFAULTS", "RefineSettings", "complete_stems",
-           "instance_features", "line_of_sight", "occluded_below", "open_above",
-           "refine_stems"]  # fmt: skip
+__all__ = ["COMPLETE_DEFAULTS", "REFINE_DEFAULTS", "RefineSettings", "Stations",
+           "complete_stems", "instance_features", "line_of_sight", "occluded_below",
+           "open_above", "refine_stems"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -97,10 +98,11 @@ def refine_stems(
     settings: RefineSettings | None = None,
     *,
     height_m: np.ndarray | None = None,
-    origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    origin: np.ndarray | tuple[float, float, float] | None = None,
     finite: np.ndarray | None = None,
+    stations: Stations | None = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
-    """Refined labels and stem instances of a labelled scan.
+    """Refined labels and stem instances of a labelled scan, or of a plot of several.
 
     Parameters
     ----------
@@ -115,15 +117,34 @@ def refine_stems(
         The tests' settings (config ``refinement``), :class:`RefineSettings`; ``None``: the
         defaults. See the module docstring and :class:`RefineSettings`.
     origin
-        Scanner position in the coordinates of ``xyz`` (for the occlusion test).
+        Scanner position in the coordinates of ``xyz`` (for the line-of-sight tests), for
+        a single scan; ``None``: ``(0, 0, 0)``, the scanner's own frame.
     finite
         ``(N,)`` bool, the rows of ``xyz`` with finite coordinates when the caller has them
         (:func:`cubeseg.pointcloud.arrays.finite_rows`), or ``None``: computed here.
+    stations
+        For a cloud of several registered scans of one plot (one frame): the origin of
+        each station and the station of each point (:class:`Stations`), instead of
+        ``origin``. Each station's line of sight is then looked along over its own points
+        only, from its own origin; a foot counts as hidden where it is hidden from every
+        station, a top as seen through where one station saw through it and no station
+        has a surface there (:func:`occluded_below`, :func:`open_above`,
+        docs/refinement.md). ``None``: one scan, from ``origin``.
+
+    Raises
+    ------
+    ConfigError
+        A setting out of its range.
+    ValueError
+        ``stations`` together with ``origin``, or with an index of another length than
+        ``xyz``.
 
     Notes
     -----
     Memory: about 60 bytes per stem point for the clustering and 100 for the figures,
-    plus ``K^2`` floats for the joining of ``K`` stem-shaped pieces.
+    plus ``K^2`` floats for the joining of ``K`` stem-shaped pieces; the line-of-sight
+    indices, when a test needs them, about 4 bytes per point of the cloud (all stations
+    together) and 8 MB per station.
 
     Returns
     -------
@@ -134,6 +155,15 @@ def refine_stems(
     cfg = RefineSettings() if settings is None else settings
     _check_settings(cfg)
     n = stem_label.shape[0]
+    if stations is not None:
+        if origin is not None:
+            raise ValueError(
+                "refine_stems: origin and stations given: give stations alone for a cloud of "
+                "several scans (each station's origin is in stations.origins), origin alone "
+                "for one scan"
+            )
+        stations.check_points(xyz.shape[0])
+    origin = (0.0, 0.0, 0.0) if origin is None else origin
     label = np.asarray(stem_label, dtype=np.uint8).copy()
     label[~(finite_rows(xyz) if finite is None else finite)] = 0
     sel = positions(label != 0)
@@ -160,7 +190,7 @@ def refine_stems(
     # A group of pieces is a stem when one of its pieces reaches the ground.
     grounded = np.zeros(k, dtype=bool)
     np.logical_or.at(grounded, group[shaped & ~high], True)
-    sight = _LazySight(xyz, origin, finite)  # built once, for both line-of-sight tests
+    sight = _LazySight(xyz, origin, finite, stations)  # built once, for both tests
     n_occluded = 0
     if cfg.occluded_base and high.any() and height_m is not None:
         hidden = _hidden_feet(sight, feats, group, shaped & ~grounded[group], cfg.occluded_share)
@@ -307,17 +337,16 @@ def _hidden_feet(
     occluded_share: float,
 ) -> np.ndarray:
     """The lowest pieces of the ungrounded stems (``lost``, a mask of pieces) whose line
-    of sight below is hidden by nearer points (:func:`occluded_below`)."""
+    of sight below is hidden by nearer points (:func:`occluded_below`; from every station)."""
     piece = _extreme_piece(np.flatnonzero(lost), group, feats["z_min"], lowest=True)
     if piece.size == 0:
         return piece
     share = occluded_below(
-        sight.index,
+        sight.indices,
         feats["centroid"][piece],
         feats["axis"][piece],
         feats["z_min"][piece],
         feats["base_height_m"][piece],
-        origin=sight.index.origin,
     )
     return piece[np.nan_to_num(share, nan=0.0) >= occluded_share]
 
@@ -334,6 +363,6 @@ def _open_tops(
     (:func:`open_above`)."""
     piece = _extreme_piece(np.flatnonzero(ok), group, feats["z_max"], lowest=False)
     share = open_above(
-        sight.index, feats["centroid"][piece], feats["axis"][piece], feats["z_max"][piece]
+        sight.indices, feats["centroid"][piece], feats["axis"][piece], feats["z_max"][piece]
     )
     return group[piece[share >= open_top_share]]

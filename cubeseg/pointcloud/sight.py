@@ -5,11 +5,16 @@ per scan) answer two questions about a stem's axis: how much of the line of sigh
 below its lowest piece is hidden by nearer points (:func:`occluded_below`: a foot behind
 something), and how much of it above its highest piece was seen through
 (:func:`open_above`: a pole's top in free space). :func:`line_of_sight` is the shared count.
+
+A cloud of several registered scans of one plot (one frame) names its scanners and the
+station of each point in :class:`Stations`; each station then has its own index, of its
+own points from its own origin (its points are what it saw), and the two tests combine
+the stations' answers sample by sample (see :func:`occluded_below` and :func:`open_above`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,7 +24,7 @@ from cubeseg import kernels
 from cubeseg.memory import trim
 from cubeseg.pointcloud.arrays import finite_rows, grouped, in_threads
 
-__all__ = ["line_of_sight", "occluded_below", "open_above"]
+__all__ = ["Stations", "line_of_sight", "occluded_below", "open_above"]
 
 #: Points per block where a whole-scan pass needs temporaries (bounds their memory).
 _BLOCK = 1 << 20
@@ -29,6 +34,83 @@ _SIGHT_POINTS = 1 << 21
 #: Size (radians of azimuth and of elevation) of the direction cells of the line-of-sight
 #: index: about a quarter of a degree.
 _SIGHT_CELL = 2 * np.pi / 1440
+
+
+@dataclass(frozen=True, eq=False)
+class Stations:
+    """The scanner stations of a cloud of several registered scans of one plot.
+
+    Attributes
+    ----------
+    origins
+        ``(S, 3)`` float64, S >= 1: each station's scanner position in the cloud's
+        coordinates (the plot frame).
+    index
+        ``(N,)`` integers in ``0 .. S - 1``: the station whose scan each point comes from
+        (uint8 is enough for up to 256 stations; the array is not copied).
+
+    A bad shape, a non-finite origin, an index that is not of integers or one outside
+    ``0 .. S - 1`` raises ValueError; that ``index`` has one entry per point of the cloud
+    is checked where the cloud is given (:func:`cubeseg.pointcloud.refine.refine_stems`).
+
+    Example
+    -------
+    >>> import numpy as np
+    >>> st = Stations(origins=[[0, 0, 1.5], [12, 0, 1.4]], index=np.array([0, 0, 1], np.uint8))
+    >>> st.n_stations
+    2
+    """
+
+    origins: np.ndarray
+    index: np.ndarray
+
+    def __post_init__(self) -> None:
+        try:
+            origins = np.array(self.origins, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise ValueError(
+                f"Stations: origins are not numbers ({e}): expected an (S, 3) array of "
+                "scanner positions (x, y, z), one row per station"
+            ) from None
+        if origins.ndim != 2 or origins.shape[1] != 3 or origins.shape[0] == 0:
+            raise ValueError(
+                f"Stations: origins of shape {origins.shape}: expected (S, 3) with S >= 1, "
+                "one scanner position (x, y, z) per station"
+            )
+        bad = np.flatnonzero(~np.isfinite(origins).all(axis=1))
+        if bad.size:
+            raise ValueError(
+                f"Stations: the origin of station {int(bad[0])} is {origins[bad[0]].tolist()}: "
+                "expected finite coordinates"
+            )
+        index = np.asarray(self.index)
+        if index.ndim != 1 or not np.issubdtype(index.dtype, np.integer):
+            raise ValueError(
+                f"Stations: index of shape {index.shape} and dtype {index.dtype}: expected a "
+                "1-D array of integers, the station (0 .. S - 1) of each point, e.g. uint8"
+            )
+        n = origins.shape[0]
+        if index.size:
+            lo, hi = int(index.min()), int(index.max())
+            if lo < 0 or hi >= n:
+                raise ValueError(
+                    f"Stations: index holds station {lo if lo < 0 else hi}: expected "
+                    f"0 .. {n - 1}, one of the {n} origins (add its origin, or renumber)"
+                )
+        object.__setattr__(self, "origins", origins)
+        object.__setattr__(self, "index", index)
+
+    @property
+    def n_stations(self) -> int:
+        return int(self.origins.shape[0])
+
+    def check_points(self, n_points: int) -> None:
+        """ValueError unless ``index`` has one entry per point of a cloud of ``n_points``."""
+        if self.index.shape[0] != n_points:
+            raise ValueError(
+                f"Stations: index has {self.index.shape[0]} entries for a cloud of {n_points} "
+                "points: expected one station per point, in the cloud's order"
+            )
 
 
 def _axis_samples(
@@ -77,9 +159,17 @@ class _SightIndex:
         return 2 * np.pi / self.n_az
 
     @classmethod
-    def build(cls, xyz: np.ndarray, origin: Any, finite: np.ndarray | None = None) -> _SightIndex:
+    def build(
+        cls,
+        xyz: np.ndarray,
+        origin: Any,
+        finite: np.ndarray | None = None,
+        station: tuple[np.ndarray, int] | None = None,
+    ) -> _SightIndex:
         """The index of ``xyz``'s points with finite coordinates (``finite``, when known:
-        :func:`cubeseg.pointcloud.arrays.finite_rows` of ``xyz``)."""
+        :func:`cubeseg.pointcloud.arrays.finite_rows` of ``xyz``); with ``station``
+        ``(index, s)``, of those of station ``s`` only (``index[i] == s``, see
+        :class:`Stations`), ``origin`` being that station's."""
         o = np.asarray(origin, dtype=np.float64)
         n = xyz.shape[0]
         n_az = int(round(2 * np.pi / _SIGHT_CELL))
@@ -89,7 +179,7 @@ class _SightIndex:
 
         def blocks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
             nonlocal top  # the highest elevation, on the way
-            for idx, key, el in cls._cells(xyz, o, cell, n_az, n_el, finite):
+            for idx, key, el in cls._cells(xyz, o, (cell, n_az, n_el), finite, station):
                 top = max(top, float(np.max(el)))
                 yield idx, key
 
@@ -102,16 +192,19 @@ class _SightIndex:
         cls,
         xyz: np.ndarray,
         origin: np.ndarray,
-        cell: float,
-        n_az: int,
-        n_el: int,
+        cells: tuple[float, int, int],
         finite: np.ndarray | None,
+        station: tuple[np.ndarray, int] | None,
     ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Per block of the scan: its points with finite coordinates (indices), their
-        direction cells and their elevations; blocks computed on the kernels' threads."""
+        """Per block of the scan: its points with finite coordinates (of ``station`` only,
+        when given; indices), their direction cells (``cells``: size, azimuth and elevation
+        counts) and their elevations; blocks computed on the kernels' threads."""
+        cell, n_az, n_el = cells
 
         def one(s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             ok = finite_rows(xyz[s : s + _BLOCK]) if finite is None else finite[s : s + _BLOCK]
+            if station is not None:
+                ok = ok & (station[0][s : s + _BLOCK] == station[1])
             idx = s + np.flatnonzero(ok)
             a, e = _directions(cls._relative(xyz, idx, origin))
             return idx, _cell_of(a, e, cell, n_az, n_el), e
@@ -243,8 +336,70 @@ def _batches(by_az: np.ndarray, size: np.ndarray, budget: int) -> Iterator[np.nd
         start = stop
 
 
+#: What the line-of-sight tests look through: a scan's points (its index is built), one
+#: prebuilt index, or one index per station of a multi-station cloud.
+Sight = np.ndarray | _SightIndex | Sequence[_SightIndex]
+
+
+def _sight_indices(xyz: Sight, origin: Any) -> list[_SightIndex]:
+    """The indices to look through: one (built here for a scan's points, from ``origin``)
+    or one per station; a station without a valid point saw nothing, tells nothing, and is
+    left out (unless no station has a point: then the tests read as on an empty scan)."""
+    if isinstance(xyz, _SightIndex):
+        return [xyz]
+    if isinstance(xyz, np.ndarray):
+        return [_SightIndex.build(xyz, origin)]
+    indices = list(xyz)
+    if not indices or not all(isinstance(i, _SightIndex) for i in indices):
+        raise TypeError(
+            "line-of-sight test: expected a scan's (N, 3) points, a _SightIndex or a non-empty "
+            f"sequence of them (one per station), got {type(xyz).__name__}"
+        )
+    return [i for i in indices if i.order.size] or indices[:1]
+
+
+def _hidden_from_all(indices: list[_SightIndex], samples: np.ndarray) -> np.ndarray:
+    """``(S,)`` bool: the samples hidden by nearer points from every station (a station
+    that looked there and saw nothing nearer shows the place is not hidden). A station is
+    asked only about the samples that every station before it found hidden."""
+    hidden = np.ones(samples.shape[0], dtype=bool)
+    for index in indices:
+        still = np.flatnonzero(hidden)
+        if still.size == 0:
+            break
+        hidden[still], _ = line_of_sight(index, samples[still])
+    return hidden
+
+
+def _in_view(index: _SightIndex, samples: np.ndarray) -> np.ndarray:
+    """``(S,)`` bool: the samples below the station's highest return less 1 degree (above
+    it no ray was sent: the scanner's field of view ends, nothing there is known)."""
+    s = samples - index.origin
+    return np.arctan2(s[:, 2], np.hypot(s[:, 0], s[:, 1])) < index.top_elevation - np.radians(1.0)
+
+
+def _seen_through(
+    indices: list[_SightIndex], samples: np.ndarray, half_width_m: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(S,)`` bool each: the samples seen through (by one station at least, in its field
+    of view, neither hidden from it nor on a surface, while no station has a surface
+    there) and the samples known (in the field of view of one station at least). A
+    station's line of sight is tested only where no station before it found a surface."""
+    n = samples.shape[0]
+    through, known, surface = (np.zeros(n, dtype=bool) for _ in range(3))
+    for index in indices:
+        view = _in_view(index, samples)
+        known |= view
+        open_ = np.flatnonzero(~surface)
+        if open_.size == 0:
+            continue
+        hidden, surface[open_] = line_of_sight(index, samples[open_], half_width_m=half_width_m)
+        through[open_] |= view[open_] & ~hidden & ~surface[open_]
+    return through & ~surface, known
+
+
 def occluded_below(
-    xyz: np.ndarray | _SightIndex,
+    xyz: Sight,
     centroid: np.ndarray,
     axis: np.ndarray,
     z_min: np.ndarray,
@@ -262,6 +417,13 @@ def occluded_below(
     ``z_min``), the line of sight from ``origin`` is tested (:func:`line_of_sight`).
     Returns ``(K,)`` shares in [0, 1]; NaN for a piece with no sample (its base is
     already near the ground, or its height above ground is unknown).
+
+    ``xyz`` is a scan's points (its index is built from ``origin``), a prebuilt
+    ``_SightIndex``, or a sequence of them, one per station of a multi-station cloud
+    (:class:`Stations`; each index holds its station's points, from its origin; ``origin``
+    is then unused). With several stations a sample counts as hidden only when it is
+    hidden from every station: one that looked there and saw nothing nearer shows that the
+    foot is not hidden, merely missing. Stations without a point are left out.
     """
     k = centroid.shape[0]
     share = np.full(k, np.nan)
@@ -270,9 +432,10 @@ def occluded_below(
     ok = np.isfinite(top) & np.isfinite(bottom) & (top >= bottom)
     if not ok.any():
         return share
+    indices = _sight_indices(xyz, origin)
     idx = np.flatnonzero(ok)
     samples, who = _axis_samples(centroid[idx], axis[idx], top[idx], bottom[idx], step_m)
-    hidden, _ = line_of_sight(xyz, samples, origin=origin)
+    hidden = _hidden_from_all(indices, samples)
     n_s = np.bincount(who, minlength=idx.size)
     n_h = np.bincount(who, weights=hidden, minlength=idx.size)
     share[idx] = n_h / np.maximum(n_s, 1)
@@ -280,7 +443,7 @@ def occluded_below(
 
 
 def open_above(
-    xyz: np.ndarray | _SightIndex,
+    xyz: Sight,
     centroid: np.ndarray,
     axis: np.ndarray,
     z_max: np.ndarray,
@@ -304,17 +467,19 @@ def open_above(
     1 degree) are not counted. Returns ``(K,)`` shares in [0, 1], NaN where fewer than
     two samples, or fewer than half of them, are within the field of view (such a stem
     is kept: too little of it can be judged).
+
+    ``xyz`` is as for :func:`occluded_below`: a scan's points, an index, or one index per
+    station. With several stations a sample is seen through when at least one station saw
+    through it (within its field of view, neither hidden from it nor on a surface) and no
+    station has a surface there; it is known (counted) when it lies within the field of
+    view of at least one station. Stations without a point are left out.
     """
-    index = xyz if isinstance(xyz, _SightIndex) else _SightIndex.build(xyz, origin)
+    indices = _sight_indices(xyz, origin)
     samples, who = _axis_samples(centroid, axis, z_max + step_m, z_max + reach_m, step_m)
-    hidden, surface = line_of_sight(index, samples, half_width_m=half_width_m)
-    # Above the scan's highest return no ray was sent (the scanner's field of view ends):
-    # there nothing was seen through, nothing is known.
-    s = samples - index.origin
-    known = np.arctan2(s[:, 2], np.hypot(s[:, 0], s[:, 1])) < index.top_elevation - np.radians(1.0)
+    through, known = _seen_through(indices, samples, half_width_m)
     k = centroid.shape[0]
     n_s = np.bincount(who, weights=known, minlength=k)
-    n_t = np.bincount(who, weights=known & ~hidden & ~surface, minlength=k)
+    n_t = np.bincount(who, weights=through, minlength=k)
     share = np.full(k, np.nan)
     # Judge only where at least half of the samples, and two, lie within the field of view.
     n_all = np.bincount(who, minlength=k)
@@ -324,15 +489,31 @@ def open_above(
 
 
 class _LazySight:
-    """The scan's :class:`_SightIndex`, built on first use (by either line-of-sight test)."""
+    """The cloud's line-of-sight indices, built on first use (by either line-of-sight test)
+    and kept for the other: one from ``origin``, or one per station of ``stations`` over
+    its own points from its own origin.
 
-    def __init__(self, xyz: np.ndarray, origin: Any, finite: np.ndarray | None) -> None:
-        self._xyz, self._origin, self._finite = xyz, origin, finite
-        self._index: _SightIndex | None = None
+    Memory: about 4 bytes per point of the cloud for all the indices together (each holds
+    its station's points), plus 8 MB of cell starts per station; while one is built, about
+    9 bytes per point of its station."""
+
+    def __init__(
+        self, xyz: np.ndarray, origin: Any, finite: np.ndarray | None, stations: Stations | None
+    ) -> None:
+        self._xyz, self._origin, self._finite, self._stations = xyz, origin, finite, stations
+        self._indices: list[_SightIndex] | None = None
 
     @property
-    def index(self) -> _SightIndex:
-        if self._index is None:
-            trim()  # the clustering's freed temporaries, before 9 bytes per point more
-            self._index = _SightIndex.build(self._xyz, self._origin, self._finite)
-        return self._index
+    def indices(self) -> list[_SightIndex]:
+        if self._indices is None:
+            built: list[_SightIndex] = []
+            if self._stations is None:
+                trim()  # the clustering's freed temporaries, before 9 bytes per point more
+                built.append(_SightIndex.build(self._xyz, self._origin, self._finite))
+            else:
+                for s, origin in enumerate(self._stations.origins):
+                    trim()  # freed temporaries, before 9 bytes per point of the station
+                    station = (self._stations.index, s)
+                    built.append(_SightIndex.build(self._xyz, origin, self._finite, station))
+            self._indices = built
+        return self._indices
