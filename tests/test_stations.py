@@ -129,6 +129,7 @@ def test_open_above_combines_the_stations_sample_by_sample(pole_scene):
     assert open_above([a, b_surface], **pole)[0] == 0.0
     assert np.isnan(open_above([blind], **pole)[0])  # nothing known: not judged
     assert open_above([blind, a], **pole)[0] == 1.0
+    assert open_above([b, blind], **pole)[0] == 0.0  # blind sent no ray there: saw nothing
 
 
 @pytest.mark.parametrize("scene", ["foot_scene", "pole_scene"])
