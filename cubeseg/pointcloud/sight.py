@@ -495,7 +495,8 @@ class _LazySight:
 
     Memory: about 4 bytes per point of the cloud for all the indices together (each holds
     its station's points), plus 8 MB of cell starts per station; while one is built, about
-    9 bytes per point of its station."""
+    9 bytes per point of its station, and with stations 1 byte per point of the cloud (its
+    finite rows, when the caller did not give them)."""
 
     def __init__(
         self, xyz: np.ndarray, origin: Any, finite: np.ndarray | None, stations: Stations | None
@@ -511,9 +512,12 @@ class _LazySight:
                 trim()  # the clustering's freed temporaries, before 9 bytes per point more
                 built.append(_SightIndex.build(self._xyz, self._origin, self._finite))
             else:
+                # Every station's build reads the whole cloud twice: the finite rows are
+                # found once (1 byte per point while the indices are built).
+                finite = finite_rows(self._xyz) if self._finite is None else self._finite
                 for s, origin in enumerate(self._stations.origins):
                     trim()  # freed temporaries, before 9 bytes per point of the station
                     station = (self._stations.index, s)
-                    built.append(_SightIndex.build(self._xyz, origin, self._finite, station))
+                    built.append(_SightIndex.build(self._xyz, origin, finite, station))
             self._indices = built
         return self._indices
