@@ -6,7 +6,9 @@ through 360 deg in azimuth in columns ``angular_step_deg`` apart and, per column
 rays from the lowest to the highest elevation of ``vertical_fov_deg`` in the same step.
 Only rays that hit something within ``max_range_m`` give a point (no sky points).
 Ranges get Gaussian noise of ``range_noise_m``. Points are written in scan order (column
-by column, bottom to top) with increasing ``gps_time``.
+by column, bottom to top) with increasing ``gps_time``, in the scanner's frame or, with
+``frame: plot``, in the plot's frame with a simulated registration error
+(:mod:`cubeseg.synthetic.registration`).
 """
 
 from __future__ import annotations
@@ -23,9 +25,16 @@ import numpy as np
 
 from cubeseg.errors import ConfigError
 from cubeseg.io.files import atomic_output
+from cubeseg.io.pose import write_station_pose
 from cubeseg.synthetic import raycast
 from cubeseg.synthetic.checks import assign, number_pair, seed_value
 from cubeseg.synthetic.packing import CullTable, PackedScene, cull_table, pack_scene
+from cubeseg.synthetic.registration import (
+    Registration,
+    check_frame,
+    check_sigma,
+    register_station,
+)
 from cubeseg.synthetic.scene import SPECIES, Scene, SceneSettings, make_scene, terrain_height
 from cubeseg.synthetic.tlscamera import CAMERA_DEFAULTS, ScannerCamera, ShotImages, take_shots
 
@@ -110,8 +119,15 @@ class ScanSettings:
     station_xy_m
         Where the station stands, in the scene frame (m from the plot centre, within
         ``plot_radius_m``): scans of one seed from several stations see one forest, each
-        in its own scanner frame (the summary's ``scanner_origin_scene`` and
-        ``heading_deg`` give the pose).
+        in its own scanner frame unless ``frame`` is ``plot`` (the summary's
+        ``scanner_origin_scene`` and ``heading_deg`` give the pose).
+    frame
+        ``"scanner"`` (each scan in its own scanner frame) or ``"plot"`` (the scene frame,
+        shared by the stations of one seed, with a simulated registration error:
+        :mod:`cubeseg.synthetic.registration`).
+    registration_sigma_m, registration_sigma_deg
+        Standard deviations of that error (``frame: plot`` only): translation per axis (m)
+        and rotation about each of x, y and z (deg).
     vertical_fov_deg, range_noise_m, max_range_m
         Elevations scanned; Gaussian range noise; rays with no hit closer give no point.
     camera
@@ -124,6 +140,9 @@ class ScanSettings:
     scanner_height_m: float = 1.5
     heading_deg: float | None = None
     station_xy_m: tuple[float, float] = (0.0, 0.0)
+    frame: str = "scanner"
+    registration_sigma_m: float = 0.003
+    registration_sigma_deg: float = 0.003
     vertical_fov_deg: tuple[float, float] = (-40, 60)
     range_noise_m: float = 0.005
     max_range_m: float = 100.0
@@ -158,6 +177,11 @@ class ScanSettings:
             "scanner_height_m": float(self.scanner_height_m),
             "heading_deg": None if self.heading_deg is None else float(self.heading_deg),
             "station_xy_m": station,
+            "frame": check_frame(self.frame),
+            "registration_sigma_m": check_sigma("registration_sigma_m", self.registration_sigma_m),
+            "registration_sigma_deg": check_sigma(
+                "registration_sigma_deg", self.registration_sigma_deg
+            ),
             "vertical_fov_deg": _check_fov(self.vertical_fov_deg),
             "range_noise_m": float(self.range_noise_m),
             "max_range_m": float(self.max_range_m),
@@ -241,6 +265,16 @@ def _scanner_pose(scene: Scene, s: ScanSettings) -> tuple[np.ndarray, float]:
     return origin, float(heading_deg)
 
 
+def _table_pose(
+    s: ScanSettings, origin: np.ndarray, heading_deg: float
+) -> tuple[np.ndarray, float]:
+    """Where the truth tables are measured from: the station (``frame: scanner``) or the
+    plot centre, scene axes (``frame: plot``; the truth, without registration error)."""
+    if s.frame == "plot":
+        return np.zeros(3), 0.0
+    return origin, heading_deg
+
+
 #: Free space (m) a station needs around the tripod, beyond the radius of what stands there.
 _STATION_CLEARANCE_M = 0.5
 
@@ -279,6 +313,7 @@ class _Station:
     heading_deg: float
     az_deg: np.ndarray
     el_deg: np.ndarray
+    registration: Registration
 
     @classmethod
     def set_up(cls, s: ScanSettings) -> _Station:
@@ -287,7 +322,10 @@ class _Station:
         _check_station_clear(scene, s.station_xy_m)
         origin, heading = _scanner_pose(scene, s)
         packed = pack_scene(scene)
-        return cls(s, scene, packed, cull_table(packed, origin), origin, heading, az_deg, el_deg)
+        sigmas = (s.registration_sigma_m, s.registration_sigma_deg)
+        reg = register_station(s.frame, s.seed, origin, heading, sigmas)
+        cull = cull_table(packed, origin)
+        return cls(s, scene, packed, cull, origin, heading, az_deg, el_deg, reg)
 
     def shots(self) -> tuple[ShotImages | None, dict]:
         """The scanner camera's images (``None`` without a camera) and their summary."""
@@ -346,20 +384,22 @@ class _Station:
             "tree_id": hits.tid[jj, ii],
         }
 
-    def summary(self, trees: dict[str, np.ndarray], camera: dict) -> dict:
+    def summary(self, camera: dict) -> dict:
         scene, n_cols, n_rows = self.scene, self.az_deg.size, self.el_deg.size
+        near = tree_table(scene, self.origin, self.heading_deg)["distance_m"] <= 15.0
         return {
             "n_rays": int(n_cols * n_rows),
             "n_columns": int(n_cols),
             "n_rows": int(n_rows),
             "n_trees": scene.n_trees,
-            "n_trees_within_15m": int(np.sum(trees["distance_m"] <= 15.0)),
+            "n_trees_within_15m": int(np.sum(near)),
             "n_shrubs": int(scene.shrub_xyz.shape[0]),
             "n_poles": int(scene.pole_xy.shape[0]),
             "n_logs": int(scene.log_xyz.shape[0]),
             "heading_deg": self.heading_deg,
             "scanner_origin_scene": self.origin.tolist(),
             "outer_radius_m": float(scene.outer_radius_m),
+            "pose": self.registration.as_dict(),
             **camera,
         }
 
@@ -374,12 +414,13 @@ def _iter_scan(s: ScanSettings, *, threads: int, chunk_rays: int) -> Iterator[di
         images, camera_summary = station.shots()
         for c0 in range(0, n_cols, cols_per_chunk):
             part = station.cast(c0, min(n_cols, c0 + cols_per_chunk), images)
+            station.registration.apply(part)
             stem = part["gt_label"] == 1
             stem_counts += np.bincount(part["tree_id"][stem], minlength=stem_counts.size)
             yield part
-    trees = tree_table(station.scene, station.origin, station.heading_deg)
+    trees = tree_table(station.scene, *_table_pose(s, station.origin, station.heading_deg))
     trees["n_stem_points"] = stem_counts[1:]
-    yield {"_summary": station.summary(trees, camera_summary), "_trees": trees}
+    yield {"_summary": station.summary(camera_summary), "_trees": trees}
 
 
 def scan_synthetic(
@@ -406,8 +447,8 @@ def scan_synthetic(
     Returns
     -------
     dict of numpy arrays
-        One entry per point, in scan order: ``x, y, z`` float64 (m, scanner frame, not
-        quantised), ``intensity, red, green, blue`` uint16, ``classification, gt_label``
+        One entry per point, in scan order: ``x, y, z`` float64 (m, the scan's
+        ``frame``, not quantised), ``intensity, red, green, blue`` uint16, ``classification, gt_label``
         uint8, ``tree_id`` int32, ``gps_time`` float64 (s). The key ``summary`` holds
         a dict like the one :func:`write_synthetic_scan` returns, ``trees`` the tree
         table (:func:`tree_table`, with ``n_stem_points``).
@@ -440,7 +481,9 @@ def scan_synthetic(
 
 
 def tree_table(scene: Scene, origin: np.ndarray, heading_deg: float) -> dict[str, np.ndarray]:
-    """Per-tree truth in the scan's (scanner-centred) frame; columns of ``{scan}.trees.csv``.
+    """Per-tree truth measured from ``origin`` with x at scene azimuth ``heading_deg`` (the
+    scanner frame; origin 0 and heading 0 give the plot frame); columns of
+    ``{scan}.trees.csv``.
 
     Returns
     -------
@@ -448,10 +491,11 @@ def tree_table(scene: Scene, origin: np.ndarray, heading_deg: float) -> dict[str
         ``tree_id`` int32 (as in the LAZ); ``base_x, base_y, base_z`` (stem axis where it
         meets the terrain); ``x, y, z`` (stem axis at breast height, 1.3 m above that
         point); ``dbh_m`` (diameter at breast height); ``height_m`` (from the base to the
-        top, along the axis); ``lean_deg``, ``lean_azimuth_deg`` (scanner frame, from +x
+        top, along the axis); ``lean_deg``, ``lean_azimuth_deg`` (the same frame, from +x
         counter-clockwise); ``species`` (str, one of :data:`cubeseg.synthetic.SPECIES`);
         ``crown_base_m`` (height of the crown base above the base point);
-        ``distance_m`` (horizontal distance of the breast-height point to the scanner);
+        ``distance_m`` (horizontal distance of the breast-height point to ``origin``: the
+        scanner, or the plot centre);
         ``in_plot`` (bool: the stem base lies within ``plot_radius_m`` of the plot centre).
     """
     h = np.radians(heading_deg)
@@ -523,7 +567,8 @@ def write_tree_table(path: str | os.PathLike[str], trees: dict[str, np.ndarray])
 
 
 def scan_ground_truth(settings: ScanSettings | None = None, /, **keywords) -> dict[str, np.ndarray]:
-    """Trees and poles of a synthetic scan, in the scan's (scanner-centred) frame.
+    """Trees and poles of a synthetic scan, in the scan's ``frame`` (scanner-centred, or
+    the plot's without registration error).
 
     Takes the same settings as :func:`write_synthetic_scan` (scanner-only settings such
     as ``angular_step_deg`` do not change the result).
@@ -536,7 +581,7 @@ def scan_ground_truth(settings: ScanSettings | None = None, /, **keywords) -> di
     """
     s = _settings(settings, keywords)
     scene = make_scene(s.seed, s.scene)
-    origin, heading = _scanner_pose(scene, s)
+    origin, heading = _table_pose(s, *_scanner_pose(scene, s))
     h = np.radians(heading)
     rot = np.array([[np.cos(h), np.sin(h)], [-np.sin(h), np.cos(h)]])  # scene -> scanner
     out = tree_table(scene, origin, heading)
@@ -574,12 +619,30 @@ def _write_points(writer: laspy.LasWriter, header: laspy.LasHeader, part: dict) 
     writer.write_points(rec)
 
 
+def _stream_laz(path: os.PathLike[str], s: ScanSettings, *, threads: int, chunk_rays: int) -> dict:
+    """Scan and append the points to a new LAZ at ``path``; return the scan's summary (with
+    ``n_points``, ``n_stem_points`` and, under ``_trees``, the tree table)."""
+    header = _las_header(s.seed)
+    summary: dict = {}
+    n_points = n_stem = 0
+    with laspy.open(path, mode="w", header=header, laz_backend=laspy.LazBackend.Lazrs) as writer:
+        for part in _iter_scan(s, threads=threads, chunk_rays=chunk_rays):
+            if "_summary" in part:
+                summary = {**part["_summary"], "_trees": part["_trees"]}
+            elif part["x"].size:
+                _write_points(writer, header, part)
+                n_points += part["x"].size
+                n_stem += int(np.count_nonzero(part["gt_label"]))
+    return {**summary, "n_points": n_points, "n_stem_points": n_stem}
+
+
 def write_synthetic_scan(
     out_path: str | os.PathLike[str],
     settings: ScanSettings | None = None,
     /,
     *,
     trees_path: str | os.PathLike[str] | None = None,
+    pose_path: str | os.PathLike[str] | None = None,
     threads: int = 1,
     chunk_rays: int = _RAYS_PER_CHUNK,
     **keywords,
@@ -599,6 +662,10 @@ def write_synthetic_scan(
     trees_path
         Where to write the per-tree truth as CSV (:data:`TREE_CSV_COLUMNS`); ``None``
         writes none.
+    pose_path
+        Where to write the station's pose as JSON
+        (:func:`cubeseg.io.pose.write_station_pose`; the summary's ``pose``); ``None``
+        writes none.
     threads
         Numba threads (results do not depend on it).
     chunk_rays
@@ -607,14 +674,15 @@ def write_synthetic_scan(
     Returns
     -------
     dict
-        ``path, trees_path, n_points, n_rays, n_columns, n_rows, n_trees,
+        ``path, trees_path, pose_path, n_points, n_rays, n_columns, n_rows, n_trees,
         n_trees_within_15m, n_shrubs, n_poles, n_logs, n_stem_points, heading_deg,
-        scanner_origin_scene, outer_radius_m, camera_*, seconds``.
+        scanner_origin_scene, outer_radius_m, pose, camera_*, seconds``.
 
     Notes
     -----
     LAS 1.4 point format 7, scale 0.001 m, offsets 0, coordinates relative to the
-    scanner (x along the scanner's azimuth 0, z up), extra dims ``gt_label`` uint8 and
+    scanner (x along the scanner's azimuth 0, z up) or, with ``frame: plot``, in the
+    plot's frame with the registration error (``pose``), extra dims ``gt_label`` uint8 and
     ``tree_id`` int32; classes 2 ground, 3 shrubs/logs, 5 stems/crowns, 64 poles; RGB
     16-bit. Memory stays bounded: about 40 bytes per ray of one chunk (1.5 M rays by
     default, ~60 MB), the camera's 8-bit images (about 3 bytes per ray) plus laspy's and
@@ -622,27 +690,17 @@ def write_synthetic_scan(
     """
     t0 = time.perf_counter()
     s = _settings(settings, keywords)
-    header = _las_header(s.seed)
-    summary: dict = {}
-    trees: dict = {}
-    n_points = 0
-    n_stem = 0
     with atomic_output(out_path) as tmp:
-        with laspy.open(tmp, mode="w", header=header, laz_backend=laspy.LazBackend.Lazrs) as writer:
-            for part in _iter_scan(s, threads=threads, chunk_rays=chunk_rays):
-                if "_summary" in part:
-                    summary, trees = part["_summary"], part["_trees"]
-                elif part["x"].size:
-                    _write_points(writer, header, part)
-                    n_points += part["x"].size
-                    n_stem += int(np.count_nonzero(part["gt_label"]))
+        summary = _stream_laz(tmp, s, threads=threads, chunk_rays=chunk_rays)
+        trees = summary.pop("_trees")
         if trees_path is not None:
             write_tree_table(trees_path, trees)
+        if pose_path is not None:
+            write_station_pose(pose_path, summary["pose"])
     summary.update(
         path=str(out_path),
         trees_path=None if trees_path is None else str(trees_path),
-        n_points=n_points,
-        n_stem_points=n_stem,
+        pose_path=None if pose_path is None else str(pose_path),
         seconds=time.perf_counter() - t0,
         angular_step_deg=s.angular_step_deg,
         seed=s.seed,
@@ -650,7 +708,7 @@ def write_synthetic_scan(
     log.info(
         "synthetic scan %s: %d points from %d rays, %d trees (%d within 15 m), %.1f s",
         out_path,
-        n_points,
+        summary["n_points"],
         summary["n_rays"],
         summary["n_trees"],
         summary["n_trees_within_15m"],

@@ -29,7 +29,10 @@ $defs:
       terrain_noise_m: {type: number, minimum: 0, default: 0.3, description: amplitude of terrain roughness}
       scanner_height_m: {type: number, exclusiveMinimum: 0, default: 1.5, description: scanner height above the ground}
       heading_deg: {type: [number, "null"], default: null, description: scanner heading; null draws one from the seed}
-      station_xy_m: {type: array, items: {type: number}, minItems: 2, maxItems: 2, default: [0.0, 0.0], description: "where the station stands in the scene (m from the plot centre, within plot_radius_m, on free ground); scans of one seed from several stations see one forest, each in its own scanner frame"}
+      station_xy_m: {type: array, items: {type: number}, minItems: 2, maxItems: 2, default: [0.0, 0.0], description: "where the station stands in the scene (m from the plot centre, within plot_radius_m, on free ground); scans of one seed from several stations see one forest, each in its own scanner frame unless frame is plot"}
+      frame: {type: string, enum: [scanner, plot], default: scanner, description: "frame of the LAZ, the tree table and the pose file: scanner (scanner at the origin, x along its heading) or plot (the scene frame shared by the stations of one seed, origin at the plot centre; the points carry a simulated registration error)"}
+      registration_sigma_m: {type: number, minimum: 0, default: 0.003, description: "frame plot only: standard deviation of the registration's translation error, per axis (m)"}
+      registration_sigma_deg: {type: number, minimum: 0, default: 0.003, description: "frame plot only: standard deviation of the registration's rotation error about each of x, y and z (deg)"}
       vertical_fov_deg: {type: array, items: {type: number, minimum: -90, maximum: 90}, minItems: 2, maxItems: 2, default: [-40, 60], description: lowest and highest elevation scanned}
       range_noise_m: {type: number, minimum: 0, default: 0.005, description: standard deviation of range noise}
       max_range_m: {type: number, exclusiveMinimum: 0, default: 100.0, description: returns beyond this range are dropped}
