@@ -1,4 +1,5 @@
-"""Snakemake wrapper: simulate a TLS scan of a procedural forest plot (LAZ + tree table)."""
+"""Snakemake wrapper: simulate a TLS scan of a procedural forest plot (LAZ, tree table and,
+when the rule names a ``pose`` output, the station's pose)."""
 
 from cubeseg.io.files import log_to_file
 
@@ -10,5 +11,6 @@ write_synthetic_scan(
     snakemake.output.laz,
     ScanSettings.from_config(snakemake.params.settings),
     trees_path=snakemake.output.trees,
+    pose_path=snakemake.output.get("pose"),
     threads=snakemake.threads,
 )
