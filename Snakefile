@@ -35,6 +35,7 @@ include: "workflow/rules/scans.smk"
 include: "workflow/rules/projection.smk"
 include: "workflow/rules/ground.smk"
 include: "workflow/rules/segmentation.smk"
+include: "workflow/rules/plots.smk"
 include: "workflow/rules/evaluation.smk"
 include: "workflow/rules/peers.smk"
 include: "workflow/rules/inventory.smk"
@@ -46,9 +47,9 @@ rule all:
         "results/runtimes.csv",
         expand("results/overlays/{model}/{scan}", model=MODELS, scan=SCANS),
         "results/inventory_metrics.csv",
-        expand("results/inventory/{model}/{scan}.gpkg", model=MODELS, scan=SCANS),
+        expand("results/inventory/{model}/{unit}.gpkg", model=MODELS, unit=UNITS),
         expand(
             "results/inventory/{model}/{figure}.png",
-            model=MODELS + INVENTORY_PEERS,
+            model=[m for m in MODELS + INVENTORY_PEERS if figure_units(Wildcards(m))],
             figure=["plot_map", "dbh_scatter"],
         ),

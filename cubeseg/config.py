@@ -25,6 +25,7 @@ __all__ = [
     "InputEntry",
     "ScanEntry",
     "PhotoSetEntry",
+    "PlotEntry",
     "ResolvedConfig",
     "SelfModel",
     "resolve_config",
@@ -109,11 +110,35 @@ class SelfModel:
 
 
 @dataclass(frozen=True)
+class PlotEntry:
+    """A plot of several stations (config ``plots``, docs/plots.md).
+
+    ``stations`` are scan names (each a scan of :attr:`ResolvedConfig.scans`, registered in
+    one plot frame), in the order of the plot's ``station`` dimension; ``centre`` is the
+    plot centre in that frame (the evaluation's origin); ``synthetic`` whether the stations
+    were expanded from ``plots.NAME.synthetic``.
+    """
+
+    name: str
+    stations: tuple[str, ...]
+    centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    synthetic: bool = False
+
+
+@dataclass(frozen=True)
 class ResolvedConfig:
     scans: dict[str, ScanEntry]
     photos: dict[str, PhotoSetEntry]
     datasets: dict[str, dict[str, Any]]
     self_models: dict[str, SelfModel] = field(default_factory=dict)
+    plots: dict[str, PlotEntry] = field(default_factory=dict)
+
+    def plot_of(self, scan: str) -> str | None:
+        """The plot a scan is a station of, or None."""
+        for plot in self.plots.values():
+            if scan in plot.stations:
+                return plot.name
+        return None
 
 
 def _count_scans_default(path: str) -> int:
@@ -167,6 +192,7 @@ def resolve_config(
         ``results/`` (:data:`RESULTS_DIR`).
     """
     scans = _resolve_scans(config["scans"], count_scans or _count_scans_default)
+    plots = _resolve_plots(config.get("plots") or {}, config["scans"], scans)
     photos: dict[str, PhotoSetEntry] = {}
     for name, entry in config["photos"].items():
         if "synthetic" in entry:
@@ -183,8 +209,19 @@ def resolve_config(
             )
         datasets[name] = {"augment": False, "seed": 0, **entry}
     _check_names(scans, photos, datasets)
-    self_models = _self_models(config.get("selftrain", {}), list(scans), datasets)
-    return ResolvedConfig(scans=scans, photos=photos, datasets=datasets, self_models=self_models)
+    _check_plot_names(plots, scans, datasets)
+    units = _held_out_units(scans, plots)
+    self_models = _self_models(config.get("selftrain", {}), units, datasets)
+    return ResolvedConfig(
+        scans=scans, photos=photos, datasets=datasets, self_models=self_models, plots=plots
+    )
+
+
+def _held_out_units(scans: Mapping[str, ScanEntry], plots: Mapping[str, PlotEntry]) -> list[str]:
+    """What the held-out self-training leaves out, one at a time: a plot's stations see the
+    same trees, so a plot is held out whole; every scan of no plot is its own unit."""
+    in_plot = {s for p in plots.values() for s in p.stations}
+    return [s for s in scans if s not in in_plot] + list(plots)
 
 
 #: The name suffix of each self-training regime's models.
@@ -300,6 +337,122 @@ def _resolve_scans(
             for i in range(n):
                 add(ScanEntry(f"{name}_{i}", "file", path, {**settings, "scan_index": i}))
     return scans
+
+
+def _resolve_plots(
+    entries: Mapping[str, Mapping[str, Any]],
+    raw_scans: Mapping[str, Mapping[str, Any]],
+    scans: dict[str, ScanEntry],
+) -> dict[str, PlotEntry]:
+    """The plots of config ``plots``; a synthetic plot's stations are added to ``scans`` as
+    ``NAME_0``, ``NAME_1``, ... (one synthetic scan per station, in the plot frame)."""
+    plots: dict[str, PlotEntry] = {}
+    owner: dict[str, str] = {}
+    for name, entry in entries.items():
+        if "synthetic" in entry:
+            stations = _synthetic_stations(name, dict(entry["synthetic"]), scans)
+        else:
+            stations = [str(s) for s in entry["stations"]]
+            _check_stations(name, stations, raw_scans, scans)
+        if len(stations) < 2:
+            raise ConfigError(
+                f"plots.{name}: {len(stations)} station; a plot needs at least two (a single "
+                "scan is evaluated on its own under scans)"
+            )
+        for s in stations:
+            if s in owner:
+                raise ConfigError(
+                    f"plots.{name}: station {s!r} is already a station of plot {owner[s]!r}; a "
+                    "scan belongs to one plot at most"
+                )
+            owner[s] = name
+        centre = tuple(float(v) for v in entry.get("centre", (0.0, 0.0, 0.0)))
+        plots[name] = PlotEntry(name, tuple(stations), centre, "synthetic" in entry)  # type: ignore[arg-type]
+    return plots
+
+
+def _synthetic_stations(
+    plot: str, settings: dict[str, Any], scans: dict[str, ScanEntry]
+) -> list[str]:
+    """The synthetic scans of ``plots.NAME.synthetic``, added to ``scans``: one seed and
+    forest, one station at each ``stations_xy_m``, every scan in the plot frame."""
+    positions = settings.pop("stations_xy_m")
+    names = []
+    for i, xy in enumerate(positions):
+        station = f"{plot}_{i}"
+        if station in scans:
+            raise ConfigError(
+                f"plots.{plot}.synthetic: its station {i} takes the name {station!r}, which "
+                "scans already has; rename that scan or the plot"
+            )
+        if any(_same_xy(xy, positions[j]) for j in range(i)):
+            raise ConfigError(
+                f"plots.{plot}.synthetic.stations_xy_m: station {i} at {list(xy)} stands where "
+                "an earlier station stands; give every station its own position"
+            )
+        station_settings = {**settings, "station_xy_m": [float(v) for v in xy], "frame": "plot"}
+        scans[station] = ScanEntry(station, "synthetic", None, station_settings)
+        names.append(station)
+    return names
+
+
+def _same_xy(a: Any, b: Any) -> bool:
+    return abs(float(a[0]) - float(b[0])) < 1e-9 and abs(float(a[1]) - float(b[1])) < 1e-9
+
+
+def _check_stations(
+    plot: str,
+    stations: list[str],
+    raw_scans: Mapping[str, Mapping[str, Any]],
+    scans: Mapping[str, ScanEntry],
+) -> None:
+    """Every station a scan of the config, named once, with a pose in the plot frame."""
+    seen: set[str] = set()
+    for s in stations:
+        if s in seen:
+            raise ConfigError(
+                f"plots.{plot}.stations: {s!r} is listed twice; each station is one scan, "
+                "named once"
+            )
+        seen.add(s)
+        if s not in scans:
+            raise ConfigError(
+                f"plots.{plot}.stations: no scan named {s!r}; defined scans: "
+                f"{', '.join(sorted(scans))}"
+            )
+        entry = scans[s]
+        if entry.kind == "synthetic":
+            if entry.settings.get("frame", "scanner") != "plot":
+                raise ConfigError(
+                    f"plots.{plot}.stations: the synthetic scan {s!r} is written in its own "
+                    f"scanner frame; set scans.{s}.synthetic.frame: plot (or describe the "
+                    f"whole plot under plots.{plot}.synthetic)"
+                )
+            continue
+        grid = SCAN_SUFFIXES[Path(str(entry.path)).suffix.lower()] in GRID_FORMATS
+        if not grid and "origin" not in raw_scans.get(s, {}):
+            raise ConfigError(
+                f"plots.{plot}.stations: scan {s!r} ({entry.path}) has no pose: a LAS/LAZ "
+                f"station needs its scanner position in the plot frame; add "
+                f"scans.{s}.origin: [x, y, z] (and yaw_deg)"
+            )
+
+
+def _check_plot_names(
+    plots: Mapping[str, PlotEntry],
+    scans: Mapping[str, ScanEntry],
+    datasets: Mapping[str, Any],
+) -> None:
+    """A plot's name is a name of its own: the plot's labelled LAZ and table rows use it
+    where a scan's use the scan's name."""
+    for n in plots:
+        if not re.fullmatch(NAME_PATTERN, n):
+            raise ConfigError(f"plots: name {n!r} may hold only letters, digits, '_' and '-'")
+        if n in RESERVED_NAMES or n in scans or n in datasets:
+            raise ConfigError(
+                f"plots.{n}: the name {n!r} is taken (by a scan, a dataset or the workflow: "
+                f"{', '.join(sorted(RESERVED_NAMES))}); choose another plot name"
+            )
 
 
 def _check_names(

@@ -29,7 +29,7 @@ import logging
 import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -144,6 +144,34 @@ def _image_table(
     )
 
 
+def _images(
+    faces_zarr: str | os.PathLike[str] | None,
+    predictions_zarr: str | os.PathLike[str] | None,
+    stations: Sequence[tuple[str, Any, Any]] | None,
+    cfg: EvalSettings,
+    *,
+    dataset: str,
+    scan: str,
+) -> pd.DataFrame:
+    """The image table of an entry: its faces, a plot's stations' faces, or none."""
+    if stations is not None:
+        tables = [
+            _image_table(f, p, dataset=dataset, scan=station, threshold=cfg.threshold)
+            for station, f, p in stations
+        ]
+        return pd.concat(tables, ignore_index=True) if tables else empty_image_table()
+    if predictions_zarr is None:
+        return empty_image_table()
+    if faces_zarr is None:
+        raise ConfigError(
+            f"evaluate: {dataset}/{scan} has a predictions store ({predictions_zarr}) but "
+            "no faces store; the image IoU needs both (pass the scan's faces Zarr)."
+        )
+    return _image_table(
+        faces_zarr, predictions_zarr, dataset=dataset, scan=scan, threshold=cfg.threshold
+    )
+
+
 def evaluate_scan(
     labeled_laz: str | os.PathLike[str],
     faces_zarr: str | os.PathLike[str] | None,
@@ -153,6 +181,7 @@ def evaluate_scan(
     dataset: str,
     scan: str,
     origin: Sequence[float] = (0.0, 0.0, 0.0),
+    images: Sequence[tuple[str, Any, Any]] | None = None,
 ) -> tuple[dict[str, Any], pd.DataFrame]:
     """Evaluate one labelled scan against its ground truth.
 
@@ -178,7 +207,12 @@ def evaluate_scan(
         range, shortest instance, chunk size); ``None``: the defaults.
     origin
         Scanner position in the file's coordinates (0, 0, 0 for scanner-centred
-        scans such as the synthetic ones); ranges are measured from its x, y.
+        scans such as the synthetic ones); ranges are measured from its x, y. For a plot
+        of several stations: the plot centre.
+    images
+        For a plot of several stations: ``(station, faces_zarr, predictions_zarr)`` of each
+        station (``faces_zarr`` and ``predictions_zarr`` are then None); the image table
+        holds every station's faces, named by station.
 
     Returns
     -------
@@ -238,17 +272,7 @@ def evaluate_scan(
         fp_range_m=cfg.fp_range_m,
         min_instance_height_m=float(cfg.min_instance_height_m),
     )
-    if predictions_zarr is None:
-        images = empty_image_table()
-    else:
-        if faces_zarr is None:
-            raise ConfigError(
-                f"evaluate: {dataset}/{scan} has a predictions store ({predictions_zarr}) but "
-                "no faces store; the image IoU needs both (pass the scan's faces Zarr)."
-            )
-        images = _image_table(
-            faces_zarr, predictions_zarr, dataset=dataset, scan=scan, threshold=cfg.threshold
-        )
+    images = _images(faces_zarr, predictions_zarr, images, cfg, dataset=dataset, scan=scan)
     row: dict[str, Any] = {"dataset": dataset, "scan": scan}
     row.update(counts)
     row.update(
@@ -298,6 +322,8 @@ def make_entries(
     predictions: Sequence[str | os.PathLike[str]],
     origins: Sequence[Sequence[float]] | None = None,
     with_images: Sequence[bool] | None = None,
+    plots: Mapping[str, Sequence[str]] | None = None,
+    plot_range_m: float | None = None,
 ) -> list[dict[str, Any]]:
     """Zip parallel lists (as a Snakemake rule has them) into entries for :func:`evaluate_all`.
 
@@ -307,7 +333,18 @@ def make_entries(
     have face predictions; ``faces`` and ``predictions`` then list those items only, in
     order, and the others get ``faces = predictions = None`` (no image IoU: a peer such
     as 3DFin). Without it every item has both.
+
+    ``plots`` (optional) maps each plot of several stations among ``scans`` to its stations:
+    a plot's item with images has one faces and one predictions store per station, in
+    station order (its flag in ``with_images`` stands for all of them), and is scored within
+    ``plot_range_m`` of its origin (the plot centre).
     """
+    plots = dict(plots or {})
+    if plots:
+        return _plot_entries(
+            datasets, scans, labeled, faces, predictions, origins, with_images, plots,
+            plot_range_m,
+        )  # fmt: skip
     if with_images is not None:
         flags = [bool(f) for f in with_images]
         n_img = sum(flags)
@@ -340,8 +377,51 @@ def make_entries(
     return entries
 
 
+def _plot_entries(
+    datasets: Sequence[str],
+    scans: Sequence[str],
+    labeled: Sequence[Any],
+    faces: Sequence[Any],
+    predictions: Sequence[Any],
+    origins: Sequence[Sequence[float]] | None,
+    with_images: Sequence[bool] | None,
+    plots: Mapping[str, Sequence[str]],
+    plot_range_m: float | None,
+) -> list[dict[str, Any]]:
+    """:func:`make_entries` with plots: a plot's item takes one faces and one predictions
+    store per station from the lists."""
+    flags = [True] * len(datasets) if with_images is None else [bool(f) for f in with_images]
+    per_item = [len(plots[s]) if s in plots else 1 for s in scans]
+    n_img = sum(n for n, f in zip(per_item, flags, strict=True) if f)
+    if len(faces) != n_img or len(predictions) != n_img:
+        raise ConfigError(
+            f"evaluate: {n_img} faces and predictions stores expected (one per scan, one per "
+            f"station of a plot, for the items with images), got {len(faces)} and "
+            f"{len(predictions)}. Fix the evaluate rule's lists."
+        )
+    it_f, it_p = iter(faces), iter(predictions)
+    entries = []
+    for i, (d, s, lab) in enumerate(zip(datasets, scans, labeled, strict=True)):
+        entry: dict[str, Any] = {"dataset": d, "scan": s, "labeled": lab}
+        stores = [(next(it_f), next(it_p)) for _ in range(per_item[i] if flags[i] else 0)]
+        entry["faces"], entry["predictions"] = (
+            stores[0] if s not in plots and stores else (None, None)
+        )
+        if s in plots:
+            entry["images"] = (
+                [(st, f, p) for st, (f, p) in zip(plots[s], stores, strict=True)]
+                if stores
+                else None
+            )
+            entry["detection_range_m"] = plot_range_m
+        if origins is not None:
+            entry["origin"] = tuple(float(v) for v in origins[i])
+        entries.append(entry)
+    return entries
+
+
 _ENTRY_KEYS = ("dataset", "scan", "labeled", "faces", "predictions")
-_ENTRY_OPTIONAL = ("origin",)
+_ENTRY_OPTIONAL = ("origin", "detection_range_m", "images")
 
 
 def evaluate_all(
@@ -357,7 +437,10 @@ def evaluate_all(
     entries
         Dicts with ``dataset``, ``scan``, ``labeled`` (labelled LAZ),
         ``faces`` (faces Zarr), ``predictions`` (predictions Zarr) and
-        optionally ``origin`` (scanner position, default 0, 0, 0). ``faces`` and
+        optionally ``origin`` (scanner position, default 0, 0, 0; a plot's centre),
+        ``detection_range_m`` (this entry's range instead of the settings'; a plot's
+        ``evaluation.plot_range_m``) and ``images`` (a plot's stations' faces and
+        predictions, see :func:`evaluate_scan`). ``faces`` and
         ``predictions`` may be None (a labelled scan without face predictions, such as
         a peer's: its image IoU columns are NaN).
     metrics_csv, image_iou_csv
@@ -395,15 +478,19 @@ def evaluate_all(
                 entry["labeled"],
             )
             continue
+        cfg = EvalSettings() if settings is None else settings
+        if entry.get("detection_range_m") is not None:
+            cfg = replace(cfg, detection_range_m=float(entry["detection_range_m"]))
         results.append(
             evaluate_scan(
                 Path(entry["labeled"]),
                 None if entry["faces"] is None else Path(entry["faces"]),
                 None if entry["predictions"] is None else Path(entry["predictions"]),
-                settings,
+                cfg,
                 dataset=str(entry["dataset"]),
                 scan=str(entry["scan"]),
                 origin=entry.get("origin", (0.0, 0.0, 0.0)),
+                images=entry.get("images"),
             )
         )
     if not results:

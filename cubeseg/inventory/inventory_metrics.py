@@ -174,7 +174,9 @@ def write_inventory_metrics(
     entries
         One mapping per (model, scan): ``model``, ``scan``, ``inventory`` (CSV path),
         ``truth`` (``{scan}.trees.csv`` path, or None for a scan without truth: skipped)
-        and ``scanner`` (its scanner position, [x, y] or [x, y, z]).
+        and ``scanner`` (its scanner position, [x, y] or [x, y, z]; a plot's centre), and
+        optionally ``detection_range_m`` (this entry's range instead of the keyword's: a
+        plot's ``evaluation.plot_range_m``).
     out_csv
         Output CSV, written atomically: one row per scored (model, scan), then one row
         per model with scan ``all`` (counts summed, figures recomputed from the sums).
@@ -198,7 +200,7 @@ def write_inventory_metrics(
             inv,
             truth,
             scanner_xy=e.get("scanner", (0.0, 0.0)),
-            detection_range_m=detection_range_m,
+            detection_range_m=float(e.get("detection_range_m") or detection_range_m),
             match_distance_m=match_distance_m,
         )
         rows.append({"model": e["model"], "scan": e["scan"], **fig})

@@ -50,7 +50,7 @@ from cubeseg.pointcloud.arrays import finite_rows
 from cubeseg.progress import Progress
 from cubeseg.projection.neighbours import _borrow
 
-__all__ = ["MODES", "ReprojectSettings", "reproject_probabilities", "label_scan"]
+__all__ = ["MODES", "ReprojectSettings", "label_scan", "refine_labels", "reproject_probabilities"]
 
 logger = logging.getLogger(__name__)
 
@@ -375,18 +375,21 @@ def _points(cols: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.nda
     return xyz, rng, valid
 
 
-def _refine(
+def refine_labels(
     xyz: np.ndarray,
     stem_label: np.ndarray,
     height: np.ndarray | None,
     ground: np.ndarray | None,
     refinement: Mapping[str, Any] | None,
     finite: np.ndarray | None = None,
+    stations: Any = None,
 ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """The 3D refinement and, when configured, the completion (:mod:`cubeseg.pointcloud.refine`).
 
     ``refinement`` None: no shape tests, every cluster of stem points is an instance and
     nothing is completed. ``ground`` (or None) are the points the completion must not label.
+    ``stations`` (a :class:`cubeseg.pointcloud.sight.Stations`, or None: one scanner at the
+    origin) are the scanners of a plot's points, for the line-of-sight tests.
     """
     from cubeseg.pointcloud.refine import (
         COMPLETE_DEFAULTS,
@@ -401,8 +404,9 @@ def _refine(
     tests = (
         RefineSettings.unrefined() if refinement is None else RefineSettings.from_config(settings)
     )
+    sight = {} if stations is None else {"stations": stations}
     stem_label, stem_instance, counts = refine_stems(
-        xyz, stem_label, tests, height_m=height, finite=finite
+        xyz, stem_label, tests, height_m=height, finite=finite, **sight
     )
     counts["completed"] = 0
     if complete:
@@ -539,7 +543,7 @@ def label_scan(
             ground_parquet, cfg, sph.n_points, stem_label, counts
         )
         steps.update(1, note="the 3D refinement")
-        stem_label, stem_instance, refine_counts = _refine(
+        stem_label, stem_instance, refine_counts = refine_labels(
             xyz, stem_label, height, keep_off, cfg.refinement, finite
         )
         del xyz, height, finite

@@ -309,9 +309,19 @@ class SphericalSettings:
     bad_points: str = "error"
 
     @classmethod
-    def from_config(cls, settings: Mapping[str, Any]) -> SphericalSettings:
-        """The settings of a mapping of them (an unknown key raises TypeError)."""
-        return cls(**settings)
+    def from_config(
+        cls, settings: Mapping[str, Any], pose_file: str | os.PathLike[str] | None = None
+    ) -> SphericalSettings:
+        """The settings of a mapping of them (an unknown key raises TypeError); with
+        ``pose_file`` (a synthetic station's ``results/scans/{scan}.pose.json``) its
+        ``origin`` and ``yaw_deg`` replace the mapping's."""
+        values = dict(settings)
+        if pose_file is not None:
+            from cubeseg.io.pose import read_station_pose
+
+            pose = read_station_pose(pose_file)
+            values.update(origin=[float(v) for v in pose.origin], yaw_deg=float(pose.yaw_deg))
+        return cls(**values)
 
 
 def write_spherical(

@@ -35,18 +35,46 @@ THREEDFIN = "3dfin"
 PEERS = [THREEDFIN] if config["peers"]["threedfin"]["enabled"] else []
 
 
-# Every (model, scan) pair the evaluation covers, in one fixed order; IMAGE_PAIRS are those
-# with a predictions store (the image IoU), i.e. the models but not the peers.
-EVAL_PAIRS = [(m, s) for m in MODELS + PEERS for s in SCANS]
-IMAGE_PAIRS = [(m, s) for m, s in EVAL_PAIRS if m in MODELS]
+# Plots of several stations (config plots, docs/plots.md): each station is a scan of SCANS,
+# processed as one; the plot's labels are fused into one cloud (rule fuse).
+PLOTS = RESOLVED.plots
+STATION_OF = {s: p for p, entry in PLOTS.items() for s in entry.stations}
+# What the tables score: every scan of no plot, then every plot (its stations are not scored
+# one by one: they see the plot's trees).
+UNITS = [s for s in SCANS if s not in STATION_OF] + list(PLOTS)
+
+
+def unit_scans(unit):
+    """The scans of a unit: a plot's stations, or the scan itself."""
+    return list(PLOTS[unit].stations) if unit in PLOTS else [unit]
+
+
+# Every (model, unit) pair the evaluation covers, in one fixed order; IMAGE_PAIRS are the
+# (model, scan) face predictions of the pairs with a predictions store (the image IoU: the
+# models but not the peers), a plot's in station order. The peers run on single scans.
+EVAL_PAIRS = [(m, u) for m in MODELS for u in UNITS]
+EVAL_PAIRS += [(m, u) for m in PEERS for u in UNITS if u not in PLOTS]
+IMAGE_PAIRS = [(m, s) for m, u in EVAL_PAIRS if m in MODELS for s in unit_scans(u)]
 
 
 def scan_origin(scan):
-    """The scanner position of a scan in its file's coordinates (0, 0, 0 unless configured)."""
+    """The scanner position of a scan in its file's coordinates (0, 0, 0 unless configured);
+    a plot's centre."""
+    if scan in PLOTS:
+        return [float(v) for v in PLOTS[scan].centre]
     entry = SCANS[scan]
     if entry.kind == "synthetic":
         return [0.0, 0.0, 0.0]
     return [float(v) for v in entry.settings["origin"]]
+
+
+def station_pose(wildcards):
+    """The pose file of a synthetic scan written in a plot frame (its origin and yaw for the
+    spherical rule), else nothing."""
+    entry = SCANS[wildcards.scan]
+    if entry.kind == "synthetic" and entry.settings.get("frame", "scanner") == "plot":
+        return f"results/scans/{wildcards.scan}.pose.json"
+    return []
 
 
 def _alternatives(names):
@@ -56,12 +84,13 @@ def _alternatives(names):
 
 wildcard_constraints:
     scan=_alternatives(SCANS),
+    plot=_alternatives(PLOTS),
     photoset=_alternatives(PHOTOS),
     dataset=_alternatives(DATASETS),
     model=_alternatives(MODELS),
     net=_alternatives(NETWORKS),
     selfmodel=_alternatives(SELF_MODELS),
-    heldout=_alternatives([*SCANS, "all"]),
+    heldout=_alternatives([*UNITS, "all"]),
 
 
 def scan_source(wildcards):
@@ -113,12 +142,17 @@ def network_checkpoint(wildcards):
     if wildcards.net in DATASETS:
         return f"results/models/{wildcards.net}.pt"
     held_out = SELF_MODELS[wildcards.net].regime == "held_out"
-    return f"results/models/{wildcards.net}/{wildcards.scan if held_out else 'all'}.pt"
+    unit = STATION_OF.get(wildcards.scan, wildcards.scan)  # a plot is held out whole
+    return f"results/models/{wildcards.net}/{unit if held_out else 'all'}.pt"
 
 
 def selftrain_scans(wildcards):
-    """The scans a self-trained checkpoint learns from: every scan but the held-out one."""
-    return [s for s in SCANS if s != wildcards.heldout]
+    """The scans a self-trained checkpoint learns from: every scan but the held-out unit's
+    (a scan, or every station of a plot)."""
+    if wildcards.heldout == "all":
+        return list(SCANS)
+    held = set(unit_scans(wildcards.heldout))
+    return [s for s in SCANS if s not in held]
 
 
 def selftrain_inputs(wildcards):
@@ -135,7 +169,9 @@ def selftrain_inputs(wildcards):
         "faces": [f"results/faces/{s}.zarr" for s in scans],
         "labeled": [f"results/labeled/{teacher}/{s}.laz" for s in scans],
         "label_faces": [
-            f"results/faces/{s}.zarr" for s in SCANS if wildcards.heldout in (s, "all")
+            f"results/faces/{s}.zarr"
+            for s in SCANS
+            if wildcards.heldout in (s, STATION_OF.get(s), "all")
         ],
     }
 
@@ -220,14 +256,24 @@ INVENTORY_PEERS = (
     if config.get("peers", {}).get("threedfin", {}).get("enabled", False)
     else []
 )
-INVENTORY_PAIRS = [(m, s) for m in MODELS + INVENTORY_PEERS for s in SCANS]
+INVENTORY_PAIRS = [(m, u) for m in MODELS for u in UNITS]
+INVENTORY_PAIRS += [(m, u) for m in INVENTORY_PEERS for u in UNITS if u not in PLOTS]
 
 
 def scan_truth(scan):
-    """The per-tree truth table of a scan (synthetic scans only), or None."""
+    """The per-tree truth table of a scan (synthetic scans only), or None; a synthetic plot's
+    is its first station's (every station of it writes the same trees in the plot frame)."""
+    if scan in PLOTS:
+        scan = PLOTS[scan].stations[0]
     if SCANS[scan].kind == "synthetic":
         return f"results/scans/{scan}.trees.csv"
     return None
+
+
+def scoring_range(unit):
+    """The horizontal range scored around a unit's origin: a plot's plot_range_m."""
+    e = config["evaluation"]
+    return e["plot_range_m"] if unit in PLOTS else e["detection_range_m"]
 
 
 def inventory_settings():
@@ -262,14 +308,15 @@ def benchmark_files():
     ]
     files += [f"{b}/{rule}/{d}.tsv" for rule in ("dataset", "train") for d in DATASETS]
     for name, model in SELF_MODELS.items():
-        parts = SCANS if model.regime == "held_out" else ["all"]
+        parts = UNITS if model.regime == "held_out" else ["all"]
         files += [f"{b}/selftrain/{name}/{h}.tsv" for h in parts]
     files += [f"{b}/infer/{d}/{s}.tsv" for d in NETWORKS for s in SCANS]
     if BASELINE in MODELS:
         files += [f"{b}/color_baseline_train.tsv"]
         files += [f"{b}/color_baseline_predict/{s}.tsv" for s in SCANS]
     files += [f"{b}/reproject/{m}/{s}.tsv" for m in MODELS for s in SCANS]
-    files += [f"{b}/threedfin/{s}.tsv" for s in SCANS if THREEDFIN in PEERS]
+    files += [f"{b}/fuse/{m}/{p}.tsv" for m in MODELS for p in PLOTS]
+    files += [f"{b}/threedfin/{u}.tsv" for m, u in EVAL_PAIRS if m == THREEDFIN]
     files += [f"{b}/evaluate.tsv"]
     files += [f"{b}/inventory/{m}/{s}.tsv" for m, s in INVENTORY_PAIRS]
     return files
@@ -302,6 +349,8 @@ COSTS = {
     "color_baseline_train": Cost(150, 0, 5, 0.05),  # photos
     "color_baseline_predict": Cost(150, 50, 2, 2),  # million face pixels
     "reproject": Cost(740, 70, 3, 6),  # million points
+    # million points of the plot (all stations); not yet measured at scale: reproject's figures
+    "fuse": Cost(740, 70, 3, 6),
     "threedfin": Cost(400, 260, 10, 20),  # million points
     # million points: of the largest labelled scan (memory), of all of them (time)
     "evaluate": Cost(250, 22, 2, 1),
@@ -382,6 +431,13 @@ def spherical_points(wildcards, input):
 
     path = f"results/spherical/{wildcards.scan}.parquet"
     return open_spherical(_present(path), columns=()).n_points / 1e6
+
+
+def plot_points(wildcards, input):
+    """Million points of a plot: its stations' spherical Parquets (input.spherical)."""
+    from cubeseg.io.stores import open_spherical
+
+    return sum(open_spherical(_present(p), columns=()).n_points for p in input.spherical) / 1e6
 
 
 def labeled_points(wildcards, input):

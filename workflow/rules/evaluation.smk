@@ -30,11 +30,13 @@ rule evaluate:
         scans=[s for m, s in EVAL_PAIRS],
         origins=[scan_origin(s) for m, s in EVAL_PAIRS],
         with_images=[m in MODELS for m, s in EVAL_PAIRS],
+        plots={p: list(e.stations) for p, e in PLOTS.items()},
+        plot_range_m=config["evaluation"]["plot_range_m"],
         settings={
             **{
                 k: v
                 for k, v in config["evaluation"].items()
-                if k not in ("color_baseline", "color_baseline_bins")
+                if k not in ("color_baseline", "color_baseline_bins", "plot_range_m")
             },
             "threshold": config["reprojection"]["threshold"],
         },

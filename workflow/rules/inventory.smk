@@ -26,10 +26,46 @@ rule inventory:
         "../scripts/inventory.py"
 
 
+rule inventory_plot:
+    input:
+        labeled="results/labeled/{model}/{plot}.laz",
+        ground=lambda wildcards: [
+            f"results/ground/{s}.parquet" for s in PLOTS[wildcards.plot].stations
+        ],
+        spherical=lambda wildcards: [
+            f"results/spherical/{s}.parquet" for s in PLOTS[wildcards.plot].stations
+        ],
+    output:
+        csv="results/inventory/{model}/{plot}.csv",
+        gpkg="results/inventory/{model}/{plot}.gpkg",
+    log:
+        "results/logs/inventory/{model}/{plot}.log",
+    benchmark:
+        "results/benchmarks/inventory/{model}/{plot}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
+    resources:
+        mem_mb=mem_mb_for("inventory", plot_points),
+        runtime=runtime_for("inventory", plot_points),
+    params:
+        settings=inventory_settings(),
+    script:
+        "../scripts/inventory_plot.py"
+
+
+Wildcards = namedtuple("Wildcards", "model")
+
+
+def figure_units(wildcards):
+    """The units of a model's inventory figures (a peer's: the single scans it ran on)."""
+    return [u for m, u in INVENTORY_PAIRS if m == wildcards.model]
+
+
 rule inventory_metrics:
     input:
         inventories=[f"results/inventory/{m}/{s}.csv" for m, s in INVENTORY_PAIRS],
-        truth=[scan_truth(s) for s in SCANS if scan_truth(s)],
+        truth=[scan_truth(u) for u in UNITS if scan_truth(u)],
     output:
         metrics=report(
             "results/inventory_metrics.csv",
@@ -49,6 +85,7 @@ rule inventory_metrics:
         scans=[s for m, s in INVENTORY_PAIRS],
         truths=[scan_truth(s) for m, s in INVENTORY_PAIRS],
         scanners=[scan_origin(s) for m, s in INVENTORY_PAIRS],
+        ranges=[scoring_range(s) for m, s in INVENTORY_PAIRS],
         settings=inventory_scoring(),
     script:
         "../scripts/inventory_metrics.py"
@@ -56,8 +93,8 @@ rule inventory_metrics:
 
 rule inventory_figures:
     input:
-        inventories=expand("results/inventory/{{model}}/{scan}.csv", scan=SCANS),
-        truth=[scan_truth(s) for s in SCANS if scan_truth(s)],
+        inventories=expand("results/inventory/{{model}}/{unit}.csv", unit=figure_units),
+        truth=[scan_truth(u) for u in UNITS if scan_truth(u)],
     output:
         plot_map=report(
             "results/inventory/{model}/plot_map.png",
@@ -82,9 +119,9 @@ rule inventory_figures:
         mem_mb=mem_mb_for("inventory_figures"),
         runtime=runtime_for("inventory_figures"),
     params:
-        scans=list(SCANS),
-        truths=[scan_truth(s) for s in SCANS],
-        scanners=[scan_origin(s) for s in SCANS],
+        scans=lambda wildcards: figure_units(wildcards),
+        truths=lambda wildcards: [scan_truth(u) for u in figure_units(wildcards)],
+        scanners=lambda wildcards: [scan_origin(u) for u in figure_units(wildcards)],
         settings=inventory_scoring(),
     script:
         "../scripts/inventory_figures.py"

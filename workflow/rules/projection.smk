@@ -4,6 +4,7 @@
 rule spherical:
     input:
         scan=scan_source,
+        pose=station_pose,
     output:
         parquet="results/spherical/{scan}.parquet",
     log:

@@ -5,6 +5,7 @@ rule synthetic_scan:
     output:
         laz="results/scans/{scan}.laz",
         trees="results/scans/{scan}.trees.csv",
+        pose="results/scans/{scan}.pose.json",
     log:
         "results/logs/synthetic_scan/{scan}.log",
     benchmark:

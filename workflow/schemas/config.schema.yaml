@@ -70,11 +70,36 @@ $defs:
     properties:
       synthetic: {$ref: "#/$defs/synthetic_scan"}
       path: {type: string, description: "path to the scan file (LAS/LAZ, E57 or PTX; under resources/ by convention)"}
-      origin: {type: array, items: {type: number}, minItems: 3, maxItems: 3, default: [0, 0, 0], description: scanner position in the file's coordinates}
+      origin: {type: array, items: {type: number}, minItems: 3, maxItems: 3, description: "scanner position in the file's coordinates (default [0, 0, 0]; a LAS/LAZ station of a plot must give it: its pose in the plot frame)"}
       yaw_deg: {type: number, default: 0.0, description: scanner heading in the file's coordinates (registered scans)}
       color: {type: string, enum: [rgb, intensity], default: rgb, description: rgb uses the scan's colour; intensity makes grey images from intensity}
       scan_index: {type: [integer, "null"], minimum: 0, default: null, description: "E57/PTX only: which scan of a multi-scan file; null expands every scan into NAME_INDEX"}
       bad_points: {type: string, enum: [error, invalid], default: error, description: "damaged points (a coordinate not finite, farther than 10 km from the scanner, outside the LAS header's bounding box or the E57 scan's bounds): error stops the spherical stage with their count; invalid marks them valid=false (kept in the labelled LAZ, never stem) and logs the count (docs/spherical.md)"}
+  synthetic_plot:
+    type: object
+    required: [seed, stations_xy_m]
+    description: "one synthetic forest scanned from several stations, each written in the plot frame (docs/plots.md); every key of a synthetic scan (synthetic_scan) but station_xy_m and frame"
+    not: {anyOf: [{required: [station_xy_m]}, {required: [frame]}]}
+    properties:
+      seed: {type: integer, minimum: 0, description: scene and scanner seed}
+      stations_xy_m:
+        type: array
+        minItems: 2
+        items: {type: array, items: {type: number}, minItems: 2, maxItems: 2}
+        description: "where the stations stand (m from the plot centre, within plot_radius_m, on free ground); station i becomes the scan NAME_i"
+  plot:
+    type: object
+    additionalProperties: false
+    description: "a plot of several registered stations: {stations: [scan names]} or {synthetic: {...}}"
+    oneOf:
+      - required: [synthetic]
+        not: {required: [stations]}
+      - required: [stations]
+        not: {required: [synthetic]}
+    properties:
+      synthetic: {$ref: "#/$defs/synthetic_plot"}
+      stations: {type: array, minItems: 2, items: {$ref: "#/$defs/name"}, description: "the plot's scans (names under scans), registered in one plot frame: each with its origin (and yaw_deg) in that frame, or an E57/PTX pose"}
+      centre: {type: array, items: {type: number}, minItems: 3, maxItems: 3, default: [0, 0, 0], description: "the plot centre in the plot frame: the evaluation scores trees within evaluation.plot_range_m of it"}
   photoset:
     type: object
     additionalProperties: false
@@ -91,10 +116,22 @@ $defs:
 properties:
   scans:
     type: object
-    description: scan name -> source
-    minProperties: 1
+    description: "scan name -> source (may be empty when plots has a synthetic plot)"
     propertyNames: {$ref: "#/$defs/name"}
     additionalProperties: {$ref: "#/$defs/scan"}
+  plots:
+    type: object
+    default: {}
+    description: "plot name -> its stations (docs/plots.md): each station is processed as a scan, their labels are fused into one plot cloud with one tree list"
+    propertyNames: {$ref: "#/$defs/name"}
+    additionalProperties: {$ref: "#/$defs/plot"}
+  fusion:
+    type: object
+    additionalProperties: false
+    default: {}
+    description: "how the stations' labels of a plot are fused into the plot cloud (docs/plots.md)"
+    properties:
+      voxel_m: {type: number, minimum: 0, default: 0.05, description: "each point takes the mean stem probability of the labelled points of every station within its cube of this size; 0: each point keeps its own station's"}
   photos:
     type: object
     description: photo-set name -> source
@@ -245,6 +282,7 @@ properties:
     default: {}
     properties:
       detection_range_m: {type: number, exclusiveMinimum: 0, default: 15.0, description: horizontal range of the evaluated trees}
+      plot_range_m: {type: number, exclusiveMinimum: 0, default: 20.0, description: "plots of several stations: horizontal range from the plot centre of the evaluated trees"}
       cluster_distance_m: {type: number, exclusiveMinimum: 0, default: 0.3, description: linking distance of stem points into predicted trees}
       min_cluster_points: {type: integer, minimum: 1, default: 10, description: smaller predicted clusters are ignored}
       min_instance_height_m: {type: number, minimum: 0, default: 1.0, description: "predicted instances spanning less than this vertically (m) are not trees (0 keeps all)"}

@@ -6,6 +6,8 @@ params: datasets, scans: parallel lists naming the labeled items; origins (optio
         scanner position [x, y, z] of each item's scan (config origin of path scans);
         with_images (optional): per labeled item, whether it has faces and predictions
         (false for a peer such as 3DFin: image IoU NaN);
+        plots (optional): plot name -> its stations (a plot's item has one faces and one
+        predictions store per station); plot_range_m: the range scored around a plot's centre;
         settings: config["evaluation"] plus threshold (reprojection.threshold)
 output: metrics (results/metrics.csv), image_iou (results/image_iou.csv)
 """
@@ -24,6 +26,8 @@ entries = make_entries(
     list(snakemake.input.predictions),
     snakemake.params.get("origins"),
     snakemake.params.get("with_images"),
+    snakemake.params.get("plots"),
+    snakemake.params.get("plot_range_m"),
 )
 evaluate_all(
     entries,

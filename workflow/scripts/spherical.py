@@ -3,8 +3,9 @@
 Expects ``input.scan`` (LAS/LAZ/E57/PTX), ``output.parquet``, ``log[0]`` and
 ``params.settings``: the fields of :class:`cubeseg.projection.spherical.SphericalSettings`
 (``origin``, ``yaw_deg``, ``color``, ``scan_index``, ``bad_points`` from the scan's config
-entry, ``min_range`` from ``projection``); the rule's ``threads`` decompress LAZ; the scan
-name is the ``scan`` wildcard.
+entry, ``min_range`` from ``projection``); ``input.pose`` (optional: a synthetic station
+written in a plot frame) gives the origin and yaw instead; the rule's ``threads`` decompress
+LAZ; the scan name is the ``scan`` wildcard.
 """
 
 from cubeseg.io.files import log_to_file
@@ -18,7 +19,9 @@ keep_freed_memory()  # a job process of its own: fewer fresh pages per chunk (se
 write_spherical(
     snakemake.input.scan,
     snakemake.output.parquet,
-    SphericalSettings.from_config(dict(snakemake.params.settings)),
+    SphericalSettings.from_config(
+        dict(snakemake.params.settings), pose_file=snakemake.input.get("pose") or None
+    ),
     scan_name=snakemake.wildcards.scan,
     threads=int(snakemake.threads),
 )
