@@ -23,7 +23,9 @@ import numpy as np
 from cubeseg.errors import FormatError, ScanReadError
 from cubeseg.io.files import atomic_output
 from cubeseg.io.lasout import (
+    SOURCE_CLASSIFICATION,
     _las_writer,
+    _params,
     _set_stats,
     _stem_class,
     check_las_classes,
@@ -97,10 +99,13 @@ def read_station_columns(
 
 
 def _plot_header(
-    paths: Sequence[str | os.PathLike[str]], stations: Sequence[str]
+    paths: Sequence[str | os.PathLike[str]],
+    stations: Sequence[str],
+    columns: Mapping[str, np.ndarray],
 ) -> laspy.LasHeader:
-    """Station 0's header with the station dimension and the station names' VLR; every
-    station must have the same point format and dimensions."""
+    """Station 0's header with the station dimension, the ``columns`` the stations lack
+    and the station names' VLR; every station must have the same point format and
+    dimensions."""
     with _open(paths[0]) as reader:
         first = copy.deepcopy(reader.header)
     dims = list(first.point_format.dimension_names)
@@ -123,9 +128,12 @@ def _plot_header(
                     "share a point format and fields. Convert the scans to one format."
                 )
     new = copy.deepcopy(first)
-    new.add_extra_dims(
-        [laspy.ExtraBytesParams(STATION_DIMENSION, np.uint8, description=_STATION_DESCRIPTION)]
+    added = [_params(name, np.asarray(arr).dtype) for name, arr in columns.items()
+             if name not in dims]  # fmt: skip
+    added.append(
+        laspy.ExtraBytesParams(STATION_DIMENSION, np.uint8, description=_STATION_DESCRIPTION)
     )
+    new.add_extra_dims(added)
     new.vlrs.append(
         laspy.VLR(
             STATIONS_VLR[0], STATIONS_VLR[1], "cubeseg plot stations",
@@ -155,24 +163,31 @@ def write_plot_las(
         The plot's LAZ (written atomically).
     columns
         Name -> (N,) array over the plot's points in station order (N the stations' total):
-        dimensions every station has (``stem_prob``, ``stem_label``, ``stem_instance``),
-        written with the stations' dtypes.
+        dimensions the stations have (``stem_prob``, ``stem_label``, ``stem_instance`` of
+        their labelled LAZ) are replaced, with the stations' dtypes; the others are added as
+        extra dimensions (``no_data`` NaN for floats, as the reproject rule adds them).
     stations
         The stations' names, written in the LAZ's VLR ``cubeseg``/2801 as a JSON list.
     las_classes, ground
         As :func:`cubeseg.io.lasout.write_labeled_las`: enabled, ``classification`` is
         rewritten from ``columns["stem_label"]`` and ``ground``; the stations'
-        ``source_classification`` is copied as it is.
+        ``source_classification`` is copied as it is, or, for stations without one (a raw
+        scan), added with their ``classification``.
 
     Returns the number of points written.
     """
-    header = _plot_header(station_paths, stations)
+    header = _plot_header(station_paths, stations, columns)
     n_total = sum(station_point_counts(station_paths))
     for name, arr in columns.items():
         if len(arr) != n_total:
             raise ValueError(f"column {name} has {len(arr)} values for {n_total} points")
     classes = check_las_classes(las_classes)
     codes = None
+    keep_source = classes is not None and SOURCE_CLASSIFICATION not in (
+        header.point_format.dimension_names
+    )
+    if keep_source:  # the stations' own classes, kept as the reproject rule keeps them
+        header.add_extra_dims([_params(SOURCE_CLASSIFICATION, np.dtype(np.uint8))])
     if classes is not None:
         codes = class_codes(
             columns["stem_label"], ground, _stem_class(classes, header.point_format.id)
@@ -200,6 +215,7 @@ def _copy_station(
     """Append one station's records to the plot's writer; returns the points written."""
     fmt = header.point_format
     with _open(path) as reader:
+        names = set(fmt.dimension_names) - set(reader.header.point_format.dimension_names)
         same_grid = np.allclose(reader.header.scales, header.scales) and np.allclose(
             reader.header.offsets, header.offsets
         )
@@ -214,6 +230,8 @@ def _copy_station(
             for name, arr in columns.items():
                 rec[name] = arr[done : done + m]
             if codes is not None:
+                if SOURCE_CLASSIFICATION in names:
+                    rec[SOURCE_CLASSIFICATION] = np.asarray(chunk["classification"], np.uint8)
                 rec["classification"] = codes[done : done + m]
             rec[STATION_DIMENSION] = np.full(m, station, dtype=np.uint8)
             writer.write_points(rec)
