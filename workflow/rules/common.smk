@@ -51,9 +51,9 @@ def unit_scans(unit):
 
 # Every (model, unit) pair the evaluation covers, in one fixed order; IMAGE_PAIRS are the
 # (model, scan) face predictions of the pairs with a predictions store (the image IoU: the
-# models but not the peers), a plot's in station order. The peers run on single scans.
-EVAL_PAIRS = [(m, u) for m in MODELS for u in UNITS]
-EVAL_PAIRS += [(m, u) for m in PEERS for u in UNITS if u not in PLOTS]
+# models but not the peers), a plot's in station order. A peer runs on a plot's merged
+# cloud (rule threedfin_plot).
+EVAL_PAIRS = [(m, u) for m in MODELS + PEERS for u in UNITS]
 IMAGE_PAIRS = [(m, s) for m, u in EVAL_PAIRS if m in MODELS for s in unit_scans(u)]
 
 
@@ -256,8 +256,7 @@ INVENTORY_PEERS = (
     if config.get("peers", {}).get("threedfin", {}).get("enabled", False)
     else []
 )
-INVENTORY_PAIRS = [(m, u) for m in MODELS for u in UNITS]
-INVENTORY_PAIRS += [(m, u) for m in INVENTORY_PEERS for u in UNITS if u not in PLOTS]
+INVENTORY_PAIRS = [(m, u) for m in MODELS + INVENTORY_PEERS for u in UNITS]
 
 
 def scan_truth(scan):

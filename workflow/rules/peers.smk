@@ -30,3 +30,40 @@ rule threedfin:
         las_classes=config["reprojection"]["las_classes"],
     script:
         "../scripts/threedfin.py"
+
+
+rule threedfin_plot:
+    input:
+        scans=lambda wildcards: [
+            scan_source(_Scan(s)) for s in PLOTS[wildcards.plot].stations
+        ],
+        spherical=lambda wildcards: [
+            f"results/spherical/{s}.parquet" for s in PLOTS[wildcards.plot].stations
+        ],
+        ground=lambda wildcards: (
+            [f"results/ground/{s}.parquet" for s in PLOTS[wildcards.plot].stations]
+            if ground_for_peer(_Scan(PLOTS[wildcards.plot].stations[0]))
+            else []
+        ),
+    output:
+        laz="results/labeled/3dfin/{plot}.laz",
+        inventory="results/inventory/3dfin/{plot}.csv",
+    log:
+        "results/logs/threedfin/{plot}.log",
+    benchmark:
+        "results/benchmarks/threedfin/{plot}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 2
+    resources:
+        mem_mb=mem_mb_for("threedfin", plot_points),
+        runtime=runtime_for("threedfin", plot_points),
+    params:
+        python=lambda wildcards: threedfin_python(),
+        stations=lambda wildcards: list(PLOTS[wildcards.plot].stations),
+        las_classes=config["reprojection"]["las_classes"],
+    script:
+        "../scripts/threedfin_plot.py"
+
+
+_Scan = namedtuple("_Scan", "scan")
