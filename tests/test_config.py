@@ -23,7 +23,10 @@ def load(name: str) -> dict:
     return yaml.safe_load((REPO / "config" / name).read_text())
 
 
-@pytest.mark.parametrize("name", ["config.yaml", "test.yaml", "paper.yaml"])
+@pytest.mark.parametrize(
+    "name",
+    ["config.yaml", "test.yaml", "paper.yaml", "multistation.yaml", "validation_multistation.yaml"],
+)
 def test_shipped_configs_validate(name: str) -> None:
     cfg = load(name)
     validate(cfg, SCHEMA)
