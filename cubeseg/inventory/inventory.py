@@ -46,6 +46,7 @@ from cubeseg.errors import FormatError, ScanReadError
 from cubeseg.inventory.stem import check_settings, measure_stem
 from cubeseg.inventory.table import inventory_frame
 from cubeseg.io.files import atomic_output
+from cubeseg.io.lasplot import STATION_DIMENSION
 from cubeseg.progress import Progress
 
 __all__ = ["scanner_position", "tree_inventory", "write_inventory", "write_plot_inventory"]
@@ -273,7 +274,7 @@ def _labelled_header(
             f"{', '.join(sorted(names))}); expected a file written by the reproject rule. "
             "Re-run it."
         )
-    if plot is not None and "station" not in names:
+    if plot is not None and STATION_DIMENSION not in names:
         raise FormatError(
             f"{path}: the plot's labelled scan has no station dimension (found "
             f"{', '.join(sorted(names))}); expected the {len(plot.ends)} stations' points "
@@ -339,7 +340,7 @@ def _read_stem_points(
                     )
                 keep = np.flatnonzero(inst > 0)
                 if plot is not None:
-                    station = np.asarray(chunk["station"])
+                    station = np.asarray(chunk[STATION_DIMENSION])
                     _check_station_rows(station, n, plot, path)
                     parts["s"].append(station[keep])
                 gmask = None if ground is None else ground[n : n + m]
