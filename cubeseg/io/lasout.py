@@ -67,6 +67,7 @@ NEW_DIMENSIONS: dict[str, tuple[np.dtype, str]] = {
     "stem_prob": (np.dtype(np.float32), "cubeseg stem probability"),
     "stem_label": (np.dtype(np.uint8), "cubeseg 1 stem 0 other"),
     "n_views": (np.dtype(np.uint8), "cubeseg views seeing point"),
+    "n_direct": (np.dtype(np.uint8), "cubeseg views labelling directly"),
     "stem_instance": (np.dtype(np.uint32), "cubeseg stem instance, 0 none"),
 }
 

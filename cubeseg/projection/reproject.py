@@ -154,9 +154,10 @@ def _reproject(
     depth_tolerance: float,
     neighbours: int,
     finite: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
-    """Core of :func:`reproject_probabilities`; also returns counts for the log. ``finite``:
-    :func:`finite_rows` of ``xyz`` when the caller has it."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    """Core of :func:`reproject_probabilities`: ``(stem_prob, n_views, n_direct, counts)``,
+    ``n_direct`` (N,) uint8 the views that labelled each point directly, ``counts`` for the
+    log. ``finite``: :func:`finite_rows` of ``xyz`` when the caller has it."""
     _check_mode(mode)
     if depth_tolerance <= 0 or not np.isfinite(depth_tolerance):
         raise ConfigError(
@@ -237,7 +238,7 @@ def _reproject(
             k = min(neighbours, n_donors)
             stem_prob[takers], counts["n_tied"] = _borrow(xyz, direct, takers, stem_prob, k)
             counts["n_filled"] = int(takers.size)
-    return stem_prob, n_views, counts
+    return stem_prob, n_views, n_direct, counts
 
 
 def _check_shapes(
@@ -351,7 +352,7 @@ def reproject_probabilities(
     the scan's isolated hidden points). Time is dominated by the trees' builds and the
     hidden points' queries (both on the kernels' threads).
     """
-    stem_prob, n_views, _ = _reproject(
+    stem_prob, n_views, _, _ = _reproject(
         face,
         pixel,
         rng,
@@ -515,7 +516,7 @@ def label_scan(
         finite = finite_rows(xyz)  # once for every step
 
         steps.update(1, note="the views' probabilities and the hidden points' neighbours")
-        stem_prob, n_views, counts = _reproject(
+        stem_prob, n_views, n_direct, counts = _reproject(
             faces["face"],
             faces["pixel"],
             rng,
@@ -562,6 +563,7 @@ def label_scan(
                 "stem_prob": stem_prob,
                 "stem_label": stem_label,
                 "n_views": n_views,
+                "n_direct": n_direct,
                 "stem_instance": stem_instance,
             },
             engine=cfg.engine,
