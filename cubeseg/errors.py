@@ -19,6 +19,7 @@ __all__ = [
     "WeightsUnavailableError",
     "FormatError",
     "OutputWriteError",
+    "ViewpointError",
 ]
 
 
@@ -53,6 +54,11 @@ class WeightsUnavailableError(CubesegError, RuntimeError):
 
 class FormatError(CubesegError, ValueError):
     """An intermediate file (Parquet, Zarr, checkpoint) does not have the expected schema."""
+
+
+class ViewpointError(CubesegError, ValueError):
+    """No virtual station can be placed in a merged cloud as asked: the cloud is too sparse
+    for any, or has fewer free, well covered cells than the viewpoints asked for."""
 
 
 class OutputWriteError(CubesegError, OSError):
