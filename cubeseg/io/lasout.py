@@ -69,6 +69,7 @@ NEW_DIMENSIONS: dict[str, tuple[np.dtype, str]] = {
     "n_views": (np.dtype(np.uint8), "cubeseg views seeing point"),
     "n_direct": (np.dtype(np.uint8), "cubeseg views labelling directly"),
     "stem_instance": (np.dtype(np.uint32), "cubeseg stem instance, 0 none"),
+    "station": (np.dtype(np.uint8), "cubeseg station index"),
 }
 
 #: The extra dimension that keeps the source's ``classification`` when cubeseg writes its own.

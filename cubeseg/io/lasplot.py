@@ -23,6 +23,7 @@ import numpy as np
 from cubeseg.errors import FormatError, ScanReadError
 from cubeseg.io.files import atomic_output
 from cubeseg.io.lasout import (
+    NEW_DIMENSIONS,
     SOURCE_CLASSIFICATION,
     _las_writer,
     _params,
@@ -37,7 +38,7 @@ __all__ = ["STATION_DIMENSION", "read_station_columns", "station_point_counts", 
 #: The extra dimension of a plot's LAZ naming each point's station (its index in the plot's
 #: station list; the names are in the LAZ's ``cubeseg_stations`` VLR and docs/plots.md).
 STATION_DIMENSION = "station"
-_STATION_DESCRIPTION = "cubeseg station index"
+_STATION_DESCRIPTION = NEW_DIMENSIONS[STATION_DIMENSION][1]
 #: User id and record id of the VLR holding the plot's station names (JSON list).
 STATIONS_VLR = ("cubeseg", 2801)
 _CHUNK = 1_000_000
@@ -63,10 +64,23 @@ def station_point_counts(paths: Sequence[str | os.PathLike[str]]) -> list[int]:
 
 
 def read_station_columns(
-    path: str | os.PathLike[str], names: Sequence[str], chunk_size: int = _CHUNK
+    path: str | os.PathLike[str],
+    names: Sequence[str],
+    chunk_size: int = _CHUNK,
+    *,
+    xyz: bool = True,
 ) -> dict[str, np.ndarray]:
-    """``xyz`` ((N, 3) float64, scaled) and the named dimensions of a labelled LAZ."""
-    with _open(path) as reader:
+    """``xyz`` ((N, 3) float64, scaled) and the named dimensions of a labelled LAZ.
+
+    ``xyz`` False: the named dimensions only (a LAZ 1.4 file's z layer is then not
+    decompressed)."""
+    kw: dict[str, Any] = {}
+    if not xyz:
+        kw["decompression_selection"] = (
+            laspy.DecompressionSelection.XY_RETURNS_CHANNEL
+            | laspy.DecompressionSelection.ALL_EXTRA_BYTES
+        )
+    with _open(path, **kw) as reader:
         have = set(reader.header.point_format.dimension_names)
         n = int(reader.header.point_count)
         missing = [m for m in names if m not in have]
@@ -75,15 +89,15 @@ def read_station_columns(
                 f"{path}: no dimension {', '.join(missing)} (found {', '.join(sorted(have))}); "
                 "expected a labelled scan written by the reproject rule. Re-run it."
             )
-        xyz = np.empty((n, 3), dtype=np.float64)
+        coords = np.empty((n, 3), dtype=np.float64) if xyz else None
         out = {m: np.empty(n, dtype=reader.header.point_format.dimension_by_name(m).dtype)
                for m in names}  # fmt: skip
         done = 0
         try:
             for chunk in reader.chunk_iterator(int(chunk_size)):
                 m = len(chunk)
-                for i, c in enumerate("xyz"):
-                    xyz[done : done + m, i] = np.asarray(getattr(chunk, c), dtype=np.float64)
+                for i, c in enumerate("xyz" if coords is not None else ""):
+                    coords[done : done + m, i] = np.asarray(getattr(chunk, c), np.float64)  # type: ignore[index]
                 for name in names:
                     out[name][done : done + m] = np.asarray(chunk[name])
                 done += m
@@ -94,7 +108,8 @@ def read_station_columns(
             ) from exc
     if done != n:
         raise ScanReadError(f"{path}: header says {n} points but {done} could be read.")
-    out["xyz"] = xyz
+    if coords is not None:
+        out["xyz"] = coords
     return out
 
 
