@@ -1,5 +1,5 @@
-"""A merged cloud labelled through virtual stations (cubeseg.projection.merged;
-docs/plots.md)."""
+"""A merged cloud labelled through virtual stations (cubeseg.projection.merged,
+cubeseg.inventory.merged; docs/plots.md)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from inventory_helpers import SQUARE_STATIONS, errors, station_plot
 
 from cubeseg.errors import ConfigError, FormatError
+from cubeseg.inventory.inventory import tree_inventory
+from cubeseg.inventory.merged import write_merged_inventory
 from cubeseg.io.stores import write_ground_file
 from cubeseg.projection.fuse import PlotSettings, fuse_probabilities
 from cubeseg.projection.merged import ViewpointSums, label_merged
@@ -253,4 +256,71 @@ def test_label_merged_refuses_viewpoints_of_another_cloud(files, tmp_path) -> No
         label_merged(["a", "b"], files.labeled, files.sphericals[:2], files.merged, out)
     with pytest.raises(ConfigError, match="not unique"):
         label_merged(["a", "a"], files.labeled[:2], files.sphericals[:2], files.merged, out)
+    assert not out.exists()
+
+
+# --------------------------------------------------------------------------- inventory
+
+
+def _merged_inventory_files(d: Path, with_station: bool = True):
+    """A labelled merged cloud of stems seen from two viewpoints, plus ground, with its
+    ground file and the viewpoints' spherical Parquets (each of every point)."""
+    plot = station_plot(np.random.default_rng(51), SQUARE_STATIONS[:2], n_stems=6)
+    rng = np.random.default_rng(7)
+    t, dist = rng.uniform(0, 2 * np.pi, 4000), rng.uniform(1.0, 12.0, 4000)
+    gxyz = np.column_stack([dist * np.cos(t), dist * np.sin(t), rng.normal(0, 0.01, 4000)])
+    xyz = np.vstack([plot.xyz, gxyz])
+    n_stem = len(plot.xyz)
+    inst = np.r_[plot.instance, np.zeros(4000, np.int64)].astype(np.uint32)
+    station = np.r_[plot.station, (gxyz[:, 0] > 0).astype(np.uint8)]
+    ground = np.r_[np.zeros(n_stem, bool), np.ones(4000, bool)]
+    dims = {"stem_instance": inst, "stem_prob": np.where(inst > 0, 0.8, 0.2).astype(np.float32)}
+    if with_station:
+        dims["station"] = station
+    laz = _write_las(d / ("merged.laz" if with_station else "nostation.laz"), xyz, **dims)
+    g = d / "merged.ground.parquet"
+    write_ground_file(g, ground, xyz[:, 2].astype(np.float32), method="test", params={})
+    origins = np.column_stack([plot.scanners_xy, np.full(2, 1.5)])
+    sph = [_spherical(d / f"vp{i}.parquet", xyz, origins[i], np.ones(len(xyz), bool))
+           for i in range(2)]  # fmt: skip
+    return plot, laz, g, sph
+
+
+def test_write_merged_inventory_measures_each_stem_from_its_viewpoints(tmp_path) -> None:
+    plot, laz, ground, sph = _merged_inventory_files(tmp_path)
+    summary = write_merged_inventory(laz, ground, sph, tmp_path / "m.csv", tmp_path / "m.gpkg")
+    assert summary["stations"] == 2 and summary["rows"] == 6 == summary["with_dbh"]
+    assert summary["trees_seen_by_several"] == 6 and summary["n_ground_points"] == 4000
+    assert (tmp_path / "m.gpkg").exists()
+    import pandas as pd
+
+    table = pd.read_csv(tmp_path / "m.csv")
+    e = errors(table, plot)
+    assert e["share"] == 1.0 and e["dbh_rmse_cm"] < 0.5 and e["position_rmse_cm"] < 0.5
+    las = laspy.read(str(laz))
+    stem = np.asarray(las.stem_instance) > 0
+    xyz = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
+    direct = tree_inventory(
+        xyz[stem], xyz[stem, 2], np.asarray(las.stem_instance)[stem],
+        np.asarray(las.stem_prob)[stem], ground_xyz=xyz[~stem],
+        stations=np.asarray(las.station)[stem], scanners_xy=plot.scanners_xy,
+    )  # fmt: skip
+    np.testing.assert_allclose(table["dbh_m"], direct["dbh_m"], atol=1e-4)
+
+
+def test_write_merged_inventory_refuses_files_that_disagree(tmp_path) -> None:
+    _, laz, ground, sph = _merged_inventory_files(tmp_path)
+    out = tmp_path / "x.csv"
+    with pytest.raises(FormatError, match=r"has station 1, but 1 viewpoints' spherical"):
+        write_merged_inventory(laz, ground, sph[:1], out)
+    (tmp_path / "b").mkdir()
+    _, nostation, *_ = _merged_inventory_files(tmp_path / "b", with_station=False)
+    with pytest.raises(FormatError, match="labelled merged cloud has no station dimension"):
+        write_merged_inventory(nostation, ground, sph, out)
+    other = _spherical(tmp_path / "other.parquet", np.zeros((5, 3)), np.zeros(3),
+                       np.ones(5, bool))  # fmt: skip
+    with pytest.raises(FormatError, match=r"other\.parquet 5; they are not of the same scan"):
+        write_merged_inventory(laz, ground, [sph[0], other], out)
+    with pytest.raises(ValueError, match="one per viewpoint"):
+        write_merged_inventory(laz, ground, [], out)
     assert not out.exists()

@@ -36,7 +36,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import laspy
 import numpy as np
@@ -242,6 +242,18 @@ class _StemPoints:
     station: np.ndarray | None = None  # (M,) uint8 station of each (plots only)
 
 
+class _Layout(Protocol):
+    """How a labelled LAZ of several stations holds them (a plot's concatenated stations,
+    :class:`_PlotStations`, or a merged cloud's viewpoints,
+    :class:`cubeseg.inventory.merged._MergedStations`)."""
+
+    def missing_station(self, path: str | os.PathLike[str], names: set[str]) -> FormatError:
+        """The error for a LAZ without the ``station`` dimension."""
+
+    def check_rows(self, station: np.ndarray, first_row: int, path: str | os.PathLike[str]) -> None:
+        """FormatError unless ``station``, the values of rows ``first_row...``, fit."""
+
+
 @dataclass(frozen=True)
 class _PlotStations:
     """A plot's stations: where each one's points end in the plot LAZ, and their files."""
@@ -253,9 +265,21 @@ class _PlotStations:
     def start(self, i: int) -> int:
         return 0 if i == 0 else int(self.ends[i - 1])
 
+    def missing_station(self, path: str | os.PathLike[str], names: set[str]) -> FormatError:
+        return FormatError(
+            f"{path}: the plot's labelled scan has no station dimension (found "
+            f"{', '.join(sorted(names))}); expected the {len(self.ends)} stations' points "
+            "concatenated in station order with an extra dimension station (uint8, the "
+            "index of each point's station: 0 for the first). Add it, or measure each "
+            "station's scan alone with write_inventory."
+        )
+
+    def check_rows(self, station: np.ndarray, first_row: int, path: str | os.PathLike[str]) -> None:
+        _check_station_rows(station, first_row, self, path)
+
 
 def _labelled_header(
-    path: str | os.PathLike[str], plot: _PlotStations | None
+    path: str | os.PathLike[str], plot: _Layout | None
 ) -> tuple[laspy.LasHeader, set[str]]:
     """The labelled LAZ's header and dimension names, checked to hold ``stem_instance``
     (and ``station`` for a plot)."""
@@ -275,13 +299,7 @@ def _labelled_header(
             "Re-run it."
         )
     if plot is not None and STATION_DIMENSION not in names:
-        raise FormatError(
-            f"{path}: the plot's labelled scan has no station dimension (found "
-            f"{', '.join(sorted(names))}); expected the {len(plot.ends)} stations' points "
-            "concatenated in station order with an extra dimension station (uint8, the "
-            "index of each point's station: 0 for the first). Add it, or measure each "
-            "station's scan alone with write_inventory."
-        )
+        raise plot.missing_station(path, names)
     return header, names
 
 
@@ -310,13 +328,14 @@ def _check_station_rows(
 def _read_stem_points(
     path: str | os.PathLike[str],
     ground: np.ndarray | None = None,
-    plot: _PlotStations | None = None,
+    plot: _Layout | None = None,
 ) -> _StemPoints:
     """The stem points (``stem_instance > 0``) of a labelled LAZ, and its ground points.
 
     ``ground`` is the (N,) ground flag of every point in the LAZ's order (the ground file);
     the points it flags are returned as ``ground_xyz``. With ``plot`` the LAZ is a plot's
-    (its ``station`` dimension checked against the stations' rows, returned as ``station``).
+    or a merged cloud's (its ``station`` dimension checked against the stations' rows or
+    the viewpoints, returned as ``station``).
     """
     header, names = _labelled_header(path, plot)
     has_prob = "stem_prob" in names
@@ -341,7 +360,7 @@ def _read_stem_points(
                 keep = np.flatnonzero(inst > 0)
                 if plot is not None:
                     station = np.asarray(chunk[STATION_DIMENSION])
-                    _check_station_rows(station, n, plot, path)
+                    plot.check_rows(station, n, path)
                     parts["s"].append(station[keep])
                 gmask = None if ground is None else ground[n : n + m]
                 if keep.size or (gmask is not None and gmask.any()):
@@ -639,6 +658,25 @@ def write_plot_inventory(
     ground, height = _read_plot_ground(ground_parquets, plot)
     pts = _read_stem_points(labeled_laz, ground if s["local_ground"] else None, plot)
     del ground
+    return _station_tables(
+        pts, height, plot.scanners_xy, labeled_laz, (out_csv, out_gpkg, layer), s, t0
+    )
+
+
+def _station_tables(
+    pts: _StemPoints,
+    height: np.ndarray,
+    scanners_xy: np.ndarray,
+    labeled_laz: str | os.PathLike[str],
+    outputs: tuple[Any, Any, str],
+    s: dict[str, Any],
+    t0: float,
+) -> dict[str, Any]:
+    """Measure the stems of a plot's or a merged cloud's points, each from its own
+    station, write the tables (``outputs``: the CSV, the GeoPackage or None, the layer)
+    and return the summary."""
+    out_csv, out_gpkg, layer = outputs
+    assert pts.station is not None
     df = tree_inventory(
         pts.xyz,
         height[pts.index],
@@ -646,7 +684,7 @@ def write_plot_inventory(
         pts.prob,
         ground_xyz=pts.ground_xyz,
         stations=pts.station,
-        scanners_xy=plot.scanners_xy,
+        scanners_xy=scanners_xy,
         **s,
     )
     crs = _write_tables(df, pts.header, out_csv, out_gpkg, layer)
@@ -661,7 +699,7 @@ def write_plot_inventory(
         "n_stem_points": int(len(pts.instance)),
         "n_ground_points": int(len(pts.ground_xyz)),
         "crs": None if crs is None else crs.epsg,
-        "stations": len(plot.ends),
+        "stations": len(scanners_xy),
         "trees_seen_by_several": int(np.count_nonzero(per_tree > 1)),
         "seconds": time.perf_counter() - t0,
     }
