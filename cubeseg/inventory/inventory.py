@@ -24,6 +24,7 @@ The package by step: :mod:`cubeseg.inventory.fitting` (circle and cylinder fits)
 :mod:`cubeseg.inventory.stem` (one stem: slices, fits, checks, position),
 :mod:`cubeseg.inventory.table` (the CSV's columns, reading it), this module (one scan:
 or one plot of several stations: reading the labelled LAZ, writing the CSV and GeoPackage),
+:mod:`cubeseg.inventory.merged` (a merged cloud measured from its virtual stations),
 :mod:`cubeseg.inventory.inventory_metrics` (scoring against the truth) and
 :mod:`cubeseg.inventory.gpkg` (the GeoPackage writer).
 """
