@@ -252,6 +252,9 @@ def test_label_merged_refuses_viewpoints_of_another_cloud(files, tmp_path) -> No
                        r"labelled scan .*short\.laz 10"):  # fmt: skip
         label_merged(["a", "b"], [files.labeled[0], short], files.sphericals[:2], files.merged,
                      out)  # fmt: skip
+    own = _write_las(tmp_path / "own.laz", files.xyz, station=np.zeros(len(files.xyz), np.uint8))
+    with pytest.raises(FormatError, match=r"own\.laz: .* dimension 'station'"):
+        label_merged(["a", "b", "c"], files.labeled, files.sphericals, own, out)
     with pytest.raises(ConfigError, match="one of each per viewpoint"):
         label_merged(["a", "b"], files.labeled, files.sphericals[:2], files.merged, out)
     with pytest.raises(ConfigError, match="not unique"):

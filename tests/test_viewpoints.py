@@ -9,7 +9,7 @@ import laspy
 import numpy as np
 import pytest
 
-from cubeseg.errors import ConfigError, ViewpointError
+from cubeseg.errors import ConfigError, FormatError, ViewpointError
 from cubeseg.io.pose import read_station_pose
 from cubeseg.projection.spherical import SphericalSettings
 from cubeseg.projection.viewpoints import choose_viewpoints, write_viewpoints
@@ -136,3 +136,9 @@ def test_write_viewpoints_writes_poses_the_spherical_step_reads(tmp_path: Path) 
         assert list(s.origin) == vp.tolist() and s.yaw_deg == 0.0
     with pytest.raises(ConfigError, match="no pose files"):
         write_viewpoints(merged, [])
+    header.add_extra_dims([laspy.ExtraBytesParams("Station", np.uint8)])
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = xyz.T
+    las.write(str(tmp_path / "station.laz"))
+    with pytest.raises(FormatError, match=r"station\.laz: .* dimension 'station'.*copy of the"):
+        write_viewpoints(tmp_path / "station.laz", poses)

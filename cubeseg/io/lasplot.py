@@ -33,7 +33,13 @@ from cubeseg.io.lasout import (
     class_codes,
 )
 
-__all__ = ["STATION_DIMENSION", "read_station_columns", "station_point_counts", "write_plot_las"]
+__all__ = [
+    "STATION_DIMENSION",
+    "check_merged_cloud",
+    "read_station_columns",
+    "station_point_counts",
+    "write_plot_las",
+]
 
 #: The extra dimension of a plot's LAZ naming each point's station (its index in the plot's
 #: station list; the names are in the LAZ's ``cubeseg_stations`` VLR and docs/plots.md).
@@ -113,6 +119,22 @@ def read_station_columns(
     return out
 
 
+def _refuse_station(path: str | os.PathLike[str], dims: Sequence[str], where: str) -> None:
+    if STATION_DIMENSION.lower() in {d.lower() for d in dims}:
+        raise FormatError(
+            f"{path}: the scan already has a dimension {STATION_DIMENSION!r}; cubeseg "
+            f"does not overwrite a user's field. Rename it in {where}."
+        )
+
+
+def check_merged_cloud(path: str | os.PathLike[str]) -> None:
+    """FormatError when a merged cloud already has the :data:`STATION_DIMENSION` that its
+    labelled LAZ adds (compared case-insensitively; header only)."""
+    with _open(path) as reader:
+        dims = list(reader.header.point_format.dimension_names)
+    _refuse_station(path, dims, "a copy of the merged cloud (e.g. with laspy or PDAL)")
+
+
 def _plot_header(
     paths: Sequence[str | os.PathLike[str]],
     stations: Sequence[str],
@@ -124,11 +146,7 @@ def _plot_header(
     with _open(paths[0]) as reader:
         first = copy.deepcopy(reader.header)
     dims = list(first.point_format.dimension_names)
-    if STATION_DIMENSION in dims:
-        raise FormatError(
-            f"{paths[0]}: the scan already has a dimension {STATION_DIMENSION!r}; cubeseg "
-            "does not overwrite a user's field. Rename it in the station's scan."
-        )
+    _refuse_station(paths[0], dims, "the station's scan")
     for p in paths[1:]:
         with _open(p) as reader:
             h = reader.header

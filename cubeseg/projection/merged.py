@@ -52,7 +52,12 @@ from typing import Any
 import numpy as np
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.io.lasplot import STATION_DIMENSION, read_station_columns, station_point_counts
+from cubeseg.io.lasplot import (
+    STATION_DIMENSION,
+    check_merged_cloud,
+    read_station_columns,
+    station_point_counts,
+)
 from cubeseg.memory import trim
 from cubeseg.pointcloud.arrays import finite_rows
 from cubeseg.progress import Progress
@@ -262,7 +267,8 @@ def label_merged(
     ------
     FormatError
         A viewpoint's labelled LAZ or spherical Parquet does not hold the merged cloud's
-        number of points (the message names the files), or lacks a column.
+        number of points (the message names the files), or lacks a column; the merged
+        cloud already has a dimension ``station``.
     ConfigError
         Not one labelled LAZ and one spherical Parquet per viewpoint, names not unique,
         more than 255 viewpoints.
@@ -281,6 +287,7 @@ def label_merged(
 
     cfg = PlotSettings() if settings is None else settings
     _check_inputs(viewpoints, labeled, sphericals)
+    check_merged_cloud(merged_laz)
     origins = np.array([scanner_position(p) for p in sphericals], dtype=np.float64)
     steps = Progress(f"merged {Path(out_laz).name}", len(labeled) + 3, unit="steps",
                      logger=logger)  # fmt: skip

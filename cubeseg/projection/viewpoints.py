@@ -408,9 +408,11 @@ def write_viewpoints(
     step of the merged file as viewpoint ``i``'s scan reads its ``origin`` and ``yaw_deg``
     (``SphericalSettings.from_config(..., pose_file=...)``). Returns the (n, 3) viewpoints.
 
-    Memory: the merged cloud's x, y, z (24 bytes per point) and :func:`choose_viewpoints`'.
+    A merged cloud that already has a dimension ``station`` (which the labelled merged
+    cloud adds) is refused (FormatError). Memory: the merged cloud's x, y, z (24 bytes per
+    point) and :func:`choose_viewpoints`' (0.26 GB measured for 102 M points).
     """
-    from cubeseg.io.lasplot import read_station_columns
+    from cubeseg.io.lasplot import check_merged_cloud, read_station_columns
     from cubeseg.io.pose import write_station_pose
 
     paths = list(pose_paths)
@@ -418,6 +420,7 @@ def write_viewpoints(
         raise ConfigError(
             f"write_viewpoints: no pose files for {merged_laz}; expected one per viewpoint"
         )
+    check_merged_cloud(merged_laz)  # refused now rather than after every viewpoint's work
     xyz = read_station_columns(merged_laz, [])["xyz"]
     viewpoints = choose_viewpoints(xyz, len(paths), **settings)  # type: ignore[arg-type]
     del xyz
