@@ -117,12 +117,20 @@ class PlotEntry:
     one plot frame), in the order of the plot's ``station`` dimension; ``centre`` is the
     plot centre in that frame (the evaluation's origin); ``synthetic`` whether the stations
     were expanded from ``plots.NAME.synthetic``.
+
+    A merged cloud (``plots.NAME.merged``) has virtual stations: ``stations`` are then the
+    viewpoints ``NAME_v0``, ``NAME_v1``, ..., each a scan of the same file ``merged`` (the
+    user's file, or ``results/plots/{merged_of}.merged.laz``: the stations of the plot
+    ``merged_of`` merged into one cloud), placed ``viewpoint_height_m`` above the ground.
     """
 
     name: str
     stations: tuple[str, ...]
     centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
     synthetic: bool = False
+    merged: str | None = None
+    merged_of: str | None = None
+    viewpoint_height_m: float = 1.5
 
 
 @dataclass(frozen=True)
@@ -219,9 +227,10 @@ def resolve_config(
 
 def _held_out_units(scans: Mapping[str, ScanEntry], plots: Mapping[str, PlotEntry]) -> list[str]:
     """What the held-out self-training leaves out, one at a time: a plot's stations see the
-    same trees, so a plot is held out whole; every scan of no plot is its own unit."""
+    same trees, so a plot is held out whole (with the merged cloud of its stations, if
+    the config has one); every scan of no plot is its own unit."""
     in_plot = {s for p in plots.values() for s in p.stations}
-    return [s for s in scans if s not in in_plot] + list(plots)
+    return [s for s in scans if s not in in_plot] + [p for p in plots if not plots[p].merged_of]
 
 
 #: The name suffix of each self-training regime's models.
@@ -349,6 +358,8 @@ def _resolve_plots(
     plots: dict[str, PlotEntry] = {}
     owner: dict[str, str] = {}
     for name, entry in entries.items():
+        if "merged" in entry:
+            continue  # after the plots it may merge
         if "synthetic" in entry:
             stations = _synthetic_stations(name, dict(entry["synthetic"]), scans)
         else:
@@ -368,7 +379,55 @@ def _resolve_plots(
             owner[s] = name
         centre = tuple(float(v) for v in entry.get("centre", (0.0, 0.0, 0.0)))
         plots[name] = PlotEntry(name, tuple(stations), centre, "synthetic" in entry)  # type: ignore[arg-type]
+    for name, entry in entries.items():
+        if "merged" in entry:
+            plots[name] = _merged_plot(name, entry, plots, scans)
     return plots
+
+
+#: Where the workflow writes the merged cloud of a plot's stations (``merged: {plot: P}``).
+MERGED_CLOUD = "results/plots/{plot}.merged.laz"
+
+
+def _merged_plot(
+    name: str, entry: Mapping[str, Any], plots: Mapping[str, PlotEntry], scans: dict[str, ScanEntry]
+) -> PlotEntry:
+    """A merged cloud's plot: one scan of the file per viewpoint, ``NAME_v0`` ...; the
+    viewpoints' positions are chosen from the cloud by the workflow (rule viewpoints)."""
+    m = entry["merged"]
+    of = m.get("plot")
+    if of is not None:
+        if of not in plots or plots[of].merged is not None:
+            raise ConfigError(
+                f"plots.{name}.merged.plot: no plot of stations named {of!r}; defined: "
+                f"{', '.join(sorted(p for p in plots if plots[p].merged is None)) or 'none'}"
+            )
+        path = MERGED_CLOUD.format(plot=of)
+    else:
+        path = str(m["path"])
+        _refuse_own_output(f"plots.{name}.merged.path", path)
+        if Path(path).suffix.lower() not in (".las", ".laz"):
+            raise ConfigError(
+                f"plots.{name}.merged.path: {path!r} is not a LAS/LAZ file; a merged cloud is "
+                "read as LAS/LAZ (convert an E57 or PTX with its poses applied)"
+            )
+    settings = {"origin": [0.0, 0.0, 0.0], "yaw_deg": 0.0, "color": m.get("color", "rgb"),
+                "scan_index": None, "bad_points": m.get("bad_points", "error")}  # fmt: skip
+    stations = []
+    for i in range(int(m.get("viewpoints", 9))):
+        station = f"{name}_v{i}"
+        if station in scans:
+            raise ConfigError(
+                f"plots.{name}.merged: its viewpoint {i} takes the name {station!r}, which "
+                "scans already has; rename that scan or the plot"
+            )
+        scans[station] = ScanEntry(station, "file", path, dict(settings))
+        stations.append(station)
+    centre = tuple(float(v) for v in entry.get("centre", (0.0, 0.0, 0.0)))
+    return PlotEntry(
+        name, tuple(stations), centre, merged=path, merged_of=of,  # type: ignore[arg-type]
+        viewpoint_height_m=float(m.get("viewpoint_height_m", 1.5)),
+    )  # fmt: skip
 
 
 def _synthetic_stations(

@@ -139,6 +139,7 @@ def _plot_header(
     paths: Sequence[str | os.PathLike[str]],
     stations: Sequence[str],
     columns: Mapping[str, np.ndarray],
+    station_dimension: bool = True,
 ) -> laspy.LasHeader:
     """Station 0's header with the station dimension, the ``columns`` the stations lack
     and the station names' VLR; every station must have the same point format and
@@ -146,7 +147,8 @@ def _plot_header(
     with _open(paths[0]) as reader:
         first = copy.deepcopy(reader.header)
     dims = list(first.point_format.dimension_names)
-    _refuse_station(paths[0], dims, "the station's scan")
+    if station_dimension:
+        _refuse_station(paths[0], dims, "the station's scan")
     for p in paths[1:]:
         with _open(p) as reader:
             h = reader.header
@@ -163,10 +165,14 @@ def _plot_header(
     new = copy.deepcopy(first)
     added = [_params(name, np.asarray(arr).dtype) for name, arr in columns.items()
              if name not in dims]  # fmt: skip
-    added.append(
-        laspy.ExtraBytesParams(STATION_DIMENSION, np.uint8, description=_STATION_DESCRIPTION)
-    )
-    new.add_extra_dims(added)
+    if station_dimension:
+        added.append(
+            laspy.ExtraBytesParams(STATION_DIMENSION, np.uint8, description=_STATION_DESCRIPTION)
+        )
+    if added:
+        new.add_extra_dims(added)
+    if not station_dimension:
+        return new
     new.vlrs.append(
         laspy.VLR(
             STATIONS_VLR[0], STATIONS_VLR[1], "cubeseg plot stations",
@@ -185,6 +191,7 @@ def write_plot_las(
     las_classes: Mapping[str, Any] | None = None,
     ground: np.ndarray | None = None,
     chunk_size: int = _CHUNK,
+    station_dimension: bool = True,
 ) -> int:
     """Write the plot's LAZ: the stations' points and fields, ``columns`` replacing theirs.
 
@@ -207,9 +214,13 @@ def write_plot_las(
         ``source_classification`` is copied as it is, or, for stations without one (a raw
         scan), added with their ``classification``.
 
+    station_dimension
+        False writes no ``station`` dimension nor the stations' VLR: a merged cloud, as a
+        user would hand it over (the workflow's merged twin of a plot).
+
     Returns the number of points written.
     """
-    header = _plot_header(station_paths, stations, columns)
+    header = _plot_header(station_paths, stations, columns, station_dimension)
     n_total = sum(station_point_counts(station_paths))
     for name, arr in columns.items():
         if len(arr) != n_total:
@@ -229,7 +240,10 @@ def write_plot_las(
         writer = _las_writer(fh, header, Path(out_path).suffix.lower() == ".laz")
         done = 0
         for s, path in enumerate(station_paths):
-            done = _copy_station(writer, header, path, s, columns, codes, done, chunk_size)
+            done = _copy_station(
+                writer, header, path, s if station_dimension else None, columns, codes, done,
+                chunk_size,
+            )  # fmt: skip
         _finish_stats(writer.header, columns)
         writer.close()
     return done
@@ -239,7 +253,7 @@ def _copy_station(
     writer: Any,
     header: laspy.LasHeader,
     path: str | os.PathLike[str],
-    station: int,
+    station: int | None,
     columns: Mapping[str, np.ndarray],
     codes: np.ndarray | None,
     done: int,
@@ -266,7 +280,8 @@ def _copy_station(
                 if SOURCE_CLASSIFICATION in names:
                     rec[SOURCE_CLASSIFICATION] = np.asarray(chunk["classification"], np.uint8)
                 rec["classification"] = codes[done : done + m]
-            rec[STATION_DIMENSION] = np.full(m, station, dtype=np.uint8)
+            if station is not None:
+                rec[STATION_DIMENSION] = np.full(m, station, dtype=np.uint8)
             writer.write_points(rec)
             done += m
     return done

@@ -39,6 +39,17 @@ PEERS = [THREEDFIN] if config["peers"]["threedfin"]["enabled"] else []
 # processed as one; the plot's labels are fused into one cloud (rule fuse).
 PLOTS = RESOLVED.plots
 STATION_OF = {s: p for p, entry in PLOTS.items() for s in entry.stations}
+# Merged clouds, labelled through virtual stations (viewpoints chosen from the cloud), and the
+# plots of registered stations.
+MERGED = [p for p, entry in PLOTS.items() if entry.merged]
+STATION_PLOTS = [p for p in PLOTS if p not in MERGED]
+# The plots whose stations the workflow merges into one cloud (a merged plot's `plot:`).
+MERGED_OF = sorted({PLOTS[p].merged_of for p in MERGED if PLOTS[p].merged_of})
+# What the held-out self-training leaves out together: a plot's stations, with the
+# viewpoints of the merged cloud made of them.
+HOLDOUT_OF = {
+    s: (PLOTS[p].merged_of or p) for s, p in STATION_OF.items()
+}
 # What the tables score: every scan of no plot, then every plot (its stations are not scored
 # one by one: they see the plot's trees).
 UNITS = [s for s in SCANS if s not in STATION_OF] + list(PLOTS)
@@ -69,8 +80,11 @@ def scan_origin(scan):
 
 
 def station_pose(wildcards):
-    """The pose file of a synthetic scan written in a plot frame (its origin and yaw for the
-    spherical rule), else nothing."""
+    """The pose file of a synthetic scan written in a plot frame, or of a merged cloud's
+    viewpoint (its origin and yaw for the spherical rule), else nothing."""
+    plot = STATION_OF.get(wildcards.scan)
+    if plot in MERGED:
+        return f"results/plots/{plot}/viewpoints"  # its viewpoint's {scan}.pose.json inside
     entry = SCANS[wildcards.scan]
     if entry.kind == "synthetic" and entry.settings.get("frame", "scanner") == "plot":
         return f"results/scans/{wildcards.scan}.pose.json"
@@ -142,7 +156,7 @@ def network_checkpoint(wildcards):
     if wildcards.net in DATASETS:
         return f"results/models/{wildcards.net}.pt"
     held_out = SELF_MODELS[wildcards.net].regime == "held_out"
-    unit = STATION_OF.get(wildcards.scan, wildcards.scan)  # a plot is held out whole
+    unit = HOLDOUT_OF.get(wildcards.scan, wildcards.scan)  # a plot is held out whole
     return f"results/models/{wildcards.net}/{unit if held_out else 'all'}.pt"
 
 
@@ -151,8 +165,7 @@ def selftrain_scans(wildcards):
     (a scan, or every station of a plot)."""
     if wildcards.heldout == "all":
         return list(SCANS)
-    held = set(unit_scans(wildcards.heldout))
-    return [s for s in SCANS if s not in held]
+    return [s for s in SCANS if HOLDOUT_OF.get(s, s) != wildcards.heldout]
 
 
 def selftrain_inputs(wildcards):
@@ -171,7 +184,7 @@ def selftrain_inputs(wildcards):
         "label_faces": [
             f"results/faces/{s}.zarr"
             for s in SCANS
-            if wildcards.heldout in (s, STATION_OF.get(s), "all")
+            if wildcards.heldout in (HOLDOUT_OF.get(s, s), "all")
         ],
     }
 
@@ -191,6 +204,15 @@ def ground_scan_source(wildcards):
     return scan_source(wildcards)
 
 
+def ground_of(scan):
+    """A scan's ground file; a merged cloud's viewpoints share their first viewpoint's (the
+    same points in the same order)."""
+    plot = STATION_OF.get(scan)
+    if plot in MERGED:
+        scan = PLOTS[plot].stations[0]
+    return f"results/ground/{scan}.parquet"
+
+
 def ground_for_reproject(wildcards):
     """The ground file when ground points must not be stem, the refinement needs heights
     or the LAS classes mark ground (reprojection.las_classes).
@@ -201,7 +223,7 @@ def ground_for_reproject(wildcards):
         return []
     if not (g["forbid_stem"] or config["refinement"]["enabled"] or las_ground()):
         return []
-    return f"results/ground/{wildcards.scan}.parquet"
+    return ground_of(wildcards.scan)
 
 
 def las_ground():
@@ -213,7 +235,7 @@ def ground_for_peer(wildcards):
     """The ground file for a peer's labelled LAZ when its LAS classes mark ground."""
     if config["ground"]["method"] == "none" or not las_ground():
         return []
-    return f"results/ground/{wildcards.scan}.parquet"
+    return ground_of(wildcards.scan)
 
 
 def refinement_settings(wildcards):
@@ -234,7 +256,7 @@ def ground_for_infer(wildcards):
     g = config["ground"]
     if g["method"] == "none" or not g["mask_faces"]:
         return []
-    return f"results/ground/{wildcards.scan}.parquet"
+    return ground_of(wildcards.scan)
 
 
 def threedfin_python():
@@ -263,6 +285,8 @@ def scan_truth(scan):
     """The per-tree truth table of a scan (synthetic scans only), or None; a synthetic plot's
     is its first station's (every station of it writes the same trees in the plot frame)."""
     if scan in PLOTS:
+        if PLOTS[scan].merged:  # a merged cloud: the truth of the plot it merges, if any
+            return scan_truth(PLOTS[scan].merged_of) if PLOTS[scan].merged_of else None
         scan = PLOTS[scan].stations[0]
     if SCANS[scan].kind == "synthetic":
         return f"results/scans/{scan}.trees.csv"
@@ -300,11 +324,10 @@ def benchmark_files():
     files += [
         f"{b}/synthetic_photos/{p}.tsv" for p in PHOTOS if PHOTOS[p].kind == "synthetic"
     ]
-    files += [
-        f"{b}/{rule}/{s}.tsv"
-        for rule in ("spherical", "cubemap", "ground")
-        for s in SCANS
-    ]
+    files += [f"{b}/{rule}/{s}.tsv" for rule in ("spherical", "cubemap") for s in SCANS]
+    files += sorted({f"{b}/ground/{Path(ground_of(s)).stem}.tsv" for s in SCANS})
+    files += [f"{b}/merge_plot/{p}.tsv" for p in MERGED_OF]
+    files += [f"{b}/viewpoints/{p}.tsv" for p in MERGED]
     files += [f"{b}/{rule}/{d}.tsv" for rule in ("dataset", "train") for d in DATASETS]
     for name, model in SELF_MODELS.items():
         parts = UNITS if model.regime == "held_out" else ["all"]
@@ -350,6 +373,7 @@ COSTS = {
     "reproject": Cost(740, 70, 3, 6),  # million points
     # million points of the plot (all stations); not yet measured at scale: reproject's figures
     "fuse": Cost(740, 70, 3, 6),
+    "viewpoints": Cost(500, 40, 5, 3),  # million points of the merged cloud; not yet measured
     "threedfin": Cost(400, 260, 10, 20),  # million points
     # million points: of the largest labelled scan (memory), of all of them (time)
     "evaluate": Cost(250, 22, 2, 1),
@@ -437,6 +461,27 @@ def plot_points(wildcards, input):
     from cubeseg.io.stores import open_spherical
 
     return sum(open_spherical(_present(p), columns=()).n_points for p in input.spherical) / 1e6
+
+
+def merged_points(wildcards, input):
+    """Million points of a merged cloud (input.cloud), from its header."""
+    from cubeseg.io.source import count_points
+
+    return count_points(_present(input.cloud)) / 1e6
+
+
+def merged_points_of_scan(wildcards, input):
+    """Million points of a merged cloud (input.scan), from its header."""
+    from cubeseg.io.source import count_points
+
+    return count_points(_present(input.scan)) / 1e6
+
+
+def merged_labeled_points(wildcards, input):
+    """Million points of a merged cloud's labelled LAZ (input.labeled), from its header."""
+    from cubeseg.io.source import count_points
+
+    return count_points(_present(input.labeled)) / 1e6
 
 
 def labeled_points(wildcards, input):

@@ -38,6 +38,8 @@ rule inventory_plot:
     output:
         csv="results/inventory/{model}/{plot}.csv",
         gpkg="results/inventory/{model}/{plot}.gpkg",
+    wildcard_constraints:
+        plot=_alternatives(STATION_PLOTS),
     log:
         "results/logs/inventory/{model}/{plot}.log",
     benchmark:
@@ -52,6 +54,34 @@ rule inventory_plot:
         settings=inventory_settings(),
     script:
         "../scripts/inventory_plot.py"
+
+
+rule inventory_merged:
+    input:
+        labeled="results/labeled/{model}/{plot}.laz",
+        ground=lambda wildcards: ground_of(PLOTS[wildcards.plot].stations[0]),
+        spherical=lambda wildcards: [
+            f"results/spherical/{s}.parquet" for s in PLOTS[wildcards.plot].stations
+        ],
+    output:
+        csv="results/inventory/{model}/{plot}.csv",
+        gpkg="results/inventory/{model}/{plot}.gpkg",
+    wildcard_constraints:
+        plot=_alternatives(MERGED),
+    log:
+        "results/logs/inventory/{model}/{plot}.log",
+    benchmark:
+        "results/benchmarks/inventory/{model}/{plot}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
+    resources:
+        mem_mb=mem_mb_for("inventory", merged_labeled_points),
+        runtime=runtime_for("inventory", merged_labeled_points),
+    params:
+        settings=inventory_settings(),
+    script:
+        "../scripts/inventory_merged.py"
 
 
 Wildcards = namedtuple("Wildcards", "model")

@@ -48,6 +48,8 @@ rule threedfin_plot:
     output:
         laz="results/labeled/3dfin/{plot}.laz",
         inventory="results/inventory/3dfin/{plot}.csv",
+    wildcard_constraints:
+        plot=_alternatives(STATION_PLOTS),
     log:
         "results/logs/threedfin/{plot}.log",
     benchmark:
@@ -66,4 +68,35 @@ rule threedfin_plot:
         "../scripts/threedfin_plot.py"
 
 
-_Scan = namedtuple("_Scan", "scan")
+
+rule threedfin_merged:
+    input:
+        scan=lambda wildcards: PLOTS[wildcards.plot].merged,
+        parquet=lambda wildcards: f"results/spherical/{PLOTS[wildcards.plot].stations[0]}.parquet",
+        ground=lambda wildcards: (
+            ground_of(PLOTS[wildcards.plot].stations[0])
+            if ground_for_peer(_Scan(PLOTS[wildcards.plot].stations[0]))
+            else []
+        ),
+    output:
+        laz="results/labeled/3dfin/{plot}.laz",
+        inventory="results/inventory/3dfin/{plot}.csv",
+    wildcard_constraints:
+        plot=_alternatives(MERGED),
+    log:
+        "results/logs/threedfin/{plot}.log",
+    benchmark:
+        "results/benchmarks/threedfin/{plot}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 2
+    resources:
+        mem_mb=mem_mb_for("threedfin", merged_points_of_scan),
+        runtime=runtime_for("threedfin", merged_points_of_scan),
+    params:
+        python=lambda wildcards: threedfin_python(),
+        read={"scan_index": None},
+        engine=config["reprojection"]["engine"],
+        las_classes=config["reprojection"]["las_classes"],
+    script:
+        "../scripts/threedfin.py"

@@ -3,14 +3,16 @@
 
 
 def plot_grounds(wildcards):
-    """The stations' ground files when the fusion needs them (as the reproject rule does)."""
+    """The stations' ground files when the fusion needs them (as the reproject rule does); a
+    merged cloud's one."""
     stations = PLOTS[wildcards.plot].stations
     if not ground_for_reproject(_Wildcards(wildcards.model, stations[0])):
         return []
-    return [f"results/ground/{s}.parquet" for s in stations]
+    return sorted({ground_of(s): None for s in stations}, key=list(map(ground_of, stations)).index)
 
 
 _Wildcards = namedtuple("_Wildcards", "model scan")
+_Scan = namedtuple("_Scan", "scan")
 
 
 rule fuse:
@@ -24,6 +26,8 @@ rule fuse:
         ground=plot_grounds,
     output:
         laz="results/labeled/{model}/{plot}.laz",
+    wildcard_constraints:
+        plot=_alternatives(STATION_PLOTS),
     log:
         "results/logs/fuse/{model}/{plot}.log",
     benchmark:
@@ -45,3 +49,90 @@ rule fuse:
         },
     script:
         "../scripts/fuse.py"
+
+
+# --- Merged clouds through virtual stations ------------------------------------------------
+
+
+rule merge_plot:
+    input:
+        scans=lambda wildcards: [scan_source(_Scan(s)) for s in PLOTS[wildcards.plot].stations],
+    output:
+        laz="results/plots/{plot}.merged.laz",
+    wildcard_constraints:
+        plot=_alternatives(MERGED_OF),
+    log:
+        "results/logs/merge_plot/{plot}.log",
+    benchmark:
+        "results/benchmarks/merge_plot/{plot}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
+    resources:
+        mem_mb=mem_mb_for("fuse"),
+        runtime=runtime_for("fuse"),
+    params:
+        stations=lambda wildcards: list(PLOTS[wildcards.plot].stations),
+    script:
+        "../scripts/merge_plot.py"
+
+
+rule viewpoints:
+    input:
+        cloud=lambda wildcards: PLOTS[wildcards.plot].merged,
+    output:
+        poses=directory("results/plots/{plot}/viewpoints"),
+    wildcard_constraints:
+        plot=_alternatives(MERGED),
+    log:
+        "results/logs/viewpoints/{plot}.log",
+    benchmark:
+        "results/benchmarks/viewpoints/{plot}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
+    resources:
+        mem_mb=mem_mb_for("viewpoints", merged_points),
+        runtime=runtime_for("viewpoints", merged_points),
+    params:
+        stations=lambda wildcards: list(PLOTS[wildcards.plot].stations),
+        height_m=lambda wildcards: PLOTS[wildcards.plot].viewpoint_height_m,
+    script:
+        "../scripts/viewpoints.py"
+
+
+rule fuse_merged:
+    input:
+        cloud=lambda wildcards: PLOTS[wildcards.plot].merged,
+        labeled=lambda wildcards: [
+            f"results/labeled/{wildcards.model}/{s}.laz" for s in PLOTS[wildcards.plot].stations
+        ],
+        spherical=lambda wildcards: [
+            f"results/spherical/{s}.parquet" for s in PLOTS[wildcards.plot].stations
+        ],
+        ground=plot_grounds,
+    output:
+        laz="results/labeled/{model}/{plot}.laz",
+    wildcard_constraints:
+        plot=_alternatives(MERGED),
+    log:
+        "results/logs/fuse/{model}/{plot}.log",
+    benchmark:
+        "results/benchmarks/fuse/{model}/{plot}.tsv"
+    conda:
+        "../envs/cubeseg.yaml"
+    threads: 1
+    resources:
+        mem_mb=mem_mb_for("fuse", plot_points),
+        runtime=runtime_for("fuse", plot_points),
+    params:
+        stations=lambda wildcards: list(PLOTS[wildcards.plot].stations),
+        settings=lambda wildcards: {
+            "voxel_m": config["fusion"]["voxel_m"],
+            "threshold": config["reprojection"]["threshold"],
+            "forbid_ground": forbid_ground(wildcards),
+            "refinement": refinement_settings(wildcards),
+            "las_classes": config["reprojection"]["las_classes"],
+        },
+    script:
+        "../scripts/fuse_merged.py"

@@ -90,13 +90,31 @@ $defs:
   plot:
     type: object
     additionalProperties: false
-    description: "a plot of several registered stations: {stations: [scan names]} or {synthetic: {...}}"
+    description: "a plot of several registered stations: {stations: [scan names]}, {synthetic: {...}}, or one merged cloud {merged: {...}}"
     oneOf:
       - required: [synthetic]
-        not: {required: [stations]}
+        not: {anyOf: [{required: [stations]}, {required: [merged]}]}
       - required: [stations]
-        not: {required: [synthetic]}
+        not: {anyOf: [{required: [synthetic]}, {required: [merged]}]}
+      - required: [merged]
+        not: {anyOf: [{required: [synthetic]}, {required: [stations]}]}
     properties:
+      merged:
+        type: object
+        additionalProperties: false
+        description: "one merged (registered) cloud of the plot, labelled through virtual stations: viewpoints chosen from the cloud, each its own cube, z-buffer and inference (docs/plots.md)"
+        oneOf:
+          - required: [path]
+            not: {required: [plot]}
+          - required: [plot]
+            not: {required: [path]}
+        properties:
+          path: {type: string, description: "the merged cloud (LAS/LAZ, in the plot frame)"}
+          plot: {$ref: "#/$defs/name", description: "the stations of this plot (under plots), merged into one cloud by the workflow (results/plots/{plot}.merged.laz): the merged twin of a multi-station plot"}
+          viewpoints: {type: integer, minimum: 1, maximum: 255, default: 9, description: "number of virtual stations chosen over the plot's free, well-covered ground"}
+          viewpoint_height_m: {type: number, exclusiveMinimum: 0, default: 1.5, description: height of the virtual stations above the ground}
+          color: {type: string, enum: [rgb, intensity], default: rgb, description: "rgb uses the cloud's colour; intensity makes grey images from intensity"}
+          bad_points: {type: string, enum: [error, invalid], default: error, description: "as scans.NAME.bad_points"}
       synthetic: {$ref: "#/$defs/synthetic_plot"}
       stations: {type: array, minItems: 2, items: {$ref: "#/$defs/name"}, description: "the plot's scans (names under scans), registered in one plot frame: each with its origin (and yaw_deg) in that frame, or an E57/PTX pose"}
       centre: {type: array, items: {type: number}, minItems: 3, maxItems: 3, default: [0, 0, 0], description: "the plot centre in the plot frame: the evaluation scores trees within evaluation.plot_range_m of it"}
