@@ -90,3 +90,34 @@ def test_the_schema_refuses_a_one_station_plot_and_station_keys_of_a_synthetic_p
     with pytest.raises(WorkflowError):
         _validated(plots={"p": {"synthetic": {"seed": 1, "frame": "scanner",
                                               "stations_xy_m": [[0, 0], [1, 1]]}}})  # fmt: skip
+
+
+def test_a_merged_cloud_becomes_one_scan_per_viewpoint(tmp_path: Path) -> None:
+    cloud = tmp_path / "merged.laz"
+    cfg = _validated(plots={"m": {"merged": {"path": str(cloud), "viewpoints": 3}}})
+    resolved = resolve_config(cfg)
+    plot = resolved.plots["m"]
+    assert plot.stations == ("m_v0", "m_v1", "m_v2") and plot.merged == str(cloud)
+    assert {resolved.scans[s].path for s in plot.stations} == {str(cloud)}
+    assert resolved.plot_of("m_v2") == "m"
+
+
+def test_the_merged_twin_of_a_plot_is_held_out_with_it() -> None:
+    cfg = yaml.safe_load((REPO / "config" / "multistation.yaml").read_text())
+    cfg["plots"]["twin"] = {"merged": {"plot": "mplot1", "viewpoints": 2}}
+    validate(cfg, SCHEMA)
+    resolved = resolve_config(cfg)
+    assert resolved.plots["twin"].merged == "results/plots/mplot1.merged.laz"
+    assert resolved.plots["twin"].merged_of == "mplot1"
+
+
+@pytest.mark.parametrize(
+    ("merged", "message"),
+    [
+        ({"plot": "nope"}, r"plots\.m\.merged\.plot: no plot of stations named 'nope'"),
+        ({"path": "cloud.e57"}, r"plots\.m\.merged\.path: 'cloud\.e57' is not a LAS/LAZ file"),
+    ],
+)
+def test_bad_merged_clouds_are_refused(merged: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        resolve_config(_validated(plots={"m": {"merged": merged}}))
