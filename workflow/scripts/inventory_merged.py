@@ -1,4 +1,4 @@
-"""Snakemake wrapper of cubeseg.inventory.inventory.write_merged_inventory (rule
+"""Snakemake wrapper of cubeseg.inventory.merged.write_merged_inventory (rule
 inventory_merged): the tree list of a merged cloud labelled through virtual stations.
 
 input:  labeled (results/labeled/{model}/{plot}.laz, its station dimension: each point's
@@ -12,7 +12,7 @@ from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
 
-from cubeseg.inventory.inventory import write_merged_inventory  # noqa: E402
+from cubeseg.inventory.merged import write_merged_inventory  # noqa: E402
 
 write_merged_inventory(
     snakemake.input.labeled,
