@@ -12,9 +12,8 @@ from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
 
-from cubeseg.projection.merged import label_merged  # noqa: E402
-
 from cubeseg.projection.fuse import PlotSettings  # noqa: E402
+from cubeseg.projection.merged import label_merged  # noqa: E402
 
 label_merged(
     list(snakemake.params.stations),

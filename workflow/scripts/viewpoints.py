@@ -12,9 +12,8 @@ from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
 
-from cubeseg.projection.viewpoints import write_viewpoints  # noqa: E402
-
 from cubeseg.io.files import atomic_output  # noqa: E402
+from cubeseg.projection.viewpoints import write_viewpoints  # noqa: E402
 
 with atomic_output(snakemake.output.poses, directory=True) as folder:
     write_viewpoints(
