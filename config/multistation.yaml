@@ -17,6 +17,9 @@ plots:
       seed: 22
       angular_step_deg: 0.1
       stations_xy_m: [[0, 0], [10, 0], [0, 10], [-10, 0], [0, -10]]
+  # the same plot handed over as one merged cloud: labelled through virtual stations
+  mplot2m:
+    merged: {plot: mplot2, viewpoints: 9}
 
 fusion:
   voxel_m: 0.05

@@ -243,6 +243,8 @@ def refinement_settings(wildcards):
     r = config["refinement"]
     if not r["enabled"] or wildcards.model == BASELINE:
         return None
+    if STATION_OF.get(getattr(wildcards, "scan", None)) in MERGED:
+        return None  # a merged cloud's viewpoint: refined once, on the fused cloud
     return {k: v for k, v in r.items() if k != "enabled"}
 
 
