@@ -30,7 +30,8 @@ def test_the_shipped_multistation_config_resolves_into_stations() -> None:
     cfg = yaml.safe_load((REPO / "config" / "multistation.yaml").read_text())
     validate(cfg, SCHEMA)
     resolved = resolve_config(cfg)
-    assert list(resolved.plots) == ["mplot1", "mplot2"]
+    assert list(resolved.plots) == ["mplot1", "mplot2", "mplot2m"]
+    assert resolved.plots["mplot2m"].merged_of == "mplot2"
     plot = resolved.plots["mplot1"]
     assert plot.stations == tuple(f"mplot1_{i}" for i in range(5)) and plot.synthetic
     station = resolved.scans["mplot1_1"].settings
