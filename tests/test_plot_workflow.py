@@ -21,6 +21,8 @@ plots:
   duo:
     synthetic: {seed: 7, angular_step_deg: 0.5, plot_radius_m: 25.0,
                 stations_xy_m: [[0, 0], [6, 3]]}
+  duom:
+    merged: {plot: duo, viewpoints: 2}
 photos:
   tinyphotos:
     synthetic: {seed: 500, count: 32, width: 160, height: 120}
@@ -74,14 +76,27 @@ def test_the_plot_laz_holds_every_station_point_once(plot_run: Path) -> None:
     assert shared >= 3
 
 
+def test_the_merged_twin_is_labelled_through_its_viewpoints(plot_run: Path) -> None:
+    res = plot_run / "results"
+    merged = laspy.read(res / "plots" / "duo.merged.laz")
+    plot = laspy.read(res / "labeled" / "dataset1" / "duom.laz")
+    assert len(plot.points) == len(merged.points)
+    np.testing.assert_allclose(plot.x, merged.x)
+    assert "station" not in set(merged.point_format.dimension_names)
+    assert set(np.unique(plot.station)) <= {0, 1}
+    assert (np.asarray(plot.n_direct) > 0).mean() > 0.5
+    poses = sorted((res / "plots" / "duom" / "viewpoints").glob("*.pose.json"))
+    assert [p.name for p in poses] == ["duom_v0.pose.json", "duom_v1.pose.json"]
+
+
 def test_the_tables_score_the_plot_and_every_stations_faces(plot_run: Path) -> None:
     res = plot_run / "results"
     metrics = pd.read_csv(res / "metrics.csv")
-    assert set(metrics["scan"]) == {"duo", "all"}
+    assert set(metrics["scan"]) == {"duo", "duom", "all"}
     row = metrics[(metrics["dataset"] == "dataset1") & (metrics["scan"] == "duo")].iloc[0]
     assert row["trees"] > 0 and row["recall"] > 0.5
     images = pd.read_csv(res / "image_iou.csv")
-    assert set(images["scan"]) == {"duo_0", "duo_1"}
+    assert set(images["scan"]) == {"duo_0", "duo_1", "duom_v0", "duom_v1"}
     inventory = pd.read_csv(res / "inventory_metrics.csv")
     assert "duo" in set(inventory["scan"])
     trees = pd.read_csv(res / "inventory" / "dataset1" / "duo.csv")
