@@ -538,6 +538,23 @@ def _read_points(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray, 
     return xyz.astype(np.float64, copy=False), valid, frame
 
 
+def run_summary(
+    n: int, rows: np.ndarray, stem: np.ndarray, table: pd.DataFrame, info: Mapping[str, Any]
+) -> dict[str, Any]:
+    """What a 3DFin rule returns: ``n_points``, ``n_given`` (valid points given), ``n_stem``,
+    ``n_trees``, ``n_dbh``, ``seconds`` (the peer's own), ``status`` and ``area_warning``."""
+    return {
+        "n_points": n,
+        "n_given": len(rows),
+        "n_stem": len(stem),
+        "n_trees": len(table),
+        "n_dbh": int(table["dbh_m"].notna().sum()),
+        "seconds": info.get("seconds"),
+        "status": info.get("status"),
+        "area_warning": bool(info.get("area_warning")),
+    }
+
+
 def _write_csv(table: pd.DataFrame, path: str | os.PathLike[str]) -> None:
     with atomic_output(path) as tmp:
         table.to_csv(tmp, index=False, float_format="%.6f")
@@ -638,16 +655,7 @@ def label_scan_threedfin(
         ground=ground,
     )
     _write_csv(table, out_inventory)
-    summary = {
-        "n_points": n,
-        "n_given": len(rows),
-        "n_stem": len(stem),
-        "n_trees": len(table),
-        "n_dbh": int(table["dbh_m"].notna().sum()),
-        "seconds": info.get("seconds"),
-        "status": info.get("status"),
-        "area_warning": bool(info.get("area_warning")),
-    }
+    summary = run_summary(n, rows, stem, table, info)
     log.info(
         "3DFin on %s: %d of %d points given, %d stem points, %d trees (%d with a DBH), %.1f s "
         "in the peer (%s)",

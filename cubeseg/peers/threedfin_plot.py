@@ -16,6 +16,7 @@ from cubeseg.io.lasplot import write_plot_las
 from cubeseg.peers.threedfin import (
     _read_points,
     _write_csv,
+    run_summary,
     run_threedfin,
     scanner_to_file_frame,
     threedfin_point_labels,
@@ -113,15 +114,7 @@ def label_plot_threedfin(
             "threedfin_z0": z0}  # fmt: skip
     write_plot_las(scans, out_laz, cols, stations, las_classes=las_classes, ground=ground)
     _write_csv(table, out_inventory)
-    summary = {
-        "n_points": n,
-        "n_given": len(rows),
-        "n_stem": len(stem),
-        "n_trees": len(table),
-        "n_dbh": int(table["dbh_m"].notna().sum()),
-        "seconds": result.info.get("seconds"),
-        "status": result.info.get("status"),
-    }
+    summary = run_summary(n, rows, stem, table, result.info)
     log.info(
         "3DFin on the plot %s: %d of %d points given, %d stem points, %d trees (%d with a "
         "DBH), %.1f s in the peer",
