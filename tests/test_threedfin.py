@@ -278,3 +278,34 @@ def test_the_dag_adds_the_peer_to_the_evaluation_when_enabled(peer_python, tmp_p
     on = dry_run(test_yaml, str(cfg))
     assert "rule threedfin:" in on and "results/labeled/3dfin/tiny.laz" in on
     assert "threedfin" not in dry_run(test_yaml)
+
+
+def test_a_plot_of_two_stations_is_given_to_3dfin_as_one_merged_cloud(peer_python, tmp_path):
+    """The constructed plot's points split between two stations (one at the origin, one
+    3 m away, each file in the plot frame): 3DFin runs once on their merged cloud and finds
+    the four trees; the plot's LAZ keeps every point of both, in station order."""
+    from cubeseg.peers.threedfin_plot import label_plot_threedfin
+    from cubeseg.projection.spherical import SphericalSettings
+
+    xyz, gt, tid = _plot(seed=3)
+    half = np.arange(len(xyz)) % 2 == 0
+    scans, sphericals = [], []
+    for i, (part, origin) in enumerate(((half, (0.0, 0.0, 0.0)), (~half, (3.0, 0.0, 0.0)))):
+        scan = _write_scan(tmp_path / f"st{i}.laz", xyz[part], gt[part], tid[part])
+        sph = tmp_path / f"st{i}.parquet"
+        write_spherical(scan, sph, SphericalSettings(origin=origin), scan_name=f"st{i}")
+        scans.append(scan)
+        sphericals.append(sph)
+    laz, csv = tmp_path / "plot.laz", tmp_path / "plot.csv"
+    summary = label_plot_threedfin(
+        ["st0", "st1"], scans, sphericals, laz, csv, python=peer_python,
+        las_classes={"enabled": True},
+    )  # fmt: skip
+    assert summary["n_points"] == len(xyz) and summary["n_trees"] == len(TREES)
+    las = laspy.read(str(laz))
+    n0 = int(half.sum())
+    np.testing.assert_array_equal(las.station, np.r_[np.zeros(n0), np.ones(len(xyz) - n0)])
+    np.testing.assert_allclose(las.x, np.r_[xyz[half, 0], xyz[~half, 0]], atol=1e-3)
+    table = pd.read_csv(csv)
+    for x, y, _ in TREES:  # every tree found where it stands, in the plot frame
+        assert np.hypot(table["x"] - x, table["y"] - y).min() < 0.3
