@@ -88,3 +88,17 @@ def test_stations_of_different_formats_are_refused_naming_both(tmp_path: Path) -
     with pytest.raises(FormatError, match=r"a\.laz and .*b\.laz.*share a point format and fields"):
         write_plot_las([a, b], tmp_path / "p.laz", cols, ["a", "b"])
     assert not (tmp_path / "p.laz").exists()
+
+
+def test_stations_that_overlap_no_other_are_refused_before_any_job(tmp_path: Path) -> None:
+    from cubeseg.io.lasplot import check_stations_overlap
+
+    a = _station(tmp_path / "a.laz", np.array([[0, 0, 0], [10, 10, 1.0]]), np.zeros(2, np.uint8))
+    b = _station(tmp_path / "b.laz", np.array([[5, 5, 0], [15, 15, 1.0]]), np.zeros(2, np.uint8))
+    far = _station(
+        tmp_path / "c.laz", np.array([[500, 0, 0], [510, 9, 1.0]]), np.zeros(2, np.uint8)
+    )
+    check_stations_overlap("p", ["a", "b"], [a, b])
+    with pytest.raises(ConfigError, match=r"plots\.p: station 'c' .* overlaps no other station"):
+        check_stations_overlap("p", ["a", "b", "c"], [a, b, far])
+    check_stations_overlap("p", ["a", "x"], [a, tmp_path / "missing.laz"])  # left to its job

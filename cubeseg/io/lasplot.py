@@ -36,6 +36,7 @@ from cubeseg.io.lasout import (
 __all__ = [
     "STATION_DIMENSION",
     "check_merged_cloud",
+    "check_stations_overlap",
     "read_station_columns",
     "station_point_counts",
     "write_plot_las",
@@ -296,3 +297,35 @@ def _finish_stats(header: laspy.LasHeader, columns: Mapping[str, np.ndarray]) ->
         name = struct.name.rstrip(b"\0").decode()
         if name in columns:
             _set_stats(struct, np.asarray(columns[name]))
+
+
+def check_stations_overlap(
+    plot: str, stations: Sequence[str], paths: Sequence[str | os.PathLike[str]]
+) -> None:
+    """ConfigError when a station's LAS/LAZ, by its header's x, y bounds, overlaps no other
+    station of the plot: scans that share no ground cannot be one plot (a wrong file, or
+    scans not registered into one frame). Read from the headers only; files that do not
+    exist yet (or are not LAS/LAZ) are left to their own jobs."""
+    from cubeseg.errors import ConfigError
+
+    boxes: dict[str, tuple[float, float, float, float]] = {}
+    for name, path in zip(stations, paths, strict=True):
+        if Path(path).suffix.lower() not in (".las", ".laz") or not Path(path).exists():
+            continue
+        with _open(path) as reader:
+            lo, hi = reader.header.mins, reader.header.maxs
+        boxes[name] = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+    if len(boxes) < 2:
+        return
+    for name, (x0, y0, x1, y1) in boxes.items():
+        if not any(
+            x0 <= b[2] and b[0] <= x1 and y0 <= b[3] and b[1] <= y1
+            for other, b in boxes.items()
+            if other != name
+        ):
+            raise ConfigError(
+                f"plots.{plot}: station {name!r} ({paths[list(stations).index(name)]}) spans "
+                f"x {x0:.1f}..{x1:.1f}, y {y0:.1f}..{y1:.1f} and overlaps no other station of "
+                "the plot; its scans must be registered into one plot frame (check the file "
+                "and its registration) or belong to another plot"
+            )

@@ -55,6 +55,20 @@ HOLDOUT_OF = {
 UNITS = [s for s in SCANS if s not in STATION_OF] + list(PLOTS)
 
 
+def _check_overlaps():
+    """Stations of a plot of registered files that overlap no other station stop the run
+    before any job (from the LAS headers' bounds)."""
+    from cubeseg.io.lasplot import check_stations_overlap
+
+    for p in STATION_PLOTS:
+        files = [SCANS[s].path for s in PLOTS[p].stations if SCANS[s].kind == "file"]
+        if len(files) == len(PLOTS[p].stations):
+            check_stations_overlap(p, PLOTS[p].stations, files)
+
+
+_check_overlaps()
+
+
 def unit_scans(unit):
     """The scans of a unit: a plot's stations, or the scan itself."""
     return list(PLOTS[unit].stations) if unit in PLOTS else [unit]
