@@ -47,9 +47,7 @@ STATION_PLOTS = [p for p in PLOTS if p not in MERGED]
 MERGED_OF = sorted({PLOTS[p].merged_of for p in MERGED if PLOTS[p].merged_of})
 # What the held-out self-training leaves out together: a plot's stations, with the
 # viewpoints of the merged cloud made of them.
-HOLDOUT_OF = {
-    s: (PLOTS[p].merged_of or p) for s, p in STATION_OF.items()
-}
+HOLDOUT_OF = {s: (PLOTS[p].merged_of or p) for s, p in STATION_OF.items()}
 # What the tables score: every scan of no plot, then every plot (its stations are not scored
 # one by one: they see the plot's trees).
 UNITS = [s for s in SCANS if s not in STATION_OF] + list(PLOTS)
@@ -299,9 +297,12 @@ INVENTORY_PAIRS = [(m, u) for m in MODELS + INVENTORY_PEERS for u in UNITS]
 
 def scan_truth(scan):
     """The per-tree truth table of a scan (synthetic scans only), or None; a synthetic plot's
-    is its first station's (every station of it writes the same trees in the plot frame)."""
+    is its first station's (every station of it writes the same trees in the plot frame).
+    """
     if scan in PLOTS:
-        if PLOTS[scan].merged:  # a merged cloud: the truth of the plot it merges, if any
+        if PLOTS[
+            scan
+        ].merged:  # a merged cloud: the truth of the plot it merges, if any
             return scan_truth(PLOTS[scan].merged_of) if PLOTS[scan].merged_of else None
         scan = PLOTS[scan].stations[0]
     if SCANS[scan].kind == "synthetic":
@@ -360,6 +361,27 @@ def benchmark_files():
     return files
 
 
+def plot_grounds(wildcards):
+    """The stations' ground files when the fusion needs them (as the reproject rule does); a
+    merged cloud's one."""
+    stations = PLOTS[wildcards.plot].stations
+    if not ground_for_reproject(_Wildcards(wildcards.model, stations[0])):
+        return []
+    return list(dict.fromkeys(ground_of(s) for s in stations))  # once each, in order
+
+
+_Wildcards = namedtuple("_Wildcards", "model scan")
+_Scan = namedtuple("_Scan", "scan")
+
+
+Wildcards = namedtuple("Wildcards", "model")
+
+
+def figure_units(wildcards):
+    """The units of a model's inventory figures (a peer's: the single scans it ran on)."""
+    return [u for m, u in INVENTORY_PAIRS if m == wildcards.model]
+
+
 # --- Resources (docs/cluster.md) ---------------------------------------------------------
 # Each rule declares threads, mem_mb and runtime in minutes, the standard names that a
 # cluster executor maps (SLURM: --cpus-per-task, --mem, -t). A job's figures follow the
@@ -389,7 +411,9 @@ COSTS = {
     "reproject": Cost(740, 70, 3, 6),  # million points
     # million points of the plot (all stations); not yet measured at scale: reproject's figures
     "fuse": Cost(740, 70, 3, 6),
-    "viewpoints": Cost(500, 40, 5, 3),  # million points of the merged cloud; not yet measured
+    "viewpoints": Cost(
+        500, 40, 5, 3
+    ),  # million points of the merged cloud; not yet measured
     "threedfin": Cost(400, 260, 10, 20),  # million points
     # million points: of the largest labelled scan (memory), of all of them (time)
     "evaluate": Cost(250, 22, 2, 1),
@@ -476,7 +500,10 @@ def plot_points(wildcards, input):
     """Million points of a plot: its stations' spherical Parquets (input.spherical)."""
     from cubeseg.io.stores import open_spherical
 
-    return sum(open_spherical(_present(p), columns=()).n_points for p in input.spherical) / 1e6
+    return (
+        sum(open_spherical(_present(p), columns=()).n_points for p in input.spherical)
+        / 1e6
+    )
 
 
 def merged_points(wildcards, input):

@@ -38,12 +38,12 @@ rule inventory_plot:
     output:
         csv="results/inventory/{model}/{plot}.csv",
         gpkg="results/inventory/{model}/{plot}.gpkg",
-    wildcard_constraints:
-        plot=_alternatives(STATION_PLOTS),
     log:
         "results/logs/inventory/{model}/{plot}.log",
     benchmark:
         "results/benchmarks/inventory/{model}/{plot}.tsv"
+    wildcard_constraints:
+        plot=_alternatives(STATION_PLOTS),
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
@@ -66,12 +66,12 @@ rule inventory_merged:
     output:
         csv="results/inventory/{model}/{plot}.csv",
         gpkg="results/inventory/{model}/{plot}.gpkg",
-    wildcard_constraints:
-        plot=_alternatives(MERGED),
     log:
         "results/logs/inventory/{model}/{plot}.log",
     benchmark:
         "results/benchmarks/inventory/{model}/{plot}.tsv"
+    wildcard_constraints:
+        plot=_alternatives(MERGED),
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
@@ -82,14 +82,6 @@ rule inventory_merged:
         settings=inventory_settings(),
     script:
         "../scripts/inventory_merged.py"
-
-
-Wildcards = namedtuple("Wildcards", "model")
-
-
-def figure_units(wildcards):
-    """The units of a model's inventory figures (a peer's: the single scans it ran on)."""
-    return [u for m, u in INVENTORY_PAIRS if m == wildcards.model]
 
 
 rule inventory_metrics:

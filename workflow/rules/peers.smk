@@ -48,12 +48,12 @@ rule threedfin_plot:
     output:
         laz="results/labeled/3dfin/{plot}.laz",
         inventory="results/inventory/3dfin/{plot}.csv",
-    wildcard_constraints:
-        plot=_alternatives(STATION_PLOTS),
     log:
         "results/logs/threedfin/{plot}.log",
     benchmark:
         "results/benchmarks/threedfin/{plot}.tsv"
+    wildcard_constraints:
+        plot=_alternatives(STATION_PLOTS),
     conda:
         "../envs/cubeseg.yaml"
     threads: 2
@@ -68,7 +68,6 @@ rule threedfin_plot:
         "../scripts/threedfin_plot.py"
 
 
-
 rule threedfin_merged:
     input:
         scan=lambda wildcards: PLOTS[wildcards.plot].merged,
@@ -81,12 +80,12 @@ rule threedfin_merged:
     output:
         laz="results/labeled/3dfin/{plot}.laz",
         inventory="results/inventory/3dfin/{plot}.csv",
-    wildcard_constraints:
-        plot=_alternatives(MERGED),
     log:
         "results/logs/threedfin/{plot}.log",
     benchmark:
         "results/benchmarks/threedfin/{plot}.tsv"
+    wildcard_constraints:
+        plot=_alternatives(MERGED),
     conda:
         "../envs/cubeseg.yaml"
     threads: 2

@@ -2,23 +2,11 @@
 # labelled LAZ; here the stations' labels become one plot cloud with one set of instances.
 
 
-def plot_grounds(wildcards):
-    """The stations' ground files when the fusion needs them (as the reproject rule does); a
-    merged cloud's one."""
-    stations = PLOTS[wildcards.plot].stations
-    if not ground_for_reproject(_Wildcards(wildcards.model, stations[0])):
-        return []
-    return sorted({ground_of(s): None for s in stations}, key=list(map(ground_of, stations)).index)
-
-
-_Wildcards = namedtuple("_Wildcards", "model scan")
-_Scan = namedtuple("_Scan", "scan")
-
-
 rule fuse:
     input:
         labeled=lambda wildcards: [
-            f"results/labeled/{wildcards.model}/{s}.laz" for s in PLOTS[wildcards.plot].stations
+            f"results/labeled/{wildcards.model}/{s}.laz"
+            for s in PLOTS[wildcards.plot].stations
         ],
         spherical=lambda wildcards: [
             f"results/spherical/{s}.parquet" for s in PLOTS[wildcards.plot].stations
@@ -26,12 +14,12 @@ rule fuse:
         ground=plot_grounds,
     output:
         laz="results/labeled/{model}/{plot}.laz",
-    wildcard_constraints:
-        plot=_alternatives(STATION_PLOTS),
     log:
         "results/logs/fuse/{model}/{plot}.log",
     benchmark:
         "results/benchmarks/fuse/{model}/{plot}.tsv"
+    wildcard_constraints:
+        plot=_alternatives(STATION_PLOTS),
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
@@ -56,15 +44,17 @@ rule fuse:
 
 rule merge_plot:
     input:
-        scans=lambda wildcards: [scan_source(_Scan(s)) for s in PLOTS[wildcards.plot].stations],
+        scans=lambda wildcards: [
+            scan_source(_Scan(s)) for s in PLOTS[wildcards.plot].stations
+        ],
     output:
         laz="results/plots/{plot}.merged.laz",
-    wildcard_constraints:
-        plot=_alternatives(MERGED_OF),
     log:
         "results/logs/merge_plot/{plot}.log",
     benchmark:
         "results/benchmarks/merge_plot/{plot}.tsv"
+    wildcard_constraints:
+        plot=_alternatives(MERGED_OF),
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
@@ -82,12 +72,12 @@ rule viewpoints:
         cloud=lambda wildcards: PLOTS[wildcards.plot].merged,
     output:
         poses=directory("results/plots/{plot}/viewpoints"),
-    wildcard_constraints:
-        plot=_alternatives(MERGED),
     log:
         "results/logs/viewpoints/{plot}.log",
     benchmark:
         "results/benchmarks/viewpoints/{plot}.tsv"
+    wildcard_constraints:
+        plot=_alternatives(MERGED),
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
@@ -105,7 +95,8 @@ rule fuse_merged:
     input:
         cloud=lambda wildcards: PLOTS[wildcards.plot].merged,
         labeled=lambda wildcards: [
-            f"results/labeled/{wildcards.model}/{s}.laz" for s in PLOTS[wildcards.plot].stations
+            f"results/labeled/{wildcards.model}/{s}.laz"
+            for s in PLOTS[wildcards.plot].stations
         ],
         spherical=lambda wildcards: [
             f"results/spherical/{s}.parquet" for s in PLOTS[wildcards.plot].stations
@@ -113,12 +104,12 @@ rule fuse_merged:
         ground=plot_grounds,
     output:
         laz="results/labeled/{model}/{plot}.laz",
-    wildcard_constraints:
-        plot=_alternatives(MERGED),
     log:
         "results/logs/fuse/{model}/{plot}.log",
     benchmark:
         "results/benchmarks/fuse/{model}/{plot}.tsv"
+    wildcard_constraints:
+        plot=_alternatives(MERGED),
     conda:
         "../envs/cubeseg.yaml"
     threads: 1
