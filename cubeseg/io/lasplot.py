@@ -214,7 +214,6 @@ def write_plot_las(
         rewritten from ``columns["stem_label"]`` and ``ground``; the stations'
         ``source_classification`` is copied as it is, or, for stations without one (a raw
         scan), added with their ``classification``.
-
     station_dimension
         False writes no ``station`` dimension nor the stations' VLR: a merged cloud, as a
         user would hand it over (the workflow's merged twin of a plot).

@@ -365,16 +365,13 @@ def plot_grounds(wildcards):
     """The stations' ground files when the fusion needs them (as the reproject rule does); a
     merged cloud's one."""
     stations = PLOTS[wildcards.plot].stations
-    if not ground_for_reproject(_Wildcards(wildcards.model, stations[0])):
+    if not ground_for_reproject(Wildcards(wildcards.model, stations[0])):
         return []
     return list(dict.fromkeys(ground_of(s) for s in stations))  # once each, in order
 
 
-_Wildcards = namedtuple("_Wildcards", "model scan")
-_Scan = namedtuple("_Scan", "scan")
-
-
-Wildcards = namedtuple("Wildcards", "model")
+# Wildcards of another job, for the input functions that take them.
+Wildcards = namedtuple("Wildcards", "model scan", defaults=(None, None))
 
 
 def figure_units(wildcards):
@@ -506,25 +503,16 @@ def plot_points(wildcards, input):
     )
 
 
-def merged_points(wildcards, input):
-    """Million points of a merged cloud (input.cloud), from its header."""
-    from cubeseg.io.source import count_points
+def file_points(key):
+    """A size function: million points of the job's input file ``input[key]`` (a merged
+    cloud, or its labelled LAZ), from its header."""
 
-    return count_points(_present(input.cloud)) / 1e6
+    def points(wildcards, input):
+        from cubeseg.io.source import count_points
 
+        return count_points(_present(input[key])) / 1e6
 
-def merged_points_of_scan(wildcards, input):
-    """Million points of a merged cloud (input.scan), from its header."""
-    from cubeseg.io.source import count_points
-
-    return count_points(_present(input.scan)) / 1e6
-
-
-def merged_labeled_points(wildcards, input):
-    """Million points of a merged cloud's labelled LAZ (input.labeled), from its header."""
-    from cubeseg.io.source import count_points
-
-    return count_points(_present(input.labeled)) / 1e6
+    return points
 
 
 def labeled_points(wildcards, input):

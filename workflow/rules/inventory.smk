@@ -76,8 +76,8 @@ rule inventory_merged:
         "../envs/cubeseg.yaml"
     threads: 1
     resources:
-        mem_mb=mem_mb_for("inventory", merged_labeled_points),
-        runtime=runtime_for("inventory", merged_labeled_points),
+        mem_mb=mem_mb_for("inventory", file_points("labeled")),
+        runtime=runtime_for("inventory", file_points("labeled")),
     params:
         settings=inventory_settings(),
     script:

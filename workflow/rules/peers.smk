@@ -35,14 +35,14 @@ rule threedfin:
 rule threedfin_plot:
     input:
         scans=lambda wildcards: [
-            scan_source(_Scan(s)) for s in PLOTS[wildcards.plot].stations
+            scan_source(Wildcards(scan=s)) for s in PLOTS[wildcards.plot].stations
         ],
         spherical=lambda wildcards: [
             f"results/spherical/{s}.parquet" for s in PLOTS[wildcards.plot].stations
         ],
         ground=lambda wildcards: (
             [f"results/ground/{s}.parquet" for s in PLOTS[wildcards.plot].stations]
-            if ground_for_peer(_Scan(PLOTS[wildcards.plot].stations[0]))
+            if ground_for_peer(Wildcards(scan=PLOTS[wildcards.plot].stations[0]))
             else []
         ),
     output:
@@ -74,7 +74,7 @@ rule threedfin_merged:
         parquet=lambda wildcards: f"results/spherical/{PLOTS[wildcards.plot].stations[0]}.parquet",
         ground=lambda wildcards: (
             ground_of(PLOTS[wildcards.plot].stations[0])
-            if ground_for_peer(_Scan(PLOTS[wildcards.plot].stations[0]))
+            if ground_for_peer(Wildcards(scan=PLOTS[wildcards.plot].stations[0]))
             else []
         ),
     output:
@@ -90,8 +90,8 @@ rule threedfin_merged:
         "../envs/cubeseg.yaml"
     threads: 2
     resources:
-        mem_mb=mem_mb_for("threedfin", merged_points_of_scan),
-        runtime=runtime_for("threedfin", merged_points_of_scan),
+        mem_mb=mem_mb_for("threedfin", file_points("scan")),
+        runtime=runtime_for("threedfin", file_points("scan")),
     params:
         python=lambda wildcards: threedfin_python(),
         read={"scan_index": None},

@@ -45,7 +45,7 @@ rule fuse:
 rule merge_plot:
     input:
         scans=lambda wildcards: [
-            scan_source(_Scan(s)) for s in PLOTS[wildcards.plot].stations
+            scan_source(Wildcards(scan=s)) for s in PLOTS[wildcards.plot].stations
         ],
     output:
         laz="results/plots/{plot}.merged.laz",
@@ -82,8 +82,8 @@ rule viewpoints:
         "../envs/cubeseg.yaml"
     threads: 1
     resources:
-        mem_mb=mem_mb_for("viewpoints", merged_points),
-        runtime=runtime_for("viewpoints", merged_points),
+        mem_mb=mem_mb_for("viewpoints", file_points("cloud")),
+        runtime=runtime_for("viewpoints", file_points("cloud")),
     params:
         stations=lambda wildcards: list(PLOTS[wildcards.plot].stations),
         height_m=lambda wildcards: PLOTS[wildcards.plot].viewpoint_height_m,
