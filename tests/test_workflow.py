@@ -223,6 +223,34 @@ def test_self_training_never_reads_the_truth(tiny_run: Path, tmp_path: Path) -> 
     assert all(torch.equal(weights[k], again[k]) for k in weights)
 
 
+def test_a_second_round_learns_from_the_first_with_its_own_steps(
+    tiny_run: Path, tmp_path: Path
+) -> None:
+    """selftrain.rounds 2 with steps [6, 2]: round 2 (model dataset2_self_td2) starts from
+    round 1's checkpoint, learns from round 1's labels with 2 steps, and round 1 is not
+    retrained."""
+    import torch
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run, symlinks=True)
+    first = run / "results/models/dataset2_self_td/all.pt"
+    mtime = first.stat().st_mtime_ns
+    cfg = tmp_path / "rounds.yaml"
+    text = (REPO / "config" / "test.yaml").read_text().replace("  steps: 6\n", "  steps: [6, 2]\n")
+    assert "steps: [6, 2]" in text
+    cfg.write_text(text.replace("selftrain:\n", "selftrain:\n  rounds: 2\n", 1))
+    second = "results/models/dataset2_self_td2/all.pt"
+    proc = snakemake(run, "-n", second, configfile=cfg)
+    assert planned_rules(proc) == {"selftrain"}, proc.stdout
+    snakemake(run, "-c2", second, configfile=cfg)
+    assert first.stat().st_mtime_ns == mtime
+    settings = torch.load(run / second, weights_only=False)["settings"]["selftrain"]
+    assert settings["steps"] == 2
+    assert settings["teacher"] == "results/models/dataset2_self_td/all.pt"
+    assert settings["labeled"] == ["results/labeled/dataset2_self_td/tiny.laz"]
+    assert torch.load(first, weights_only=False)["settings"]["selftrain"]["steps"] == 6
+
+
 def test_real_e57_scan_runs_through_the_dag(tmp_path: Path) -> None:
     """A user's scan file (the real E57 of tests/data) goes through spherical, cubemap and
     reprojection (with the colour baseline) to a labelled LAZ keeping every point."""

@@ -584,7 +584,28 @@ def training_work(wildcards, input):
     return images * m["epochs"] * per_image
 
 
+def round_steps(selfmodel):
+    """The Adam steps of a self-trained model's round (selftrain.steps: one number, or one
+    per round with the last one for later rounds)."""
+    steps = config["selftrain"]["steps"]
+    if isinstance(steps, int):
+        return steps
+    return steps[min(SELF_MODELS[selfmodel].round, len(steps)) - 1]
+
+
+def selftrain_settings(wildcards):
+    """Config selftrain as train_selftrain takes it: the round's steps, no workflow keys."""
+    skip = ("enabled", "teachers", "regime", "rounds")
+    settings = {k: v for k, v in config["selftrain"].items() if k not in skip}
+    return {**settings, "steps": round_steps(wildcards.selfmodel)}
+
+
 def selftrain_work(wildcards, input):
     """Crops of the job (steps x batch size), counted at 192 px."""
     st = config["selftrain"]
-    return st["steps"] * st["batch_size"] * (st["crop"] / 192) ** 2 / 8
+    return (
+        round_steps(wildcards.selfmodel)
+        * st["batch_size"]
+        * (st["crop"] / 192) ** 2
+        / 8
+    )

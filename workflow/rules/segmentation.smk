@@ -92,11 +92,7 @@ rule selftrain:
         mem_mb=mem_mb_for("selftrain"),
         runtime=runtime_for("selftrain", selftrain_work),
     params:
-        settings={
-            k: v
-            for k, v in config["selftrain"].items()
-            if k not in ("enabled", "teachers", "regime", "rounds")
-        },
+        settings=selftrain_settings,
     script:
         "../scripts/selftrain.py"
 

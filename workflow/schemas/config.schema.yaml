@@ -221,7 +221,7 @@ properties:
       regime: {type: string, enum: [held_out, transductive, both], default: held_out, description: "held_out: each scan is labelled by a model trained on the other scans' pseudo-labels (needs two scans or more: left out with a warning otherwise); transductive: one model trained on every scan's (model TEACHER_self_td); both: the two"}
       rounds: {type: integer, minimum: 1, default: 1, description: "rounds of self-training; round r > 1 learns from round r-1's labels and is the model TEACHER_self<r>"}
       channels: {type: array, items: {type: string, enum: [rgb, depth, intensity]}, minItems: 1, default: [rgb, depth, intensity], description: "input channels, rgb first: depth is the face pixel's range, intensity the scan's (left out when a scan the model learns from or labels has none)"}
-      steps: {type: integer, minimum: 1, default: 200, description: Adam steps}
+      steps: {type: [integer, array], items: {type: integer, minimum: 1}, minItems: 1, minimum: 1, default: 200, description: "Adam steps; a list gives each round its own (round r takes the r-th, the last one for later rounds)"}
       batch_size: {type: integer, minimum: 2, default: 8, description: crops per step}
       crop: {type: integer, minimum: 32, multipleOf: 32, default: 192, description: side of the random square crops of the faces}
       learning_rate: {type: number, exclusiveMinimum: 0, default: 0.001, description: Adam learning rate}
