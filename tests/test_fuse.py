@@ -39,6 +39,45 @@ def test_the_nearer_station_outweighs_the_farther_by_its_density() -> None:
     assert np.all(fused >= 0.5) and fused[-1] == pytest.approx((40 * 0.9 + 0.3) / 43, rel=1e-5)
 
 
+def _bincount_means(xyz: np.ndarray, prob: np.ndarray, voxel_m: float) -> np.ndarray:
+    """The cube means by np.unique and np.bincount (the fusion's first implementation)."""
+    out = prob.copy()
+    rows = np.flatnonzero(np.isfinite(xyz).all(axis=1))
+    cells = np.floor(xyz[rows] / voxel_m).astype(np.int64)
+    _, inverse = np.unique(cells, axis=0, return_inverse=True)
+    p = out[rows].astype(np.float64)
+    ok = np.isfinite(p)
+    sums = np.bincount(inverse.ravel(), weights=np.where(ok, p, 0.0))
+    counts = np.bincount(inverse.ravel(), weights=ok.astype(np.float64))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[rows] = (sums / counts)[inverse.ravel()].astype(np.float32)
+    return out
+
+
+@pytest.mark.parametrize("block", [7, 1 << 20])
+def test_the_cube_means_are_a_bincount_s_bit_for_bit(monkeypatch, block: int) -> None:
+    """Each cube summed in row order, in float64, also where its rows span blocks."""
+    import cubeseg.projection.fuse as fuse
+
+    monkeypatch.setattr(fuse, "_BLOCK", block)
+    rng = np.random.default_rng(4)
+    xyz = rng.random((3000, 3)) * [0.6, 0.4, 0.3] - 0.2  # about 30 points per cube
+    xyz[rng.random(3000) < 0.05] = np.nan
+    prob = rng.random(3000).astype(np.float32)
+    prob[rng.random(3000) < 0.3] = np.nan
+    prob[:40] = np.nan  # and cubes with no labelled point
+    xyz[:40] = [5.0, 5.0, 5.0]
+    fused = fuse_probabilities(xyz, prob, 0.05)
+    assert fused.tobytes() == _bincount_means(xyz, prob, 0.05).tobytes()
+    assert np.isnan(fused[:40]).all()
+
+
+def test_a_cloud_of_too_many_cubes_for_the_sort_s_keys_is_refused() -> None:
+    xyz = np.array([[0.0, 0.0, 0.0], [1e6, 1e6, 1e6]])
+    with pytest.raises(ValueError, match="too many for 2 points"):
+        fuse_probabilities(xyz, np.ones(2, np.float32), 0.001)
+
+
 def test_bad_fusion_settings_name_the_key() -> None:
     with pytest.raises(ConfigError, match="fusion.voxel_m"):
         PlotSettings(voxel_m=-1)

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,9 @@ from cubeseg.projection.reproject import refine_labels
 __all__ = ["PlotSettings", "fuse_probabilities", "label_plot"]
 
 logger = logging.getLogger(__name__)
+
+#: Points per block where a whole-cloud pass needs temporaries (bounds their memory).
+_BLOCK = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -79,31 +82,118 @@ def fuse_probabilities(xyz: np.ndarray, prob: np.ndarray, voxel_m: float) -> np.
 
     ``xyz`` (N, 3) float64 (NaN rows: invalid points, which keep their own value), ``prob``
     (N,) float32 with NaN where no view labelled a point. A cube with no finite probability
-    keeps NaN. ``voxel_m`` 0 returns a copy of ``prob``. Linear in N (one sort of the cube
-    keys).
+    keeps NaN. ``voxel_m`` 0 returns a copy of ``prob``.
+
+    Notes
+    -----
+    Linear in N: one in-place sort of one uint64 per point, the cube's key above the
+    point's row (so that within a cube the rows come in their order), then passes over the
+    sorted keys in blocks. Each cube's sum is added in row order, in float64: the same
+    means, bit for bit, as ``np.bincount`` over the cubes. Memory: the result (4 bytes a
+    point), the keys (8) and the finite rows' flags (1), 16 bytes per occupied cube, and
+    temporaries of one block.
     """
     out = np.array(prob, dtype=np.float32, copy=True)
     if voxel_m == 0 or len(out) == 0:
         return out
     finite = finite_rows(xyz)
-    rows = np.flatnonzero(finite)
-    cells = np.floor(xyz[rows] / float(voxel_m)).astype(np.int64)
-    cells -= cells.min(axis=0)
-    span = cells.max(axis=0) + 1
-    if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:
-        raise ValueError(f"the cloud spans {span.tolist()} cubes of {voxel_m} m: too many")
-    key = (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
-    del cells
-    _, inverse = np.unique(key, return_inverse=True)
-    del key
-    p = out[rows].astype(np.float64)
-    ok = np.isfinite(p)
-    sums = np.bincount(inverse, weights=np.where(ok, p, 0.0))
-    counts = np.bincount(inverse, weights=ok.astype(np.float64))
+    bounds = _cell_bounds(xyz, finite, float(voxel_m))
+    if bounds is None:
+        return out
+    keys, row_bits = _cube_keys(xyz, finite, float(voxel_m), bounds)
+    del finite
+    keys.sort()
+    _cube_means(keys, row_bits, out)
+    return out
+
+
+def _cell_bounds(
+    xyz: np.ndarray, finite: np.ndarray, voxel_m: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The lowest cube and the cubes' span ``(3,)`` int64 each over the ``finite`` rows, or
+    None where there is none; ValueError when the cubes would not fit the sort's keys."""
+    lo = np.full(3, np.iinfo(np.int64).max)
+    hi = np.full(3, np.iinfo(np.int64).min)
+    for s in range(0, xyz.shape[0], _BLOCK):
+        cells = _cells(xyz, s + np.flatnonzero(finite[s : s + _BLOCK]), voxel_m)
+        if len(cells):
+            lo = np.minimum(lo, cells.min(axis=0))
+            hi = np.maximum(hi, cells.max(axis=0))
+    if lo[0] > hi[0]:
+        return None
+    span = hi - lo + 1
+    room = 2.0 ** (64 - _row_bits(xyz.shape[0]))
+    if float(span[0]) * float(span[1]) * float(span[2]) > room:
+        raise ValueError(
+            f"the cloud spans {span.tolist()} cubes of {voxel_m} m: too many for "
+            f"{xyz.shape[0]} points (at most {room:.3g} cubes); use larger cubes "
+            "(fusion.voxel_m) or a smaller plot"
+        )
+    return lo, span
+
+
+def _cells(xyz: np.ndarray, rows: np.ndarray, voxel_m: float) -> np.ndarray:
+    return np.floor(xyz[rows] / voxel_m).astype(np.int64)
+
+
+def _row_bits(n: int) -> int:
+    """Bits of a row index of a cloud of ``n`` points (1 at least)."""
+    return max(1, int(n - 1).bit_length())
+
+
+def _cube_keys(
+    xyz: np.ndarray, finite: np.ndarray, voxel_m: float, bounds: tuple[np.ndarray, np.ndarray]
+) -> tuple[np.ndarray, int]:
+    """``(M,)`` uint64 of the ``M`` finite rows, in row order: each one's cube (numbered
+    from ``bounds``, x major) shifted above its row index; and the bits of the row."""
+    lo, span = bounds
+    bits = _row_bits(xyz.shape[0])
+    keys = np.empty(int(np.count_nonzero(finite)), dtype=np.uint64)
+    done = 0
+    for s in range(0, xyz.shape[0], _BLOCK):
+        rows = s + np.flatnonzero(finite[s : s + _BLOCK])
+        c = _cells(xyz, rows, voxel_m) - lo
+        cube = (c[:, 0] * span[1] + c[:, 1]) * span[2] + c[:, 2]
+        keys[done : done + rows.size] = (cube.astype(np.uint64) << np.uint64(bits)) | rows.astype(
+            np.uint64
+        )
+        done += rows.size
+    return keys, bits
+
+
+def _cube_means(keys: np.ndarray, row_bits: int, out: np.ndarray) -> None:
+    """Write each cube's mean of the finite ``out`` into ``out`` at its rows (``keys``
+    sorted, as :func:`_cube_keys` makes them): three passes over the keys in blocks
+    (count the cubes, sum them in row order, write the means)."""
+    shift, mask = np.uint64(row_bits), np.uint64((1 << row_bits) - 1)
+
+    def blocks() -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """(cube number 0.., row) of each key, a block at a time."""
+        first, last = 0, None
+        for s in range(0, keys.size, _BLOCK):
+            cube = keys[s : s + _BLOCK] >> shift
+            new = np.empty(cube.size, dtype=bool)
+            new[0] = last is None or cube[0] != last
+            np.not_equal(cube[1:], cube[:-1], out=new[1:])
+            number = first + np.cumsum(new) - 1
+            first, last = int(number[-1]) + 1, cube[-1]
+            yield number, (keys[s : s + _BLOCK] & mask).astype(np.intp)
+
+    n_cubes = 0
+    for number, _ in blocks():
+        n_cubes = int(number[-1]) + 1
+    sums = np.zeros(n_cubes)
+    counts = np.zeros(n_cubes)
+    for number, rows in blocks():
+        p = out[rows].astype(np.float64)
+        ok = np.isfinite(p)
+        np.add.at(sums, number, np.where(ok, p, 0.0))
+        np.add.at(counts, number, ok.astype(np.float64))
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = sums / counts  # NaN where the cube has no labelled point
-    out[rows] = mean[inverse].astype(np.float32)
-    return out
+    del sums, counts
+    for number, rows in blocks():
+        out[rows] = mean[number].astype(np.float32)
 
 
 @dataclass
