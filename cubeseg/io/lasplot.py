@@ -76,11 +76,14 @@ def read_station_columns(
     chunk_size: int = _CHUNK,
     *,
     xyz: bool = True,
+    out: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
     """``xyz`` ((N, 3) float64, scaled) and the named dimensions of a labelled LAZ.
 
     ``xyz`` False: the named dimensions only (a LAZ 1.4 file's z layer is then not
-    decompressed)."""
+    decompressed). ``out``: arrays to fill instead of new ones (``"xyz"`` and those of
+    ``names``, each of the file's N rows, e.g. a plot's slices of its whole-plot arrays;
+    values are cast to their dtypes); they are returned."""
     kw: dict[str, Any] = {}
     if not xyz:
         kw["decompression_selection"] = (
@@ -96,9 +99,8 @@ def read_station_columns(
                 f"{path}: no dimension {', '.join(missing)} (found {', '.join(sorted(have))}); "
                 "expected a labelled scan written by the reproject rule. Re-run it."
             )
-        coords = np.empty((n, 3), dtype=np.float64) if xyz else None
-        out = {m: np.empty(n, dtype=reader.header.point_format.dimension_by_name(m).dtype)
-               for m in names}  # fmt: skip
+        cols = _columns(reader.header, names, n, xyz, out)
+        coords = cols.pop("xyz", None)
         done = 0
         try:
             for chunk in reader.chunk_iterator(int(chunk_size)):
@@ -106,7 +108,7 @@ def read_station_columns(
                 for i, c in enumerate("xyz" if coords is not None else ""):
                     coords[done : done + m, i] = np.asarray(getattr(chunk, c), np.float64)  # type: ignore[index]
                 for name in names:
-                    out[name][done : done + m] = np.asarray(chunk[name])
+                    cols[name][done : done + m] = np.asarray(chunk[name])
                 done += m
         except (laspy.errors.LaspyException, ValueError, OSError) as exc:
             raise ScanReadError(
@@ -116,8 +118,32 @@ def read_station_columns(
     if done != n:
         raise ScanReadError(f"{path}: header says {n} points but {done} could be read.")
     if coords is not None:
-        out["xyz"] = coords
-    return out
+        cols["xyz"] = coords
+    return cols
+
+
+def _columns(
+    header: laspy.LasHeader,
+    names: Sequence[str],
+    n: int,
+    xyz: bool,
+    out: Mapping[str, np.ndarray] | None,
+) -> dict[str, np.ndarray]:
+    """The arrays :func:`read_station_columns` fills: ``out``'s (checked to hold ``n``
+    rows), or new ones of the dimensions' dtypes."""
+    fmt = header.point_format
+    want = {m: ((n,), fmt.dimension_by_name(m).dtype) for m in names}
+    if xyz:
+        want["xyz"] = ((n, 3), np.dtype(np.float64))
+    if out is None:
+        return {m: np.empty(shape, dtype=dtype) for m, (shape, dtype) in want.items()}
+    bad = [m for m, (shape, _) in want.items() if m not in out or out[m].shape != shape]
+    if bad:
+        raise ValueError(
+            f"read_station_columns: out has no array of shape {[want[m][0] for m in bad]} for "
+            f"{bad} ({n} points)"
+        )
+    return {m: out[m] for m in want}
 
 
 def _refuse_station(path: str | os.PathLike[str], dims: Sequence[str], where: str) -> None:

@@ -230,17 +230,29 @@ def _read_stations(
                 f"{sphericals[i]} {sph.n_points}; they are not of the same station. Re-run "
                 "the reproject rule on it."
             )
-        cols = read_station_columns(path, ["stem_prob"])
         stop = start + counts[i]
-        xyz[start:stop] = cols["xyz"]
+        read_station_columns(
+            path, ["stem_prob"], out={"xyz": xyz[start:stop], "stem_prob": prob[start:stop]}
+        )  # into the plot's arrays: no copy of the station's
         valid = np.asarray(sph.read(["valid"])["valid"], dtype=bool)
         xyz[start:stop][~valid] = np.nan  # no return: never fused, never stem
-        prob[start:stop] = cols["stem_prob"]
+        del valid
         if grounds is not None:
             g, h = read_ground(grounds[i], counts[i])
             ground[start:stop], height[start:stop] = g, h  # type: ignore[index]
         start = stop
     return _PlotPoints(xyz, prob, station, ground, height)
+
+
+def _changed(own: np.ndarray, fused: np.ndarray, threshold: float) -> int:
+    """The points on the other side of ``threshold`` after the fusion than before (in
+    blocks: no whole-plot temporaries)."""
+    n = 0
+    with np.errstate(invalid="ignore"):
+        for s in range(0, len(own), _BLOCK):
+            n += int(np.count_nonzero((own[s : s + _BLOCK] >= threshold)
+                                      != (fused[s : s + _BLOCK] >= threshold)))  # fmt: skip
+    return n
 
 
 def _check_inputs(
@@ -310,32 +322,34 @@ def label_plot(
     steps = Progress(f"plot {Path(out_path).name}", 4, unit="steps", logger=logger)
     steps.update(0, note="reading the stations' labelled scans")
     pts = _read_stations(labeled, sphericals, grounds)
+    trim()  # the readers' freed buffers
+    xyz, station, ground, height = pts.xyz, pts.station, pts.ground, pts.height
     steps.update(1, note="fusing the stations' probabilities")
-    fused = fuse_probabilities(pts.xyz, pts.prob, cfg.voxel_m)
+    fused = fuse_probabilities(xyz, pts.prob, cfg.voxel_m)
     t = float(cfg.threshold)
-    with np.errstate(invalid="ignore"):
-        own = pts.prob >= t
-        label = (fused >= t).astype(np.uint8)
     counts: dict[str, Any] = {
         "scanners": scanners.tolist(),
-        "n_points": int(len(label)),
+        "n_points": int(len(fused)),
         "n_stations": len(stations),
-        "n_changed": int(np.count_nonzero(own != (label == 1))),
+        "n_changed": _changed(pts.prob, fused, t),
         "n_ground_unlabelled": 0,
     }
-    del own
+    del pts  # the stations' own probabilities
+    label = np.empty(len(fused), dtype=np.uint8)
+    with np.errstate(invalid="ignore"):
+        np.greater_equal(fused, t, out=label.view(np.bool_))
     keep_off = None
-    if pts.ground is not None and cfg.forbid_ground:
-        counts["n_ground_unlabelled"] = int(np.count_nonzero(label[pts.ground]))
-        label[pts.ground] = 0
-        keep_off = pts.ground
+    if ground is not None and cfg.forbid_ground:
+        counts["n_ground_unlabelled"] = int(np.count_nonzero(label[ground]))
+        label[ground] = 0
+        keep_off = ground
     steps.update(1, note="the 3D refinement on the plot cloud")
-    finite = finite_rows(pts.xyz)
-    sight = Stations(scanners, pts.station)
+    finite = finite_rows(xyz)
+    sight = Stations(scanners, station)
     label, instance, refine = refine_labels(
-        pts.xyz, label, pts.height, keep_off, cfg.refinement, finite, stations=sight
+        xyz, label, height, keep_off, cfg.refinement, finite, stations=sight
     )
-    del finite
+    del finite, xyz, height, sight, station  # not needed to write the LAZ
     trim()
     counts.update({f"refine_{k}": v for k, v in refine.items()})
     counts["n_instances"] = refine["kept"]
@@ -347,7 +361,7 @@ def label_plot(
         {"stem_prob": fused, "stem_label": label, "stem_instance": instance},
         stations,
         las_classes=cfg.las_classes,
-        ground=pts.ground,
+        ground=ground,
     )
     if written != counts["n_points"]:
         raise FormatError(
