@@ -329,15 +329,16 @@ def test_the_completion_grid_finds_what_a_kd_tree_ball_query_finds():
     rng = np.random.default_rng(8)
     xyz = np.c_[rng.uniform(-40, 40, (60_000, 2)), rng.uniform(-2, 20, 60_000)]
     xyz[::97] = np.nan  # invalid points are never candidates
-    cand = np.flatnonzero(np.isfinite(xyz).all(axis=1) & (rng.random(xyz.shape[0]) < 0.8))
+    free = np.isfinite(xyz).all(axis=1) & (rng.random(xyz.shape[0]) < 0.8)
+    cand = np.flatnonzero(free)
     centre = rng.uniform(-45, 45, (60, 2))
     reach = np.r_[rng.uniform(0.1, 3.0, 58), 0.0, 25.0]  # an empty disk, a huge one
-    grid = _DiskGrid(xyz, cand, centre, reach)
+    grid = _DiskGrid(xyz, free, centre, reach)
     tree = cKDTree(xyz[cand, :2])
     for k in range(centre.shape[0]):
         want = np.sort(cand[np.asarray(tree.query_ball_point(centre[k], reach[k]), dtype=int)])
         np.testing.assert_array_equal(np.sort(grid.within(k)), want)
-    assert _DiskGrid(xyz, cand, centre[:0], reach[:0]).sub.size == 0
+    assert _DiskGrid(xyz, free, centre[:0], reach[:0]).sub.size == 0
 
 
 def test_a_finite_mask_given_by_the_caller_gives_the_same_answer():

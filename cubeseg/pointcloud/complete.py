@@ -63,40 +63,19 @@ def complete_stems(
     else:
         label = np.asarray(stem_label, dtype=np.uint8).copy()
         inst = np.asarray(stem_instance, dtype=np.uint32).copy()
-    sel = np.flatnonzero(inst > 0)
+    sel = positions(inst > 0)
     if sel.size == 0:
         return label, inst, 0
-    free = (label == 0) & (finite_rows(xyz) if finite is None else finite)
-    if ground is not None:
-        is_ground = np.asarray(ground, dtype=bool)
-        if foot_min_height_m is None or height_m is None:
-            free &= ~is_ground
-        else:
-            # The ground filter's threshold (0.3 m for CSF) takes the foot of every stem:
-            # inside a kept stem's cylinder, ground points above the cloth join the stem
-            # (compared in float64, in blocks: no float64 copy of the heights).
-            hag = np.asarray(height_m)
-            foot = float(foot_min_height_m)
-            with np.errstate(invalid="ignore"):
-                for s in range(0, free.size, _BLOCK):
-                    h = hag[s : s + _BLOCK].astype(np.float64)
-                    free[s : s + _BLOCK] &= ~is_ground[s : s + _BLOCK] | (h >= foot)
-    cand = positions(free)
-    del free
-    if cand.size == 0:
+    free = _free_points(xyz, label, finite, ground, height_m, foot_min_height_m)
+    if not free.any():
         return label, inst, 0
-    key = inst[sel].astype(np.int64)
-    if band_m is not None:
-        base = xyz[sel, 2] - np.nanmin(xyz[sel, 2])
-        if height_m is not None:
-            hs = np.asarray(height_m, dtype=np.float64)[sel]
-            base = np.where(np.isfinite(hs), hs, base)
-        key = key * 100_000 + np.floor(np.maximum(base, 0.0) / band_m).astype(np.int64)
-    _, piece = np.unique(key, return_inverse=True)
+    piece = _pieces(xyz, inst, sel, height_m, band_m)
     feats = instance_features(xyz, piece, rows=sel)
     order = np.argsort(piece, kind="stable")
-    bounds = np.searchsorted(piece[order], np.arange(feats["n"].size + 1))
-    cyl = []  # per piece: its members, axis point and direction, radius, z range, reach
+    bounds = np.zeros(feats["n"].size + 1, dtype=np.int64)
+    np.cumsum(np.bincount(piece, minlength=feats["n"].size), out=bounds[1:])
+    del piece
+    cyl = []  # per piece: its stem, axis point and direction, radius, z range, reach
     for p in range(feats["n"].size):
         members = sel[order[bounds[p] : bounds[p + 1]]]
         pts = xyz[members]
@@ -110,10 +89,12 @@ def complete_stems(
             + radius_tolerance_m
             + np.hypot(a[0], a[1]) / max(a[2], 1e-6) * max(c[2] - zlo, zhi - c[2])
         )
-        cyl.append((members, c, a, radius, zlo, zhi, reach))
-    grid = _DiskGrid(xyz, cand, np.array([c[1][:2] for c in cyl]), np.array([c[6] for c in cyl]))
+        cyl.append((inst[members[0]], c, a, radius, zlo, zhi, reach))
+    del order
+    grid = _DiskGrid(xyz, free, np.array([c[1][:2] for c in cyl]), np.array([c[6] for c in cyl]))
+    del free
     added = 0
-    for p, (members, c, a, radius, zlo, zhi, _reach) in enumerate(cyl):
+    for p, (stem, c, a, radius, zlo, zhi, _reach) in enumerate(cyl):
         idx = grid.within(p)
         if idx.size == 0:
             continue
@@ -122,28 +103,84 @@ def complete_stems(
         d = np.linalg.norm(q - np.outer(q @ a, a), axis=1)
         hit = idx[d <= radius + radius_tolerance_m]
         label[hit] = 1
-        inst[hit] = inst[members[0]]
+        inst[hit] = stem
         added += int(hit.size)
     log.info("stem completion: %d points added to %d stems", added, int(np.unique(inst[sel]).size))
     return label, inst, added
 
 
+def _pieces(
+    xyz: np.ndarray,
+    inst: np.ndarray,
+    sel: np.ndarray,
+    height_m: np.ndarray | None,
+    band_m: float | None,
+) -> np.ndarray:
+    """The piece (0..P-1) of each stem point ``sel``: its stem and, with ``band_m``, its
+    band of height above ground (else above the lowest stem point), numbered in the order
+    of (stem, band)."""
+    key = inst[sel].astype(np.int64)
+    if band_m is not None:
+        base = xyz[sel, 2]
+        base -= np.nanmin(base)
+        if height_m is not None:
+            hs = np.asarray(height_m[sel], dtype=np.float64)  # the stem points' alone
+            base = np.where(np.isfinite(hs), hs, base)
+            del hs
+        key *= 100_000
+        key += np.floor(np.maximum(base, 0.0) / band_m).astype(np.int64)
+    # the rank of each key among the distinct ones (np.unique's inverse, without its sort's
+    # three more arrays of the stem points)
+    return np.searchsorted(np.unique(key), key)
+
+
+def _free_points(
+    xyz: np.ndarray,
+    label: np.ndarray,
+    finite: np.ndarray | None,
+    ground: np.ndarray | None,
+    height_m: np.ndarray | None,
+    foot_min_height_m: float | None,
+) -> np.ndarray:
+    """``(N,)`` bool: the points the completion may label (valid, not stem, not ground
+    unless a foot's, see :func:`complete_stems`), in blocks (no other whole-cloud
+    temporaries)."""
+    free = np.empty(label.size, dtype=bool)
+    foot = None if foot_min_height_m is None or height_m is None else float(foot_min_height_m)
+    with np.errstate(invalid="ignore"):
+        for s in range(0, free.size, _BLOCK):
+            part = label[s : s + _BLOCK] == 0
+            part &= finite_rows(xyz[s : s + _BLOCK]) if finite is None else finite[s : s + _BLOCK]
+            if ground is not None:
+                off = ~np.asarray(ground[s : s + _BLOCK], dtype=bool)
+                if foot is not None:
+                    # The ground filter's threshold (0.3 m for CSF) takes the foot of every
+                    # stem: inside a kept stem's cylinder, ground points above the cloth join
+                    # the stem (compared in float64).
+                    off |= np.asarray(height_m[s : s + _BLOCK], dtype=np.float64) >= foot  # type: ignore[index]
+                part &= off
+            free[s : s + _BLOCK] = part
+    return free
+
+
 class _DiskGrid:
     """The candidate points within a horizontal distance of each of K centres, by a grid.
 
-    Only the cells that some disk's bounding box overlaps are indexed: the candidates'
-    cells are computed (two floors per point, in each of two passes), those in a needed
-    cell are sorted by cell, and each disk reads its cells' runs and keeps the points within its radius
+    The candidates are the points ``free`` flags (an ``(N,)`` mask). Only the cells that
+    some disk's bounding box overlaps are indexed: the candidates' cells are computed (two
+    floors per point, in each of two passes), those in a needed cell are sorted by cell,
+    and each disk reads its cells' runs and keeps the points within its radius
     (``dx*dx + dy*dy <= r*r``, the same set a KD-tree's ball query gives)."""
 
     _MAX_CELLS = 1 << 22
 
     def __init__(
-        self, xyz: np.ndarray, cand: np.ndarray, centre: np.ndarray, reach: np.ndarray
+        self, xyz: np.ndarray, free: np.ndarray, centre: np.ndarray, reach: np.ndarray
     ) -> None:
         self.xyz, self.centre, self.reach = xyz, centre.reshape(-1, 2), reach
+        dtype = np.int32 if xyz.shape[0] < 2**31 else np.int64
         if reach.size == 0:
-            self.sub = cand[:0]
+            self.sub = np.empty(0, dtype=dtype)
             return
         lo = (self.centre - reach[:, None]).min(axis=0)
         hi = (self.centre + reach[:, None]).max(axis=0)
@@ -161,18 +198,18 @@ class _DiskGrid:
         # the candidates in a needed cell, sorted by cell (candidate order within a cell);
         # 4 bytes per point kept
         self.sub, self.start = grouped(
-            lambda: self._needed(xyz, cand, need, nx, ny), nx * ny, cand.dtype
+            lambda: self._needed(xyz, free, need, nx, ny), nx * ny, dtype
         )
 
     def _needed(
-        self, xyz: np.ndarray, cand: np.ndarray, need: np.ndarray, nx: int, ny: int
+        self, xyz: np.ndarray, free: np.ndarray, need: np.ndarray, nx: int, ny: int
     ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        """Per block of ``cand``: the candidates in a needed cell and their cells (blocks
-        computed on the kernels' threads, yielded in order)."""
+        """Per block of the cloud: its candidates (``free``) in a needed cell and their
+        cells (blocks computed on the kernels' threads, yielded in order)."""
         lo, g = self.lo, self.g
 
         def one(s: int) -> tuple[np.ndarray, np.ndarray]:
-            c = cand[s : s + _BLOCK]
+            c = s + np.flatnonzero(free[s : s + _BLOCK])
             ix = np.floor((xyz[c, 0] - lo[0]) / g)
             iy = np.floor((xyz[c, 1] - lo[1]) / g)
             inside = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
@@ -180,7 +217,7 @@ class _DiskGrid:
             keep = inside & need[k]
             return c[keep], k[keep]
 
-        yield from in_threads(one, range(0, cand.size, _BLOCK), kernels.get_num_threads())
+        yield from in_threads(one, range(0, free.size, _BLOCK), kernels.get_num_threads())
 
     def within(self, k: int) -> np.ndarray:
         """The candidates within ``reach[k]`` of ``centre[k]`` (indices into ``xyz``)."""
