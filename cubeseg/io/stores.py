@@ -470,20 +470,38 @@ def write_ground_file(
 
 
 def read_ground(path: str | os.PathLike[str], n_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(ground, height_m)`` of a ground Parquet, checked to hold ``n_points`` rows."""
+    """``(ground, height_m)`` of a ground Parquet, checked to hold ``n_points`` rows.
+
+    Read a row group at a time into the two arrays (1 and 4 bytes a point): neither a
+    whole-file Arrow table nor copies of its columns are made, and Arrow's pool holds one
+    row group (:func:`write_ground_file` writes them of 2**20 rows)."""
+    names = ("ground", "height_m")
     try:
-        table = pq.ParquetFile(path).read(columns=["ground", "height_m"])
-        missing = [c for c in ("ground", "height_m") if c not in table.column_names]
+        pf = pq.ParquetFile(path)
+        missing = [c for c in names if c not in pf.schema_arrow.names]
         if missing:
             raise KeyError(f"no column {', '.join(missing)}")
+        n = int(pf.metadata.num_rows)
     except (OSError, pa.ArrowInvalid, KeyError) as exc:
         raise invalid("ground", path, f"cannot read the columns ground, height_m ({exc})") from exc
-    if table.num_rows != n_points:
+    if n != n_points:
         raise invalid(
             "ground", path,
-            f"it has {table.num_rows} rows but the scan {n_points} points (out of step)",
+            f"it has {n} rows but the scan {n_points} points (out of step)",
         )  # fmt: skip
-    ground = arrow_to_numpy(table.column("ground"), "ground", path, "ground").astype(bool)
-    height = arrow_to_numpy(table.column("height_m"), "ground", path, "height_m")
-    height = height.astype(np.float32)
+    ground = np.empty(n, dtype=bool)
+    height = np.empty(n, dtype=np.float32)
+    done = 0
+    try:
+        for i in range(pf.metadata.num_row_groups):  # iter_batches would buffer the file
+            batch = pf.read_row_group(i, columns=list(names))
+            m = min(batch.num_rows, n - done)
+            for name, out in zip(names, (ground, height), strict=True):
+                col = batch.column(name)
+                out[done : done + m] = arrow_to_numpy(col, "ground", path, name)[:m]
+            done += batch.num_rows
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise invalid("ground", path, f"cannot read the columns ground, height_m ({exc})") from exc
+    if done != n:
+        raise invalid("ground", path, f"its row groups hold {done} rows, its footer {n}")
     return ground, height
