@@ -318,6 +318,7 @@ def label_merged(
     counts["n_ground_unlabelled"] = 0
     if ground is not None:
         flags, height = read_ground(ground, n)
+        trim()  # what the reading freed, before the refinement's peak
         if cfg.forbid_ground:
             counts["n_ground_unlabelled"] = int(np.count_nonzero(label[flags]))
             label[flags] = 0
