@@ -14,6 +14,8 @@ from cubeseg.errors import ConfigError
 
 __all__ = ["STEM_BASE_HEIGHT_M", "base_distance", "cluster_points", "drop_short_instances"]
 
+#: Points per block where a pass over the points needs temporaries (bounds their memory).
+_BLOCK = 1 << 20
 #: Height above a tree's lowest stem point within which its stem points give its base.
 STEM_BASE_HEIGHT_M: float = 0.5
 
@@ -48,9 +50,9 @@ def cluster_points(
 
     Notes
     -----
-    Memory is about 60 bytes per point (voxel keys, their sort and inverse)
-    plus 13 candidate edges per occupied voxel; a few million points take a
-    few hundred MB and seconds.
+    Memory is about 25 bytes per point (voxel keys, their sorted copy and the
+    inverse) plus 13 candidate edges per occupied voxel; a few million points
+    take a few hundred MB and seconds.
     """
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -64,18 +66,10 @@ def cluster_points(
         return np.empty(0, dtype=np.int64)
     if not np.isfinite(xyz).all():
         raise ValueError("xyz holds non-finite coordinates; drop them before clustering")
-    vox = np.floor(xyz / cluster_distance_m).astype(np.int64)
-    # one empty voxel of padding on each side, so that key + offset never wraps
-    vox -= vox.min(axis=0) - 1
-    dims = vox.max(axis=0) + 2
-    if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
-        raise ConfigError(
-            f"evaluation.cluster_distance_m = {cluster_distance_m} m is too small for the "
-            f"extent of the stem points ({dims.tolist()} voxels); increase it."
-        )
-    key = (vox[:, 0] * dims[1] + vox[:, 1]) * dims[2] + vox[:, 2]
-    del vox
-    ukeys, inverse = np.unique(key, return_inverse=True)
+    key, dims = _voxel_keys(xyz, cluster_distance_m)
+    # np.unique's inverse, without its sort's three more arrays of the points
+    ukeys = np.unique(key)
+    inverse = np.searchsorted(ukeys, key)
     del key
     m = len(ukeys)
     rows: list[np.ndarray] = []
@@ -107,6 +101,29 @@ def cluster_points(
     relabel = np.full(len(counts), -1, dtype=np.int64)
     relabel[kept] = np.arange(int(kept.sum()), dtype=np.int64)
     return relabel[point_comp]
+
+
+def _voxel_keys(xyz: np.ndarray, cluster_distance_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each point's voxel as one int64 (x major) and the voxel grid's ``dims``, with one
+    empty voxel of padding on each side so that key + offset never wraps; in blocks (no
+    ``(N, 3)`` temporaries)."""
+    lo = np.full(3, np.iinfo(np.int64).max)
+    hi = np.full(3, np.iinfo(np.int64).min)
+    for s in range(0, len(xyz), _BLOCK):
+        vox = np.floor(xyz[s : s + _BLOCK] / cluster_distance_m).astype(np.int64)
+        lo, hi = np.minimum(lo, vox.min(axis=0)), np.maximum(hi, vox.max(axis=0))
+    lo -= 1
+    dims = hi - lo + 2
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
+        raise ConfigError(
+            f"evaluation.cluster_distance_m = {cluster_distance_m} m is too small for the "
+            f"extent of the stem points ({dims.tolist()} voxels); increase it."
+        )
+    key = np.empty(len(xyz), dtype=np.int64)
+    for s in range(0, len(xyz), _BLOCK):
+        vox = np.floor(xyz[s : s + _BLOCK] / cluster_distance_m).astype(np.int64) - lo
+        key[s : s + _BLOCK] = (vox[:, 0] * dims[1] + vox[:, 1]) * dims[2] + vox[:, 2]
+    return key, dims
 
 
 def drop_short_instances(inst: np.ndarray, z: np.ndarray, min_height_m: float) -> np.ndarray:
