@@ -202,6 +202,7 @@ def refine_stems(
         ended = _open_tops(sight, feats, group, ok, cfg.open_top_share)
         n_open = int(ended.size)
         ok &= ~np.isin(group, ended)
+    del sight  # its indices (4 bytes a point), before the instance ids are made
     kept_groups = np.unique(group[ok])
     ids = _instance_ids(inst, group, ok, kept_groups)
     instance = np.zeros(n, dtype=np.uint32)  # made here: not held during the clustering
