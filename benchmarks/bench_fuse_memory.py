@@ -21,10 +21,12 @@ merged cloud, with one virtual station per station (at its scanner): viewpoint `
 labelled LAZ holds every merged point with its station's ``stem_prob``, ``n_views`` 1 and
 ``n_direct`` 1 on station ``v``'s points, 0 elsewhere (point format 6 with those three
 dimensions only: the fusion reads no other field of a viewpoint), its spherical Parquet
-``valid`` and ``range``. Printed: one row per (rule, size) with the wall time, the peak
-resident memory of the process (``ru_maxrss`` of that child, from ``os.wait4``) and that
-over the plot's points, then, per rule, the growth from the smallest size to the largest
-(the ratio of the peaks against that of the points, and the extra bytes per extra point).
+``valid`` and ``range``. Printed: one row per (rule, size) with the wall time, the CPU
+time (user and system), the machine's load average (1 minute) when the process started
+(other work slows the wall time), the peak resident memory of the process
+(``ru_maxrss`` of that child, from ``os.wait4``) and that over the plot's points, then, per
+rule, the growth from the smallest size to the largest (the ratio of the peaks against
+that of the points, and the extra bytes per extra point).
 
 Size 0 runs the rules on the run's own stations as they are (no copies), which checks
 outputs across code changes: the fused LAZ is kept as ``DATA/0M/{plot}.laz``.
@@ -358,8 +360,9 @@ def _arguments(run: Path, plot: str, model: str, data: Path | None, stations: li
     }
 
 
-def _measure(code: str, args: dict[str, Any]) -> tuple[float, float]:
-    """Wall seconds and peak RSS (bytes) of ``code`` in a fresh process."""
+def _measure(code: str, args: dict[str, Any]) -> tuple[float, float, float]:
+    """Wall seconds, CPU seconds (user and system) and peak RSS (bytes) of ``code`` in a
+    fresh process."""
     env = {**os.environ, **JOB_ENVIRONMENT}
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     t = time.perf_counter()
@@ -369,10 +372,15 @@ def _measure(code: str, args: dict[str, Any]) -> tuple[float, float]:
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         raise SystemExit(f"the benchmark process failed (exit status {proc.returncode})")
-    return wall, usage.ru_maxrss * 1024.0
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss * 1024.0
 
 
-def _growth(rows: list[tuple[str, float, int, float, float]]) -> None:
+def _row(rule: str, n: int, wall: float, cpu: float, rss: float, load: float) -> str:
+    return (f"| {rule} | {n / 1e6:.1f} M | {wall:.1f} s | {cpu:.1f} s | {load:.1f} | "
+            f"{rss / 2**30:.2f} GB | {rss / n:.1f} |")  # fmt: skip
+
+
+def _growth(rows: list[tuple[str, float, int, float, float, float, float]]) -> None:
     for rule in dict.fromkeys(r[0] for r in rows):
         mine = sorted((r for r in rows if r[0] == rule and r[1] > 0), key=lambda r: r[2])
         if len(mine) < 2:
@@ -437,16 +445,17 @@ def main() -> None:
             runs = [("fuse", _FUSE)] + [("inventory_plot", _INVENTORY)] * a.inventory
             runs += [("fuse_merged", _MERGED)] * (a.merged and size > 0)
             for rule, code in runs:
-                wall, rss = _measure(code, args)
-                rows.append((rule, size, n, wall, rss))
-                print(f"| {rule} | {n / 1e6:.1f} M | {wall:.1f} s | {rss / 2**30:.2f} GB | "
-                      f"{rss / n:.1f} |", flush=True)  # fmt: skip
+                load = os.getloadavg()[0]
+                wall, cpu, rss = _measure(code, args)
+                rows.append((rule, size, n, wall, rss, cpu, load))
+                print(_row(rule, n, wall, cpu, rss, load), flush=True)
     finally:
         if tmp:
             shutil.rmtree(tmp, ignore_errors=True)
-    print("| rule | points | wall | peak RSS | bytes per point |\n|---|---|---|---|---|")
-    for rule, _, n, wall, rss in rows:
-        print(f"| {rule} | {n / 1e6:.1f} M | {wall:.1f} s | {rss / 2**30:.2f} GB | {rss / n:.1f} |")
+    print("| rule | points | wall | CPU | load | peak RSS | bytes per point |")
+    print("|---|---|---|---|---|---|---|")
+    for rule, _, n, wall, rss, cpu, load in rows:
+        print(_row(rule, n, wall, cpu, rss, load))
     _growth(rows)
 
 
