@@ -50,9 +50,10 @@ def cluster_points(
 
     Notes
     -----
-    Memory is about 25 bytes per point (voxel keys, their sorted copy and the
-    inverse) plus 13 candidate edges per occupied voxel; a few million points
-    take a few hundred MB and seconds.
+    Memory is about 35 bytes per point at the peak (voxel keys, their sorted
+    copy, the inverse; traced on the 2.9 M stem points of a fused plot, was 49
+    with ``np.unique``'s inverse) plus 13 candidate edges per occupied voxel; a
+    few million points take a hundred MB and a second.
     """
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:

@@ -141,7 +141,7 @@ def refine_stems(
 
     Notes
     -----
-    Memory: about 60 bytes per stem point for the clustering and 100 for the figures,
+    Memory: about 35 bytes per stem point for the clustering and 100 for the figures,
     plus ``K^2`` floats for the joining of ``K`` stem-shaped pieces; the line-of-sight
     indices, when a test needs them, about 4 bytes per point of the cloud (all stations
     together) and 8 MB per station.
