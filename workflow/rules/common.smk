@@ -406,8 +406,9 @@ COSTS = {
     "color_baseline_train": Cost(150, 0, 5, 0.05),  # photos
     "color_baseline_predict": Cost(150, 50, 2, 2),  # million face pixels
     "reproject": Cost(740, 70, 3, 6),  # million points
-    # million points of the plot (all stations); not yet measured at scale: reproject's figures
-    "fuse": Cost(740, 70, 3, 6),
+    # million points of the plot (all stations); fuse and fuse_merged at 20-100 M points
+    # (benchmarks/bench_fuse_memory.py, docs/plots.md)
+    "fuse": Cost(430, 47, 15, 3),
     "viewpoints": Cost(
         500, 40, 5, 3
     ),  # million points of the merged cloud; not yet measured
