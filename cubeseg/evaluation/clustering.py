@@ -11,6 +11,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from cubeseg.errors import ConfigError
+from cubeseg.pointcloud.arrays import cell_range
 
 __all__ = ["STEM_BASE_HEIGHT_M", "base_distance", "cluster_points", "drop_short_instances"]
 
@@ -108,12 +109,8 @@ def _voxel_keys(xyz: np.ndarray, cluster_distance_m: float) -> tuple[np.ndarray,
     """Each point's voxel as one int64 (x major) and the voxel grid's ``dims``, with one
     empty voxel of padding on each side so that key + offset never wraps; in blocks (no
     ``(N, 3)`` temporaries)."""
-    lo = np.full(3, np.iinfo(np.int64).max)
-    hi = np.full(3, np.iinfo(np.int64).min)
-    for s in range(0, len(xyz), _BLOCK):
-        vox = np.floor(xyz[s : s + _BLOCK] / cluster_distance_m).astype(np.int64)
-        lo, hi = np.minimum(lo, vox.min(axis=0)), np.maximum(hi, vox.max(axis=0))
-    lo -= 1
+    lo, hi = cell_range(xyz, cluster_distance_m)  # type: ignore[misc]  # len(xyz) > 0
+    lo = lo - 1
     dims = hi - lo + 2
     if float(dims[0]) * float(dims[1]) * float(dims[2]) >= 2.0**62:
         raise ConfigError(

@@ -11,7 +11,7 @@ import numpy as np
 
 from cubeseg import kernels
 
-__all__ = ["finite_rows", "grouped", "in_threads", "positions"]
+__all__ = ["cell_range", "finite_rows", "grouped", "in_threads", "positions"]
 
 _T = TypeVar("_T")
 _R = TypeVar("_R")
@@ -29,6 +29,22 @@ def finite_rows(xyz: np.ndarray) -> np.ndarray:
     for s in range(0, xyz.shape[0], _BLOCK):
         out[s : s + _BLOCK] = np.isfinite(xyz[s : s + _BLOCK]).all(axis=1)
     return out
+
+
+def cell_range(
+    xyz: np.ndarray, size: float, rows: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The lowest and the highest cube ``(3,)`` int64 each, ``floor(xyz / size)``, over the
+    rows flagged by ``rows`` (an ``(N,)`` mask; None: every row), in blocks (no ``(N, 3)``
+    temporaries); None where no row is flagged."""
+    lo = np.full(3, np.iinfo(np.int64).max)
+    hi = np.full(3, np.iinfo(np.int64).min)
+    for s in range(0, xyz.shape[0], _BLOCK):
+        part = xyz[s : s + _BLOCK] if rows is None else xyz[s : s + _BLOCK][rows[s : s + _BLOCK]]
+        if len(part):
+            cells = np.floor(part / size).astype(np.int64)
+            lo, hi = np.minimum(lo, cells.min(axis=0)), np.maximum(hi, cells.max(axis=0))
+    return None if lo[0] > hi[0] else (lo, hi)
 
 
 def in_threads(fn: Callable[[_T], _R], items: Iterable[_T], threads: int) -> Iterator[_R]:

@@ -31,7 +31,7 @@ import numpy as np
 from cubeseg.errors import ConfigError, FormatError
 from cubeseg.io.lasplot import read_station_columns, station_point_counts, write_plot_las
 from cubeseg.memory import trim
-from cubeseg.pointcloud.arrays import finite_rows
+from cubeseg.pointcloud.arrays import cell_range, finite_rows
 from cubeseg.progress import Progress
 from cubeseg.projection.reproject import refine_labels
 
@@ -112,15 +112,10 @@ def _cell_bounds(
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The lowest cube and the cubes' span ``(3,)`` int64 each over the ``finite`` rows, or
     None where there is none; ValueError when the cubes would not fit the sort's keys."""
-    lo = np.full(3, np.iinfo(np.int64).max)
-    hi = np.full(3, np.iinfo(np.int64).min)
-    for s in range(0, xyz.shape[0], _BLOCK):
-        cells = _cells(xyz, s + np.flatnonzero(finite[s : s + _BLOCK]), voxel_m)
-        if len(cells):
-            lo = np.minimum(lo, cells.min(axis=0))
-            hi = np.maximum(hi, cells.max(axis=0))
-    if lo[0] > hi[0]:
+    extent = cell_range(xyz, voxel_m, finite)
+    if extent is None:
         return None
+    lo, hi = extent
     span = hi - lo + 1
     room = 2.0 ** (64 - _row_bits(xyz.shape[0]))
     if float(span[0]) * float(span[1]) * float(span[2]) > room:
