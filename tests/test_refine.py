@@ -112,6 +112,28 @@ def test_pieces_of_one_stem_are_joined(scene):
     assert not out[which == "upper"].any() and counts["joined"] == 0
 
 
+def test_a_stem_seen_as_short_strips_is_one_stem():
+    """A stem seen only through gaps, as strips each shorter than min_height_m, on one axis:
+    joined, they span 4 m and are one stem; a lone strip is still rejected, and
+    ``join_short: false`` rejects every strip before the joining."""
+    rng = np.random.default_rng(7)
+    strips = [_cylinder(rng, 5, 0, z, z + 0.8, r=0.08, n=200) for z in (0.0, 1.6, 3.2)]
+    lone = _cylinder(rng, -5, 0, 0.0, 0.8, r=0.08, n=200)
+    xyz = np.vstack([*strips, lone])
+    which = np.repeat(["stem", "lone"], [600, 200])
+    height = xyz[:, 2].astype(np.float32)
+    label = np.ones(len(xyz), np.uint8)
+    settings = {"band_m": None, **SHAPE_ONLY}
+    out, inst, counts = refine_stems(xyz, label, RefineSettings(**settings), height_m=height)
+    assert out[which == "stem"].all() and set(np.unique(inst[which == "stem"])) == {1}
+    assert not out[which == "lone"].any()
+    assert counts["kept"] == 1 and counts["joined"] == 2 and counts["rejected_height"] == 1
+    out, _, counts = refine_stems(
+        xyz, label, RefineSettings(join_short=False, **settings), height_m=height
+    )
+    assert not out.any() and counts["rejected_height"] == 4
+
+
 def test_bands_save_a_stem_merged_with_its_crown():
     """A stem whose labels run into a crown blob: whole, the instance is no stem; cut into
     height bands, the stem's pieces pass and are joined, the blob's pieces fail."""

@@ -22,7 +22,11 @@ The pieces of one stem (cut by the bands, or by occlusion: a crown, a shrub, a n
 stem) are joined: two pieces that pass the shape tests are one stem when each one's
 centroid lies within ``join_distance_m`` (horizontally) of the other's axis, extended
 to its height. A joined stem is kept when any of its pieces reaches down to the ground,
-so an upper piece seen through a gap in the crowns stays with its stem.
+so an upper piece seen through a gap in the crowns stays with its stem. With
+``join_short``, pieces shorter than ``min_height_m`` that pass the tilt and elongation
+tests are joined too, and pass the height test when their joined stem spans
+``min_height_m``: a stem seen through gaps in the crowns as short strips, each under a
+metre, is one stem, while a lone short strip is still rejected.
 
 Points of rejected instances lose their stem label; kept instances are numbered
 ``1..K`` in ``stem_instance`` (uint32, 0 = not stem). ``stem_prob`` is never changed.
@@ -182,11 +186,18 @@ def refine_stems(
         feats, cfg.min_height_m, cfg.max_tilt_deg, cfg.min_elongation,
         cfg.max_base_height_m if height_m is not None else None,
     )  # fmt: skip
-    shaped = ~(too_low | tilted | flat)
+    upright = ~(tilted | flat)
+    shaped = upright & ~too_low
     group = np.arange(k)
     n_joined = 0
-    if cfg.join_distance_m is not None and shaped.sum() > 1:
-        group, n_joined = _join_pieces(feats, shaped, float(cfg.join_distance_m))
+    joinable = upright if cfg.join_short else shaped
+    if cfg.join_distance_m is not None and joinable.sum() > 1:
+        group, n_joined = _join_pieces(feats, joinable, float(cfg.join_distance_m))
+        if cfg.join_short:
+            # A short piece is part of a stem when its group spans the height a stem is seen
+            # over: a stem that occlusion and the bands cut into pieces under min_height_m.
+            too_low &= _group_extent(feats, group, joinable) < cfg.min_height_m
+            shaped = upright & ~too_low
     # A group of pieces is a stem when one of its pieces reaches the ground.
     grounded = np.zeros(k, dtype=bool)
     np.logical_or.at(grounded, group[shaped & ~high], True)
@@ -230,6 +241,20 @@ def refine_stems(
         counts["rejected_small"], int(cfg.min_points),
     )  # fmt: skip
     return label, instance, counts
+
+
+def _group_extent(
+    feats: dict[str, np.ndarray], group: np.ndarray, member: np.ndarray
+) -> np.ndarray:
+    """Per piece: the vertical extent (m) of its group's ``member`` pieces together (its own
+    extent where it is not a member)."""
+    lo = feats["z_min"].astype(np.float64).copy()
+    hi = feats["z_max"].astype(np.float64).copy()
+    idx = np.flatnonzero(member)
+    np.minimum.at(lo, group[idx], lo[idx])
+    np.maximum.at(hi, group[idx], hi[idx])
+    ext = hi[group] - lo[group]
+    return np.where(member, ext, feats["z_extent"])
 
 
 def _shape_tests(

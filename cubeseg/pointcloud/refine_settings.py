@@ -35,6 +35,11 @@ class RefineSettings:
         highest piece was seen through (:func:`cubeseg.pointcloud.sight.open_above`): it
         ends in free space, as a pole or a post does, while a tree's stem goes on into its
         upper stem and crown. ``None`` skips the test.
+    join_short
+        Pieces shorter than ``min_height_m`` that pass the tilt and elongation tests are
+        joined as the others are, and pass the height test when the pieces of their joined
+        stem together span ``min_height_m`` (:mod:`cubeseg.pointcloud.refine`). ``False``:
+        such pieces are rejected before the joining.
 
     The ranges are checked by ``refine_stems`` (:class:`cubeseg.errors.ConfigError`).
     """
@@ -50,6 +55,7 @@ class RefineSettings:
     occluded_base: bool = True
     occluded_share: float = 0.7
     open_top_share: float | None = 0.5
+    join_short: bool = True
 
     @classmethod
     def from_config(cls, settings: Mapping[str, Any]) -> RefineSettings:
@@ -62,7 +68,7 @@ class RefineSettings:
         ``refinement.enabled: false``)."""
         return cls(min_points=1, min_height_m=0.0, max_tilt_deg=90.0, min_elongation=1.0,
                    max_base_height_m=None, join_distance_m=None, band_m=None,
-                   occluded_base=False, open_top_share=None)  # fmt: skip
+                   occluded_base=False, open_top_share=None, join_short=False)  # fmt: skip
 
 
 #: Settings of the refinement (config ``refinement``) and their defaults.
