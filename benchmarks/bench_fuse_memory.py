@@ -29,11 +29,14 @@ rule, the growth from the smallest size to the largest (the ratio of the peaks a
 that of the points, and the extra bytes per extra point).
 
 Size 0 runs the rules on the run's own stations as they are (no copies), which checks
-outputs across code changes: the fused LAZ is kept as ``DATA/0M/{plot}.laz``.
+outputs across code changes: the fused LAZ is kept as ``DATA/0M/{plot}.laz``. With
+``--phases`` each process also prints the peak memory and the seconds of each of its main
+steps (:data:`PHASES`; memory sampled every 20 ms, so a shorter peak may be missed).
 
 Usage::
 
     .venv/bin/python benchmarks/bench_fuse_memory.py /tmp/msrun --sizes 20 100
+    .venv/bin/python benchmarks/bench_fuse_memory.py /tmp/msrun --sizes 0 --phases
     .venv/bin/python benchmarks/bench_fuse_memory.py /tmp/msrun --sizes 20 50 \\
         --merged --inventory --data /tmp/fuse_data   # kept there and reused by later runs
 
@@ -92,6 +95,57 @@ from cubeseg.projection.merged import label_merged
 a = json.loads(sys.argv[1])
 label_merged(a["stations"], a["vp_labeled"], a["vp_spherical"], a["cloud"], a["merged_out"],
              PlotSettings(**a["settings"]), ground=a["merged_ground"])
+"""
+
+
+#: With ``--phases``: the library functions each rule's process is timed through (module,
+#: name), in the order they run.
+PHASES = {
+    "fuse": [("cubeseg.projection.fuse", n) for n in
+             ("_read_stations", "fuse_probabilities", "refine_labels", "write_plot_las")],
+    "inventory_plot": [("cubeseg.inventory.inventory", n) for n in
+                       ("_read_plot_ground", "_read_stem_points", "tree_inventory",
+                        "_write_tables")],
+    "fuse_merged": [("cubeseg.projection.merged", n) for n in
+                    ("_sum_viewpoints", "read_station_columns", "fuse_probabilities",
+                     "refine_labels")] + [("cubeseg.io.lasout", "write_labeled_las")],
+}  # fmt: skip
+
+# Prefixed to a rule's code with --phases: a thread samples the process's resident memory
+# every 20 ms; each function of PHASES records the peak while it ran and its seconds, printed
+# at the exit (the peak between two functions is printed as "between").
+_PHASE_PROBE = """
+import atexit, functools, importlib, threading, time
+_peak, _marks, _t0, _lock = [0], [], [time.perf_counter()], threading.Lock()
+def _rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+def _sample():
+    while True:
+        with _lock:
+            _peak[0] = max(_peak[0], _rss())
+        time.sleep(0.02)
+threading.Thread(target=_sample, daemon=True).start()
+def _mark(what):
+    with _lock:
+        now = time.perf_counter()
+        _marks.append((what, max(_peak[0], _rss()), now - _t0[0]))
+        _peak[0], _t0[0] = 0, now
+def _wrap(module, name):
+    m = importlib.import_module(module)
+    f = getattr(m, name)
+    @functools.wraps(f)
+    def g(*a, **k):
+        _mark("between")
+        try:
+            return f(*a, **k)
+        finally:
+            _mark(name)
+    setattr(m, name, g)
+for _m, _n in PHASES:
+    _wrap(_m, _n)
+atexit.register(lambda: print("\\n".join(f"    {w}: {p / 2**30:.2f} GB, {t:.1f} s"
+                                         for w, p, t in _marks), flush=True))
 """
 
 
@@ -360,6 +414,11 @@ def _arguments(run: Path, plot: str, model: str, data: Path | None, stations: li
     }
 
 
+def _probed(rule: str, code: str) -> str:
+    """``code`` with the phase probe of ``rule``'s functions before it."""
+    return f"PHASES = {PHASES[rule]!r}\n" + _PHASE_PROBE + code
+
+
 def _measure(code: str, args: dict[str, Any]) -> tuple[float, float, float]:
     """Wall seconds, CPU seconds (user and system) and peak RSS (bytes) of ``code`` in a
     fresh process."""
@@ -417,6 +476,11 @@ def main() -> None:
     )
     ap.add_argument("--merged", action="store_true", help="also fuse_merged")
     ap.add_argument("--inventory", action="store_true", help="also inventory_plot")
+    ap.add_argument(
+        "--phases",
+        action="store_true",
+        help="print each step's peak memory and seconds (sampled every 20 ms)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--jitter-m", type=float, default=0.01)  # fmt: skip
     a = ap.parse_args()
@@ -446,7 +510,7 @@ def main() -> None:
             runs += [("fuse_merged", _MERGED)] * (a.merged and size > 0)
             for rule, code in runs:
                 load = os.getloadavg()[0]
-                wall, cpu, rss = _measure(code, args)
+                wall, cpu, rss = _measure(_probed(rule, code) if a.phases else code, args)
                 rows.append((rule, size, n, wall, rss, cpu, load))
                 print(_row(rule, n, wall, cpu, rss, load), flush=True)
     finally:
