@@ -207,6 +207,28 @@ def test_a_pole_ends_in_free_space_and_a_stem_goes_on_into_its_crown():
         refine_stems(xyz, label, RefineSettings(open_top_share=0))
 
 
+def test_a_strip_under_the_apex_does_not_make_a_tree_a_pole():
+    """A stem labelled up to 6 m and again in a 0.9 m strip just under its apex (9.6 m),
+    with sky above: the open-top test looks above the tall pieces, where the stem goes on,
+    not above the strip. A pole of the same pieces that ends at its strip is still one."""
+    rng = np.random.default_rng(8)
+    stem = _cylinder(rng, 5, 0, 0.0, 9.6, n=3000)
+    pole = _cylinder(rng, 0, 6, 0.0, 6.8, r=0.08, n=1500)
+    behind = np.vstack(
+        [_wall(rng, 20, 21, -1.5, 1.5, 0, 50, 30000), _wall(rng, -1.5, 1.5, 20, 21, 0, 30, 20000)]
+    )
+    xyz = np.vstack([stem, pole, behind])
+    z = xyz[:, 2]
+    on_stem = np.r_[np.ones(3000, bool), np.zeros(1500 + 50000, bool)]
+    on_pole = np.r_[np.zeros(3000, bool), np.ones(1500, bool), np.zeros(50000, bool)]
+    label = (on_stem & ((z < 6.0) | (z > 8.7))) | (on_pole & ((z < 5.6) | (z > 6.0)))
+    height = z.astype(np.float32)
+    out, _, counts = refine_stems(xyz, label.astype(np.uint8), RefineSettings(band_m=None),
+                                  height_m=height)  # fmt: skip
+    assert out[on_stem & label].all() and not out[on_pole].any(), counts
+    assert counts["kept"] == 1 and counts["rejected_open_top"] == 1
+
+
 def test_a_stem_seen_only_above_something_nearer_is_kept():
     """The base test's exception: a stem piece from 4.5 m up whose lower part a nearer
     object hides (a shrub, a stem in front) is a stem; seen through below, it is not."""

@@ -210,7 +210,7 @@ def refine_stems(
     ok = shaped & grounded[group]
     n_open = 0
     if cfg.open_top_share is not None and ok.any():
-        ended = _open_tops(sight, feats, group, ok, cfg.open_top_share)
+        ended = _open_tops(sight, feats, group, ok, cfg.open_top_share, cfg.min_height_m)
         n_open = int(ended.size)
         ok &= ~np.isin(group, ended)
     del sight  # its indices (4 bytes a point), before the instance ids are made
@@ -383,11 +383,18 @@ def _open_tops(
     group: np.ndarray,
     ok: np.ndarray,
     open_top_share: float,
+    min_height_m: float,
 ) -> np.ndarray:
     """The groups among the kept stems (``ok``, a mask of pieces) that end in free space
     (poles, posts): the top of each one's highest piece was seen through
-    (:func:`open_above`)."""
-    piece = _extreme_piece(np.flatnonzero(ok), group, feats["z_max"], lowest=False)
+    (:func:`open_above`).
+
+    Only pieces at least ``min_height_m`` tall count as the highest, where a group has
+    one: a short strip above them (``join_short``) shows the stem goes on, and one just
+    under a tree's apex would put the test in the sky above the tree."""
+    tall = ok & (feats["z_extent"] >= min_height_m)
+    top = ok & (tall | ~np.isin(group, group[tall]))
+    piece = _extreme_piece(np.flatnonzero(top), group, feats["z_max"], lowest=False)
     share = open_above(
         sight.indices, feats["centroid"][piece], feats["axis"][piece], feats["z_max"][piece]
     )
