@@ -29,7 +29,9 @@ re-labels and re-scores every (model, scan) pair under each variant, in a scratc
 * the colour baseline (a per-pixel colour classifier of the cube faces) only as the
   workflow runs it (``depth``: colour only) and with the default 3D steps (``+foot``);
 * ``mask`` (only with ``--variants``): the default with ground pixels black before
-  inference (``ground.mask_faces``; networks only).
+  inference (``ground.mask_faces``; networks only);
+* ``no_short`` (only with ``--variants``): the default with ``refinement.join_short: false``
+  (short upright pieces rejected before the joining, as before that setting).
 
 Printed: one Markdown table, a row per (variant, model) over all the run's scans, with
 recall, F1, strict F1, point IoU, the partial share of TPs (FPs counted within the
@@ -88,8 +90,9 @@ VARIANTS: dict[str, tuple[str, bool, dict[str, Any] | None, str, bool]] = {
     "flip": ("depth", True, _DEFAULT, "flip", False),
     "yaw45": ("depth", True, _DEFAULT, "yaw45", False),
     "mask": ("depth", True, _DEFAULT, "cube", True),
+    "no_short": ("depth", True, {**_DEFAULT, "join_short": False}, "cube", False),
 }
-DEFAULT_VARIANTS = [v for v in VARIANTS if v != "mask"] + ["3dfin"]
+DEFAULT_VARIANTS = [v for v in VARIANTS if v not in ("mask", "no_short")] + ["3dfin"]
 BASELINE = "color_baseline"
 DEFAULT_MODELS = ["dataset1", "dataset2", BASELINE]
 
