@@ -224,6 +224,24 @@ def test_measure_stem_gives_dbh_and_axis():
     assert circle["dbh_method"] == "circle"
 
 
+def test_measure_stem_leaves_out_a_pole_beside_the_stem():
+    """A pole 0.35 m from a stem, in the same instance and denser at breast height, ends at
+    4 m; the stem goes on to 10 m. The DBH and the position are the stem's, not the pole's."""
+    rng = np.random.default_rng(9)
+    stem, hs = stem_points(rng, base=(5.0, 2.0, 0.3), dbh=0.14, height=10.0, lean=(0, 0))
+    side = np.array([-2.0, 5.0]) / math.hypot(2.0, 5.0)  # across the line of sight
+    pole_xy = np.array([5.0, 2.0]) + 0.35 * side
+    pole, hp = stem_points(
+        rng, base=(*pole_xy, 0.3), dbh=0.2, height=4.0, lean=(0, 0), spacing=0.004
+    )
+    xyz, h = np.vstack([stem, pole]), np.r_[hs, hp]
+    row = measure_stem(xyz, h, scanner_xy=(0, 0), seed=1)
+    assert row["dbh_m"] == pytest.approx(0.14, abs=0.005), row
+    assert math.hypot(row["x"] - 5.0, row["y"] - 2.0) < 0.01
+    alone = measure_stem(pole, hp, scanner_xy=(0, 0), seed=1)
+    assert alone["dbh_m"] == pytest.approx(0.2, abs=0.005)  # the pole alone is measured
+
+
 def test_measure_stem_says_why_there_is_no_dbh():
     rng = np.random.default_rng(7)
     xyz, h = stem_points(rng, spacing=0.2, arc_deg=20)  # a few points only

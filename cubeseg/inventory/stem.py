@@ -65,6 +65,12 @@ _MAX_GROUND_SHIFT_M = 0.5
 
 _TAN_MAX_TILT = math.tan(math.radians(30.0))
 
+#: A second column at breast height (a pole beside a stem) that ends this much lower than
+#: the other is left out of the fits; points within its radius plus _COLUMN_MARGIN_M of its
+#: axis are its own (``_shorter_column``).
+_COLUMN_END_M = 1.0
+_COLUMN_MARGIN_M = 0.05
+
 #: Why a row has no DBH (``dbh_reason``; several are joined with ``;``).
 REASONS: dict[str, str] = {
     "no_height": "the stem's points have no height above ground (ground.method none?)",
@@ -464,6 +470,67 @@ def _local_base(
     return None
 
 
+def _column_top(
+    xyz: np.ndarray, h: np.ndarray, fit: CircleFit, lean: np.ndarray, bh: float
+) -> float:
+    """How high a column goes: the 99th percentile of the heights of the points within its
+    circle's radius plus 5 cm of its axis (the breast-height circle followed along
+    ``lean``); a few crown points above a pole do not lift it."""
+    axis = np.array([fit.cx, fit.cy]) + np.outer(h - bh, lean)
+    near = np.hypot(*(xyz[:, :2] - axis).T) <= fit.r + _COLUMN_MARGIN_M
+    return float(np.percentile(h[near], 99)) if near.any() else -math.inf
+
+
+def _shorter_column(
+    xyz: np.ndarray, h: np.ndarray, sxy: np.ndarray, s: Mapping[str, Any], seed: int
+) -> np.ndarray | None:
+    """The points of a second column beside the stem that ends lower, or None.
+
+    A pole or a post a few decimetres from a stem can fall into the stem's instance (in a
+    fused plot cloud their surfaces link). At breast height the slice then holds two
+    circles, and RANSAC takes the one with more points, often the pole's. When the
+    slice's points off its first circle hold a second circle (at least ``min_points``
+    inliers and half of those points, not overlapping the first), the column that ends at
+    least ``_COLUMN_END_M`` lower (:func:`_column_top`) is left out of the fits, up to
+    half a metre above its top: a tree's stem goes on into its crown.
+    """
+    bh = float(s["breast_height_m"])
+    thr = float(s["inlier_threshold_m"])
+    need = int(s["min_points"])
+    lean = _lean(xyz, h)
+    first = _slice_fit(xyz, h, bh, lean, sxy, s, seed)
+    a = first["fit"]
+    if a is None:
+        return None
+    xy, view = first["xy"], first["view"]
+    off = np.hypot(xy[:, 0] - a.cx, xy[:, 1] - a.cy) > a.r + 2 * thr
+    n_off = int(np.count_nonzero(off))
+    if n_off < max(need, 0.2 * len(xy)):
+        return None
+    b = fit_circle(
+        xy[off],
+        inlier_threshold=thr,
+        iterations=int(s["ransac_iterations"]),
+        max_radius=max(4.0 * float(s["dbh_range_m"][1]), 1.0),
+        viewpoint=_at(view, off),
+        seed=seed + 1,
+    )
+    if (
+        b is None
+        or b.n_inliers < max(need, 0.5 * n_off)
+        or math.hypot(a.cx - b.cx, a.cy - b.cy) <= a.r + b.r
+    ):
+        return None
+    tops = (_column_top(xyz, h, a, lean, bh), _column_top(xyz, h, b, lean, bh))
+    low = int(np.argmin(tops))
+    if tops[1 - low] - tops[low] < _COLUMN_END_M:
+        return None  # both go on (two stems) or neither ends clearly: fitted as they are
+    c = (a, b)[low]
+    axis = np.array([c.cx, c.cy]) + np.outer(h - bh, lean)
+    near = np.hypot(*(xyz[:, :2] - axis).T) <= c.r + _COLUMN_MARGIN_M
+    return near & (h <= tops[low] + 0.5)
+
+
 def _breast_height_centre(
     xyz: np.ndarray, h: np.ndarray, sxy: np.ndarray, result: Mapping[str, Any], s: Mapping[str, Any]
 ) -> np.ndarray:
@@ -573,6 +640,10 @@ def measure_stem(
     if local is not None:
         base_z = local
         h = xyz[:, 2] - base_z
+    beside = _shorter_column(xyz, h, sxy, s, seed)
+    if beside is not None:  # a pole or post beside the stem: left out of the fits
+        keep = ~beside
+        xyz, h, sxy = xyz[keep], h[keep], _at(sxy, keep)
     result = _measure(xyz, h, sxy, s, seed)
     fit = result["fit"]
     if fit is not None:
