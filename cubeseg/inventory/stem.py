@@ -470,15 +470,19 @@ def _local_base(
     return None
 
 
-def _column_top(
-    xyz: np.ndarray, h: np.ndarray, fit: CircleFit, lean: np.ndarray, bh: float
-) -> float:
-    """How high a column goes: the 99th percentile of the heights of the points within its
-    circle's radius plus 5 cm of its axis (the breast-height circle followed along
-    ``lean``); a few crown points above a pole do not lift it."""
-    axis = np.array([fit.cx, fit.cy]) + np.outer(h - bh, lean)
-    near = np.hypot(*(xyz[:, :2] - axis).T) <= fit.r + _COLUMN_MARGIN_M
-    return float(np.percentile(h[near], 99)) if near.any() else -math.inf
+def _column(xyz: np.ndarray, h: np.ndarray, fit: CircleFit, bh: float) -> tuple[np.ndarray, float]:
+    """A column's points and how high it goes, from its breast-height circle.
+
+    Its own lean comes from the points within its radius plus 5 cm of the vertical through
+    the circle's centre (:func:`_lean`; the instance's lean mixes two columns); its points
+    are those within that distance of its axis followed along the lean, and its top is the
+    99th percentile of their heights (a few crown points above a pole do not lift it)."""
+    reach = fit.r + _COLUMN_MARGIN_M
+    centre = np.array([fit.cx, fit.cy])
+    upright = np.hypot(*(xyz[:, :2] - centre).T) <= reach
+    lean = _lean(xyz[upright], h[upright]) if upright.any() else np.zeros(2)
+    near = np.hypot(*(xyz[:, :2] - centre - np.outer(h - bh, lean)).T) <= reach
+    return near, (float(np.percentile(h[near], 99)) if near.any() else -math.inf)
 
 
 def _shorter_column(
@@ -491,7 +495,7 @@ def _shorter_column(
     circles, and RANSAC takes the one with more points, often the pole's. When the
     slice's points off its first circle hold a second circle (at least ``min_points``
     inliers and half of those points, not overlapping the first), the column that ends at
-    least ``_COLUMN_END_M`` lower (:func:`_column_top`) is left out of the fits, up to
+    least ``_COLUMN_END_M`` lower (:func:`_column`) is left out of the fits, up to
     half a metre above its top: a tree's stem goes on into its crown.
     """
     bh = float(s["breast_height_m"])
@@ -521,14 +525,12 @@ def _shorter_column(
         or math.hypot(a.cx - b.cx, a.cy - b.cy) <= a.r + b.r
     ):
         return None
-    tops = (_column_top(xyz, h, a, lean, bh), _column_top(xyz, h, b, lean, bh))
-    low = int(np.argmin(tops))
-    if tops[1 - low] - tops[low] < _COLUMN_END_M:
+    cols = (_column(xyz, h, a, bh), _column(xyz, h, b, bh))
+    low = int(np.argmin([top for _, top in cols]))
+    if cols[1 - low][1] - cols[low][1] < _COLUMN_END_M:
         return None  # both go on (two stems) or neither ends clearly: fitted as they are
-    c = (a, b)[low]
-    axis = np.array([c.cx, c.cy]) + np.outer(h - bh, lean)
-    near = np.hypot(*(xyz[:, :2] - axis).T) <= c.r + _COLUMN_MARGIN_M
-    return near & (h <= tops[low] + 0.5)
+    near, top = cols[low]
+    return near & (h <= top + 0.5)
 
 
 def _breast_height_centre(
