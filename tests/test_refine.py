@@ -410,3 +410,24 @@ def test_a_finite_mask_given_by_the_caller_gives_the_same_answer():
     done_b = complete_stems(xyz, b[0], b[1], height_m=height, finite=finite)
     assert done_a[2] == done_b[2] > 0
     assert np.array_equal(done_a[0], done_b[0]) and np.array_equal(done_a[1], done_b[1])
+
+
+def test_the_joining_in_blocks_gives_the_groups_of_one_block(monkeypatch):
+    """The joining tests its piece pairs in blocks of rows (bounded memory): any block size
+    gives the same groups as every pair at once."""
+    from cubeseg.pointcloud import refine
+
+    rng = np.random.default_rng(11)
+    k = 400
+    c = np.column_stack([rng.uniform(-8, 8, k), rng.uniform(-8, 8, k), rng.uniform(0, 15, k)])
+    c[1::2, :2] = c[::2, :2] + rng.normal(0, 0.1, (k // 2, 2))  # pairs on one axis
+    a = rng.normal([0, 0, 1], [0.1, 0.1, 0.02], (k, 3))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    feats = {"centroid": c, "axis": a}
+    shaped = rng.random(k) < 0.9
+    whole, n_whole = refine._join_pieces(feats, shaped, 0.5)
+    assert n_whole > 50
+    for pairs in (1, 7 * k, k * k):
+        monkeypatch.setattr(refine, "_PAIRS", pairs)
+        group, n = refine._join_pieces(feats, shaped, 0.5)
+        assert n == n_whole and np.array_equal(group, whole)

@@ -63,12 +63,17 @@ log = logging.getLogger(__name__)
 
 #: Points per block where a whole-scan pass needs temporaries (bounds their memory).
 _BLOCK = 1 << 20
+#: Piece pairs per block of the joining (about 8 bytes each in each of a few temporaries).
+_PAIRS = 1 << 22
 
 
 def _join_pieces(
     feats: dict[str, np.ndarray], shaped: np.ndarray, join_m: float
 ) -> tuple[np.ndarray, int]:
-    """Group label of every instance: stem-shaped pieces on one axis share a group."""
+    """Group label of every instance: stem-shaped pieces on one axis share a group.
+
+    The pairs are tested in blocks of rows (``_PAIRS`` pairs at a time), so the memory stays
+    bounded whatever the number of pieces (a plot of 100 M points has tens of thousands)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -76,15 +81,27 @@ def _join_pieces(
     idx = np.flatnonzero(shaped)
     c = feats["centroid"][idx]
     a = feats["axis"][idx]
-    # Horizontal offset of centroid j from axis i, extended to j's height: (m, m).
-    dz = c[None, :, 2] - c[:, None, 2]
-    along = dz / np.maximum(a[:, None, 2], 1e-6)
-    px = c[:, None, 0] + a[:, None, 0] * along
-    py = c[:, None, 1] + a[:, None, 1] * along
-    off = np.hypot(c[None, :, 0] - px, c[None, :, 1] - py)
-    link = (off <= join_m) & (off.T <= join_m)
-    np.fill_diagonal(link, False)
-    ii, jj = np.nonzero(link)
+    m = idx.size
+    step = max(1, _PAIRS // max(m, 1))
+    pairs_i, pairs_j = [], []
+    for r0 in range(0, m, step):
+        r = slice(r0, min(r0 + step, m))
+        # Horizontal offset of centroid j from axis i, extended to j's height (rows i).
+        along = (c[None, :, 2] - c[r, None, 2]) / np.maximum(a[r, None, 2], 1e-6)
+        px = c[r, None, 0] + a[r, None, 0] * along
+        py = c[r, None, 1] + a[r, None, 1] * along
+        link = np.hypot(c[None, :, 0] - px, c[None, :, 1] - py) <= join_m
+        # ... and of centroid i from axis j, extended to i's height.
+        along = (c[r, None, 2] - c[None, :, 2]) / np.maximum(a[None, :, 2], 1e-6)
+        px = c[None, :, 0] + a[None, :, 0] * along
+        py = c[None, :, 1] + a[None, :, 1] * along
+        link &= np.hypot(c[r, None, 0] - px, c[r, None, 1] - py) <= join_m
+        ii, jj = np.nonzero(link)
+        keep = ii + r0 != jj
+        pairs_i.append(ii[keep] + r0)
+        pairs_j.append(jj[keep])
+    ii = np.concatenate(pairs_i) if pairs_i else np.zeros(0, np.int64)
+    jj = np.concatenate(pairs_j) if pairs_j else np.zeros(0, np.int64)
     n_comp, comp = connected_components(
         coo_matrix((np.ones(ii.size), (ii, jj)), shape=(idx.size, idx.size)), directed=False
     )
@@ -146,7 +163,8 @@ def refine_stems(
     Notes
     -----
     Memory: about 35 bytes per stem point for the clustering and 100 for the figures,
-    plus ``K^2`` floats for the joining of ``K`` stem-shaped pieces; the line-of-sight
+    plus about 200 MB of temporaries for the joining (blocks of ``_PAIRS`` piece pairs)
+    and 16 bytes per pair of joined pieces; the line-of-sight
     indices, when a test needs them, about 4 bytes per point of the cloud (all stations
     together) and 8 MB per station.
 
