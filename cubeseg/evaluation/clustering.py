@@ -11,7 +11,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from cubeseg.errors import ConfigError
-from cubeseg.pointcloud.arrays import cell_range
+from cubeseg.pointcloud.arrays import cell_range, unique_inverse
 
 __all__ = ["STEM_BASE_HEIGHT_M", "base_distance", "cluster_points", "drop_short_instances"]
 
@@ -69,9 +69,7 @@ def cluster_points(
     if not np.isfinite(xyz).all():
         raise ValueError("xyz holds non-finite coordinates; drop them before clustering")
     key, dims = _voxel_keys(xyz, cluster_distance_m)
-    # np.unique's inverse, without its sort's three more arrays of the points
-    ukeys = np.unique(key)
-    inverse = np.searchsorted(ukeys, key)
+    ukeys, inverse = unique_inverse(key)
     del key
     m = len(ukeys)
     rows: list[np.ndarray] = []

@@ -236,16 +236,24 @@ def _agree(d1: float, d2: float, tolerance: float) -> bool:
 
 
 def _measure(
-    xyz: np.ndarray, h: np.ndarray, sxy: np.ndarray, s: Mapping[str, Any], seed: int
+    xyz: np.ndarray,
+    h: np.ndarray,
+    sxy: np.ndarray,
+    s: Mapping[str, Any],
+    seed: int,
+    first: tuple[np.ndarray, dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
-    """DBH, axis and figures of one stem for given heights above ground (one pass)."""
+    """DBH, axis and figures of one stem for given heights above ground (one pass).
+
+    ``first``: the stem's lean and its breast-height slice fit when the caller has them for
+    these points (:func:`_breast_height_slice`), else computed here."""
     bh = float(s["breast_height_m"])
-    lean = _lean(xyz, h)
+    lean, main = _breast_height_slice(xyz, h, sxy, s, seed) if first is None else first
     heights = [bh] + [float(v) for v in s["check_heights_m"]]
 
     fits = []
     for i, hh in enumerate(heights):
-        f = _slice_fit(xyz, h, hh, lean, sxy, s, seed + 7919 * i)
+        f = main if i == 0 else _slice_fit(xyz, h, hh, lean, sxy, s, seed + 7919 * i)
         f["problems"] = (
             ["too_few_points" if f["n"] < int(s["min_points"]) else "no_circle"]
             if f["fit"] is None
@@ -485,8 +493,16 @@ def _column(xyz: np.ndarray, h: np.ndarray, fit: CircleFit, bh: float) -> tuple[
     return near, (float(np.percentile(h[near], 99)) if near.any() else -math.inf)
 
 
-def _shorter_column(
+def _breast_height_slice(
     xyz: np.ndarray, h: np.ndarray, sxy: np.ndarray, s: Mapping[str, Any], seed: int
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The stem's lean and the circle of its breast-height slice (:func:`_slice_fit`)."""
+    lean = _lean(xyz, h)
+    return lean, _slice_fit(xyz, h, float(s["breast_height_m"]), lean, sxy, s, seed)
+
+
+def _shorter_column(
+    xyz: np.ndarray, h: np.ndarray, first: dict[str, Any], s: Mapping[str, Any], seed: int
 ) -> np.ndarray | None:
     """The points of a second column beside the stem that ends lower, or None.
 
@@ -496,13 +512,12 @@ def _shorter_column(
     slice's points off its first circle hold a second circle (at least ``min_points``
     inliers and half of those points, not overlapping the first), the column that ends at
     least ``_COLUMN_END_M`` lower (:func:`_column`) is left out of the fits, up to
-    half a metre above its top: a tree's stem goes on into its crown.
+    half a metre above its top: a tree's stem goes on into its crown. ``first`` is the
+    breast-height slice's fit (:func:`_breast_height_slice`).
     """
     bh = float(s["breast_height_m"])
     thr = float(s["inlier_threshold_m"])
     need = int(s["min_points"])
-    lean = _lean(xyz, h)
-    first = _slice_fit(xyz, h, bh, lean, sxy, s, seed)
     a = first["fit"]
     if a is None:
         return None
@@ -642,11 +657,13 @@ def measure_stem(
     if local is not None:
         base_z = local
         h = xyz[:, 2] - base_z
-    beside = _shorter_column(xyz, h, sxy, s, seed)
+    first = _breast_height_slice(xyz, h, sxy, s, seed)
+    beside = _shorter_column(xyz, h, first[1], s, seed)
     if beside is not None:  # a pole or post beside the stem: left out of the fits
         keep = ~beside
         xyz, h, sxy = xyz[keep], h[keep], _at(sxy, keep)
-    result = _measure(xyz, h, sxy, s, seed)
+        first = None  # other points: fitted again
+    result = _measure(xyz, h, sxy, s, seed, first)
     fit = result["fit"]
     if fit is not None:
         row.update(fit_residual_m=fit.residual, fit_points=fit.n_inliers, arc_deg=fit.arc_deg)

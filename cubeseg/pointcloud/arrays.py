@@ -11,7 +11,7 @@ import numpy as np
 
 from cubeseg import kernels
 
-__all__ = ["cell_range", "finite_rows", "grouped", "in_threads", "positions"]
+__all__ = ["cell_range", "finite_rows", "grouped", "in_threads", "positions", "unique_inverse"]
 
 _T = TypeVar("_T")
 _R = TypeVar("_R")
@@ -45,6 +45,14 @@ def cell_range(
             cells = np.floor(part / size).astype(np.int64)
             lo, hi = np.minimum(lo, cells.min(axis=0)), np.maximum(hi, cells.max(axis=0))
     return None if lo[0] > hi[0] else (lo, hi)
+
+
+def unique_inverse(key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(key, return_inverse=True)`` without the three more arrays of ``key``'s
+    size that its inverse costs: the sorted distinct values and each key's rank among them
+    (by ``searchsorted``)."""
+    distinct = np.unique(key)
+    return distinct, np.searchsorted(distinct, key)
 
 
 def in_threads(fn: Callable[[_T], _R], items: Iterable[_T], threads: int) -> Iterator[_R]:

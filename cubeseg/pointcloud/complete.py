@@ -10,7 +10,7 @@ import numpy as np
 
 from cubeseg import kernels
 from cubeseg.errors import ConfigError
-from cubeseg.pointcloud.arrays import finite_rows, grouped, in_threads, positions
+from cubeseg.pointcloud.arrays import finite_rows, grouped, in_threads, positions, unique_inverse
 from cubeseg.pointcloud.features import instance_features
 from cubeseg.pointcloud.refine_settings import COMPLETE_DEFAULTS, REFINE_DEFAULTS
 
@@ -129,9 +129,7 @@ def _pieces(
             del hs
         key *= 100_000
         key += np.floor(np.maximum(base, 0.0) / band_m).astype(np.int64)
-    # the rank of each key among the distinct ones (np.unique's inverse, without its sort's
-    # three more arrays of the stem points)
-    return np.searchsorted(np.unique(key), key)
+    return unique_inverse(key)[1]
 
 
 def _free_points(
