@@ -42,6 +42,9 @@ selftrain:
   # scans have it, intensity beside RGB.
   enabled: true
   teachers: [dataset2]
+  # the other photo networks' 3D-checked labels must agree with the teacher's (null: every
+  # dataset but the teacher's, here dataset1); a pixel where they disagree is ignored
+  agree_with: null
   regime: held_out
   rounds: 1
   channels: [rgb, depth, intensity]

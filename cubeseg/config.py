@@ -100,13 +100,16 @@ class SelfModel:
     ``teacher`` is the model whose labelled scans it learns from (a dataset's model, or the
     previous round's self-trained model), ``regime`` ``held_out`` (one checkpoint per scan,
     trained on the other scans' pseudo-labels) or ``transductive`` (one checkpoint, trained
-    on every scan's), ``round`` 1, 2, ...
+    on every scan's), ``round`` 1, 2, ...; ``agree_with`` the datasets whose models'
+    labelled scans must agree with the teacher's for a pixel to teach (config
+    ``selftrain.agree_with``; empty: the teacher's labels alone).
     """
 
     name: str
     teacher: str
     regime: str
     round: int
+    agree_with: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -245,7 +248,7 @@ def _self_models(
     the round number appended from round 2 on.
 
     ``teachers: null`` takes the datasets with ``augment: true`` (the first dataset when
-    none is). With fewer than two scans the held-out regime cannot be run: it is left out
+    none is); ``agree_with: null`` every dataset but the teacher's. With fewer than two scans the held-out regime cannot be run: it is left out
     with a warning (``both`` keeps the transductive model), so a one-scan config runs.
     """
     if not selftrain.get("enabled", False) or not datasets:
@@ -263,6 +266,13 @@ def _self_models(
     teachers = selftrain.get("teachers")
     if teachers is None:
         teachers = [d for d, e in datasets.items() if e.get("augment")] or [next(iter(datasets))]
+    agree = selftrain.get("agree_with")
+    for other in agree or ():
+        if other not in datasets:
+            raise ConfigError(
+                f"selftrain.agree_with: no dataset named {other!r}; defined datasets: "
+                f"{', '.join(sorted(datasets))}"
+            )
     models: dict[str, SelfModel] = {}
     for teacher in teachers:
         if teacher not in datasets:
@@ -270,6 +280,7 @@ def _self_models(
                 f"selftrain.teachers: no dataset named {teacher!r}; defined datasets: "
                 f"{', '.join(sorted(datasets))}"
             )
+        others = tuple(d for d in (datasets if agree is None else agree) if d != teacher)
         for kind in regimes:
             previous = teacher
             for r in range(1, int(selftrain.get("rounds", 1)) + 1):
@@ -279,7 +290,7 @@ def _self_models(
                         f"selftrain: the self-trained model {name!r} would take the name of "
                         "a dataset or a reserved name; rename that dataset"
                     )
-                models[name] = SelfModel(name, previous, kind, r)
+                models[name] = SelfModel(name, previous, kind, r, others)
                 previous = name
     return models
 

@@ -249,3 +249,17 @@ def test_self_trained_models_are_named_per_teacher_regime_and_round(
         resolve_config(cfg)
     cfg = _validated(scans=two, datasets={"plain": {"photos": "s"}})
     assert list(resolve_config(cfg).self_models) == ["plain_self"]  # no augmented dataset
+    assert resolve_config(cfg).self_models["plain_self"].agree_with == ()  # no other dataset
+
+
+def test_the_other_datasets_agree_with_the_teacher_unless_told() -> None:
+    two = {"a": {"synthetic": {"seed": 1}}, "b": {"synthetic": {"seed": 2}}}
+    sets = {"plain": {"photos": "s"}, "aug": {"photos": "s", "augment": True}}
+    models = resolve_config(_validated(scans=two, datasets=sets, selftrain={"rounds": 2})).self_models
+    assert models["aug_self"].agree_with == ("plain",)
+    assert models["aug_self2"].agree_with == ("plain",)  # every round, the first one's datasets
+    alone = _validated(scans=two, datasets=sets, selftrain={"agree_with": []})
+    assert resolve_config(alone).self_models["aug_self"].agree_with == ()
+    bad = _validated(scans=two, datasets=sets, selftrain={"agree_with": ["nope"]})
+    with pytest.raises(ConfigError, match="selftrain.agree_with: no dataset named 'nope'"):
+        resolve_config(bad)

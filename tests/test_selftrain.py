@@ -112,10 +112,43 @@ def test_pseudo_labels_never_read_the_truth(tmp_path: Path) -> None:
     labels = (np.random.default_rng(2).random(arrays["point_index"].size) < 0.3).astype(np.uint8)
     write_labeled(tmp_path / "a.laz", labels, seed=0)
     write_labeled(tmp_path / "b.laz", labels, seed=99)  # other gt_label and tree_id
+    other = np.where(np.arange(labels.size) % 7 == 0, 1 - labels, labels).astype(np.uint8)
+    write_labeled(tmp_path / "c.laz", other, seed=1)
+    write_labeled(tmp_path / "d.laz", other, seed=98)
     first = pseudo_masks(tmp_path / "a.laz", tmp_path / "f.zarr")
+    agreed = pseudo_masks([tmp_path / "a.laz", tmp_path / "c.laz"], tmp_path / "f.zarr")
     g = zarr.open_group(str(tmp_path / "f.zarr"), mode="a")
     g.create_array("gt_mask", data=np.random.default_rng(3).integers(0, 2, first.shape, np.uint8))
     np.testing.assert_array_equal(first, pseudo_masks(tmp_path / "b.laz", tmp_path / "f.zarr"))
+    np.testing.assert_array_equal(
+        agreed, pseudo_masks([tmp_path / "b.laz", tmp_path / "d.laz"], tmp_path / "f.zarr")
+    )
+
+
+def test_two_labellers_teach_only_where_they_agree(tmp_path: Path) -> None:
+    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=32)
+    index = arrays["point_index"]
+    rng = np.random.default_rng(4)
+    a = (rng.random(index.size) < 0.3).astype(np.uint8)
+    b = np.where(rng.random(index.size) < 0.2, 1 - a, a).astype(np.uint8)  # a fifth flipped
+    write_labeled(tmp_path / "a.laz", a, seed=0)
+    write_labeled(tmp_path / "b.laz", b, seed=5)
+    masks = pseudo_masks([tmp_path / "a.laz", tmp_path / "b.laz"], tmp_path / "f.zarr")
+    seen = index >= 0
+    la, lb = a[index[seen]], b[index[seen]]
+    got = masks[seen]
+    assert ((la == lb) & (la == 1)).any() and (la != lb).any()
+    np.testing.assert_array_equal(got[la != lb], IGNORE)
+    np.testing.assert_array_equal(got[la == lb], la[la == lb])
+    assert (masks[~seen] == IGNORE).all()
+    # one labeller given as a list is the labeller alone
+    np.testing.assert_array_equal(
+        pseudo_masks([tmp_path / "a.laz"], tmp_path / "f.zarr"),
+        pseudo_masks(tmp_path / "a.laz", tmp_path / "f.zarr"),
+    )
+    write_labeled(tmp_path / "short.laz", np.zeros(10, np.uint8))
+    with pytest.raises(FormatError, match="short.laz"):
+        pseudo_masks([tmp_path / "a.laz", tmp_path / "short.laz"], tmp_path / "f.zarr")
 
 
 def test_a_labelled_scan_of_another_scan_is_refused(tmp_path: Path) -> None:

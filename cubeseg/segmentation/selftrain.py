@@ -109,7 +109,7 @@ def read_point_labels(
 
 
 def pseudo_masks(
-    labeled_laz: str | os.PathLike[str],
+    labeled_laz: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
     faces_zarr: str | os.PathLike[str],
     *,
     border_px: int = 0,
@@ -120,7 +120,11 @@ def pseudo_masks(
     Parameters
     ----------
     labeled_laz
-        ``results/labeled/{model}/{scan}.laz`` of the teacher (``stem_label``).
+        ``results/labeled/{model}/{scan}.laz`` of the teacher (``stem_label``), or several
+        models' labelled copies of the scan: a pixel is then stem where every one calls
+        its point stem, background where none does, and :data:`IGNORE` where they
+        disagree (two labellers that err in different places teach only what both
+        checked).
     faces_zarr
         The scan's faces store (``point_index`` only).
     border_px
@@ -145,24 +149,33 @@ def pseudo_masks(
         raise ConfigError(f"selftrain.border_px must be >= 0, got {border_px!r}")
     if max_range_m is not None and not max_range_m > 0:
         raise ConfigError(f"selftrain.max_range_m must be > 0 or null, got {max_range_m!r}")
+    sources = (
+        [labeled_laz] if isinstance(labeled_laz, (str, os.PathLike)) else list(labeled_laz)
+    )
+    if not sources:
+        raise ConfigError(f"selftrain: no labelled scan given for the faces store {faces_zarr}")
     faces = open_faces(faces_zarr, ("point_index",) + (() if max_range_m is None else ("depth",)))
-    labels = read_point_labels(labeled_laz)
-    n_points = faces.attrs.get("n_points")
-    if n_points is not None and int(n_points) != len(labels):
-        raise FormatError(
-            f"{labeled_laz}: {len(labels)} points, but the faces store {faces_zarr} was made "
-            f"from a scan of {int(n_points)}; they belong to different scans. Rerun the "
-            "reproject rule for this scan."
-        )
     index = np.asarray(faces["point_index"][...])
-    if index.size and int(index.max(initial=-1)) >= len(labels):
-        raise FormatError(
-            f"{faces_zarr}: a pixel points to row {int(index.max())}, but {labeled_laz} has "
-            f"{len(labels)} points; they belong to different scans."
-        )
     empty = index < 0
-    masks = np.where(empty, 0, labels[np.maximum(index, 0)]).astype(np.uint8)
-    masks = (masks == 1).astype(np.uint8)
+    rows = np.maximum(index, 0)
+    n_points = faces.attrs.get("n_points")
+    votes = np.zeros(index.shape, np.uint8)
+    for source in sources:
+        labels = read_point_labels(source)
+        if n_points is not None and int(n_points) != len(labels):
+            raise FormatError(
+                f"{source}: {len(labels)} points, but the faces store {faces_zarr} was made "
+                f"from a scan of {int(n_points)}; they belong to different scans. Rerun the "
+                "reproject rule for this scan."
+            )
+        if index.size and int(index.max(initial=-1)) >= len(labels):
+            raise FormatError(
+                f"{faces_zarr}: a pixel points to row {int(index.max())}, but {source} has "
+                f"{len(labels)} points; they belong to different scans."
+            )
+        votes += (labels[rows] == 1) & ~empty
+        del labels
+    masks = (votes == len(sources)).astype(np.uint8)
     if int(border_px) > 0:
         side = 2 * int(border_px) + 1
         footprint = np.zeros((1, 1, side, side), bool)
@@ -172,6 +185,7 @@ def pseudo_masks(
         near_other = ndimage.binary_dilation(~stem & ~empty, structure=footprint)
         masks[near_stem & near_other] = IGNORE
     masks[empty] = IGNORE
+    masks[(votes > 0) & (votes < len(sources))] = IGNORE
     if max_range_m is not None:
         masks[np.asarray(faces["depth"][...]) > float(max_range_m)] = IGNORE
     return masks
@@ -273,7 +287,7 @@ class _Faces:
 
 def _load_faces(
     faces_zarrs: Sequence[str | os.PathLike[str]],
-    labeled: Sequence[str | os.PathLike[str]],
+    labeled: Sequence[str | os.PathLike[str] | Sequence[str | os.PathLike[str]]],
     channels: tuple[str, ...],
     border_px: int,
     max_range_m: float | None = None,
@@ -386,7 +400,7 @@ def _student(teacher: str | os.PathLike[str], channels: tuple[str, ...]) -> tupl
 def train_selftrain(
     teacher: str | os.PathLike[str],
     faces_zarrs: Sequence[str | os.PathLike[str]],
-    labeled: Sequence[str | os.PathLike[str]],
+    labeled: Sequence[str | os.PathLike[str] | Sequence[str | os.PathLike[str]]],
     out_path: str | os.PathLike[str],
     *,
     settings: Mapping[str, Any] | SelfTrainSettings | None = None,
@@ -408,7 +422,9 @@ def train_selftrain(
         Checkpoint of the teacher (a photo-trained model, or the previous round's).
     faces_zarrs, labeled
         The training scans' faces stores and their labelled LAZ from the teacher, in
-        pairs. Held out: not the scan the model will label.
+        pairs; an item of ``labeled`` may also be several models' labelled copies of its
+        scan, which must agree (:func:`pseudo_masks`). Held out: not the scan the model
+        will label.
     out_path
         Checkpoint (``.pt``), written atomically, in the format of ``train_model``'s.
     settings
@@ -472,7 +488,10 @@ def train_selftrain(
                 "teacher": str(teacher),
                 "teacher_dataset": str(tset.get("dataset", "")),
                 "scans": [str(p) for p in faces_zarrs],
-                "labeled": [str(p) for p in labeled],
+                "labeled": [
+                    str(p) if isinstance(p, (str, os.PathLike)) else [str(q) for q in p]
+                    for p in labeled
+                ],
                 "n_faces": int(len(data.masks)),
                 "stem_pixels": stem,
                 "ignored_pixels": ignored,

@@ -193,6 +193,12 @@ def selftrain_inputs(wildcards):
         ),
         "faces": [f"results/faces/{s}.zarr" for s in scans],
         "labeled": [f"results/labeled/{teacher}/{s}.laz" for s in scans],
+        # the models that must agree with the teacher, scan by scan (selftrain.agree_with)
+        "agree": [
+            f"results/labeled/{m}/{s}.laz"
+            for s in scans
+            for m in SELF_MODELS[wildcards.selfmodel].agree_with
+        ],
         "label_faces": [
             f"results/faces/{s}.zarr"
             for s in SCANS
@@ -596,9 +602,14 @@ def round_steps(selfmodel):
 
 def selftrain_settings(wildcards):
     """Config selftrain as train_selftrain takes it: the round's steps, no workflow keys."""
-    skip = ("enabled", "teachers", "regime", "rounds")
+    skip = ("enabled", "teachers", "regime", "rounds", "agree_with")
     settings = {k: v for k, v in config["selftrain"].items() if k not in skip}
     return {**settings, "steps": round_steps(wildcards.selfmodel)}
+
+
+def selftrain_agree(wildcards):
+    """The datasets whose labels must agree with the teacher's (selftrain.agree_with)."""
+    return list(SELF_MODELS[wildcards.selfmodel].agree_with)
 
 
 def selftrain_work(wildcards, input):

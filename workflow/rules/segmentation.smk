@@ -93,6 +93,7 @@ rule selftrain:
         runtime=runtime_for("selftrain", selftrain_work),
     params:
         settings=selftrain_settings,
+        agree_with=selftrain_agree,
     script:
         "../scripts/selftrain.py"
 

@@ -7,10 +7,15 @@ log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops th
 
 from cubeseg.segmentation.selftrain import train_selftrain  # noqa: E402
 
+# Each training scan's labelled copies: the teacher's, then those that must agree with it.
+n = len(snakemake.params.agree_with)
+agree = list(snakemake.input.agree)
+labeled = [[t, *agree[i * n : (i + 1) * n]] for i, t in enumerate(snakemake.input.labeled)]
+
 train_selftrain(
     snakemake.input.teacher,
     list(snakemake.input.faces),
-    list(snakemake.input.labeled),
+    labeled,
     snakemake.output.model,
     settings=dict(snakemake.params.settings),
     name=snakemake.wildcards.selfmodel,
