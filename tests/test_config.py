@@ -255,7 +255,9 @@ def test_self_trained_models_are_named_per_teacher_regime_and_round(
 def test_the_other_datasets_agree_with_the_teacher_unless_told() -> None:
     two = {"a": {"synthetic": {"seed": 1}}, "b": {"synthetic": {"seed": 2}}}
     sets = {"plain": {"photos": "s"}, "aug": {"photos": "s", "augment": True}}
-    models = resolve_config(_validated(scans=two, datasets=sets, selftrain={"rounds": 2})).self_models
+    models = resolve_config(
+        _validated(scans=two, datasets=sets, selftrain={"rounds": 2})
+    ).self_models
     assert models["aug_self"].agree_with == ("plain",)
     assert models["aug_self2"].agree_with == ("plain",)  # every round, the first one's datasets
     alone = _validated(scans=two, datasets=sets, selftrain={"agree_with": []})

@@ -149,9 +149,7 @@ def pseudo_masks(
         raise ConfigError(f"selftrain.border_px must be >= 0, got {border_px!r}")
     if max_range_m is not None and not max_range_m > 0:
         raise ConfigError(f"selftrain.max_range_m must be > 0 or null, got {max_range_m!r}")
-    sources = (
-        [labeled_laz] if isinstance(labeled_laz, (str, os.PathLike)) else list(labeled_laz)
-    )
+    sources = [labeled_laz] if isinstance(labeled_laz, (str, os.PathLike)) else list(labeled_laz)
     if not sources:
         raise ConfigError(f"selftrain: no labelled scan given for the faces store {faces_zarr}")
     faces = open_faces(faces_zarr, ("point_index",) + (() if max_range_m is None else ("depth",)))
