@@ -229,6 +229,28 @@ def test_a_strip_under_the_apex_does_not_make_a_tree_a_pole():
     assert counts["kept"] == 1 and counts["rejected_open_top"] == 1
 
 
+def test_a_pole_cut_by_a_height_band_ends_at_its_strip(monkeypatch):
+    """A pole 3 m away labelled up to 1.8 m, which the 3 m height bands cut at 1.0 m into a
+    tall piece and a short strip, and which goes on unlabelled to 2.55 m (the network's
+    faces end below its top): the open-top test looks above the strip, where the rays pass
+    over the pole. Above the tall piece alone, its own unlabelled top hides the sky."""
+    from cubeseg.pointcloud import refine
+
+    rng = np.random.default_rng(12)
+    pole = _cylinder(rng, 0, 3, -1.2, 2.55, r=0.08, n=4000)
+    behind = _wall(rng, -3, 3, 25, 26, -1.0, 40.0, 60000)  # what the rays past the pole hit
+    xyz = np.vstack([pole, behind])
+    on_pole = np.r_[np.ones(4000, bool), np.zeros(60000, bool)]
+    label = (on_pole & (xyz[:, 2] < 1.8)).astype(np.uint8)
+    height = (xyz[:, 2] + 2.0).astype(np.float32)  # the band edge (3 m) at z = 1.0
+    out, _, counts = refine_stems(xyz, label, height_m=height)
+    assert not out.any() and counts["rejected_open_top"] == 1, counts
+    assert counts["joined"] >= 1  # the strip joined the tall piece
+    monkeypatch.setattr(refine, "_COLUMN_GAP_M", -np.inf)  # the tall piece's top alone
+    out, _, counts = refine_stems(xyz, label, height_m=height)
+    assert out[label == 1].all() and counts["rejected_open_top"] == 0, counts
+
+
 def test_a_stem_seen_only_above_something_nearer_is_kept():
     """The base test's exception: a stem piece from 4.5 m up whose lower part a nearer
     object hides (a shrub, a stem in front) is a stem; seen through below, it is not."""

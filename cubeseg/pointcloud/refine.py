@@ -409,11 +409,37 @@ def _open_tops(
 
     Only pieces at least ``min_height_m`` tall count as the highest, where a group has
     one: a short strip above them (``join_short``) shows the stem goes on, and one just
-    under a tree's apex would put the test in the sky above the tree."""
+    under a tree's apex would put the test in the sky above the tree. The test starts at
+    the top of the column that goes on from there: a piece of the group that starts
+    within ``_COLUMN_GAP_M`` of the top lifts it to its own top (a pole cut by a height
+    band into a tall piece and a strip above it ends at the strip's top; a strip under a
+    tree's apex lies metres above the rest of the stem)."""
     tall = ok & (feats["z_extent"] >= min_height_m)
     top = ok & (tall | ~np.isin(group, group[tall]))
     piece = _extreme_piece(np.flatnonzero(top), group, feats["z_max"], lowest=False)
-    share = open_above(
-        sight.indices, feats["centroid"][piece], feats["axis"][piece], feats["z_max"][piece]
-    )
+    z_top = _column_tops(feats, group, ok, piece)
+    share = open_above(sight.indices, feats["centroid"][piece], feats["axis"][piece], z_top)
     return group[piece[share >= open_top_share]]
+
+
+#: Pieces of a stem that start within this of another's top continue its column (m; one
+#: step of :func:`open_above`'s samples).
+_COLUMN_GAP_M = 0.5
+
+
+def _column_tops(
+    feats: dict[str, np.ndarray], group: np.ndarray, ok: np.ndarray, piece: np.ndarray
+) -> np.ndarray:
+    """Per piece of ``piece`` (one per group): the top of the column that goes on from its
+    top through its group's ``ok`` pieces, each starting within ``_COLUMN_GAP_M`` of the
+    column's top so far."""
+    z_min, z_max = feats["z_min"], feats["z_max"]
+    tops = z_max[piece].astype(np.float64)
+    members = np.flatnonzero(ok)
+    members = members[np.argsort(z_min[members], kind="stable")]
+    slot = {int(g): j for j, g in enumerate(group[piece])}
+    for i in members:  # by rising z_min: a column's pieces are met in its order
+        j = slot.get(int(group[i]))
+        if j is not None and z_min[i] <= tops[j] + _COLUMN_GAP_M and z_max[i] > tops[j]:
+            tops[j] = z_max[i]
+    return tops
