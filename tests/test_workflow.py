@@ -247,7 +247,10 @@ def test_a_second_round_learns_from_the_first_with_its_own_steps(
     settings = torch.load(run / second, weights_only=False)["settings"]["selftrain"]
     assert settings["steps"] == 2
     assert settings["teacher"] == "results/models/dataset2_self_td/all.pt"
-    assert settings["labeled"] == ["results/labeled/dataset2_self_td/tiny.laz"]
+    # round 1's labels, where dataset1's agree (selftrain.agree_with: every other dataset)
+    assert settings["labeled"] == [
+        ["results/labeled/dataset2_self_td/tiny.laz", "results/labeled/dataset1/tiny.laz"]
+    ]
     assert torch.load(first, weights_only=False)["settings"]["selftrain"]["steps"] == 6
 
 
