@@ -55,6 +55,7 @@ selftrain:
   border_px: 0
   color_jitter: true
   precision: auto  # bfloat16 training where the CPU has it natively
+  ema: 0.98  # the checkpoint: the moving average of the weights over about 50 steps
   seed: 0
 
 inference:

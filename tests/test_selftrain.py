@@ -210,6 +210,27 @@ def test_a_self_trained_model_is_a_model_like_the_others(teacher: Path, tmp_path
     assert (tmp_path / "self.log.csv").read_text().startswith("epoch,train_loss")
 
 
+def test_the_checkpoint_is_the_moving_average_of_the_weights(teacher: Path, tmp_path: Path) -> None:
+    """With ``ema`` the checkpoint is the average of the weights over the steps: with a
+    decay of 0.99 and 5 steps it stays within 5 % of the way the last weights went from
+    the teacher; with ``ema: 0`` it is the last weights, as with ``ema: null``."""
+    arrays = write_faces_store(tmp_path / "f.zarr", n_views=1, n_faces=2, size=64)
+    labels = (np.random.default_rng(6).random(arrays["point_index"].size) < 0.3).astype(np.uint8)
+    write_labeled(tmp_path / "l.laz", labels)
+    base = {"steps": 5, "batch_size": 2, "crop": 32, "channels": ["rgb"], "learning_rate": 1e-2}
+    weights = {}
+    for name, ema in (("last", None), ("zero", 0.0), ("avg", 0.99)):
+        train_selftrain(teacher, [tmp_path / "f.zarr"], [tmp_path / "l.laz"],
+                        tmp_path / f"{name}.pt", settings={**base, "ema": ema})  # fmt: skip
+        weights[name] = torch.load(tmp_path / f"{name}.pt", weights_only=False)["state_dict"]
+    start = torch.load(teacher, weights_only=False)["state_dict"]
+    key = next(k for k, v in start.items() if v.is_floating_point() and v.ndim == 4)
+    moved = (weights["last"][key] - start[key]).norm()
+    assert moved > 0
+    assert (weights["avg"][key] - start[key]).norm() < 0.05 * moved
+    torch.testing.assert_close(weights["zero"][key], weights["last"][key])
+
+
 def _train_one_step(teacher: Path, tmp_path: Path) -> None:
     """One step on tmp_path/f.zarr with every seventh point stem, asking for all channels."""
     labels = np.zeros(2 * 64 * 64, np.uint8)
@@ -254,6 +275,7 @@ def test_a_model_needs_the_channels_it_was_trained_on(teacher: Path, tmp_path: P
         {"channels": ["rgb", "x"]},
         {"precision": "float16"},
         {"max_range_m": 0},
+        {"ema": 1.0},
     ],
 )
 def test_bad_settings_name_the_key(settings: dict) -> None:

@@ -229,6 +229,11 @@ class SelfTrainSettings:
         ``bfloat16`` or ``float32`` force one. Inference is float32 either way.
     seed
         Seeds the new input weights' order, the crops and the jitter.
+    ema
+        The checkpoint keeps the exponential moving average of the weights (and of the
+        batch-norm statistics) over the steps, each step weighing ``1 - ema``: with 0.98
+        about the last 50 steps. The last step's weights alone move with every crop the
+        student drew last; None: those.
     """
 
     channels: tuple[str, ...] = ("rgb", "depth", "intensity")
@@ -242,6 +247,7 @@ class SelfTrainSettings:
     color_jitter: bool = True
     precision: str = "auto"
     seed: int = 0
+    ema: float | None = 0.98
 
     @classmethod
     def from_config(cls, settings: Mapping[str, Any]) -> SelfTrainSettings:
@@ -262,12 +268,13 @@ class SelfTrainSettings:
             ("learning_rate", cfg.learning_rate > 0),
             ("border_px", cfg.border_px >= 0),
             ("max_range_m", cfg.max_range_m is None or cfg.max_range_m > 0),
+            ("ema", cfg.ema is None or 0 <= cfg.ema < 1),
         ):
             if not ok:
                 raise ConfigError(
                     f"selftrain.{key}: got {getattr(cfg, key)!r}; expected steps >= 1, "
                     "batch_size >= 2, crop >= 32, learning_rate > 0, border_px >= 0, "
-                    "max_range_m > 0 or null."
+                    "max_range_m > 0 or null, 0 <= ema < 1 or null."
                 )
         return cfg
 
@@ -568,9 +575,19 @@ def _fit(
     history: list[dict[str, float]] = []
     running, seen, t_block = 0.0, 0, time.perf_counter()
     progress = Progress("self-training", cfg.steps, unit="steps", logger=log)
+    average = None
+    if cfg.ema is not None:
+        average = {k: v.detach().clone() for k, v in model.state_dict().items()}
     for step in range(1, cfg.steps + 1):
         x, y = _batch(data, cfg, rng)
         loss = train_step(model, opt, x.to(device), y.to(device), dtype)
+        if average is not None:
+            with torch.no_grad():
+                for k, v in model.state_dict().items():
+                    if v.is_floating_point():
+                        average[k].lerp_(v, 1.0 - float(cfg.ema))
+                    else:
+                        average[k].copy_(v)
         running += loss
         seen += 1
         progress.update(note=f"loss {running / seen:.4f}")
@@ -586,5 +603,7 @@ def _fit(
             )
             running, seen, t_block = 0.0, 0, time.perf_counter()
     progress.close()
+    if average is not None:
+        model.load_state_dict(average)
     model.cpu().eval()
     return history, float(history[-1]["train_loss"]), dtype
