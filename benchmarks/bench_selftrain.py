@@ -133,8 +133,9 @@ def tone_table(res: Path, teacher: str, scans: list[str]) -> None:
         print(f"| {cname} | " + " | ".join(cells) + " |", flush=True)
 
 
-def pseudo_ious(labeled: Path, faces_zarr: Path) -> list[float]:
-    """IoU of the pseudo-labels (ignored pixels left out) against the truth, per face."""
+def pseudo_ious(labeled: Path | list[Path], faces_zarr: Path) -> list[float]:
+    """IoU of the pseudo-labels (ignored pixels left out) against the truth, per face;
+    ``labeled``: one labelled scan, or several that must agree (:func:`pseudo_masks`)."""
     masks = pseudo_masks(labeled, faces_zarr)
     faces = open_faces(faces_zarr, ["point_index", "gt_mask"])
     gt = np.asarray(faces["gt_mask"][...]) == 1

@@ -26,24 +26,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_selftrain import _number_or_text, face_ious
+from bench_selftrain import _number_or_text, face_ious, pseudo_ious
 
-from cubeseg.io.stores import open_faces
-from cubeseg.segmentation.selftrain import IGNORE, SelfTrainSettings, pseudo_masks, train_selftrain
-
-
-def pseudo_ious(labeled: list[Path], faces_zarr: Path) -> list[float]:
-    """IoU of the pseudo-labels against the truth per face, ignored pixels left out."""
-    masks = pseudo_masks(labeled, faces_zarr)
-    gt = np.asarray(open_faces(faces_zarr, ["gt_mask"])["gt_mask"][...]) == 1
-    use = masks != IGNORE
-    out = []
-    for v in range(masks.shape[0]):
-        for f in range(masks.shape[1]):
-            pred, truth = (masks[v, f] == 1) & use[v, f], gt[v, f] & use[v, f]
-            union = int((pred | truth).sum())
-            out.append(float((pred & truth).sum()) / union if union else float("nan"))
-    return out
+from cubeseg.segmentation.selftrain import SelfTrainSettings, train_selftrain
 
 
 def main() -> None:

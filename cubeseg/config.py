@@ -248,8 +248,9 @@ def _self_models(
     the round number appended from round 2 on.
 
     ``teachers: null`` takes the datasets with ``augment: true`` (the first dataset when
-    none is); ``agree_with: null`` every dataset but the teacher's. With fewer than two scans the held-out regime cannot be run: it is left out
-    with a warning (``both`` keeps the transductive model), so a one-scan config runs.
+    none is); ``agree_with: null`` every dataset but the teacher's. With fewer than two
+    scans the held-out regime cannot be run: it is left out with a warning (``both`` keeps
+    the transductive model), so a one-scan config runs.
     """
     if not selftrain.get("enabled", False) or not datasets:
         return {}

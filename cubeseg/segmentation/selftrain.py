@@ -575,15 +575,16 @@ def _fit(
     history: list[dict[str, float]] = []
     running, seen, t_block = 0.0, 0, time.perf_counter()
     progress = Progress("self-training", cfg.steps, unit="steps", logger=log)
-    average = None
+    average = live = None
     if cfg.ema is not None:
-        average = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        live = model.state_dict()  # tensors sharing the weights' and buffers' storage
+        average = {k: v.detach().clone() for k, v in live.items()}
     for step in range(1, cfg.steps + 1):
         x, y = _batch(data, cfg, rng)
         loss = train_step(model, opt, x.to(device), y.to(device), dtype)
-        if average is not None:
+        if average is not None and live is not None:
             with torch.no_grad():
-                for k, v in model.state_dict().items():
+                for k, v in live.items():
                     if v.is_floating_point():
                         average[k].lerp_(v, 1.0 - float(cfg.ema))
                     else:
