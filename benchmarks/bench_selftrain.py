@@ -45,7 +45,7 @@ import numpy as np
 from cubeseg.evaluation.metrics import image_iou
 from cubeseg.io.stores import open_faces
 from cubeseg.segmentation.infer import predict_inputs
-from cubeseg.segmentation.inputs import face_inputs
+from cubeseg.segmentation.inputs import face_inputs, ring_context, ring_neighbours
 from cubeseg.segmentation.selftrain import IGNORE, pseudo_masks, train_selftrain
 from cubeseg.segmentation.tone import match_tone, photo_tone
 from cubeseg.segmentation.train import load_model
@@ -71,29 +71,41 @@ def _desat_warm(rgb: np.ndarray) -> np.ndarray:
 
 
 def face_ious(
-    model_path: Path, faces_zarr: Path, recolour: Any = None, tone: bool = True
+    model_path: Path,
+    faces_zarr: Path,
+    recolour: Any = None,
+    tone: bool = True,
+    context_px: int = 64,
 ) -> list[float]:
     """Face IoU of every face of a scan (the evaluation's rule), optionally re-coloured;
     ``tone``: the checkpoint's ``photo_tone`` applied (after the re-colouring), as the
-    workflow's default ``inference.tone: photo`` does."""
+    workflow's default ``inference.tone: photo`` does; ``context_px``: each face of the
+    horizontal ring predicted with that many columns of its neighbours, as the default
+    ``inference.context_px`` does."""
     model, settings = load_model(model_path)
     channels = tuple(settings.get("channels", ("rgb",)))
     faces = open_faces(faces_zarr, ["rgb", "point_index", "gt_mask", *channels[1:]])
+    ring = ring_neighbours(faces.attrs.get("faces", ()))
     multiple = 2 ** len(settings["decoder_channels"])
     out = []
     v_n, f_n = faces["point_index"].shape[:2]
     for v in range(v_n):
+        rgb = np.asarray(faces["rgb"][v])
+        if recolour is not None:
+            rgb = recolour(rgb)
+        idx = np.asarray(faces["point_index"][v])
+        if tone and settings.get("photo_tone"):  # as the infer rule's inference.tone: photo
+            rgb = match_tone(rgb, idx < 0, [float(t) for t in settings["photo_tone"]])
+        extra = {c: np.asarray(faces[c][v], np.float32) for c in channels[1:]}
+        x = face_inputs(rgb, idx, channels, **extra)
         for f in range(f_n):
-            rgb = np.asarray(faces["rgb"][v, f : f + 1])
-            if recolour is not None:
-                rgb = recolour(rgb)
-            idx = np.asarray(faces["point_index"][v, f : f + 1])
-            if tone and settings.get("photo_tone"):  # as the infer rule's inference.tone: photo
-                rgb = match_tone(rgb, idx < 0, [float(t) for t in settings["photo_tone"]])
-            extra = {c: np.asarray(faces[c][v, f : f + 1], np.float32) for c in channels[1:]}
-            x = face_inputs(rgb, idx, channels, **extra)
-            prob = predict_inputs(model, x, multiple=multiple)[0]
-            out.append(image_iou(prob, np.asarray(faces["gt_mask"][v, f]), idx[0])[0])
+            if context_px and ring[f] is not None:
+                wide = ring_context(x, ring[f], f, context_px)[None]
+                prob = predict_inputs(model, wide, multiple=multiple)[0]
+                prob = prob[:, context_px : context_px + x.shape[-1]]
+            else:
+                prob = predict_inputs(model, x[f : f + 1], multiple=multiple)[0]
+            out.append(image_iou(prob, np.asarray(faces["gt_mask"][v, f]), idx[f])[0])
     return out
 
 

@@ -46,7 +46,12 @@ def main() -> None:
     settings = {k: v for k, v in vars(SelfTrainSettings()).items()}
     for item in args.set:
         key, _, value = item.partition("=")
-        settings[key] = value.split("+") if key == "channels" else _number_or_text(value)
+        if key == "channels":
+            settings[key] = value.split("+")
+        elif "+" in value:  # a list: zoom=0.67+1.5
+            settings[key] = [_number_or_text(v) for v in value.split("+")]
+        else:
+            settings[key] = _number_or_text(value)
     scores: list[float] = []
     for scan in args.scans:
         faces = res / "faces" / f"{scan}.zarr"

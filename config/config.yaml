@@ -55,6 +55,7 @@ selftrain:
   border_px: 0
   color_jitter: true
   precision: auto  # bfloat16 training where the CPU has it natively
+  ring_crops: true  # crops may run on into the ring's next face, as inference sees them
   ema: 0.98  # the checkpoint: the moving average of the weights over about 50 steps
   seed: 0
 
@@ -63,6 +64,8 @@ inference:
   batch_size: 4
   # each face's colours gamma-corrected onto the photos' medians (docs/segmentation.md)
   tone: photo
+  # each horizontal face predicted with 64 columns of its ring neighbours on either side
+  context_px: 64
 
 reprojection:
   mode: depth

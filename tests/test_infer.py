@@ -11,7 +11,8 @@ import zarr
 from segmentation_helpers import train_tiny_model, write_faces_store
 
 from cubeseg.errors import ConfigError, FormatError
-from cubeseg.segmentation.infer import predict_faces, predict_images
+from cubeseg.segmentation.infer import predict_faces, predict_images, predict_inputs
+from cubeseg.segmentation.inputs import face_inputs, ring_neighbours
 from cubeseg.segmentation.tone import match_tone
 from cubeseg.segmentation.train import load_model
 
@@ -115,3 +116,64 @@ def test_flip_is_the_mean_with_the_mirrored_face(model_path: Path, tmp_path: Pat
     ok = faces["point_index"] >= 0
     np.testing.assert_allclose(flip[ok], 0.5 * (plain[ok] + back[ok]), atol=1e-5)
     assert not np.allclose(flip[ok], plain[ok])
+
+
+def test_ring_neighbours_of_cube_faces_and_panorama_tiles() -> None:
+    """px's right edge meets ny's left edge, and so on round the ring; no complete ring, no
+    neighbours."""
+    assert ring_neighbours(["px", "py", "nx", "ny"]) == [(1, 3), (2, 0), (3, 1), (0, 2)]
+    assert ring_neighbours(["nx", "px", "ny", "py", "pz"])[:2] == [(2, 3), (3, 2)]
+    assert ring_neighbours(["nx", "px", "ny", "py", "pz"])[4] is None
+    assert ring_neighbours(["px", "py", "nx"]) == [None, None, None]
+    assert ring_neighbours(["az0", "az90", "az180", "az270"])[0] == (1, 3)
+
+
+def test_a_ring_face_is_predicted_with_its_neighbours_edges_beside_it(
+    model_path: Path, tmp_path: Path
+) -> None:
+    """inference.context_px: each of the four horizontal faces is the middle of a strip of
+    its left neighbour's last columns, itself and its right neighbour's first columns."""
+    faces = write_faces_store(tmp_path / "s.zarr", n_views=1, n_faces=4, size=64)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "c.zarr", context_px=32)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "a.zarr", context_px=0)
+    got = zarr.open_group(str(tmp_path / "c.zarr"), mode="r")["prob"][0]
+    alone = zarr.open_group(str(tmp_path / "a.zarr"), mode="r")["prob"][0]
+    model, settings = load_model(model_path)
+    idx = faces["point_index"][0]
+    x = face_inputs(match_tone(faces["rgb"][0], idx < 0, settings["photo_tone"]), idx)
+    ok = idx >= 0
+    for f, (left, right) in enumerate([(1, 3), (2, 0), (3, 1), (0, 2)]):  # px py nx ny
+        strip = np.concatenate([x[left][..., 32:], x[f], x[right][..., :32]], axis=-1)
+        want = predict_inputs(model, strip[None])[0][:, 32:96]
+        np.testing.assert_allclose(got[f][ok[f]], want[ok[f]], atol=1e-5)
+        plain = predict_inputs(model, x[f : f + 1])[0]
+        np.testing.assert_allclose(alone[f][ok[f]], plain[ok[f]], atol=1e-5)
+    assert not np.allclose(got[ok], alone[ok], atol=1e-3)  # the neighbours were seen
+
+
+def test_faces_outside_a_complete_ring_are_predicted_alone(
+    model_path: Path, tmp_path: Path
+) -> None:
+    write_faces_store(tmp_path / "s.zarr", n_views=1, n_faces=3, size=32)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "c.zarr", context_px=16)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "a.zarr", context_px=0)
+    a = zarr.open_group(str(tmp_path / "c.zarr"), mode="r")["prob"][:]
+    b = zarr.open_group(str(tmp_path / "a.zarr"), mode="r")["prob"][:]
+    np.testing.assert_array_equal(a, b)
+
+
+def test_context_wider_than_a_face_is_the_whole_neighbour(model_path: Path, tmp_path: Path) -> None:
+    write_faces_store(tmp_path / "s.zarr", n_faces=4, size=32)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "a.zarr", context_px=32)
+    predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "b.zarr", context_px=500)
+    a = zarr.open_group(str(tmp_path / "a.zarr"), mode="r")["prob"][:]
+    b = zarr.open_group(str(tmp_path / "b.zarr"), mode="r")["prob"][:]
+    np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True])
+def test_a_bad_context_px_is_refused(model_path: Path, tmp_path: Path, bad: object) -> None:
+    write_faces_store(tmp_path / "s.zarr", n_faces=4, size=64)
+    with pytest.raises(ConfigError, match=r"inference.context_px: got .*integer >= 0"):
+        predict_faces(model_path, tmp_path / "s.zarr", tmp_path / "p.zarr", context_px=bad)
+    assert not (tmp_path / "p.zarr").exists()

@@ -3,6 +3,7 @@ real faces stores, and a real tiny U-Net fine-tuned on them."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import laspy
@@ -18,6 +19,8 @@ from cubeseg.segmentation.inputs import face_inputs
 from cubeseg.segmentation.selftrain import (
     IGNORE,
     SelfTrainSettings,
+    _batch,
+    _load_faces,
     _student,
     masked_dice_bce_loss,
     native_bfloat16,
@@ -307,3 +310,42 @@ def test_either_precision_trains_and_says_which(
     model, settings = load_model(tmp_path / "s.pt")
     assert settings["selftrain"]["training_dtype"] == precision
     assert all(p.dtype == torch.float32 for p in model.parameters())
+
+
+def test_ring_crops_run_on_into_the_right_hand_neighbour(tmp_path: Path) -> None:
+    """Two scans of 4 horizontal faces (px py nx ny) and one of 3 (no complete ring): every
+    crop reads consecutive columns of the ring (px's last column, then ny's first), and a
+    face outside a ring is cropped within itself."""
+    stores, labeled = [], []
+    for k, n_faces in enumerate((4, 4, 3)):
+        arrays = write_faces_store(tmp_path / f"f{k}.zarr", n_views=2, n_faces=n_faces, size=32)
+        stores.append(tmp_path / f"f{k}.zarr")
+        labeled.append(write_labeled(tmp_path / f"l{k}.laz", np.zeros(arrays["point_index"].size)))
+    data = _load_faces(stores, labeled, ("rgb",), border_px=0)
+    # per scan and view: px -> ny, py -> px, nx -> py, ny -> nx; the 3-face scan has none
+    ring = [3, 0, 1, 2]
+    want = [first + r for first in (0, 4, 8, 12) for r in ring] + [-1] * 6
+    np.testing.assert_array_equal(data.right, want)
+    n, s = data.index.shape[:2]
+    # each pixel's colour names its face and column: red = face, green = column
+    data.rgb[..., 0] = np.arange(n)[:, None, None]
+    data.rgb[..., 1] = np.arange(s)[None, None, :]
+    cfg = SelfTrainSettings(channels=("rgb",), batch_size=64, crop=32, color_jitter=False)
+    x, _ = _batch(data, cfg, np.random.default_rng(0))
+    mean = np.array([0.485, 0.456, 0.406])[:, None, None]
+    std = np.array([0.229, 0.224, 0.225])[:, None, None]
+    codes = np.rint((x.numpy() * std + mean) * 255).astype(int)[:, :, 0, :]  # (B, 3, cols)
+    crossed = 0
+    for face, col in zip(codes[:, 0], codes[:, 1], strict=True):
+        if col[1] != (col[0] + 1) % s:  # mirrored: read it the other way
+            face, col = face[::-1], col[::-1]
+        for a in range(len(col) - 1):
+            if col[a] == s - 1:  # the seam: the right-hand neighbour's first column
+                assert data.right[face[a]] >= 0
+                assert (face[a + 1], col[a + 1]) == (data.right[face[a]], 0)
+                crossed += 1
+            else:
+                assert (face[a + 1], col[a + 1]) == (face[a], col[a] + 1)
+    assert crossed > 10
+    plain = _batch(data, replace(cfg, ring_crops=False), np.random.default_rng(0))[0].numpy()
+    assert np.all(np.diff(np.rint((plain * std + mean) * 255)[:, 1, 0, :], axis=-1) ** 2 == 1)

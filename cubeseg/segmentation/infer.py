@@ -11,6 +11,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,7 +23,12 @@ from cubeseg.errors import ConfigError
 from cubeseg.io.files import atomic_output
 from cubeseg.io.stores import create_predictions, open_face_images, open_faces
 from cubeseg.progress import Progress
-from cubeseg.segmentation.inputs import check_channels, face_inputs
+from cubeseg.segmentation.inputs import (
+    check_channels,
+    face_inputs,
+    ring_context,
+    ring_neighbours,
+)
 from cubeseg.segmentation.model import torch_compute
 from cubeseg.segmentation.tone import match_tone
 from cubeseg.segmentation.train import load_model
@@ -113,9 +119,12 @@ def _ground_flags(ground_parquet: str | os.PathLike[str], faces: Any) -> np.ndar
 
 @dataclass(frozen=True)
 class _FacePredictor:
-    """Stem probabilities of a batch of faces: ground pixels blacked out, the mirrored faces
-    averaged in with ``flip``, NaN at empty pixels. The network's input channels are the
-    checkpoint's (``settings["channels"]``; photo-trained models: RGB only)."""
+    """Stem probabilities of the faces of a view: ground pixels blacked out, each face of
+    the horizontal ring seen with ``context`` columns of its neighbours on either side
+    (:func:`~cubeseg.segmentation.inputs.ring_context`; ``size == "native"`` only), the
+    mirrored faces averaged in with ``flip``, NaN at empty pixels. The network's input
+    channels are the checkpoint's (``settings["channels"]``; photo-trained models: RGB
+    only)."""
 
     model: torch.nn.Module
     size: str
@@ -126,9 +135,10 @@ class _FacePredictor:
     ground: np.ndarray | None  # (N,) bool per point of the scan, or None
     channels: tuple[str, ...] = ("rgb",)
     tone: tuple[float, float, float] | None = None  # the photos' medians to match, or None
+    context: int = 0
 
     def _images(self, x: np.ndarray) -> np.ndarray:
-        return predict_inputs(
+        prob = predict_inputs(
             self.model,
             x,
             size=self.size,
@@ -136,23 +146,52 @@ class _FacePredictor:
             multiple=self.multiple,
             device=self.device,
         )
+        if self.flip:  # test-time augmentation: mean with the mirrored faces
+            mirrored = predict_inputs(
+                self.model,
+                np.ascontiguousarray(x[:, :, :, ::-1]),
+                size=self.size,
+                train_size=self.train_size,
+                multiple=self.multiple,
+                device=self.device,
+            )
+            prob = 0.5 * (prob + mirrored[:, :, ::-1])
+        return prob
 
-    def __call__(self, faces: Any, v: int, f0: int, f1: int) -> np.ndarray:
-        rgb = np.asarray(faces["rgb"][v, f0:f1])
-        idx = np.asarray(faces["point_index"][v, f0:f1])
-        extra = {name: np.asarray(faces[name][v, f0:f1], np.float32) for name in self.channels[1:]}
+    def inputs(self, faces: Any, v: int) -> tuple[np.ndarray, np.ndarray]:
+        """The network's inputs of every face of view ``v`` and their empty pixels."""
+        rgb = np.asarray(faces["rgb"][v])
+        idx = np.asarray(faces["point_index"][v])
+        extra = {name: np.asarray(faces[name][v], np.float32) for name in self.channels[1:]}
         empty = idx < 0
         if self.tone is not None:
             rgb = match_tone(rgb, empty, self.tone)
         if self.ground is not None:
             rgb = rgb.copy()
             rgb[~empty & self.ground[np.maximum(idx, 0)]] = 0
-        x = face_inputs(rgb, idx, self.channels, **extra)
-        prob = self._images(x)
-        if self.flip:  # test-time augmentation: mean with the mirrored faces
-            mirrored = self._images(np.ascontiguousarray(x[:, :, :, ::-1]))
-            prob = 0.5 * (prob + mirrored[:, :, ::-1])
-        prob[empty] = np.nan
+        return face_inputs(rgb, idx, self.channels, **extra), empty
+
+    def __call__(
+        self,
+        x: np.ndarray,
+        empty: np.ndarray,
+        f0: int,
+        f1: int,
+        ring: Sequence[tuple[int, int] | None] = (),
+    ) -> np.ndarray:
+        """Faces ``f0:f1`` of a view's inputs ``x`` (:meth:`inputs`); ``ring``: each face's
+        neighbours (:func:`~cubeseg.segmentation.inputs.ring_neighbours`)."""
+        width = self.context if self.size == "native" else 0
+        wide = [f for f in range(f0, f1) if width and f < len(ring) and ring[f] is not None]
+        alone = [f for f in range(f0, f1) if f not in wide]
+        s = x.shape[-1]
+        prob = np.empty((f1 - f0, *x.shape[2:]), np.float32)
+        if wide:
+            strips = np.stack([ring_context(x, ring[f], f, width) for f in wide])  # type: ignore[arg-type]
+            prob[[f - f0 for f in wide]] = self._images(strips)[:, :, width : width + s]
+        if alone:
+            prob[[f - f0 for f in alone]] = self._images(x[alone])
+        prob[empty[f0:f1]] = np.nan
         return prob
 
 
@@ -167,6 +206,7 @@ def predict_faces(
     ground_parquet: str | os.PathLike[str] | None = None,
     flip: bool = False,
     tone: str = "photo",
+    context_px: int = 64,
 ) -> dict[str, Any]:
     """Run a trained U-Net on every face of a faces store and write ``prob``.
 
@@ -202,6 +242,13 @@ def predict_faces(
         checkpoint's ``photo_tone``; :func:`cubeseg.segmentation.tone.match_tone`), so that
         the scanner's camera looks like the photos; a checkpoint without ``photo_tone``
         sees the faces as they are. ``none``: always as they are.
+    context_px
+        Config ``inference.context_px``: each face of a view's horizontal ring (px, ny,
+        nx, py, or the four panorama tiles) is predicted with this many columns of its
+        left and right neighbours beside it, and cropped back, so that a stem cut by the
+        face's edge is seen whole (at most the face size; the top and bottom faces, and
+        faces of an incomplete ring, are predicted alone; with ``size: train`` every face
+        is). 0: each face alone.
 
     Returns
     -------
@@ -219,9 +266,10 @@ def predict_faces(
 
     Notes
     -----
-    Streams ``batch_size`` faces at a time: memory is about
-    ``batch_size * S^2 * (3 + 8 + 4)`` bytes of inputs plus the network's
-    activations (resnet18 U-Net at 512: roughly 0.3 GB per face on CPU).
+    Reads one view at a time (its F faces' inputs, ``F * S^2 * 4 * C`` bytes for C input
+    planes) and runs ``batch_size`` faces per forward pass, each ``S + 2 * context_px``
+    pixels wide: the network's activations dominate (resnet18 U-Net at 512: roughly 0.3
+    GB per face on CPU, a quarter more with the default context).
     """
     if size not in INFERENCE_SIZES:
         raise ConfigError(
@@ -234,6 +282,11 @@ def predict_faces(
     batch_size = int(batch_size)
     src, rgb_arr, _ = open_face_images(faces_zarr)
     n_views, n_faces, s = (int(v) for v in rgb_arr.shape[:3])
+    if isinstance(context_px, bool) or not isinstance(context_px, int) or context_px < 0:
+        raise ConfigError(
+            f"inference.context_px: got {context_px!r}; expected an integer >= 0, e.g. 64."
+        )
+    ring = ring_neighbours(src.attrs.get("faces", ()))
     ground = None if ground_parquet is None else _ground_flags(ground_parquet, src)
 
     t0 = time.perf_counter()
@@ -260,6 +313,7 @@ def predict_faces(
             predict = _FacePredictor(
                 model, size, int(settings["train_size"]), multiple, device, flip, ground,
                 channels, None if target is None else tuple(float(t) for t in target),
+                min(context_px, s),
             )  # fmt: skip
             progress = Progress(
                 f"predicting {os.path.basename(os.fspath(faces_zarr))}",
@@ -268,9 +322,10 @@ def predict_faces(
                 logger=log,
             )
             for v in range(n_views):
+                x, empty = predict.inputs(src, v)
                 for f0 in range(0, n_faces, batch_size):
                     f1 = min(f0 + batch_size, n_faces)
-                    prob_arr[v, f0:f1] = predict(src, v, f0, f1)
+                    prob_arr[v, f0:f1] = predict(x, empty, f0, f1, ring)
                     progress.update(f1 - f0)
             progress.close()
     seconds = time.perf_counter() - t0

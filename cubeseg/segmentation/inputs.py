@@ -15,6 +15,11 @@ network's input, for training and for inference alike, so the two can never diff
 
 The constants are fixed, not taken from the scan, so a network sees the same scale on
 every scan of a scanner.
+
+The four horizontal faces of a view (or the four panorama tiles) form a ring: the right
+edge of ``px`` is the left edge of ``ny``, row for row, and so on round to ``px`` again.
+:func:`ring_neighbours` finds each face's two neighbours, and :func:`ring_context` widens a
+face by the neighbours' edge columns, so that a stem cut by a face's edge is seen whole.
 """
 
 from __future__ import annotations
@@ -34,6 +39,9 @@ __all__ = [
     "check_channels",
     "face_inputs",
     "in_channels",
+    "RING_RIGHT",
+    "ring_context",
+    "ring_neighbours",
 ]
 
 #: The input channels a network may take, and how many image planes each one is.
@@ -43,6 +51,12 @@ INPUT_CHANNELS: tuple[str, ...] = tuple(CHANNEL_WIDTH)
 DEPTH_SCALE: tuple[float, float] = (2.5, 1.0)
 #: ``intensity`` plane = (intensity - offset) / scale.
 INTENSITY_SCALE: tuple[float, float] = (0.5, 0.25)
+#: The face whose left edge is each horizontal face's right edge (docs/projection.md: the
+#: faces look outwards, azimuth falling to the right).
+RING_RIGHT: dict[str, str] = {
+    **{"px": "ny", "ny": "nx", "nx": "py", "py": "px"},
+    **{"az0": "az270", "az270": "az180", "az180": "az90", "az90": "az0"},
+}
 
 
 def check_channels(channels: Sequence[str], what: str = "selftrain.channels") -> tuple[str, ...]:
@@ -119,3 +133,31 @@ def _scalar_plane(values: np.ndarray, empty: np.ndarray, name: str) -> np.ndarra
     out = (base - np.float32(offset)) / np.float32(scale)
     out[empty | ~np.isfinite(out)] = 0.0
     return out.astype(np.float32)
+
+
+def ring_neighbours(faces: Sequence[str]) -> list[tuple[int, int] | None]:
+    """For each face of a view, the indices (left, right) of its neighbours in the ring of
+    horizontal faces (:data:`RING_RIGHT`), or None for a face outside a complete ring (the
+    top and bottom faces, or a view that lacks one of the four)."""
+    names = [str(f) for f in faces]
+    pos = {name: i for i, name in enumerate(names)}
+    left = {right: name for name, right in RING_RIGHT.items()}
+    out: list[tuple[int, int] | None] = []
+    for name in names:
+        ring, step = [name], name
+        while step in RING_RIGHT and RING_RIGHT[step] in pos and RING_RIGHT[step] != name:
+            step = RING_RIGHT[step]
+            ring.append(step)
+        whole = name in RING_RIGHT and len(ring) == 4 and RING_RIGHT[ring[-1]] == name
+        out.append((pos[left[name]], pos[RING_RIGHT[name]]) if whole else None)
+    return out
+
+
+def ring_context(x: np.ndarray, neighbours: tuple[int, int], i: int, width: int) -> np.ndarray:
+    """Face ``i`` of ``x`` ((F, C, H, W) inputs of one view) widened by ``width`` columns of
+    its left and right neighbours' facing edges: (C, H, W + 2 * width)."""
+    if not 0 <= width <= x.shape[-1]:
+        raise ValueError(f"context width {width} is not within 0..{x.shape[-1]}")
+    left, right = neighbours
+    parts = [x[left][..., x.shape[-1] - width :], x[i], x[right][..., :width]]
+    return np.concatenate(parts, axis=-1)

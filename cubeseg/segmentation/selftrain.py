@@ -37,7 +37,12 @@ from cubeseg.errors import ConfigError, FormatError, ScanReadError
 from cubeseg.io.lasout import require_dimensions
 from cubeseg.io.stores import open_faces
 from cubeseg.progress import Progress
-from cubeseg.segmentation.inputs import check_channels, face_inputs, in_channels
+from cubeseg.segmentation.inputs import (
+    check_channels,
+    face_inputs,
+    in_channels,
+    ring_neighbours,
+)
 from cubeseg.segmentation.model import create_model, torch_compute
 from cubeseg.segmentation.tone import match_tone
 from cubeseg.segmentation.train import _write_outputs, load_model, network_settings
@@ -227,6 +232,11 @@ class SelfTrainSettings:
         the loss stay float32) where the processor computes it natively (a CUDA device
         that supports it, or a CPU with AVX512-BF16 or AMX), else in float32;
         ``bfloat16`` or ``float32`` force one. Inference is float32 either way.
+    ring_crops
+        A crop may run across the right edge of a face of the horizontal ring into its
+        neighbour (:func:`~cubeseg.segmentation.inputs.ring_neighbours`), as the faces
+        are seen at inference with ``inference.context_px``; False: each crop within one
+        face.
     seed
         Seeds the new input weights' order, the crops and the jitter.
     ema
@@ -246,6 +256,7 @@ class SelfTrainSettings:
     tone: bool = True
     color_jitter: bool = True
     precision: str = "auto"
+    ring_crops: bool = True
     seed: int = 0
     ema: float | None = 0.98
 
@@ -288,6 +299,7 @@ class _Faces:
     depth: np.ndarray | None  # (N, S, S) float32
     intensity: np.ndarray | None
     masks: np.ndarray  # (N, S, S) uint8 in {0, 1, IGNORE}
+    right: np.ndarray  # (N,) int64: the face to the right of each in its ring, or -1
 
 
 def _load_faces(
@@ -302,11 +314,17 @@ def _load_faces(
             f"selftrain: {len(faces_zarrs)} faces stores and {len(labeled)} labelled scans; "
             "expected one labelled scan per faces store, at least one."
         )
-    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("rgb", "index", "d", "i", "m")}
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in ("rgb", "index", "d", "i", "m", "r")}
+    first = 0
     for fz, lz in zip(faces_zarrs, labeled, strict=True):
         names = ["rgb", "point_index"] + [c for c in channels[1:]]
         faces = open_faces(fz, names)
         v, f, s = (int(x) for x in faces["point_index"].shape[:3])
+        ring = ring_neighbours(faces.attrs.get("faces", ()))
+        right = np.array([-1 if n is None else n[1] for n in ring] if len(ring) == f else [-1] * f)
+        views = first + f * np.arange(v)[:, None]
+        parts["r"].append(np.where(right < 0, -1, views + right).reshape(-1))
+        first += v * f
         parts["rgb"].append(np.asarray(faces["rgb"][...]).reshape(v * f, s, s, 3))
         parts["index"].append(np.asarray(faces["point_index"][...]).reshape(v * f, s, s))
         if "depth" in channels:
@@ -326,7 +344,7 @@ def _load_faces(
     def cat(key: str) -> np.ndarray | None:
         return np.concatenate(parts[key]) if parts[key] else None
 
-    return _Faces(cat("rgb"), cat("index"), cat("d"), cat("i"), cat("m"))  # type: ignore[arg-type]
+    return _Faces(cat("rgb"), cat("index"), cat("d"), cat("i"), cat("m"), cat("r"))  # type: ignore[arg-type]
 
 
 def _jitter(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -346,20 +364,29 @@ def _jitter(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def _batch(
     data: _Faces, cfg: SelfTrainSettings, rng: np.random.Generator
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Random crops (with a random left-right flip and tone) of random faces."""
+    """Random crops (with a random left-right flip and tone) of random faces; with
+    ``ring_crops`` a crop may run on into the face to the right in its ring."""
     n, s = data.index.shape[:2]
     c = min(cfg.crop, s)
     pick = rng.integers(0, n, cfg.batch_size)
     rows = rng.integers(0, s - c + 1, cfg.batch_size)
-    cols = rng.integers(0, s - c + 1, cfg.batch_size)
+    if cfg.ring_crops:
+        last = np.where(data.right[pick] >= 0, s - 1, s - c)  # the last first column
+        cols = rng.integers(0, last + 1)
+    else:
+        cols = rng.integers(0, s - c + 1, cfg.batch_size)
     flips = rng.random(cfg.batch_size) < 0.5
+
+    def crop(arr: np.ndarray, k: int, r: int, q: int) -> np.ndarray:
+        if q + c <= s:
+            return arr[k, r : r + c, q : q + c]
+        rest = arr[data.right[k], r : r + c, : q + c - s]
+        return np.concatenate([arr[k, r : r + c, q:], rest], axis=1)
 
     def crops(arr: np.ndarray | None) -> np.ndarray | None:
         if arr is None:
             return None
-        out = np.stack(
-            [arr[k, r : r + c, q : q + c] for k, r, q in zip(pick, rows, cols, strict=True)]
-        )
+        out = np.stack([crop(arr, k, r, q) for k, r, q in zip(pick, rows, cols, strict=True)])
         out[flips] = out[flips][:, :, ::-1]
         return out
 

@@ -230,6 +230,7 @@ properties:
       max_range_m: {type: ["null", number], exclusiveMinimum: 0, default: null, description: "pixels whose point is farther from the scanner than this are ignored by the loss (null: none)"}
       tone: {type: boolean, default: true, description: "the training faces get the teacher's tone correction (inference.tone), which the self-trained model's inference then applies too"}
       color_jitter: {type: boolean, default: true, description: "each crop gets a random tone (gamma, white balance, saturation), so the network does not learn one camera's colours"}
+      ring_crops: {type: boolean, default: true, description: "a crop may run across the right edge of a horizontal face into its neighbour in the ring (px, ny, nx, py), as inference.context_px shows the faces; false: each crop within one face"}
       ema: {type: ["null", number], minimum: 0, exclusiveMaximum: 1, default: 0.98, description: "the checkpoint keeps the exponential moving average of the weights over the steps, each step weighing 1 - ema (0.98: about the last 50 steps); null: the last step's weights"}
       precision: {type: string, enum: [auto, bfloat16, float32], default: auto, description: "auto: the training steps in bfloat16 (autocast; weights and loss float32) where the processor computes it natively (CUDA, or a CPU with AVX512-BF16 or AMX), else float32; bfloat16 or float32 force one"}
       seed: {type: integer, minimum: 0, default: 0, description: seed of the crops, the jitter and the new weights}
@@ -242,6 +243,7 @@ properties:
       batch_size: {type: integer, minimum: 1, default: 4, description: faces per inference batch}
       tone: {type: string, enum: [photo, none], default: photo, description: "photo: each face's colour channels are gamma-corrected onto the medians of the photos the network learnt from (the checkpoint's photo_tone), so another camera looks like the photos; none: the faces as they are"}
       flip: {type: boolean, default: false, description: "test-time augmentation: each face is also predicted mirrored left-right and the two probabilities are averaged (twice the time)"}
+      context_px: {type: integer, minimum: 0, default: 64, description: "each face of a view's horizontal ring (px, ny, nx, py) is predicted with this many columns of its left and right neighbours beside it and cropped back, so that a stem cut by a face's edge is seen whole; 0: each face alone"}
   reprojection:
     type: object
     additionalProperties: false
