@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument("--teacher", default="dataset2", help="the checkpoint the student starts from")
     ap.add_argument("--labels", nargs="+", default=["dataset2"])
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1, help="1: as the selftrain rule")
     ap.add_argument("--pseudo", action="store_true", help="only the pseudo-labels' IoU")
     ap.add_argument("--keep", type=Path, default=None, help="folder for the checkpoints")
     args = ap.parse_args()

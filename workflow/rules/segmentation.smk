@@ -87,7 +87,9 @@ rule selftrain:
         "results/benchmarks/selftrain/{selfmodel}/{heldout}.tsv"
     conda:
         "../envs/segmentation.yaml"
-    threads: 2
+    # one thread: the scans' jobs run side by side (a step on 2 threads is only 1.44x
+    # faster), and the checkpoints are the same with any -c
+    threads: 1
     resources:
         mem_mb=mem_mb_for("selftrain"),
         runtime=runtime_for("selftrain", selftrain_work),
