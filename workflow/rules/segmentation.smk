@@ -63,6 +63,11 @@ rule infer:
         "results/logs/infer/{net}/{scan}.log",
     benchmark:
         "results/benchmarks/infer/{net}/{scan}.tsv"
+    # the networks' labels feed the self-training: inference and reprojection go before
+    # the self-training, which goes before the inventories, overlays and figures; otherwise
+    # a scan's 1-thread selftrain job can hold a core while the 2-thread jobs that the
+    # other scan's selftrain waits for cannot start
+    priority: 2
     conda:
         "../envs/segmentation.yaml"
     threads: 2
@@ -85,6 +90,7 @@ rule selftrain:
         "results/logs/selftrain/{selfmodel}/{heldout}.log",
     benchmark:
         "results/benchmarks/selftrain/{selfmodel}/{heldout}.tsv"
+    priority: 1
     conda:
         "../envs/segmentation.yaml"
     # one thread: the scans' jobs run side by side (a step on 2 threads is only 1.44x
@@ -154,6 +160,7 @@ rule reproject:
         "results/logs/reproject/{model}/{scan}.log",
     benchmark:
         "results/benchmarks/reproject/{model}/{scan}.tsv"
+    priority: 2
     conda:
         (
             "../envs/pdal.yaml"
