@@ -70,7 +70,9 @@ rule infer:
     priority: 2
     conda:
         "../envs/segmentation.yaml"
-    threads: 2
+    # one thread: on two the network is hardly faster (the job's mean load was 100-105 %),
+    # and its probabilities are the same bit for bit
+    threads: 1
     resources:
         mem_mb=mem_mb_for("infer", face_pixels),
         runtime=runtime_for("infer", face_pixels),
