@@ -169,7 +169,9 @@ rule reproject:
             if config["reprojection"]["engine"] == "pdal"
             else "../envs/cubeseg.yaml"
         )
-    threads: 2
+    # one thread: the job's mean load on two was 110-118 %, and a 2-thread job cannot start
+    # while a 1-thread selftrain job holds one of two cores
+    threads: 1
     resources:
         mem_mb=mem_mb_for("reproject", spherical_points),
         runtime=runtime_for("reproject", spherical_points),

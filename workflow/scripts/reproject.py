@@ -14,7 +14,10 @@ from cubeseg.io.files import log_to_file
 
 log_to_file(snakemake.log[0])  # first: from here on a killed Snakemake stops this job
 
+from cubeseg import kernels  # noqa: E402
 from cubeseg.projection.reproject import ReprojectSettings, label_scan  # noqa: E402
+
+kernels.set_num_threads(int(snakemake.threads))
 
 label_scan(
     snakemake.input.parquet,
