@@ -44,8 +44,8 @@ import numpy as np
 
 from cubeseg.evaluation.metrics import image_iou
 from cubeseg.io.stores import open_faces
-from cubeseg.segmentation.infer import predict_inputs
-from cubeseg.segmentation.inputs import face_inputs, ring_context, ring_neighbours
+from cubeseg.segmentation.infer import predict_inputs, predict_with_context
+from cubeseg.segmentation.inputs import face_inputs, ring_neighbours
 from cubeseg.segmentation.selftrain import IGNORE, pseudo_masks, train_selftrain
 from cubeseg.segmentation.tone import match_tone, photo_tone
 from cubeseg.segmentation.train import load_model
@@ -99,12 +99,9 @@ def face_ious(
         extra = {c: np.asarray(faces[c][v], np.float32) for c in channels[1:]}
         x = face_inputs(rgb, idx, channels, **extra)
         for f in range(f_n):
-            if context_px and ring[f] is not None:
-                wide = ring_context(x, ring[f], f, context_px)[None]
-                prob = predict_inputs(model, wide, multiple=multiple)[0]
-                prob = prob[:, context_px : context_px + x.shape[-1]]
-            else:
-                prob = predict_inputs(model, x[f : f + 1], multiple=multiple)[0]
+            prob = predict_with_context(
+                lambda a: predict_inputs(model, a, multiple=multiple), x, f, f + 1, ring, context_px
+            )[0]
             out.append(image_iou(prob, np.asarray(faces["gt_mask"][v, f]), idx[f])[0])
     return out
 

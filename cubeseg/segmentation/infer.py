@@ -11,7 +11,7 @@ import logging
 import math
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,7 +33,13 @@ from cubeseg.segmentation.model import torch_compute
 from cubeseg.segmentation.tone import match_tone
 from cubeseg.segmentation.train import load_model
 
-__all__ = ["INFERENCE_SIZES", "predict_faces", "predict_images", "predict_inputs"]
+__all__ = [
+    "INFERENCE_SIZES",
+    "predict_faces",
+    "predict_images",
+    "predict_inputs",
+    "predict_with_context",
+]
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +115,32 @@ def predict_inputs(
     return prob.clamp_(0, 1).cpu().numpy().astype(np.float32)
 
 
+def predict_with_context(
+    images: Callable[[np.ndarray], np.ndarray],
+    x: np.ndarray,
+    f0: int,
+    f1: int,
+    ring: Sequence[tuple[int, int] | None],
+    width: int,
+) -> np.ndarray:
+    """Stem probabilities (f1 - f0, H, W) of faces ``f0:f1`` of one view's inputs ``x``
+    ((F, C, H, W)): each face of the horizontal ring (``ring``:
+    :func:`~cubeseg.segmentation.inputs.ring_neighbours`) widened by ``width`` columns of
+    its neighbours (:func:`~cubeseg.segmentation.inputs.ring_context`), run through
+    ``images`` (inputs (B, C, H, W') -> probabilities (B, H, W')) and cropped back; the
+    other faces, and every face with ``width`` 0, alone."""
+    wide = [f for f in range(f0, f1) if width and f < len(ring) and ring[f] is not None]
+    alone = [f for f in range(f0, f1) if f not in wide]
+    s = x.shape[-1]
+    prob = np.empty((f1 - f0, *x.shape[2:]), np.float32)
+    if wide:
+        strips = np.stack([ring_context(x, ring[f], f, width) for f in wide])  # type: ignore[arg-type]
+        prob[[f - f0 for f in wide]] = images(strips)[:, :, width : width + s]
+    if alone:
+        prob[[f - f0 for f in alone]] = images(x[alone])
+    return prob
+
+
 def _ground_flags(ground_parquet: str | os.PathLike[str], faces: Any) -> np.ndarray:
     """The ground flag of every point of the faces store's scan, from the ground file."""
     from cubeseg.io.stores import read_ground
@@ -182,15 +214,7 @@ class _FacePredictor:
         """Faces ``f0:f1`` of a view's inputs ``x`` (:meth:`inputs`); ``ring``: each face's
         neighbours (:func:`~cubeseg.segmentation.inputs.ring_neighbours`)."""
         width = self.context if self.size == "native" else 0
-        wide = [f for f in range(f0, f1) if width and f < len(ring) and ring[f] is not None]
-        alone = [f for f in range(f0, f1) if f not in wide]
-        s = x.shape[-1]
-        prob = np.empty((f1 - f0, *x.shape[2:]), np.float32)
-        if wide:
-            strips = np.stack([ring_context(x, ring[f], f, width) for f in wide])  # type: ignore[arg-type]
-            prob[[f - f0 for f in wide]] = self._images(strips)[:, :, width : width + s]
-        if alone:
-            prob[[f - f0 for f in alone]] = self._images(x[alone])
+        prob = predict_with_context(self._images, x, f0, f1, ring, width)
         prob[empty[f0:f1]] = np.nan
         return prob
 

@@ -64,9 +64,8 @@ rule infer:
     benchmark:
         "results/benchmarks/infer/{net}/{scan}.tsv"
     # the networks' labels feed the self-training: inference and reprojection go before
-    # the self-training, which goes before the inventories, overlays and figures; otherwise
-    # a scan's 1-thread selftrain job can hold a core while the 2-thread jobs that the
-    # other scan's selftrain waits for cannot start
+    # the self-training, which goes before the inventories, overlays and figures, so that
+    # every scan's selftrain job can start as soon as possible (docs/cluster.md)
     priority: 2
     conda:
         "../envs/segmentation.yaml"
