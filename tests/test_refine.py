@@ -233,7 +233,8 @@ def test_a_pole_cut_by_a_height_band_ends_at_its_strip(monkeypatch):
     """A pole 3 m away labelled up to 1.8 m, which the 3 m height bands cut at 1.0 m into a
     tall piece and a short strip, and which goes on unlabelled to 2.55 m (the network's
     faces end below its top): the open-top test looks above the strip, where the rays pass
-    over the pole. Above the tall piece alone, its own unlabelled top hides the sky."""
+    over the pole. Above the tall piece alone, its own unlabelled top hides the sky (unless
+    ``follow_top`` follows the pole up through it)."""
     from cubeseg.pointcloud import refine
 
     rng = np.random.default_rng(12)
@@ -247,8 +248,50 @@ def test_a_pole_cut_by_a_height_band_ends_at_its_strip(monkeypatch):
     assert not out.any() and counts["rejected_open_top"] == 1, counts
     assert counts["joined"] >= 1  # the strip joined the tall piece
     monkeypatch.setattr(refine, "_COLUMN_GAP_M", -np.inf)  # the tall piece's top alone
-    out, _, counts = refine_stems(xyz, label, height_m=height)
+    out, _, counts = refine_stems(xyz, label, RefineSettings(follow_top=False), height_m=height)
     assert out[label == 1].all() and counts["rejected_open_top"] == 0, counts
+    out, _, counts = refine_stems(xyz, label, height_m=height)
+    assert not out.any() and counts["rejected_open_top"] == 1, counts
+
+
+def _near_column(rng, top_z, crown=False):
+    """A column 3 m from the scanner from z = -1.5 up to ``top_z``, labelled up to the
+    horizontal faces' edge (45 degrees: z < 2.9), a wall 25 m behind it up to 60 degrees of
+    elevation, and with ``crown`` foliage around the column from 3.5 m up."""
+    column = _cylinder(rng, 0, 3, -1.5, top_z, r=0.07, n=8000)
+    behind = _wall(rng, -6, 6, 25, 26, -1.5, 43.0, 60000)
+    parts = [column, behind]
+    if crown:
+        parts.append(rng.normal([0, 3, 5.5], [0.8, 0.8, 1.2], (20000, 3)))
+    xyz = np.vstack(parts)
+    on_column = np.zeros(len(xyz), bool)
+    on_column[:8000] = True
+    label = (on_column & (xyz[:, 2] < 2.9)).astype(np.uint8)
+    return xyz, label, (xyz[:, 2] + 1.5).astype(np.float32), on_column
+
+
+def test_a_pole_beside_the_scanner_ends_above_the_faces_edge():
+    """A pole 3 m away, labelled up to the faces' edge (45 degrees) and scanned on up to
+    its top at 4.4 m (56 degrees): above the labels its own unlabelled points hide the sky.
+    ``follow_top`` follows it through them to its top and looks just above it, in the
+    field of view (up to 59 degrees): it is seen through, a pole. Without, it is kept."""
+    rng = np.random.default_rng(13)
+    xyz, label, height, on = _near_column(rng, 4.4)
+    out, _, counts = refine_stems(xyz, label, height_m=height)
+    assert not out.any() and counts["rejected_open_top"] == 1, counts
+    out, _, counts = refine_stems(xyz, label, RefineSettings(follow_top=False), height_m=height)
+    assert out[label == 1].all() and counts["rejected_open_top"] == 0, counts
+
+
+def test_a_stem_beside_the_scanner_followed_into_its_crown_or_out_of_view_is_kept():
+    """The same column as a tree's stem: followed up into its crown's foliage it does not
+    stand free; followed bare up to the field of view's edge (5.4 m, 61 degrees) nothing
+    above it was looked at. Both are kept."""
+    rng = np.random.default_rng(14)
+    for top_z, crown in ((8.0, True), (5.4, False)):
+        xyz, label, height, on = _near_column(rng, top_z, crown=crown)
+        out, _, counts = refine_stems(xyz, label, height_m=height)
+        assert out[label == 1].all() and counts["rejected_open_top"] == 0, (top_z, counts)
 
 
 def test_a_stem_seen_only_above_something_nearer_is_kept():

@@ -50,6 +50,7 @@ from cubeseg.pointcloud.sight import (
     Stations,
     _LazySight,
     _SightIndex,  # noqa: F401 - where benchmarks and tests find it
+    column_end,
     line_of_sight,
     occluded_below,
     open_above,
@@ -228,7 +229,10 @@ def refine_stems(
     ok = shaped & grounded[group]
     n_open = 0
     if cfg.open_top_share is not None and ok.any():
-        ended = _open_tops(sight, feats, group, ok, cfg.open_top_share, cfg.min_height_m)
+        ended = _open_tops(
+            sight, feats, group, ok, cfg.open_top_share, cfg.min_height_m,
+            (xyz, sel, inst) if cfg.follow_top else None,
+        )  # fmt: skip
         n_open = int(ended.size)
         ok &= ~np.isin(group, ended)
     del sight  # its indices (4 bytes a point), before the instance ids are made
@@ -402,6 +406,7 @@ def _open_tops(
     ok: np.ndarray,
     open_top_share: float,
     min_height_m: float,
+    pieces: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """The groups among the kept stems (``ok``, a mask of pieces) that end in free space
     (poles, posts): the top of each one's highest piece was seen through
@@ -413,13 +418,73 @@ def _open_tops(
     the top of the column that goes on from there: a piece of the group that starts
     within ``_COLUMN_GAP_M`` of the top lifts it to its own top (a pole cut by a height
     band into a tall piece and a strip above it ends at the strip's top; a strip under a
-    tree's apex lies metres above the rest of the stem)."""
+    tree's apex lies metres above the rest of the stem).
+
+    With ``pieces`` (the cloud, the rows of its stem points and their pieces:
+    ``follow_top``), a column the test keeps is followed on up through the cloud's
+    unlabelled points (:func:`cubeseg.pointcloud.sight.column_end`); where it stands free
+    and goes on, the line of sight just above where it ends is looked at in fine steps
+    (a pole near the scanner, labelled up to the faces' edge, has its top above it)."""
     tall = ok & (feats["z_extent"] >= min_height_m)
     top = ok & (tall | ~np.isin(group, group[tall]))
     piece = _extreme_piece(np.flatnonzero(top), group, feats["z_max"], lowest=False)
     z_top = _column_tops(feats, group, ok, piece)
-    share = open_above(sight.indices, feats["centroid"][piece], feats["axis"][piece], z_top)
-    return group[piece[share >= open_top_share]]
+    centroid, axis = feats["centroid"][piece], feats["axis"][piece]
+    ended = np.nan_to_num(open_above(sight.indices, centroid, axis, z_top)) >= open_top_share
+    if pieces is not None and not ended.all():
+        rest = np.flatnonzero(~ended)
+        radius = _piece_radius(*pieces, feats, piece[rest])
+        end, free = column_end(sight.indices, centroid[rest], axis[rest], z_top[rest], radius)
+        on = free & (end > z_top[rest] + _FOLLOW_MIN_M)
+        if on.any():
+            i = rest[on]
+            share = open_above(
+                sight.indices, centroid[i], axis[i], end[on], step_m=_FINE_STEP_M,
+                reach_m=_FINE_REACH_M, half_width_m=_FINE_HALF_WIDTH_M, min_known=_FINE_KNOWN,
+                min_half_angle=_FINE_HALF_ANGLE,
+            )  # fmt: skip
+            ended[i] = np.nan_to_num(share) >= open_top_share
+    return group[piece[ended]]
+
+
+#: The fine look above a followed column's end (``follow_top``): samples every
+#: ``_FINE_STEP_M`` up to ``_FINE_REACH_M`` above it, on a line of sight ``_FINE_HALF_WIDTH_M``
+#: wide (a free column's axis is where its points are), judged where ``_FINE_KNOWN`` of
+#: them lie in the field of view; a column is followed when it goes on ``_FOLLOW_MIN_M``.
+_FINE_STEP_M, _FINE_REACH_M, _FINE_HALF_WIDTH_M, _FINE_KNOWN = 0.1, 1.5, 0.05, 3
+#: ... and at least this half-angle (radians; three steps of a 0.1-degree scan): farther
+#: away a line of 0.05 m would pass between the scan's points.
+_FINE_HALF_ANGLE = np.radians(0.3)
+_FOLLOW_MIN_M = 0.2
+
+
+def _piece_radius(
+    xyz: np.ndarray,
+    rows: np.ndarray,
+    inst: np.ndarray,
+    feats: dict[str, np.ndarray],
+    piece: np.ndarray,
+) -> np.ndarray:
+    """``(len(piece),)`` the median horizontal distance of each piece's points (``rows`` of
+    ``xyz``, of piece ``inst``) from its axis at their height."""
+    slot = np.full(feats["n"].size, -1, dtype=np.int64)
+    slot[piece] = np.arange(piece.size)
+    j = slot[np.where(inst >= 0, inst, 0)]
+    j[inst < 0] = -1
+    mine = j >= 0
+    j, p = j[mine], xyz[rows[mine]]
+    c, a = feats["centroid"][piece][j], feats["axis"][piece][j]
+    a = a / np.maximum(a[:, 2:3], 1e-6)
+    rel = p - (c + (p[:, 2] - c[:, 2])[:, None] * a)
+    d = np.hypot(rel[:, 0], rel[:, 1])
+    order = np.lexsort((d, j))
+    j, d = j[order], d[order]
+    first = np.searchsorted(j, np.arange(piece.size))
+    n = np.bincount(j, minlength=piece.size)
+    out = np.zeros(piece.size)
+    has = n > 0
+    out[has] = d[first[has] + (n[has] - 1) // 2]
+    return out
 
 
 #: Pieces of a stem that start within this of another's top continue its column (m; one

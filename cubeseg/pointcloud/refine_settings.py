@@ -35,6 +35,12 @@ class RefineSettings:
         highest piece was seen through (:func:`cubeseg.pointcloud.sight.open_above`): it
         ends in free space, as a pole or a post does, while a tree's stem goes on into its
         upper stem and crown. ``None`` skips the test.
+    follow_top
+        The open-top test follows a stem it keeps on up through the cloud's unlabelled
+        points (:func:`cubeseg.pointcloud.sight.column_end`) and, where the column stands
+        free and ends, looks just above that end in fine steps (a pole beside the
+        scanner, labelled up to the faces' 45 degrees, has its top higher up). ``False``:
+        the labels' top alone.
     join_short
         Pieces shorter than ``min_height_m`` that pass the tilt and elongation tests are
         joined as the others are, and pass the height test when the pieces of their joined
@@ -56,6 +62,7 @@ class RefineSettings:
     occluded_share: float = 0.7
     open_top_share: float | None = 0.5
     join_short: bool = True
+    follow_top: bool = True
 
     @classmethod
     def from_config(cls, settings: Mapping[str, Any]) -> RefineSettings:
@@ -68,7 +75,8 @@ class RefineSettings:
         ``refinement.enabled: false``)."""
         return cls(min_points=1, min_height_m=0.0, max_tilt_deg=90.0, min_elongation=1.0,
                    max_base_height_m=None, join_distance_m=None, band_m=None,
-                   occluded_base=False, open_top_share=None, join_short=False)  # fmt: skip
+                   occluded_base=False, open_top_share=None, join_short=False,
+                   follow_top=False)  # fmt: skip
 
 
 #: Settings of the refinement (config ``refinement``) and their defaults.

@@ -24,7 +24,7 @@ from cubeseg import kernels
 from cubeseg.memory import trim
 from cubeseg.pointcloud.arrays import finite_rows, grouped, in_threads
 
-__all__ = ["Stations", "line_of_sight", "occluded_below", "open_above"]
+__all__ = ["Stations", "column_end", "line_of_sight", "occluded_below", "open_above"]
 
 #: Points per block where a whole-scan pass needs temporaries (bounds their memory).
 _BLOCK = 1 << 20
@@ -267,12 +267,15 @@ def line_of_sight(
     origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
     half_width_m: float = 0.1,
     margin_m: float = 0.5,
+    min_half_angle: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """What the scanner saw along its line of sight to each sample point.
 
     Scan points within ``half_width_m`` of the line (at the sample's range) are looked
     at: those whose direction from the scanner lies within ``theta = half_width_m / range``
-    of the sample's (chord of the unit directions at most ``2 sin(theta / 2)``). Returns two
+    of the sample's (chord of the unit directions at most ``2 sin(theta / 2)``), and at
+    least ``min_half_angle`` radians (a line narrower than the scan's spacing between
+    points would pass between them: seen through where a surface is). Returns two
     ``(S,)`` bool arrays: ``hidden`` (such a point lies at least ``margin_m`` nearer than
     the sample: something in front hides it) and ``surface`` (one lies within ``margin_m``
     of the sample's range: there is a surface there). A sample that is neither was seen
@@ -292,7 +295,7 @@ def line_of_sight(
     if s.shape[0] == 0 or index.order.size == 0:
         return hidden, surface
     rng = np.linalg.norm(s, axis=1)
-    theta = half_width_m / np.maximum(rng, 1e-6)
+    theta = np.maximum(half_width_m / np.maximum(rng, 1e-6), min_half_angle)
     az_s, el_s = _directions(s)
     # The cone's azimuth span: theta / cos(elevation) at most (twice that is taken), all
     # azimuths where the cone reaches a pole.
@@ -379,7 +382,10 @@ def _in_view(index: _SightIndex, samples: np.ndarray) -> np.ndarray:
 
 
 def _seen_through(
-    indices: list[_SightIndex], samples: np.ndarray, half_width_m: float
+    indices: list[_SightIndex],
+    samples: np.ndarray,
+    half_width_m: float,
+    min_half_angle: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(S,)`` bool each: the samples seen through (by one station at least, in its field
     of view, neither hidden from it nor on a surface, while no station has a surface
@@ -393,7 +399,9 @@ def _seen_through(
         open_ = np.flatnonzero(~surface)
         if open_.size == 0:
             continue
-        hidden, surface[open_] = line_of_sight(index, samples[open_], half_width_m=half_width_m)
+        hidden, surface[open_] = line_of_sight(
+            index, samples[open_], half_width_m=half_width_m, min_half_angle=min_half_angle
+        )
         through[open_] |= view[open_] & ~hidden & ~surface[open_]
     return through & ~surface, known
 
@@ -452,6 +460,8 @@ def open_above(
     step_m: float = 0.5,
     reach_m: float = 2.0,
     half_width_m: float = 0.15,
+    min_known: int | None = None,
+    min_half_angle: float = 0.0,
 ) -> np.ndarray:
     """Share of each piece's axis above its top that the scanner saw through.
 
@@ -466,7 +476,10 @@ def open_above(
     Samples above the scan's highest return (beyond the scanner's field of view, less
     1 degree) are not counted. Returns ``(K,)`` shares in [0, 1], NaN where fewer than
     two samples, or fewer than half of them, are within the field of view (such a stem
-    is kept: too little of it can be judged).
+    is kept: too little of it can be judged); with ``min_known``, where fewer than that
+    many are (a top just under the field of view's edge, looked at in fine steps).
+    ``min_half_angle``: the line of sight's least half-width in radians
+    (:func:`line_of_sight`).
 
     ``xyz`` is as for :func:`occluded_below`: a scan's points, an index, or one index per
     station. With several stations a sample is seen through when at least one station saw
@@ -476,16 +489,150 @@ def open_above(
     """
     indices = _sight_indices(xyz, origin)
     samples, who = _axis_samples(centroid, axis, z_max + step_m, z_max + reach_m, step_m)
-    through, known = _seen_through(indices, samples, half_width_m)
+    through, known = _seen_through(indices, samples, half_width_m, min_half_angle)
     k = centroid.shape[0]
     n_s = np.bincount(who, weights=known, minlength=k)
     n_t = np.bincount(who, weights=through, minlength=k)
     share = np.full(k, np.nan)
     # Judge only where at least half of the samples, and two, lie within the field of view.
     n_all = np.bincount(who, minlength=k)
-    has = (n_s >= 2) & (2 * n_s >= n_all)
+    has = (n_s >= 2) & (2 * n_s >= n_all) if min_known is None else n_s >= min_known
     share[has] = n_t[has] / n_s[has]
     return share
+
+
+def column_end(
+    xyz: Sight,
+    centroid: np.ndarray,
+    axis: np.ndarray,
+    z_top: np.ndarray,
+    radius_m: np.ndarray,
+    *,
+    origin: np.ndarray | tuple[float, float, float] = (0.0, 0.0, 0.0),
+    reach_m: float = 3.0,
+    gap_m: float = 0.3,
+    core_m: float = 0.1,
+    shell_m: float = 0.5,
+    max_shell_share: float = 0.1,
+    stage_m: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Where each stem's column ends above ``z_top`` among all the cloud's points, and
+    whether it stands free there.
+
+    The network labels only what its faces saw (the four horizontal faces end at 45
+    degrees of elevation): a pole near the scanner is labelled up to that edge, and its
+    top, higher up, was scanned but never judged. From ``z_top`` the column is followed
+    up its axis through every point within ``radius_m + core_m`` of it, each within
+    ``gap_m`` above the last, at most ``reach_m`` up. It stands free when, in every
+    ``stage_m`` of the followed part, the points in the shell ``shell_m`` wider around it
+    are at most ``max_shell_share`` of the column's own: a tree's stem runs into its
+    crown's foliage, a pole into free space. A column is followed a stage at a time, and
+    one that does not stand free in a stage is not followed further (the cost: the points
+    around the columns' first stage, and around the free ones' further stages).
+
+    ``xyz`` is as for :func:`occluded_below` (a scan's points, an index, or one per
+    station). Returns ``(K,)`` the height (z) the column reaches (``z_top`` where no
+    point follows) and ``(K,)`` bool, free (False where no point follows).
+    """
+    indices = _sight_indices(xyz, origin)
+    k = centroid.shape[0]
+    end = np.asarray(z_top, dtype=np.float64).copy()
+    free = np.ones(k, dtype=bool)
+    followed = np.zeros(k, dtype=bool)
+    a = axis / np.maximum(axis[:, 2:3], 1e-6)  # unit height along the axis
+    radius = np.asarray(radius_m, dtype=np.float64)
+    limit = end + reach_m
+    alive = np.arange(k)
+    while alive.size:
+        lo = end[alive]
+        hi = np.minimum(lo + stage_m, limit[alive])
+        h, d, who = _around_axis(indices, centroid[alive], a[alive], lo, hi,
+                                 radius[alive] + core_m + shell_m)  # fmt: skip
+        core = d <= radius[alive][who] + core_m
+        n_in = alive.size
+        reach, n_core = _follow(h[core], who[core], lo, gap_m, n_in)
+        shell = ~core & (h <= reach[who])
+        n_shell = np.bincount(who[shell], minlength=n_in)
+        went = n_core > 0
+        ok = went & (n_shell <= max_shell_share * n_core)
+        end[alive[went]] = reach[went]
+        followed[alive[went]] = True
+        free[alive[went & ~ok]] = False
+        # On to the next stage: free columns that reached the stage's top (within gap_m).
+        on = ok & (reach >= hi - gap_m) & (hi < limit[alive])
+        alive = alive[on]
+    return end, free & followed
+
+
+def _around_axis(
+    indices: list[_SightIndex],
+    centroid: np.ndarray,
+    a: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    outer: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The points of every station within ``outer`` (horizontally) of each axis (through
+    ``centroid``, ``a`` per unit of height) between heights ``lo`` and ``hi``: their
+    heights, their distances from the axis and the axis of each."""
+    hs, ds, whos = [], [], []
+    p_lo = centroid + (lo - centroid[:, 2])[:, None] * a
+    p_hi = centroid + (hi - centroid[:, 2])[:, None] * a
+    for index in indices:
+        r0, r1 = p_lo - index.origin, p_hi - index.origin
+        horiz = np.hypot(r0[:, 0], r0[:, 1])
+        drift = np.hypot(*(r1 - r0)[:, :2].T)
+        wide = outer + drift
+        az, _ = _directions(r0)
+        az_half = np.where(horiz > wide, np.arcsin(np.minimum(wide / np.maximum(horiz, 1e-9), 1.0)),
+                           np.pi)  # fmt: skip
+        # The elevations of the box's corners: nearest and farthest, lowest and highest.
+        near, far = np.maximum(horiz - wide, 1e-6), horiz + wide
+        els = np.arctan2(np.stack([r0[:, 2], r0[:, 2], r1[:, 2], r1[:, 2]]),
+                         np.stack([near, far, near, far]))  # fmt: skip
+        el_lo, el_hi = els.min(axis=0), els.max(axis=0)
+        el_lo[horiz <= wide] = np.minimum(el_lo, np.arctan2(r0[:, 2], 1e-6))[horiz <= wide]
+        el_hi[horiz <= wide] = np.pi / 2
+        q, first, length = index.runs(az, 0.5 * (el_lo + el_hi), az_half, 0.5 * (el_hi - el_lo))
+        if q.size == 0:
+            continue
+        who, point = np.repeat(q, length), index.points_of(first, length)
+        pts = index.xyz[point]
+        h = pts[:, 2]
+        rel = pts - (centroid[who] + (h - centroid[who, 2])[:, None] * a[who])
+        d = np.hypot(rel[:, 0], rel[:, 1])
+        keep = (h > lo[who]) & (h <= hi[who]) & (d <= outer[who])
+        hs.append(h[keep])
+        ds.append(d[keep])
+        whos.append(who[keep])
+    if not hs:
+        return np.empty(0), np.empty(0), np.empty(0, dtype=np.int64)
+    return np.concatenate(hs), np.concatenate(ds), np.concatenate(whos)
+
+
+def _follow(
+    h: np.ndarray, who: np.ndarray, lo: np.ndarray, gap_m: float, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per column: the highest of its points ``h`` (of column ``who``) reached from ``lo``
+    up through points each within ``gap_m`` above the last, and how many were passed."""
+    order = np.lexsort((h, who))
+    h, who = h[order], who[order]
+    steps = np.empty_like(h)
+    steps[1:] = h[1:] - h[:-1]
+    first = np.ones(h.size, dtype=bool)
+    first[1:] = who[1:] != who[:-1]
+    steps[first] = h[first] - lo[who[first]]
+    start = np.searchsorted(who, np.arange(k))
+    pos = np.arange(h.size) - start[who]
+    n = np.bincount(who, minlength=k)
+    cut = np.full(k, np.iinfo(np.int64).max)
+    gap = steps > gap_m
+    np.minimum.at(cut, who[gap], pos[gap])
+    n = np.minimum(n, cut)
+    reach = lo.astype(np.float64).copy()
+    has = n > 0
+    reach[has] = h[start[has] + n[has] - 1]
+    return reach, n
 
 
 class _LazySight:

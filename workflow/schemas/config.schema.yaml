@@ -294,6 +294,7 @@ properties:
       occluded_base: {type: boolean, default: true, description: "a stem seen only from above max_base_height_m is kept when at least occluded_share of the line of sight to its axis below is hidden by nearer points"}
       occluded_share: {type: number, minimum: 0, maximum: 1, default: 0.7, description: "share of the samples below such a stem that must be hidden"}
       open_top_share: {type: ["null", number], exclusiveMinimum: 0, maximum: 1, default: 0.5, description: "a stem is rejected when at least this share of its axis in the 2 m above its top was seen through (a pole or post ends in free space; null: no test)"}
+      follow_top: {type: boolean, default: true, description: "the open-top test follows a kept stem's column up through the unlabelled points above its labels and, where it stands free and ends there (a pole beside the scanner whose top is above the faces' 45 degrees), looks just above that end"}
       join_short: {type: boolean, default: true, description: "pieces shorter than min_height_m that pass the tilt and elongation tests are joined too, and pass the height test when their joined stem spans min_height_m (false: rejected before the joining)"}
       complete: {type: boolean, default: true, description: "label the points inside each kept stem's cylinders that the network missed"}
       radius_tolerance_m: {type: number, minimum: 0, default: 0.15, description: "completion: a point joins a stem piece within its radius plus this"}
