@@ -171,3 +171,26 @@ def test_stations_are_checked():
     settings = RefineSettings(min_points=1, occluded_base=False, open_top_share=None)
     _, _, counts = refine_stems(xyz[:3], np.ones(3, np.uint8), settings, stations=st)
     assert counts["instances"] == 3
+
+
+def test_a_pole_beside_one_station_is_followed_to_its_top():
+    """A pole 3 m from A, labelled from A up to A's 45 degrees (z < 4.5), its top at 5.9 m
+    (56 degrees from A); B, 9 m away, sees it only up to 2.6 m over a wall. The column is
+    followed through A's unlabelled points to its top, and A sees through just above it
+    while B's line of sight there is hidden: a pole. Without ``follow_top``, kept."""
+    rng = np.random.default_rng(25)
+    parts = [
+        (0, _half_cylinder(rng, 3.0, 0.0, 4.5, A, r=0.07, n=6000), 1),
+        (0, _half_cylinder(rng, 3.0, 4.5, 5.9, A, r=0.07, n=2000), 0),
+        (0, _box(rng, [25, -8, 0], [26, 8, 46], 60000), 0),  # what A's rays past it hit
+        (1, _half_cylinder(rng, 3.0, 0.0, 2.6, B, r=0.07, n=3000), 1),
+        (1, _box(rng, [8.0, -3, 2.0], [8.2, 3, 12.0], 20000), 0),  # B's wall
+    ]
+    xyz, label, station = _cloud(parts)
+    stations = Stations(origins=[A, B], index=station)
+    out, _, counts = _refine(xyz, label, stations=stations)
+    assert not out.any() and counts["rejected_open_top"] == 1, counts
+    out, _, counts = _refine(
+        xyz, label, settings=RefineSettings(follow_top=False), stations=stations
+    )
+    assert out[label == 1].all() and counts["rejected_open_top"] == 0, counts
