@@ -259,6 +259,11 @@ def test_label_merged_refuses_viewpoints_of_another_cloud(files, tmp_path) -> No
         label_merged(["a", "b"], files.labeled, files.sphericals[:2], files.merged, out)
     with pytest.raises(ConfigError, match="not unique"):
         label_merged(["a", "a"], files.labeled[:2], files.sphericals[:2], files.merged, out)
+    with pytest.raises(
+        ValueError, match=r"merged cloud .*merged\.laz: the cloud spans .* too many"
+    ):
+        label_merged(["vp0", "vp1", "vp2"], files.labeled, files.sphericals, files.merged, out,
+                     PlotSettings(voxel_m=1e-9))  # fmt: skip
     assert not out.exists()
 
 

@@ -320,7 +320,11 @@ def label_plot(
     trim()  # the readers' freed buffers
     xyz, station, ground, height = pts.xyz, pts.station, pts.ground, pts.height
     steps.update(1, note="fusing the stations' probabilities")
-    fused = fuse_probabilities(xyz, pts.prob, cfg.voxel_m)
+    try:
+        fused = fuse_probabilities(xyz, pts.prob, cfg.voxel_m)
+    except ValueError as e:  # the cubes do not fit: name the plot's files
+        names = ", ".join(str(p) for p in labeled)
+        raise ValueError(f"plot {out_path} (stations {names}): {e}") from None
     t = float(cfg.threshold)
     counts: dict[str, Any] = {
         "scanners": scanners.tolist(),

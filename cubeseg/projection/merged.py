@@ -307,7 +307,10 @@ def label_merged(
     xyz = read_station_columns(merged_laz, [])["xyz"]
     xyz[~valid] = np.nan  # valid in no viewpoint: never stem
     del valid
-    fused = fuse_probabilities(xyz, point, cfg.voxel_m)
+    try:
+        fused = fuse_probabilities(xyz, point, cfg.voxel_m)
+    except ValueError as e:  # the cubes do not fit: name the merged cloud
+        raise ValueError(f"merged cloud {merged_laz}: {e}") from None
     t = float(cfg.threshold)
     with np.errstate(invalid="ignore"):
         counts["n_changed"] = int(np.count_nonzero((point >= t) != (fused >= t)))
