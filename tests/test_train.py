@@ -239,3 +239,29 @@ def test_validation_iou_of_an_empty_union_is_nan() -> None:
     assert math.isfinite(loss) and math.isnan(iou)
     masks[2, 0, :2] = 1  # a stem the model misses: IoU 0
     assert _evaluate(Background(), images, masks, [0, 2], 2, torch.device("cpu"))[1] == 0.0
+
+
+def test_bfloat16_training_is_recorded_and_gives_a_float32_checkpoint(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """``model.precision: bfloat16``: the steps run in bfloat16 (another loss than float32's
+    on the same seed), the checkpoint says so and holds float32 weights that load and
+    predict as any other; the default is float32; a bad value is refused before training."""
+    kw = dict(**TINY, epochs=1, batch_size=8, learning_rate=0.01, val_fraction=0.25, seed=3)
+    low = train_model(tiny_dataset, tmp_path / "b.pt", TrainSettings(**kw, precision="bfloat16"))
+    full = train_model(tiny_dataset, tmp_path / "f.pt", TrainSettings(**kw))
+    assert low["history"][0]["train_loss"] != full["history"][0]["train_loss"]
+    ck = torch.load(tmp_path / "b.pt", weights_only=True)
+    assert ck["settings"]["precision"] == "bfloat16"
+    assert ck["settings"]["training_dtype"] == "bfloat16"
+    assert all(v.dtype in (torch.float32, torch.int64) for v in ck["state_dict"].values())
+    assert torch.load(tmp_path / "f.pt", weights_only=True)["settings"]["training_dtype"] == (
+        "float32"
+    )
+    model, _ = load_model(tmp_path / "b.pt")
+    with torch.no_grad():
+        y = model(torch.rand(1, 3, 64, 64))
+    assert y.dtype == torch.float32 and torch.isfinite(y).all()
+    with pytest.raises(ConfigError, match="model.precision: got 'half'"):
+        train_model(tiny_dataset, tmp_path / "h.pt", TrainSettings(**kw, precision="half"))
+    assert not (tmp_path / "h.pt").exists()

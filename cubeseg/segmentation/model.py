@@ -36,12 +36,15 @@ from cubeseg.errors import ConfigError, WeightsUnavailableError
 __all__ = [
     "IMAGENET_MEAN",
     "IMAGENET_STD",
+    "PRECISIONS",
     "create_model",
     "hf_hub_cache_dir",
     "imagenet_weights_cache_path",
     "imagenet_weights_url",
+    "native_bfloat16",
     "normalize",
     "torch_compute",
+    "training_dtype",
     "valid_encoders",
 ]
 
@@ -196,6 +199,31 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     if enc:
         state = enc
     return dict(state)
+
+
+#: Values of ``model.precision`` and ``selftrain.precision``.
+PRECISIONS = ("auto", "bfloat16", "float32")
+
+
+def native_bfloat16(device: torch.device) -> bool:
+    """Whether ``device`` computes bfloat16 natively (CUDA: ``is_bf16_supported``; CPU:
+    AVX512-BF16 or AMX, as PyTorch detects them), so that autocast speeds training up
+    rather than emulating it."""
+    if device.type == "cuda":
+        return bool(torch.cuda.is_bf16_supported())
+    for probe in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
+        fn = getattr(torch.cpu, probe, None)
+        if fn is not None and bool(fn()):
+            return True
+    return False
+
+
+def training_dtype(precision: str, device: torch.device) -> torch.dtype:
+    """The autocast dtype of a ``precision`` setting (``model.precision``,
+    ``selftrain.precision``) on ``device``."""
+    if precision == "bfloat16" or (precision == "auto" and native_bfloat16(device)):
+        return torch.bfloat16
+    return torch.float32
 
 
 def create_model(

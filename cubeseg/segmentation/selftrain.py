@@ -43,7 +43,13 @@ from cubeseg.segmentation.inputs import (
     in_channels,
     ring_neighbours,
 )
-from cubeseg.segmentation.model import create_model, torch_compute
+from cubeseg.segmentation.model import (
+    PRECISIONS,
+    create_model,
+    native_bfloat16,
+    torch_compute,
+    training_dtype,
+)
 from cubeseg.segmentation.tone import match_tone
 from cubeseg.segmentation.train import _write_outputs, load_model, network_settings
 
@@ -64,29 +70,6 @@ log = logging.getLogger(__name__)
 
 #: Mask value of a pixel the loss ignores (empty pixels, stem outlines).
 IGNORE = 255
-
-#: Values of ``selftrain.precision``.
-PRECISIONS = ("auto", "bfloat16", "float32")
-
-
-def native_bfloat16(device: torch.device) -> bool:
-    """Whether ``device`` computes bfloat16 natively (CUDA: ``is_bf16_supported``; CPU:
-    AVX512-BF16 or AMX, as PyTorch detects them), so that autocast speeds training up
-    rather than emulating it."""
-    if device.type == "cuda":
-        return bool(torch.cuda.is_bf16_supported())
-    for probe in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
-        fn = getattr(torch.cpu, probe, None)
-        if fn is not None and bool(fn()):
-            return True
-    return False
-
-
-def training_dtype(precision: str, device: torch.device) -> torch.dtype:
-    """The autocast dtype of ``selftrain.precision`` on ``device``."""
-    if precision == "bfloat16" or (precision == "auto" and native_bfloat16(device)):
-        return torch.bfloat16
-    return torch.float32
 
 
 def read_point_labels(

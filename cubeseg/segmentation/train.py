@@ -45,9 +45,11 @@ from cubeseg.segmentation.augment import check_scan_augment, scan_like_batch
 from cubeseg.segmentation.model import (
     IMAGENET_MEAN,
     IMAGENET_STD,
+    PRECISIONS,
     create_model,
     normalize,
     torch_compute,
+    training_dtype,
 )
 from cubeseg.segmentation.tone import photo_tone
 
@@ -241,6 +243,12 @@ class TrainSettings:
         Share of source photos held out for validation (0: none; val columns NaN).
     seed
         Seeds the weight initialisation, the split and the batch order.
+    precision
+        ``float32`` (the default): the training steps in float32. ``bfloat16``: the forward
+        pass autocast to bfloat16 (the weights, their gradients and the loss stay float32)
+        in the channels-last layout; ``auto``: bfloat16 where the device computes it
+        natively (:func:`~cubeseg.segmentation.model.native_bfloat16`), else float32. The
+        validation and the checkpoint are float32 either way.
     scan_augment
         Scan-like augmentations drawn anew for every training image of every epoch
         (:mod:`cubeseg.segmentation.augment`, config ``model.scan_augment``), or ``None``. With a
@@ -257,6 +265,7 @@ class TrainSettings:
     learning_rate: float = 0.001
     val_fraction: float = 0.1
     seed: int = 0
+    precision: str = "float32"
     scan_augment: dict[str, Any] | None = None
 
     @classmethod
@@ -284,6 +293,7 @@ def _check_settings(
     learning_rate: float,
     val_fraction: float,
     seed: int,
+    precision: str,
     scan_augment: Mapping[str, Any] | None,
 ) -> TrainSettings:
     """Check the settings (:class:`ConfigError` naming the key) and fix their types."""
@@ -305,6 +315,10 @@ def _check_settings(
                 f"model.{key}: got {value!r}; expected epochs >= 1, batch_size >= 1, "
                 "learning_rate > 0, 0 <= val_fraction < 1."
             )
+    if precision not in PRECISIONS:
+        raise ConfigError(
+            f"model.precision: got {precision!r}; expected one of {', '.join(PRECISIONS)}"
+        )
     return TrainSettings(
         encoder=str(encoder),
         encoder_weights=None if encoder_weights is None else str(encoder_weights),
@@ -315,6 +329,7 @@ def _check_settings(
         learning_rate=float(learning_rate),
         val_fraction=float(val_fraction),
         seed=int(seed),
+        precision=str(precision),
         scan_augment=check_scan_augment(scan_augment),
     )
 
@@ -378,6 +393,7 @@ class _Fit:
     best_epoch: int
     best_val_iou: float  # NaN without a validation IoU (the last epoch's weights are kept)
     seconds: float
+    dtype: torch.dtype = torch.float32  # what the training steps ran in
 
 
 def _batches(train_idx: list[int], batch_size: int, gen: torch.Generator) -> list[list[int]]:
@@ -400,10 +416,13 @@ def _train_epoch(
     aug_rng: np.random.Generator,
     device: torch.device,
     epoch: int = 1,
+    dtype: torch.dtype = torch.float32,
 ) -> float:
-    """One pass of Adam steps over the batches; the mean training loss per image (progress
-    per batch in the log, and on a terminal as a bar)."""
+    """One pass of Adam steps over the batches, the forward pass autocast to ``dtype``
+    (channels-last inputs) unless it is float32; the mean training loss per image
+    (progress per batch in the log, and on a terminal as a bar)."""
     model.train()
+    low = dtype != torch.float32
     running, seen = 0.0, 0
     progress = Progress(f"epoch {epoch}/{cfg.epochs}", len(batches), unit="batches", logger=log)
     for b in batches:
@@ -415,7 +434,11 @@ def _train_epoch(
         else:
             x = normalize(data.images[b].to(device).float() / 255.0)
             y = data.masks[b].to(device).float()
-        loss = dice_bce_loss(model(x), y)
+        if low:
+            x = x.contiguous(memory_format=torch.channels_last)
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=low):
+            logits = model(x)
+        loss = dice_bce_loss(logits.float(), y)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -428,7 +451,12 @@ def _train_epoch(
 
 def _fit(model: torch.nn.Module, data: _Data, cfg: TrainSettings, device: torch.device) -> _Fit:
     """Train for ``cfg.epochs`` epochs, validating after each; keep the best epoch's weights."""
-    model.to(device)
+    dtype = training_dtype(cfg.precision, device)
+    if dtype == torch.float32:
+        model.to(device)
+    else:  # oneDNN's bfloat16 convolutions take channels-last tensors without a copy
+        model.to(device, memory_format=torch.channels_last)
+        log.info("training in %s on %s", str(dtype).removeprefix("torch."), device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     gen = torch.Generator().manual_seed(cfg.seed)
     aug_rng = np.random.default_rng([cfg.seed, 7])
@@ -439,7 +467,7 @@ def _fit(model: torch.nn.Module, data: _Data, cfg: TrainSettings, device: torch.
     for epoch in range(1, cfg.epochs + 1):
         t0 = time.perf_counter()
         batches = _batches(data.train_idx, cfg.batch_size, gen)
-        train_loss = _train_epoch(model, opt, data, batches, cfg, aug_rng, device, epoch)
+        train_loss = _train_epoch(model, opt, data, batches, cfg, aug_rng, device, epoch, dtype)
         val_loss, val_iou = _evaluate(
             model, data.val_images, data.val_masks, data.val_idx, cfg.batch_size, device
         )
@@ -467,7 +495,7 @@ def _fit(model: torch.nn.Module, data: _Data, cfg: TrainSettings, device: torch.
     if best_state is None:
         best_state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
         best_iou = math.nan
-    return _Fit(history, best_state, best_epoch, float(best_iou), seconds)
+    return _Fit(history, best_state, best_epoch, float(best_iou), seconds, dtype)
 
 
 def network_settings(
@@ -512,6 +540,8 @@ def _checkpoint_settings(
         "learning_rate": cfg.learning_rate,
         "val_fraction": cfg.val_fraction,
         "seed": cfg.seed,
+        "precision": cfg.precision,
+        "training_dtype": str(fit.dtype).removeprefix("torch."),
         "scan_augment": cfg.scan_augment,
         "dataset": dataset_name,
         "n_train": len(data.train_idx),

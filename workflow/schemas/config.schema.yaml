@@ -198,6 +198,7 @@ properties:
       learning_rate: {type: number, exclusiveMinimum: 0, default: 0.001, description: Adam learning rate}
       val_fraction: {type: number, minimum: 0, exclusiveMaximum: 1, default: 0.1, description: share of photos held out for validation}
       seed: {type: integer, minimum: 0, default: 0, description: training seed}
+      precision: {type: string, enum: [auto, bfloat16, float32], default: float32, description: "float32: the training steps in float32; bfloat16: the forward pass autocast to bfloat16 (channels-last; weights, gradients and loss float32); auto: bfloat16 where the device computes it natively"}
       scan_augment:
         type: ["null", object]
         default: null
