@@ -496,3 +496,23 @@ def test_the_joining_in_blocks_gives_the_groups_of_one_block(monkeypatch):
         monkeypatch.setattr(refine, "_PAIRS", pairs)
         group, n = refine._join_pieces(feats, shaped, 0.5)
         assert n == n_whole and np.array_equal(group, whole)
+
+
+def test_the_followed_column_is_the_same_whatever_the_batches(monkeypatch):
+    """column_end gathers the points around the columns in batches of columns: one column
+    a batch gives the same ends and the same answers as all in one."""
+    from cubeseg.pointcloud import sight
+
+    rng = np.random.default_rng(15)
+    xyz, label, height, _ = _near_column(rng, 4.4, crown=False)
+    extra = _cylinder(rng, 6, 0, -1.5, 3.0, r=0.1, n=3000)
+    xyz = np.vstack([xyz, extra])
+    index = sight._SightIndex.build(xyz, (0.0, 0.0, 0.0))
+    args = (np.array([[0.0, 3.0, 1.0], [6.0, 0.0, 0.5]]), np.array([[0, 0, 1.0], [0, 0, 1.0]]),
+            np.array([2.9, 1.0]), np.array([0.07, 0.1]))  # fmt: skip
+    want = sight.column_end(index, *args)
+    monkeypatch.setattr(sight, "_SIGHT_POINTS", 1)
+    got = sight.column_end(index, *args)
+    assert np.array_equal(want[0], got[0]) and np.array_equal(want[1], got[1])
+    assert want[0][0] == pytest.approx(4.4, abs=0.05) and want[1][0]  # the pole: free to its top
+    assert want[0][1] == pytest.approx(3.0, abs=0.05) and want[1][1]

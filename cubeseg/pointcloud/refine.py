@@ -167,7 +167,8 @@ def refine_stems(
     plus about 200 MB of temporaries for the joining (blocks of ``_PAIRS`` piece pairs)
     and 16 bytes per pair of joined pieces; the line-of-sight
     indices, when a test needs them, about 4 bytes per point of the cloud (all stations
-    together) and 8 MB per station.
+    together) and 8 MB per station; ``follow_top`` gathers the points around the kept
+    columns in batches of about 200 MB at most.
 
     Returns
     -------

@@ -574,7 +574,9 @@ def _around_axis(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The points of every station within ``outer`` (horizontally) of each axis (through
     ``centroid``, ``a`` per unit of height) between heights ``lo`` and ``hi``: their
-    heights, their distances from the axis and the axis of each."""
+    heights, their distances from the axis and the axis of each. The candidates (the
+    points of the direction cells around each column) are gathered in batches of columns
+    of at most ``_SIGHT_POINTS`` (about 100 bytes each), as :func:`line_of_sight` does."""
     hs, ds, whos = [], [], []
     p_lo = centroid + (lo - centroid[:, 2])[:, None] * a
     p_hi = centroid + (hi - centroid[:, 2])[:, None] * a
@@ -593,18 +595,24 @@ def _around_axis(
         el_lo, el_hi = els.min(axis=0), els.max(axis=0)
         el_lo[horiz <= wide] = np.minimum(el_lo, np.arctan2(r0[:, 2], 1e-6))[horiz <= wide]
         el_hi[horiz <= wide] = np.pi / 2
-        q, first, length = index.runs(az, 0.5 * (el_lo + el_hi), az_half, 0.5 * (el_hi - el_lo))
-        if q.size == 0:
-            continue
-        who, point = np.repeat(q, length), index.points_of(first, length)
-        pts = index.xyz[point]
-        h = pts[:, 2]
-        rel = pts - (centroid[who] + (h - centroid[who, 2])[:, None] * a[who])
-        d = np.hypot(rel[:, 0], rel[:, 1])
-        keep = (h > lo[who]) & (h <= hi[who]) & (d <= outer[who])
-        hs.append(h[keep])
-        ds.append(d[keep])
-        whos.append(who[keep])
+        el_mid, el_half = 0.5 * (el_lo + el_hi), 0.5 * (el_hi - el_lo)
+        q, _, length = index.runs(az, el_mid, az_half, el_half)
+        size = np.bincount(q, weights=length, minlength=az.size).astype(np.int64)
+        # Columns in batches of at most _SIGHT_POINTS candidates (one column at least).
+        for group in _batches(np.arange(az.size), size, _SIGHT_POINTS):
+            q, first, length = index.runs(az[group], el_mid[group], az_half[group], el_half[group])
+            if q.size == 0:
+                continue
+            who, point = group[np.repeat(q, length)], index.points_of(first, length)
+            pts = index.xyz[point]
+            del point
+            h = pts[:, 2]
+            rel = pts - (centroid[who] + (h - centroid[who, 2])[:, None] * a[who])
+            d = np.hypot(rel[:, 0], rel[:, 1])
+            keep = (h > lo[who]) & (h <= hi[who]) & (d <= outer[who])
+            hs.append(h[keep])
+            ds.append(d[keep])
+            whos.append(who[keep])
     if not hs:
         return np.empty(0), np.empty(0), np.empty(0, dtype=np.int64)
     return np.concatenate(hs), np.concatenate(ds), np.concatenate(whos)
