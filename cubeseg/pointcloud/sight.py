@@ -5,6 +5,8 @@ per scan) answer two questions about a stem's axis: how much of the line of sigh
 below its lowest piece is hidden by nearer points (:func:`occluded_below`: a foot behind
 something), and how much of it above its highest piece was seen through
 (:func:`open_above`: a pole's top in free space). :func:`line_of_sight` is the shared count.
+The same index finds the points around a stem's axis above its labels
+(:func:`column_end`: how far the column goes on, and whether it stands free there).
 
 A cloud of several registered scans of one plot (one frame) names its scanners and the
 station of each point in :class:`Stations`; each station then has its own index, of its
