@@ -49,6 +49,7 @@ from cubeseg.pointcloud.refine_settings import COMPLETE_DEFAULTS, REFINE_DEFAULT
 from cubeseg.pointcloud.sight import (
     Stations,
     _LazySight,
+    _off_axis,
     _SightIndex,  # noqa: F401 - where benchmarks and tests find it
     column_end,
     line_of_sight,
@@ -475,9 +476,7 @@ def _piece_radius(
     mine = j >= 0
     j, p = j[mine], xyz[rows[mine]]
     c, a = feats["centroid"][piece][j], feats["axis"][piece][j]
-    a = a / np.maximum(a[:, 2:3], 1e-6)
-    rel = p - (c + (p[:, 2] - c[:, 2])[:, None] * a)
-    d = np.hypot(rel[:, 0], rel[:, 1])
+    d = _off_axis(p, c, a / np.maximum(a[:, 2:3], 1e-6))
     order = np.lexsort((d, j))
     j, d = j[order], d[order]
     first = np.searchsorted(j, np.arange(piece.size))

@@ -609,8 +609,7 @@ def _around_axis(
             pts = index.xyz[point]
             del point
             h = pts[:, 2]
-            rel = pts - (centroid[who] + (h - centroid[who, 2])[:, None] * a[who])
-            d = np.hypot(rel[:, 0], rel[:, 1])
+            d = _off_axis(pts, centroid[who], a[who])
             keep = (h > lo[who]) & (h <= hi[who]) & (d <= outer[who])
             hs.append(h[keep])
             ds.append(d[keep])
@@ -618,6 +617,13 @@ def _around_axis(
     if not hs:
         return np.empty(0), np.empty(0), np.empty(0, dtype=np.int64)
     return np.concatenate(hs), np.concatenate(ds), np.concatenate(whos)
+
+
+def _off_axis(points: np.ndarray, centroid: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Horizontal distance of each point from its axis (through ``centroid``, ``a`` per
+    unit of height; one row of each per point) at the point's own height."""
+    rel = points - (centroid + (points[:, 2] - centroid[:, 2])[:, None] * a)
+    return np.hypot(rel[:, 0], rel[:, 1])
 
 
 def _follow(
